@@ -1,0 +1,209 @@
+"""Typed, nested configs: dataclasses loaded from YAML presets, overridden with ``key.sub=value``,
+and written next to every output so a result can be reproduced from what sits beside it.
+
+Each stage owns its config dataclass next to its code (``SimConfig`` in ``dbff.sources.sim``,
+``FusionConfig`` in ``dbff.fusion``...). Constructors take explicit arguments; configs stop at the
+edge of each module (a small factory maps a section to constructor arguments).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from dbff.errors import InputError
+
+T = TypeVar("T")
+
+PRESET_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def to_dict(cfg: Any) -> Any:
+    """A dataclass config (recursively) as plain YAML-able data."""
+    if dataclasses.is_dataclass(cfg):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, (list, tuple)):
+        return [to_dict(v) for v in cfg]
+    if isinstance(cfg, dict):
+        return {k: to_dict(v) for k, v in cfg.items()}
+    if isinstance(cfg, Path):
+        return str(cfg)
+    return cfg
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise InputError(f"config {where}: expected a mapping, got {value!r}")
+        return from_dict(tp, value, where)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, where)
+            except InputError as exc:
+                errors.append(str(exc))
+        raise InputError(errors[0] if errors else f"config {where}: bad value {value!r}")
+    if origin is typing.Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise InputError(f"config {where}: {value!r} is not one of {list(allowed)}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"config {where}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise InputError(f"config {where}: expected {len(args)} values, got {len(value)}")
+            return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        inner = args[0] if args else Any
+        seq = [_coerce(inner, v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(seq) if origin is tuple else seq
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise InputError(f"config {where}: expected a mapping, got {value!r}")
+        return dict(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"config {where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise InputError(f"config {where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise InputError(f"config {where}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise InputError(f"config {where}: expected a string, got {value!r}")
+        return value
+    if tp is Path:
+        return Path(value)
+    return value
+
+
+def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
+    """Build dataclass ``cls`` from a mapping; unknown keys and wrong types are clear errors."""
+    data = dict(data or {})
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise InputError(
+            f"config: unknown key {prefix}{unknown[0]} (known in {cls.__name__}: {', '.join(sorted(names))})"
+        )
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            sub = f"{where}.{f.name}" if where else f.name
+            kwargs[f.name] = _coerce(hints[f.name], data[f.name], sub)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"config {where or cls.__name__}: {exc}") from exc
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[str, Any]:
+    """Apply ``section.key=value`` overrides (values parsed as YAML) to a nested mapping."""
+    out = _deepcopy(data)
+    for item in overrides or []:
+        if "=" not in item:
+            raise InputError(f"override {item!r}: expected KEY=VALUE, e.g. grid.res_m=0.04")
+        key, raw = item.split("=", 1)
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise InputError(f"override {item!r}: empty key")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise InputError(f"override {item!r}: {p} is not a section")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def _deepcopy(data: Any) -> Any:
+    if isinstance(data, dict):
+        return {k: _deepcopy(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_deepcopy(v) for v in data]
+    return data
+
+
+def preset_names() -> list[str]:
+    """Names of the presets shipped with dbff."""
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def load_yaml(path_or_preset: str | Path | None) -> dict[str, Any]:
+    """A preset by name (``paper``, ``demo``, ``small``...) or a YAML file path; None gives {}."""
+    if path_or_preset is None:
+        return {}
+    p = Path(path_or_preset)
+    if not p.suffix and not p.exists():
+        p = PRESET_DIR / f"{path_or_preset}.yaml"
+        if not p.exists():
+            raise InputError(f"unknown preset {path_or_preset!r}; presets: {', '.join(preset_names())}")
+    if not p.exists():
+        raise InputError(f"{p}: config file not found")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"{p}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise InputError(f"{p}: expected a mapping at the top level")
+    return data
+
+
+def load_config(cls: type[T], preset: str | Path | None = None, overrides: list[str] | None = None,
+                section: str | None = None) -> T:
+    """Load ``cls`` from a preset/file (optionally one ``section`` of it) plus overrides."""
+    data = load_yaml(preset)
+    if section is not None:
+        data = data.get(section, {}) or {}
+    data = apply_overrides(data, overrides)
+    return from_dict(cls, data)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file atomically (temp file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_config(cfg: Any, path: Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write the effective config (plus e.g. the command line and versions) as YAML."""
+    data = to_dict(cfg)
+    if extra:
+        data = {**extra, **(data if isinstance(data, dict) else {"config": data})}
+    atomic_write_text(Path(path), yaml.safe_dump(data, sort_keys=False))
+    return Path(path)
