@@ -114,8 +114,8 @@ class Trajectory:
         if (dt <= 0).any():
             bad = int(np.flatnonzero(dt <= 0)[0])
             raise InputError(
-                f"{name}: timestamps must be strictly increasing; t[{bad}]={t[bad]!r} is followed "
-                f"by t[{bad + 1}]={t[bad + 1]!r}"
+                f"{name}: timestamps must be strictly increasing; t[{bad}]={float(t[bad])!r} is "
+                f"followed by t[{bad + 1}]={float(t[bad + 1])!r}"
             )
         self.name = name
         self.t = t
@@ -146,7 +146,8 @@ class Trajectory:
         inside = (times >= self.t[0]) & (times <= self.t[-1])
         idx = np.clip(np.searchsorted(self.t, times, side="right"), 1, len(self.t) - 1)
         gap = self.t[idx] - self.t[idx - 1]
-        return inside & (gap <= self.max_gap_s + 1e-9)
+        on_pose = (self.t[idx] == times) | (self.t[idx - 1] == times)
+        return inside & ((gap <= self.max_gap_s + 1e-9) | on_pose)
 
     def _check(self, times: np.ndarray) -> None:
         ok = self.covers(times)
