@@ -1,6 +1,17 @@
-"""The ``dbff`` command line (typer). Heavy imports live inside commands so ``--help`` is instant."""
+"""The ``dbff`` command line (typer). Heavy imports live inside commands so ``--help`` is instant.
+
+Every command takes ``--preset NAME|FILE`` (presets ship in ``dbff/configs``: ``paper``, ``small``,
+...) and ``--set section.key=value`` overrides, and writes its effective config next to its
+outputs. Bad input ends with a one-line error naming the file or field (exit code 2), never a
+traceback; ``--debug`` shows the traceback.
+"""
 
 from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 
@@ -11,6 +22,182 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+log = logging.getLogger("dbff")
+
+PresetOpt = Annotated[
+    Optional[str],
+    typer.Option("--preset", "-p", help="Preset name (paper, small, ...) or a YAML file with sections grid/sim/mapper/fusion/store."),
+]
+SetOpt = Annotated[
+    Optional[list[str]],
+    typer.Option("--set", "-s", help="Override a config value, e.g. --set fusion.past_s=4 (repeatable)."),
+]
+
+_STATE = {"debug": False}
+
+
+def _user_errors(func):
+    """Print user errors (bad input, missing extras) as one line and exit 2; --debug re-raises."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        from dbff.errors import InputError, MissingDependencyError
+
+        try:
+            return func(*args, **kwargs)
+        except (InputError, MissingDependencyError, FileExistsError, FileNotFoundError) as exc:
+            if _STATE["debug"]:
+                raise
+            print(f"dbff: error: {exc}", file=sys.stderr)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            print("dbff: interrupted; rerun the same command to resume", file=sys.stderr)
+            raise typer.Exit(130) from None
+
+    return wrapper
+
+
+def command(*args, **kwargs):
+    """``app.command`` with the user-error handling above."""
+
+    def deco(func):
+        return app.command(*args, **kwargs)(_user_errors(func))
+
+    return deco
+
+
+@app.callback()
+def _root(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log more detail.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
+) -> None:
+    """Build future-fusion BEV datasets from off-road logs (or the built-in world) and look at them."""
+    from rich.logging import RichHandler
+
+    _STATE["debug"] = debug
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(message)s",
+        handlers=[RichHandler(show_path=False, rich_tracebacks=debug)],
+        force=True,
+    )
+
+
+def _section(preset: str | None, overrides: list[str] | None, section: str) -> dict:
+    from dbff.config import apply_overrides, load_yaml
+
+    data = apply_overrides(load_yaml(preset), overrides)
+    unknown = sorted(set(data) - {"grid", "sim", "mapper", "fusion", "store", "show"})
+    if unknown:
+        from dbff.errors import InputError
+
+        raise InputError(f"config: unknown section {unknown[0]!r} (known: grid, sim, mapper, fusion, store, show)")
+    return data.get(section) or {}
+
+
+def _grid(preset: str | None, overrides: list[str] | None):
+    from dbff.config import from_dict
+    from dbff.grid import BevGrid
+
+    return from_dict(BevGrid, _section(preset, overrides, "grid"), "grid")
+
+
+@command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder to write (e.g. runs/sim0).")],
+    seed: Annotated[Optional[int], typer.Option(help="World seed (default from the preset, 0).")] = None,
+    length: Annotated[Optional[float], typer.Option(help="Trail length to drive (m).")] = None,
+    preset: PresetOpt = None,
+    set_: SetOpt = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing run folder.")] = False,
+) -> None:
+    """Simulate a drive through the built-in off-road world: poses, stereo, LiDARs, IMU, shocks."""
+    from dbff.config import from_dict
+    from dbff.sources.sim import SimConfig, simulate as run_sim
+
+    data = _section(preset, set_, "sim")
+    if seed is not None:
+        data["seed"] = seed
+    if length is not None:
+        data["length_m"] = length
+    cfg = from_dict(SimConfig, data, "sim")
+    run_sim(cfg, out, overwrite=overwrite, progress=True)
+    log.info("wrote run [bold]%s[/bold]", out, extra={"markup": True})
+
+
+@command()
+def generate(
+    runs: Annotated[list[Path], typer.Argument(help="Run folder(s) or log path(s).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="zarr store to write (e.g. data/sim0.zarr).")],
+    source: Annotated[Optional[str], typer.Option(help="Force a reader instead of guessing from the path.")] = None,
+    preset: PresetOpt = None,
+    set_: SetOpt = None,
+    device: Annotated[str, typer.Option(help="Torch device for the mapper (cpu, cuda, cuda:1).")] = "cpu",
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing store instead of resuming it.")] = False,
+) -> None:
+    """Future fusion: per sampled pose, an input map (past points) and a label map (past + future).
+
+    Resumable: run it again after an interruption and it completes the missing samples only.
+    """
+    from dbff.config import from_dict
+    from dbff.fusion import FusionConfig, generate as run_generate
+    from dbff.mapping import MapperConfig
+    from dbff.sources import open_run
+    from dbff.store import StoreConfig
+
+    grid = _grid(preset, set_)
+    mapper_cfg = from_dict(MapperConfig, _section(preset, set_, "mapper"), "mapper")
+    fusion_cfg = from_dict(FusionConfig, _section(preset, set_, "fusion"), "fusion")
+    store_cfg = from_dict(StoreConfig, _section(preset, set_, "store"), "store")
+    opened = [open_run(p, source=source) for p in runs]
+    summary = run_generate(
+        opened if len(opened) > 1 else opened[0],
+        out,
+        grid=grid,
+        mapper_cfg=mapper_cfg,
+        fusion_cfg=fusion_cfg,
+        store_cfg=store_cfg,
+        device=device,
+        overwrite=overwrite,
+        progress=True,
+    )
+    _print_summary(summary)
+
+
+def _print_summary(summary) -> None:
+    import dataclasses
+
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="dbff generate", show_header=True)
+    table.add_column("field")
+    table.add_column("value", justify="right")
+    items = dataclasses.asdict(summary) if dataclasses.is_dataclass(summary) else dict(summary)
+    for k, v in items.items():
+        table.add_row(k, f"{v:.3g}" if isinstance(v, float) else str(v))
+    Console(stderr=True).print(table)
+
+
+@command()
+def show(
+    store: Annotated[Path, typer.Argument(help="zarr store written by `dbff generate`.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNG figures.")] = Path("figs"),
+    index: Annotated[int, typer.Option("--index", "-i", help="Sample to draw.")] = 0,
+    max_samples: Annotated[int, typer.Option(help="Samples used for the range profile (evenly spread).")] = 50,
+    run: Annotated[
+        Optional[Path], typer.Option(help="Source run for the attribution figure (default: the run recorded in the store).")
+    ] = None,
+    device: Annotated[str, typer.Option(help="Torch device for the attribution comparison.")] = "cpu",
+) -> None:
+    """Draw a sample's input / label / truth panels, the range profile and the attribution comparison."""
+    from dbff.figures import show_store
+
+    written = show_store(store, out, index=index, max_samples=max_samples, run_path=run, device=device)
+    for p in written:
+        log.info("wrote %s", p)
 
 
 def main() -> None:

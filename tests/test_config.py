@@ -1,0 +1,64 @@
+"""Typed configs: presets, overrides, clear errors for unknown keys and wrong types."""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+import yaml
+
+from dbff.config import apply_overrides, from_dict, load_config, to_dict, write_config
+from dbff.errors import InputError
+from dbff.grid import BevGrid
+
+
+@dataclass
+class Inner:
+    rate_hz: float = 10.0
+    mode: Literal["a", "b"] = "a"
+
+
+@dataclass
+class Outer:
+    name: str = "x"
+    n: int = 3
+    inner: Inner = field(default_factory=Inner)
+    shape: tuple[int, int] = (2, 4)
+    maybe: float | None = None
+
+
+def test_round_trip_and_overrides(tmp_path):
+    cfg = from_dict(Outer, apply_overrides({"inner": {"rate_hz": 5}}, ["inner.mode=b", "n=7", "maybe=0.5"]))
+    assert cfg == Outer(n=7, inner=Inner(rate_hz=5.0, mode="b"), maybe=0.5)
+    path = write_config(cfg, tmp_path / "config.yaml", extra={"command": "test"})
+    data = yaml.safe_load(path.read_text())
+    assert data["command"] == "test"
+    data.pop("command")
+    assert from_dict(Outer, data) == cfg
+    assert to_dict(cfg)["shape"] == [2, 4]
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"nope": 1}, r"unknown key nope"),
+        ({"inner": {"rate": 1}}, r"unknown key inner\.rate"),
+        ({"n": "three"}, r"n: expected an integer"),
+        ({"inner": {"mode": "c"}}, r"inner\.mode: 'c' is not one of"),
+        ({"shape": [1, 2, 3]}, r"shape: expected 2 values"),
+    ],
+)
+def test_bad_config_names_the_key(data, message):
+    with pytest.raises(InputError, match=message):
+        from_dict(Outer, data)
+
+
+def test_presets_and_grid_section(tmp_path):
+    grid = load_config(BevGrid, "paper", section="grid")
+    assert grid.shape == (1500, 1500) and grid.res_m == 0.02
+    f = tmp_path / "mine.yaml"
+    f.write_text("grid:\n  res_m: 0.04\n")
+    assert load_config(BevGrid, f, section="grid").shape == (750, 750)
+    with pytest.raises(InputError, match="unknown preset 'nope'"):
+        load_config(BevGrid, "nope")
+    with pytest.raises(InputError, match=r"not a whole number of cells of res_m=0.07"):
+        load_config(BevGrid, f, ["res_m=0.07"], section="grid")
