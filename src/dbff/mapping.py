@@ -371,8 +371,9 @@ class LocalMapper:
     def _attribute(
         self, cell: torch.Tensor, values: torch.Tensor, rng: torch.Tensor, strategy: str, n_cells: int
     ) -> torch.Tensor:
-        """Per-cell value ``(n_cells, C)`` float32 of ``values`` ``(P, C)`` under ``strategy``;
-        undefined (0 or NaN) in cells without points - the caller masks them."""
+        """Per-cell value ``(n_cells, C)`` of ``values`` ``(P, C)`` under ``strategy`` (float64 for
+        the averages, so RGB is rounded before any float32 cast); undefined (0 or NaN) in cells
+        without points - the caller masks them."""
         dev = cell.device
         C = values.shape[1]
         if strategy == "closest":
@@ -388,7 +389,7 @@ class LocalMapper:
         acc = torch.zeros((n_cells + 1, C + 1), dtype=torch.float64, device=dev)
         acc.index_add_(0, cell, torch.cat([values.to(torch.float64) * w[:, None].to(torch.float64), w[:, None].to(torch.float64)], dim=1))
         acc = acc[:n_cells]
-        return (acc[:, :C] / acc[:, C:]).to(torch.float32)
+        return acc[:, :C] / acc[:, C:]
 
     def _closest(self, cell: torch.Tensor, rng: torch.Tensor, n_cells: int) -> torch.Tensor:
         """Index of the minimum-range point of each cell (ties: lowest index), -1 for none."""
