@@ -1,0 +1,392 @@
+"""The dataset store: (input, label) BEV pairs in a zarr v3 group, idempotent and resumable.
+
+Layout (``N`` samples, maps ``H x W`` = ``(lateral rows, forward cols)``, see :mod:`dbff.grid`)::
+
+    input/rgb           (N, 3, H, W) uint8
+    input/height        (N, H, W)    float32  metres relative to the ego z; 0 where unobserved
+    input/mask_stereo   (N, H, W)    bool     a stereo point landed in the cell
+    input/mask_lidar    (N, H, W)    bool     a LiDAR point landed in the cell
+    input/count_stereo  (N, H, W)    uint16   points per cell, saturated at 65535
+    input/count_lidar   (N, H, W)    uint16
+    label/...           the same six layers
+    truth/rgb, truth/height, truth/cls        simulated runs only (cls uint8)
+    meta/time (N,) float64 s, meta/pose (N, 7) float64 x y z qx qy qz qw (estimated),
+    meta/pose_true (N, 7) (NaN without truth), meta/yaw (N,) float64 rad, meta/speed (N,) float32
+    m/s, meta/frame_index (N,) int64 (clock index), meta/run_index (N,) int32
+    complete            (N,) bool     written LAST for each sample
+
+Root attributes hold the grid, the mapper, fusion and store configs, the run names (``runs``; a
+sample's run is ``runs[meta/run_index]``), a fingerprint of the sample plan, the dbff version and
+the format version. The effective config is also written as YAML inside the store folder,
+``<store>/config.yaml``, so it travels with the data.
+
+Chunks: one sample per chunk along N, so separate writers (zarr 3 has no synchronizers) never
+share a chunk; map layers are chunked by ``rows_per_chunk`` lateral rows x the full forward width,
+so a strip (all 30 m forward, a few metres lateral) reads only a few chunks. Completeness is the
+``complete`` flag, never chunk existence (empty chunks are not written). Chunk files are written
+atomically by zarr (temporary file + rename), so a killed writer leaves no torn chunk; a sample
+without its flag is rewritten in full on the next run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, Sequence
+
+import numpy as np
+
+import dbff
+from dbff.config import to_dict, write_config
+from dbff.errors import InputError
+from dbff.grid import BevGrid
+
+if TYPE_CHECKING:
+    import zarr
+
+    from dbff.fusion import FusionConfig, SamplePlan
+    from dbff.mapping import MapperConfig
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+COUNT_MAX = np.iinfo(np.uint16).max
+"""Per-cell point counts are stored as uint16 and saturate here."""
+
+MAP_LAYERS: dict[str, tuple[type, int]] = {
+    "rgb": (np.uint8, 3),
+    "height": (np.float32, 0),
+    "mask_stereo": (np.bool_, 0),
+    "mask_lidar": (np.bool_, 0),
+    "count_stereo": (np.uint16, 0),
+    "count_lidar": (np.uint16, 0),
+}
+"""Layers of ``input/`` and ``label/``: dtype and channels (0 = a plain (H, W) layer)."""
+TRUTH_LAYERS: dict[str, tuple[type, int]] = {"rgb": (np.uint8, 3), "height": (np.float32, 0), "cls": (np.uint8, 0)}
+META: dict[str, tuple[type, tuple[int, ...], Any]] = {
+    "time": (np.float64, (), np.nan),
+    "pose": (np.float64, (7,), np.nan),
+    "pose_true": (np.float64, (7,), np.nan),
+    "yaw": (np.float64, (), np.nan),
+    "speed": (np.float32, (), np.nan),
+    "frame_index": (np.int64, (), -1),
+    "run_index": (np.int32, (), -1),
+}
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """Chunking and compression of the dataset store."""
+
+    compressor: Literal["blosc-zstd", "blosc-lz4", "zstd", "none"] = "blosc-zstd"
+    """Codec for every array; blosc shuffles bytes (bits for masks) first, which helps float
+    heights and sparse masks."""
+    level: int = 3
+    """Compression level (1 fast ... 9 small)."""
+    rows_per_chunk: int = 250
+    """Lateral rows per chunk (full forward width): 250 rows = 5 m at 2 cm."""
+
+    def __post_init__(self) -> None:
+        if self.rows_per_chunk < 1:
+            raise InputError(f"store.rows_per_chunk must be >= 1, got {self.rows_per_chunk}")
+        if not 0 <= self.level <= 9:
+            raise InputError(f"store.level must be in [0, 9], got {self.level}")
+
+
+@dataclass
+class SampleMeta:
+    """Per-sample metadata."""
+
+    run_index: int
+    frame_index: int
+    """Clock index of the sample in its run (its id together with the run name)."""
+    time: float
+    """Sample time (s)."""
+    pose: np.ndarray
+    """``(7,)`` estimated pose at ``time``: x y z (m) qx qy qz qw."""
+    yaw: float
+    """Ego-frame heading (rad)."""
+    speed: float
+    """Estimated speed (m/s)."""
+    pose_true: np.ndarray
+    """``(7,)`` true pose (NaN without truth)."""
+
+
+@dataclass
+class SampleRecord:
+    """Everything written for one sample: layers as numpy arrays keyed by layer name."""
+
+    slot: int
+    input: dict[str, np.ndarray]
+    label: dict[str, np.ndarray]
+    truth: dict[str, np.ndarray] | None
+    meta: SampleMeta
+
+
+def plan_fingerprint(plan: Sequence["SamplePlan"]) -> str:
+    """sha256 of the plan's sample ids and windows: a rerun must plan exactly the same samples."""
+    rows = [[p.slot, p.run_name, p.index, repr(p.t), repr(p.t_start), repr(p.t_end)] for p in plan]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def _codecs(cfg: StoreConfig, dtype: type) -> Any:
+    from zarr.codecs import BloscCodec, BloscShuffle, ZstdCodec
+
+    if cfg.compressor == "none":
+        return None
+    if cfg.compressor == "zstd":
+        return [ZstdCodec(level=cfg.level)]
+    shuffle = BloscShuffle.bitshuffle if np.dtype(dtype).itemsize == 1 else BloscShuffle.shuffle
+    cname = "zstd" if cfg.compressor == "blosc-zstd" else "lz4"
+    return [BloscCodec(cname=cname, clevel=cfg.level, shuffle=shuffle, typesize=np.dtype(dtype).itemsize)]
+
+
+def _jsonable(x: Any) -> Any:
+    """Config data as plain JSON (tuples to lists), for comparing with stored attributes."""
+    return json.loads(json.dumps(to_dict(x)))
+
+
+class DatasetStore:
+    """A zarr v3 group of (input, label) pairs; see the module docstring for the layout."""
+
+    def __init__(self, path: Path, group: "zarr.Group") -> None:
+        self.path = Path(path)
+        self.group = group
+        attrs = dict(group.attrs)
+        self.attrs = attrs
+        self.grid = BevGrid(**attrs["grid"])
+        self.run_names: list[str] = list(attrs["runs"])
+        self.n = int(attrs["n_samples"])
+        self.with_truth = bool(attrs["with_truth"])
+
+    # ------------------------------------------------------------------------------ create / open
+
+    @classmethod
+    def create(
+        cls,
+        path: str | Path,
+        *,
+        plan: Sequence["SamplePlan"],
+        run_names: Sequence[str],
+        grid: BevGrid,
+        mapper_cfg: "MapperConfig",
+        fusion_cfg: "FusionConfig",
+        store_cfg: StoreConfig = StoreConfig(),
+        with_truth: bool = False,
+        overwrite: bool = False,
+    ) -> "DatasetStore":
+        """Create an empty store with the sample axis preallocated for ``plan``.
+
+        An existing dbff store is replaced only with ``overwrite``; any other existing,
+        non-empty path is refused.
+        """
+        import zarr
+
+        path = Path(path)
+        if path.exists():
+            if not path.is_dir():
+                raise InputError(f"{path}: exists and is a file, not a dataset store")
+            if any(path.iterdir()):
+                if not (path / "zarr.json").exists():
+                    raise InputError(f"{path}: exists and is not a zarr store; refusing to replace it")
+                if not (overwrite or _is_unfinished(path)):
+                    raise InputError(f"{path}: already exists; pass overwrite=True (--overwrite) to replace it")
+            shutil.rmtree(path)
+        n = len(plan)
+        H, W = grid.shape
+        rows = min(store_cfg.rows_per_chunk, H)
+        root = zarr.open_group(str(path), mode="w", zarr_format=3)
+        cfg = {"write_empty_chunks": False}
+        sections = {"input": MAP_LAYERS, "label": MAP_LAYERS}
+        if with_truth:
+            sections["truth"] = TRUTH_LAYERS
+        for section, layers in sections.items():
+            g = root.require_group(section)
+            for name, (dtype, ch) in layers.items():
+                shape = (n, ch, H, W) if ch else (n, H, W)
+                chunks = (1, ch, rows, W) if ch else (1, rows, W)
+                g.create_array(name, shape=shape, dtype=dtype, chunks=chunks,
+                               compressors=_codecs(store_cfg, dtype), fill_value=0, config=cfg)
+        meta = root.require_group("meta")
+        for name, (dtype, tail, fill) in META.items():
+            meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail,
+                              compressors=None, fill_value=fill, config=cfg)
+        root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), compressors=None,
+                          fill_value=False, config=cfg)
+        attrs = {
+            "format_version": FORMAT_VERSION,
+            "dbff_version": dbff.__version__,
+            "grid": grid.to_dict(),
+            "mapper": _jsonable(mapper_cfg),
+            "fusion": _jsonable(fusion_cfg),
+            "store": _jsonable(store_cfg),
+            "runs": list(run_names),
+            "n_samples": n,
+            "with_truth": bool(with_truth),
+            "plan_sha256": plan_fingerprint(plan),
+        }
+        root.attrs.update(attrs)
+        write_config(
+            {"grid": grid, "mapper": mapper_cfg, "fusion": fusion_cfg, "store": store_cfg},
+            path / "config.yaml",
+            extra={"dbff_version": dbff.__version__, "runs": list(run_names), "n_samples": n},
+        )
+        # Set last: a store killed while being created is recognisably unfinished and recreated.
+        root.attrs["initialized"] = True
+        log.info("%s: created for %d samples of %d x %d", path, n, H, W)
+        return cls(path, zarr.open_group(str(path), mode="r+"))
+
+    @classmethod
+    def open(cls, path: str | Path, mode: Literal["r", "r+"] = "r") -> "DatasetStore":
+        """Open an existing store (read-only by default)."""
+        import zarr
+
+        path = Path(path)
+        if not (path / "zarr.json").exists():
+            raise InputError(f"{path}: not a dataset store (no zarr.json)")
+        try:
+            group = zarr.open_group(str(path), mode=mode)
+        except Exception as exc:  # zarr raises several types for a damaged group
+            raise InputError(f"{path}: cannot open as a zarr v3 group: {exc}") from exc
+        attrs = dict(group.attrs)
+        if attrs.get("format_version") != FORMAT_VERSION or not attrs.get("initialized"):
+            raise InputError(
+                f"{path}: not a complete dbff dataset store (format_version "
+                f"{attrs.get('format_version')!r}, expected {FORMAT_VERSION})"
+            )
+        return cls(path, group)
+
+    @classmethod
+    def open_or_create(
+        cls,
+        path: str | Path,
+        *,
+        plan: Sequence["SamplePlan"],
+        run_names: Sequence[str],
+        grid: BevGrid,
+        mapper_cfg: "MapperConfig",
+        fusion_cfg: "FusionConfig",
+        store_cfg: StoreConfig = StoreConfig(),
+        with_truth: bool = False,
+        overwrite: bool = False,
+    ) -> "DatasetStore":
+        """Resume an existing store with the same plan and configs, or create one.
+
+        A store with a different grid, config or plan is refused (naming what differs) unless
+        ``overwrite``, which replaces it.
+        """
+        path = Path(path)
+        kwargs = dict(plan=plan, run_names=run_names, grid=grid, mapper_cfg=mapper_cfg,
+                      fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=with_truth)
+        if overwrite or not path.exists() or _is_unfinished(path):
+            return cls.create(path, overwrite=True, **kwargs)
+        store = cls.open(path, mode="r+")
+        want = {
+            "grid": grid.to_dict(),
+            "mapper": _jsonable(mapper_cfg),
+            "fusion": _jsonable(fusion_cfg),
+            "store": _jsonable(store_cfg),
+            "runs": list(run_names),
+            "n_samples": len(plan),
+            "with_truth": bool(with_truth),
+            "plan_sha256": plan_fingerprint(plan),
+        }
+        diff = [k for k, v in want.items() if store.attrs.get(k) != v]
+        if diff:
+            detail = "; ".join(f"{k}: stored {store.attrs.get(k)!r}, now {want[k]!r}" for k in diff[:3])
+            raise InputError(
+                f"{path}: existing store was made with a different {', '.join(diff)} ({detail}); "
+                "pass overwrite=True (--overwrite) to replace it, or write to another path"
+            )
+        _remove_partials(path)
+        return store
+
+    # ------------------------------------------------------------------------------- read / write
+
+    def complete_mask(self) -> np.ndarray:
+        """``(N,)`` bool: which samples are completely written."""
+        return np.asarray(self.group["complete"][:], dtype=bool)
+
+    def complete_indices(self) -> np.ndarray:
+        """Slots of the complete samples, ascending."""
+        return np.flatnonzero(self.complete_mask())
+
+    def write_sample(self, rec: SampleRecord) -> None:
+        """Write every array of one sample, then (last) set its complete flag."""
+        if not 0 <= rec.slot < self.n:
+            raise IndexError(f"{self.path}: slot {rec.slot} out of range [0, {self.n})")
+        g = self.group
+        H, W = self.grid.shape
+        for section, layers in (("input", rec.input), ("label", rec.label)):
+            for name, (dtype, ch) in MAP_LAYERS.items():
+                g[f"{section}/{name}"][rec.slot] = _as_layer(layers[name], dtype, ch, H, W, f"{section}/{name}")
+        if self.with_truth:
+            if rec.truth is None:
+                raise ValueError(f"{self.path}: store has truth layers but sample {rec.slot} has none")
+            for name, (dtype, ch) in TRUTH_LAYERS.items():
+                g[f"truth/{name}"][rec.slot] = _as_layer(rec.truth[name], dtype, ch, H, W, f"truth/{name}")
+        m = rec.meta
+        values = {
+            "time": m.time, "pose": np.asarray(m.pose, np.float64), "pose_true": np.asarray(m.pose_true, np.float64),
+            "yaw": m.yaw, "speed": m.speed, "frame_index": m.frame_index, "run_index": m.run_index,
+        }
+        for name, value in values.items():
+            g[f"meta/{name}"][rec.slot] = value
+        g["complete"][rec.slot] = True
+
+    def read_layers(self, section: str, slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> dict[str, np.ndarray]:
+        """The layers of ``section`` (``input``, ``label``, ``truth``) of one sample, cropped."""
+        layers = TRUTH_LAYERS if section == "truth" else MAP_LAYERS
+        out = {}
+        for name, (_, ch) in layers.items():
+            a = self.group[f"{section}/{name}"]
+            out[name] = a[slot, :, rows, cols] if ch else a[slot, rows, cols]
+        return out
+
+    def read_meta(self, slot: int | slice | np.ndarray = slice(None)) -> dict[str, np.ndarray]:
+        """Metadata arrays (all samples by default)."""
+        return {name: self.group[f"meta/{name}"][slot] for name in META}
+
+    def array_names(self) -> list[str]:
+        """Paths of every array in the store (e.g. ``input/rgb``), sorted."""
+        names = [f"{s}/{n}" for s in ("input", "label") for n in MAP_LAYERS]
+        if self.with_truth:
+            names += [f"truth/{n}" for n in TRUTH_LAYERS]
+        names += [f"meta/{n}" for n in META] + ["complete"]
+        return sorted(names)
+
+
+def _as_layer(a: np.ndarray, dtype: type, ch: int, H: int, W: int, where: str) -> np.ndarray:
+    a = np.asarray(a)
+    want = (ch, H, W) if ch else (H, W)
+    if a.shape != want:
+        raise ValueError(f"{where}: layer has shape {a.shape}, expected {want}")
+    if np.dtype(dtype) == np.uint16 and a.dtype != np.uint16:
+        a = np.minimum(a, COUNT_MAX)
+    return a.astype(dtype, copy=False)
+
+
+def _is_unfinished(path: Path) -> bool:
+    """A store whose creation was interrupted (no ``initialized`` attribute) or an empty folder."""
+    if path.is_dir() and not any(path.iterdir()):
+        return True
+    meta = path / "zarr.json"
+    if not meta.exists():
+        return False
+    try:
+        attrs = json.loads(meta.read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return False
+    return attrs.get("format_version") == FORMAT_VERSION and not attrs.get("initialized")
+
+
+def _remove_partials(path: Path) -> None:
+    """Delete temporary chunk files a killed writer left behind (zarr writes ``*.partial`` then
+    renames). Only for a single writer: a concurrent writer's temporary file would be removed."""
+    for p in path.rglob("*.partial"):
+        p.unlink(missing_ok=True)
+
