@@ -30,6 +30,7 @@ without its flag is rewritten in full on the next run.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import logging
@@ -162,6 +163,14 @@ class DatasetStore:
         self.run_names: list[str] = list(attrs["runs"])
         self.n = int(attrs["n_samples"])
         self.with_truth = bool(attrs["with_truth"])
+        self._arrays: dict[str, zarr.Array] = {}
+
+    def array(self, name: str) -> "zarr.Array":
+        """One array by path (e.g. ``input/rgb``), opened once per store object."""
+        a = self._arrays.get(name)
+        if a is None:
+            a = self._arrays[name] = self.group[name]
+        return a
 
     # ------------------------------------------------------------------------------ create / open
 
@@ -309,7 +318,7 @@ class DatasetStore:
 
     def complete_mask(self) -> np.ndarray:
         """``(N,)`` bool: which samples are completely written."""
-        return np.asarray(self.group["complete"][:], dtype=bool)
+        return np.asarray(self.array("complete")[:], dtype=bool)
 
     def complete_indices(self) -> np.ndarray:
         """Slots of the complete samples, ascending."""
@@ -317,39 +326,48 @@ class DatasetStore:
 
     def write_sample(self, rec: SampleRecord) -> None:
         """Write every array of one sample, then (last) set its complete flag."""
+        from zarr.core.sync import sync
+
         if not 0 <= rec.slot < self.n:
             raise IndexError(f"{self.path}: slot {rec.slot} out of range [0, {self.n})")
-        g = self.group
         H, W = self.grid.shape
+        values: dict[str, Any] = {}
         for section, layers in (("input", rec.input), ("label", rec.label)):
             for name, (dtype, ch) in MAP_LAYERS.items():
-                g[f"{section}/{name}"][rec.slot] = _as_layer(layers[name], dtype, ch, H, W, f"{section}/{name}")
+                values[f"{section}/{name}"] = _as_layer(layers[name], dtype, ch, H, W, f"{section}/{name}")
         if self.with_truth:
             if rec.truth is None:
                 raise ValueError(f"{self.path}: store has truth layers but sample {rec.slot} has none")
             for name, (dtype, ch) in TRUTH_LAYERS.items():
-                g[f"truth/{name}"][rec.slot] = _as_layer(rec.truth[name], dtype, ch, H, W, f"truth/{name}")
+                values[f"truth/{name}"] = _as_layer(rec.truth[name], dtype, ch, H, W, f"truth/{name}")
         m = rec.meta
-        values = {
+        meta = {
             "time": m.time, "pose": np.asarray(m.pose, np.float64), "pose_true": np.asarray(m.pose_true, np.float64),
             "yaw": m.yaw, "speed": m.speed, "frame_index": m.frame_index, "run_index": m.run_index,
         }
-        for name, value in values.items():
-            g[f"meta/{name}"][rec.slot] = value
-        g["complete"][rec.slot] = True
+        values.update({f"meta/{k}": v for k, v in meta.items()})
+        # All arrays concurrently on zarr's event loop (chunks compress and write in parallel);
+        # the flag only after every one of them has landed.
+        targets = [(self.array(k).async_array, v) for k, v in values.items()]
+
+        async def write_all() -> None:
+            await asyncio.gather(*(a.setitem(rec.slot, v) for a, v in targets))
+
+        sync(write_all())
+        self.array("complete")[rec.slot] = True
 
     def read_layers(self, section: str, slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> dict[str, np.ndarray]:
         """The layers of ``section`` (``input``, ``label``, ``truth``) of one sample, cropped."""
         layers = TRUTH_LAYERS if section == "truth" else MAP_LAYERS
         out = {}
         for name, (_, ch) in layers.items():
-            a = self.group[f"{section}/{name}"]
+            a = self.array(f"{section}/{name}")
             out[name] = a[slot, :, rows, cols] if ch else a[slot, rows, cols]
         return out
 
     def read_meta(self, slot: int | slice | np.ndarray = slice(None)) -> dict[str, np.ndarray]:
         """Metadata arrays (all samples by default)."""
-        return {name: self.group[f"meta/{name}"][slot] for name in META}
+        return {name: self.array(f"meta/{name}")[slot] for name in META}
 
     def array_names(self) -> list[str]:
         """Paths of every array in the store (e.g. ``input/rgb``), sorted."""

@@ -1,0 +1,192 @@
+"""Future fusion: registration, per-point time, windows, planning and skip counts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run, to_sensor, trajectory
+from dbff.errors import InputError
+from dbff.fusion import FusionConfig, PairBuilder, SamplePlan, generate, plan_runs, plan_samples, register_frame
+from dbff.geometry import Trajectory, make_T
+from dbff.mapping import LocalMapper, MapperConfig
+from dbff.sources.base import PointFrame, Run, SensorStream
+
+torch.set_num_threads(2)
+
+
+def _single_frame_run(traj: Trajectory, T_vs: np.ndarray, frames: list[PointFrame], kind: str = "stereo") -> Run:
+    times = np.array([f.t for f in frames])
+    return Run("one", traj, [SensorStream("s", kind, T_vs, times, lambda i: frames[i])])
+
+
+def _tilted_pose_traj(xyz: np.ndarray, yaw: float, roll: float, pitch: float) -> Trajectory:
+    t = np.array([0.0, 10.0])
+    q = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+    return Trajectory(t, np.stack([xyz, xyz]), np.stack([q, q]), max_gap_s=20.0)
+
+
+def test_registration_lands_in_the_hand_computed_cell():
+    # A tilted vehicle (yaw 40 deg, roll and pitch) at a far-from-origin position; a rotated and
+    # translated sensor sees one known world point. The ego frame is yaw-only, so the point's cell
+    # follows from the yaw alone: ego x = 3.01 m, y = -1.01 m -> col floor(3.01 / 0.04) = 75,
+    # row floor((4 + 1.01) / 0.04) = 125 on the 8 m x 8 m, 4 cm grid.
+    yaw = math.radians(40.0)
+    pos = np.array([1234.5, -678.25, 12.0])
+    traj = _tilted_pose_traj(pos, yaw, roll=0.1, pitch=-0.15)
+    ex, ey, ez = 3.01, -1.01, -0.4
+    c, s = math.cos(yaw), math.sin(yaw)
+    world = np.array([[pos[0] + c * ex - s * ey, pos[1] + s * ex + c * ey, pos[2] + ez]])
+    T_vs = make_T(Rotation.from_euler("xyz", [0.3, -0.2, 1.1]), np.array([0.4, 0.3, 1.5]))
+    xyz_s = to_sensor(traj, T_vs, np.array([2.0]), world)
+    run = _single_frame_run(traj, T_vs, [PointFrame(2.0, xyz_s, np.array([[10, 20, 30]], np.uint8))])
+
+    reg = register_frame(traj, run.streams[0], 0, origin=np.round(pos))
+    np.testing.assert_allclose(reg.xyz[0] + np.round(pos), world[0], atol=2e-5)
+    assert reg.range_m[0] == pytest.approx(np.linalg.norm(xyz_s[0]), rel=1e-6)
+
+    builder = PairBuilder(run, LocalMapper(SMALL_GRID, MapperConfig(height_source="stereo")), FusionConfig())
+    maps = builder.build(SamplePlan(0, 0, "one", 0, 2.0, 0.0, 3.0))
+    mask = maps.input.mask_stereo.numpy()
+    assert np.argwhere(mask).tolist() == [[125, 75]]
+    assert maps.input.rgb_u8[:, 125, 75].tolist() == [10, 20, 30]
+    assert maps.input.height_m[125, 75].item() == pytest.approx(ez, abs=1e-4)
+
+
+def test_per_point_time_removes_sweep_smear():
+    # At 10 m/s a 0.1 s sweep spans 1 m of travel. Registered with each point's own time the
+    # points land where they are; with the frame stamp only, late points are off by up to 1 m.
+    traj = trajectory(duration_s=3.0, speed=10.0, curve_radius=20.0)
+    rng = np.random.default_rng(1)
+    t0 = 1.0
+    dt = np.sort(rng.uniform(0, 0.1, 500)).astype(np.float32)
+    world = np.stack([rng.uniform(5, 30, 500), rng.uniform(-5, 5, 500), rng.uniform(-1, 1, 500)], 1)
+    xyz_s = to_sensor(traj, T_VEH_LIDAR, t0 + dt.astype(np.float64), world)
+    origin = np.zeros(3)
+    with_dt = register_frame(traj, SensorStream("l", "lidar", T_VEH_LIDAR, np.array([t0]), lambda i: PointFrame(t0, xyz_s, None, dt)), 0, origin)
+    no_dt = register_frame(traj, SensorStream("l", "lidar", T_VEH_LIDAR, np.array([t0]), lambda i: PointFrame(t0, xyz_s)), 0, origin)
+    err_dt = np.linalg.norm(with_dt.xyz - world, axis=1)
+    err_stamp = np.linalg.norm(no_dt.xyz - world, axis=1)
+    assert err_dt.max() < 1e-4
+    assert err_stamp.max() > 0.5
+    assert with_dt.t_min == pytest.approx(t0 + dt.min()) and with_dt.t_max == pytest.approx(t0 + dt.max())
+
+    # In the map: with dt every point's cell is the cell of its true position.
+    grid = SMALL_GRID
+    run = Run("sweep", traj, [SensorStream("l", "lidar", T_VEH_LIDAR, np.array([t0]), lambda i: PointFrame(t0, xyz_s, None, dt))])
+    ego = traj.ego_frame(t0 + 0.1)
+    maps = PairBuilder(run, LocalMapper(grid), FusionConfig()).build(SamplePlan(0, 0, "sweep", 0, t0 + 0.1, t0 - 1, t0 + 1))
+    T = ego.T_ego_world()
+    e = world @ T[:3, :3].T + T[:3, 3]
+    row, col, inside = grid.cells(torch.from_numpy(e[:, 0]), torch.from_numpy(e[:, 1]))
+    expected = torch.zeros(grid.shape, dtype=torch.bool)
+    expected[row[inside], col[inside]] = True
+    assert inside.sum() > 20
+    assert torch.equal(maps.input.mask_lidar, expected)
+
+
+def test_input_has_no_future_frame_label_has_it():
+    # Three frames: one before t (in both), one sweep that straddles t (label only: its last point
+    # is captured after t), one after t (label only), one older than the past window (neither).
+    traj = trajectory(duration_s=20.0, speed=1.0, tilt=False)
+    t = 10.0
+    ego = traj.ego_frame(t)
+    targets = {"old": (1.01, 0.01), "past": (2.01, 0.01), "straddle": (3.01, 0.01), "future": (4.01, 0.01)}
+    stamps = {"old": t - 5.0, "past": t - 0.5, "straddle": t - 0.05, "future": t + 1.0}
+    frames = []
+    for key in ("old", "past", "straddle", "future"):
+        ex, ey = targets[key]
+        w = np.array([[ego.xyz[0] + ex, ego.xyz[1] + ey, 0.0]])
+        ts = stamps[key]
+        dts = np.array([0.08], np.float32) if key == "straddle" else None
+        xyz = to_sensor(traj, T_VEH_LIDAR, np.array([ts + (0.08 if dts is not None else 0.0)]), w)
+        frames.append(PointFrame(ts, xyz, None, dts))
+    run = _single_frame_run(traj, T_VEH_LIDAR, frames, kind="lidar")
+    cfg = FusionConfig(past_s=4.0)
+    maps = PairBuilder(run, LocalMapper(SMALL_GRID), cfg).build(SamplePlan(0, 0, "one", 100, t, t - cfg.past_s, t + 3.0))
+
+    def cols(mask: torch.Tensor) -> set[int]:
+        return {int(c) for c in torch.nonzero(mask)[:, 1]}
+
+    col = {k: SMALL_GRID.col_of(v[0]) for k, v in targets.items()}
+    assert cols(maps.input.mask_lidar) == {col["past"]}
+    assert cols(maps.label.mask_lidar) == {col["past"], col["straddle"], col["future"]}
+
+
+def test_plan_skips_and_counts_poses_without_future():
+    # 12 s at 2 m/s, poses at 10 Hz: 121 poses, sampled every 5 -> 25 candidates at t = 0, 0.5,
+    # ..., 12 s. With future_m = 8 m the vehicle needs 4 s more: t <= 8 s qualifies (17 samples).
+    run = make_run(duration_s=12.0, speed=2.0)
+    cfg = FusionConfig(sample_every_frames=5, future_m=8.0)
+    plan, skipped = plan_runs([run], cfg, SMALL_GRID)
+    assert [p.index for p in plan] == list(range(0, 81, 5))
+    assert skipped == 25 - 17
+    assert [p.slot for p in plan] == list(range(17))
+    for p in plan:
+        assert p.t_start == pytest.approx(p.t - cfg.past_s)
+        # Arc length is 3-D and the ground undulates: slightly more than 2 m/s of path.
+        assert p.t_end == pytest.approx(p.t + 4.0, abs=0.01) and p.t_end < p.t + 4.0
+    # A stop from 8 s to 13 s, 8 m of future = 4 s of driving, capped at 6.5 s: t <= 4 s reach it
+    # by 8 s; t = 5..10 s wait out the stop (>= 7 s); t = 11, 12 s need 6 s and 5 s; t = 13..16 s
+    # drive straight through; t >= 17 s run out of path (the run ends at 30 m driven).
+    traj = trajectory(duration_s=20.0, speed=2.0, stop=(8.0, 13.0))
+    stopped = Run("stop", traj, [])
+    capped = plan_samples(stopped, FusionConfig(sample_every_frames=10, future_m=8.0, future_s_max=6.5), SMALL_GRID)
+    assert [p.index for p in capped] == [0, 10, 20, 30, 40, 110, 120, 130, 140, 150, 160]
+
+
+def test_plan_every_metres_and_clock_stereo():
+    run = make_run(duration_s=12.0, speed=2.0)
+    plan = plan_samples(run, FusionConfig(sample_every_m=3.0, future_m=8.0), SMALL_GRID)
+    # Each sample is the first pose at or past the next multiple of 3 m driven.
+    s = run.poses.arc_length()
+    for k, p in enumerate(plan):
+        assert s[p.index] >= 3.0 * k and (p.index == 0 or s[p.index - 1] < 3.0 * k)
+    assert len(plan) == 6  # 0, 3, ..., 15 m; 18 m has no 8 m of path left in the 24 m run
+    stereo = plan_samples(run, FusionConfig(clock="stereo", sample_every_frames=10, future_m=8.0), SMALL_GRID)
+    assert [p.t for p in stereo] == pytest.approx(list(run.streams[0].times[[0, 10, 20, 30, 40, 50, 60, 70]]))
+    with pytest.raises(InputError, match="sample_every_frames"):
+        FusionConfig(sample_every_frames=0)
+    with pytest.raises(InputError, match="unique"):
+        plan_runs([run, run], FusionConfig(), SMALL_GRID)
+
+
+def test_uncovered_frames_and_nonfinite_points_are_counted_not_fatal(tmp_path):
+    full = trajectory(duration_s=10.0, speed=1.0, tilt=False)
+    keep = (full.t < 5.0) | (full.t > 6.05)  # a 1.1 s pose gap, longer than max_gap_s
+    traj = Trajectory(full.t[keep], full.xyz[keep], full.quat_xyzw[keep])
+    ego = traj.ego_frame(3.0)
+    good = to_sensor(traj, T_VEH_STEREO, np.array([3.0]), np.array([[ego.xyz[0] + 2.0, ego.xyz[1], 0.0]]))
+    nan_pts = np.vstack([good, np.array([[np.nan, 0, 0], [np.inf, 1, 1]], np.float32)])
+    frames = [
+        PointFrame(3.0, nan_pts, np.full((3, 3), 7, np.uint8)),
+        PointFrame(5.5, good, np.full((1, 3), 7, np.uint8)),  # inside the pose gap
+    ]
+    run = _single_frame_run(traj, T_VEH_STEREO, frames)
+    summary = generate(run, tmp_path / "s.zarr", SMALL_GRID, MapperConfig(), FusionConfig(sample_every_frames=40, future_m=2.0),
+                       progress=False)
+    assert summary.frames_skipped == 1
+    assert summary.points_nonfinite == 2
+    assert summary.written == summary.planned > 0
+
+
+def test_label_matches_truth_on_synthetic_world(tmp_path):
+    # Registered with exact poses, the label's colours equal the world's checkerboard except in
+    # cells that straddle a square edge, and heights are within the ground's variation in a cell.
+    run = make_run(duration_s=8.0, curve_radius=15.0)
+    builder = PairBuilder(run, LocalMapper(SMALL_GRID), FusionConfig(future_m=6.0))
+    plan = plan_samples(run, FusionConfig(future_m=6.0), SMALL_GRID)
+    maps = builder.build(plan[3])
+    truth = run.truth.sample_bev(SMALL_GRID, run.true_poses.ego_frame(plan[3].t))
+    m = maps.label.mask_lidar.numpy()
+    assert m.mean() > 0.3
+    assert np.abs(maps.label.height_m.numpy() - truth["height_m"])[m].max() < 0.01
+    ms = maps.label.mask_stereo.numpy()
+    assert (maps.label.rgb_u8.numpy() != truth["rgb_u8"]).any(0)[ms].mean() < 0.1
+    # The input is a subset of the label (same frames up to t, plus the future).
+    assert not (maps.input.mask_lidar.numpy() & ~m).any()
+    assert maps.label.mask_lidar.sum() > maps.input.mask_lidar.sum()
