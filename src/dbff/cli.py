@@ -163,7 +163,18 @@ def generate(
         overwrite=overwrite,
         progress=True,
     )
+    _record_run_paths(out, runs)
     _print_summary(summary)
+
+
+def _record_run_paths(store_path: Path, runs: list[Path]) -> None:
+    """Remember where each run came from, so `dbff show` can redraw from the raw points."""
+    import zarr
+
+    from dbff.show import RUN_PATHS_ATTR
+
+    group = zarr.open_group(str(store_path), mode="r+")
+    group.attrs[RUN_PATHS_ATTR] = [str(p.resolve()) for p in runs]
 
 
 def _print_summary(summary) -> None:
@@ -193,7 +204,7 @@ def show(
     device: Annotated[str, typer.Option(help="Torch device for the attribution comparison.")] = "cpu",
 ) -> None:
     """Draw a sample's input / label / truth panels, the range profile and the attribution comparison."""
-    from dbff.figures import show_store
+    from dbff.show import show_store
 
     written = show_store(store, out, index=index, max_samples=max_samples, run_path=run, device=device)
     for p in written:

@@ -1,0 +1,150 @@
+"""``dbff show``: read a store (and its source run) and draw the pictures that make the paper's point.
+
+Writes into the output folder:
+
+* ``panels_<i>.png``: input / label / truth, RGB and height, of sample ``i``;
+* ``zoom_<i>.png``: native-resolution 3 m x 3 m RGB crops near and far;
+* ``range_profile.png`` (+ ``range_profile.json``): observed fraction and error against the
+  truth versus forward distance, input vs label, over evenly spread samples;
+* ``attribution_<i>.png``: the same stereo points of sample ``i``'s input rasterised with Avg,
+  IDW-Avg and Closest (needs the source run: recorded in the store, or ``--run``);
+* ``config.yaml``: what was drawn, from which store, with which options.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from dbff.config import atomic_write_text, write_config
+from dbff.errors import InputError
+
+log = logging.getLogger(__name__)
+
+RUN_PATHS_ATTR = "run_paths"
+"""Store attribute listing the source path of each run (written by ``dbff generate``)."""
+
+
+def _as_map(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Store layer names -> the names the figures use."""
+    out = {"rgb_u8": layers["rgb"], "height_m": layers["height"]}
+    for k in ("mask_stereo", "mask_lidar", "cls"):
+        if k in layers:
+            out[k] = layers[k]
+    return out
+
+
+def read_sample(store, slot: int) -> dict[str, dict[str, np.ndarray]]:
+    """Input, label (and truth) layers of one complete sample, with the figures' names."""
+    if not 0 <= slot < store.n:
+        raise InputError(f"{store.path}: sample index {slot} out of range [0, {store.n})")
+    if not store.complete_mask()[slot]:
+        done = store.complete_indices()
+        hint = f"complete samples: {done[:10].tolist()}{' ...' if len(done) > 10 else ''}" if len(done) else "none is complete yet"
+        raise InputError(f"{store.path}: sample {slot} is not complete ({hint}); rerun `dbff generate` to finish it")
+    maps = {s: _as_map(store.read_layers(s, slot)) for s in ("input", "label")}
+    if store.with_truth:
+        maps["truth"] = _as_map(store.read_layers("truth", slot))
+    return maps
+
+
+def show_store(
+    store_path: Path,
+    out: Path,
+    index: int = 0,
+    max_samples: int = 50,
+    run_path: Path | None = None,
+    device: str = "cpu",
+) -> list[Path]:
+    """Draw sample ``index`` and the store-wide range profile; see the module docstring."""
+    from rich.progress import track
+
+    from dbff import figures
+    from dbff.profile import paper_problem_summary, range_profile
+    from dbff.store import DatasetStore
+
+    store = DatasetStore.open(store_path)
+    grid = store.grid
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    maps = read_sample(store, index)
+    meta = store.read_meta(index)
+    run_name = store.run_names[int(meta["run_index"])]
+    title = f"{run_name}, sample {index}: t = {float(meta['time']):.1f} s, speed {float(meta['speed']):.1f} m/s"
+    written.append(figures.save_panels(maps, grid, out / f"panels_{index}.png", title=title))
+    written.append(figures.save_zoom(maps, grid, out / f"zoom_{index}.png"))
+
+    done = store.complete_indices()
+    pick = done[np.unique(np.linspace(0, len(done) - 1, min(max_samples, len(done))).round().astype(int))]
+    profile = range_profile(
+        (read_sample(store, int(i)) for i in track(pick, description="range profile", transient=True)), grid
+    )
+    written.append(figures.save_range_profile(profile, out / "range_profile.png", title=str(store_path)))
+    summary = paper_problem_summary(profile, grid)
+    atomic_write_text(out / "range_profile.json", json.dumps({"summary": summary, "per_bin": profile.to_dict()}, indent=1))
+    written.append(out / "range_profile.json")
+
+    run_paths = list(store.attrs.get(RUN_PATHS_ATTR, []))
+    src = run_path or (Path(run_paths[int(meta["run_index"])]) if run_paths else None)
+    if src is not None and Path(src).exists():
+        written.append(_attribution(store, index, Path(src), maps.get("truth"), out, device))
+    else:
+        log.warning("attribution figure skipped: source run %s not found (pass --run)", src)
+
+    write_config(
+        {"store": str(store_path), "index": index, "max_samples": max_samples, "run": str(src) if src else None,
+         "device": device, "samples_in_profile": [int(i) for i in pick]},
+        out / "config.yaml",
+        extra={"command": "dbff show"},
+    )
+    written.append(out / "config.yaml")
+    return written
+
+
+def attribution_maps(store, index: int, run_path: Path, device: str = "cpu") -> dict[str, dict[str, np.ndarray]]:
+    """RGB of sample ``index``'s input from the same stereo points with each strategy."""
+    import dataclasses
+
+    from dbff.config import from_dict
+    from dbff.fusion import FusionConfig, PairBuilder, _cloud, _footprint_bbox, plan_samples
+    from dbff.geometry import EgoFrame
+    from dbff.mapping import LocalMapper, MapperConfig
+    from dbff.sources import open_run
+
+    run = open_run(run_path)
+    fusion_cfg = from_dict(FusionConfig, store.attrs["fusion"])
+    base_cfg = from_dict(MapperConfig, store.attrs["mapper"])
+    meta = store.read_meta(index)
+    plan = {p.index: p for p in plan_samples(run, fusion_cfg, store.grid)}
+    sample = plan.get(int(meta["frame_index"]))
+    if sample is None:
+        raise InputError(f"{run_path}: sample {index} (clock index {int(meta['frame_index'])}) is not in this run's plan")
+    builder = PairBuilder(run, LocalMapper(store.grid, base_cfg, device=device), fusion_cfg)
+    ego = run.poses.ego_frame(sample.t)
+    ego_local = EgoFrame(ego.xyz - builder.origin, ego.yaw)
+    cloud = _cloud(builder._frames(sample.t_start, sample.t, _footprint_bbox(store.grid, ego_local)))
+    out = {}
+    for name, strategy in (("Avg", "avg"), ("IDW-Avg", "idw"), ("Closest", "closest")):
+        cfg = dataclasses.replace(base_cfg, rgb_strategy=strategy, rgb_source="stereo")
+        m = LocalMapper(store.grid, cfg, device=device)(cloud, ego_local).to("cpu")
+        out[name] = {"rgb_u8": m.rgb_u8.numpy(), "height_m": m.height_m.numpy(), "mask_stereo": m.mask_stereo.numpy()}
+    return out
+
+
+def _attribution(store, index: int, run_path: Path, truth, out: Path, device: str) -> Path:
+    from dbff import figures
+
+    maps = attribution_maps(store, index, run_path, device)
+    errors = {}
+    if truth is not None:
+        for name, m in maps.items():
+            mask = m["mask_stereo"]
+            diff = np.abs(m["rgb_u8"].astype(np.float64) - truth["rgb_u8"].astype(np.float64)).mean(0) / 255.0
+            errors[name] = float(diff[mask].mean()) if mask.any() else float("nan")
+        maps = {**maps, "truth": truth}
+    return figures.save_attribution(maps, store.grid, out / f"attribution_{index}.png", errors=errors)
