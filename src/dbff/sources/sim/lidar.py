@@ -1,0 +1,180 @@
+"""Spinning (VLP-32C-like) and rosette (Livox Mid-70-like) LiDARs, by splatting into range images.
+
+Spinning sweeps: the head turns clockwise (seen from above) once per ``sweep_s``; a frame stamped t
+covers ``[t - sweep_s / 2, t + sweep_s / 2)`` and faces forward at t. Each terrain sample is first
+placed in the sweep by its azimuth at t, then transformed into the sensor frame at its own firing
+time (from the dense true pose table), so the motion distortion of a sweep is real; each point
+carries its firing time offset ``dt_s`` and lies in the sensor frame at that instant.
+
+Rosette: a frame's ``points_per_frame`` rays follow two counter-rotating prisms (a continuous
+pattern across frames, so it never repeats); the terrain is splatted into an equidistant angular
+grid (``bin_deg``) and each ray reads its cell. The frame uses the pose at its stamp (no ``dt_s``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dbff.sources.sim.config import LivoxConfig, VelodyneConfig
+from dbff.sources.sim.render import Samples, TerrainTensors, box_range, extent_points, splat, winners
+from dbff.sources.sim.world import PUDDLES
+
+
+@dataclass
+class LidarFrame:
+    xyz: torch.Tensor
+    """``(P, 3)`` float32 sensor-frame points (m)."""
+    dt_s: torch.Tensor | None
+    """``(P,)`` float32 firing-time offsets (s), or None."""
+    range_true: torch.Tensor
+    """``(P,)`` float32 noise-free range (m), for tests."""
+
+
+def lidar_levels(rings: tuple[float, ...], max_range_m: float) -> list[tuple[float, float, int]]:
+    """Sampling annuli: stride 2, 4, 8... truth cells between the ring breaks."""
+    breaks = [0.0, *rings, max_range_m + 1.0]
+    return [(breaks[i], breaks[i + 1], 2 ** (i + 1)) for i in range(len(breaks) - 1)]
+
+
+def render_sweep(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_sensor: np.ndarray,
+                 cfg: VelodyneConfig, gen: torch.Generator, noise: bool = True) -> LidarFrame:
+    """One sweep. ``s``: samples relative to ``origin``; ``T_world_sensor``: ``(M, 4, 4)`` sensor
+    poses at M evenly spaced firing times over the sweep (first to last firing)."""
+    dev = tt.device
+    n_az = cfg.n_azimuth
+    elev = torch.tensor(np.radians(np.sort(np.asarray(cfg.elevations_deg))), dtype=torch.float32, device=dev)
+    n_beam = elev.shape[0]
+    d_az = 2 * np.pi / n_az
+    M = T_world_sensor.shape[0]
+    Rs = torch.as_tensor(T_world_sensor[:, :3, :3], dtype=torch.float32, device=dev)
+    ps = torch.as_tensor(T_world_sensor[:, :3, 3] - origin, dtype=torch.float32, device=dev)
+    mid = M // 2
+    # Azimuth at the stamp places each sample in the sweep (bin 0 fires first, looking backwards).
+    d0 = (s.p - ps[mid]) @ Rs[mid]
+    keep = (d0 * d0).sum(1) < (cfg.max_range_m + 1.0) ** 2
+    idx = torch.nonzero(keep).squeeze(1)
+    az0 = torch.atan2(d0[idx, 1], d0[idx, 0])
+    frac = torch.remainder(np.pi - az0, 2 * np.pi) / (2 * np.pi)
+    m = torch.clamp(torch.round(frac * (M - 1)).to(torch.int64), 0, M - 1)
+    R, p0 = Rs[m], ps[m]
+    eye = p0  # per-sample sensor position (relative to origin)
+    sub = Samples(s.p[idx], s.zlo[idx], s.zhi[idx], s.half[idx], s.cell[idx])
+    near, far = _extent_from(sub, eye)
+    to_s = lambda q: torch.einsum("pi,pij->pj", q - p0, R)  # noqa: E731  (R^T (q - p))
+    dc, dn, dfar = to_s(sub.p), to_s(near), to_s(far)
+    rng_c = torch.linalg.norm(dc, dim=1)
+    rho_c = torch.linalg.norm(dc[:, :2], dim=1).clamp(min=1e-3)
+    e_c = torch.atan2(dc[:, 2], rho_c)
+    e_n = torch.atan2(dn[:, 2], torch.linalg.norm(dn[:, :2], dim=1))
+    e_f = torch.atan2(dfar[:, 2], torch.linalg.norm(dfar[:, :2], dim=1))
+    e_lo = torch.minimum(torch.minimum(e_n, e_f), e_c)
+    e_hi = torch.maximum(torch.maximum(e_n, e_f), e_c)
+    b_lo = torch.searchsorted(elev, e_lo)
+    b_hi = torch.searchsorted(elev, e_hi, right=True) - 1
+    nb = b_hi - b_lo + 1
+    az = torch.atan2(dc[:, 1], dc[:, 0])
+    pos = torch.remainder(np.pi - az, 2 * np.pi) / d_az - 0.5  # continuous bin coordinate
+    hw = sub.half / rho_c / d_az
+    ok = (nb > 0) & (rng_c > cfg.min_range_m) & (rng_c < cfg.max_range_m)
+    sel = torch.nonzero(ok).squeeze(1)
+    a0, na = box_range(pos[sel] - hw[sel], pos[sel] + hw[sel], 64)
+    buf = splat(n_az, n_beam, a0, na, b_lo[sel], nb[sel].clamp(max=n_beam), rng_c[sel], wrap_u=True)
+    valid, win = winners(buf)
+    # Scan order: by firing (azimuth bin), then beam.
+    valid = valid.view(n_beam, n_az).T.reshape(-1)
+    win = win.view(n_beam, n_az).T.reshape(-1)
+    cells = torch.nonzero(valid).squeeze(1)
+    w = sel[win[cells]]
+    bins = torch.div(cells, n_beam, rounding_mode="floor")
+    beams = cells % n_beam
+    r_true = rng_c[w]
+    r = r_true + (cfg.noise_m * torch.randn(r_true.shape, generator=gen, device=dev) if noise else 0.0)
+    keep = torch.ones_like(r, dtype=torch.bool)
+    if noise:
+        wet = tt.cls[sub.cell[w]] == PUDDLES
+        keep = ~(wet & (torch.rand(r.shape, generator=gen, device=dev) < cfg.water_dropout))
+    a = np.pi - (bins.to(torch.float32) + 0.5) * d_az
+    e = elev[beams]
+    dirs = torch.stack([torch.cos(e) * torch.cos(a), torch.cos(e) * torch.sin(a), torch.sin(e)], dim=1)
+    dt = (-0.5 + (bins.to(torch.float32) + 0.5) / n_az) * cfg.sweep_s
+    return LidarFrame((dirs * r[:, None])[keep], dt[keep], r_true[keep])
+
+
+def _extent_from(s: Samples, eye: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`extent_points` with a per-sample eye position."""
+    d = s.p[:, :2] - eye[:, :2]
+    dist = torch.sqrt((d * d).sum(1)).clamp(min=1e-3)
+    u = d / dist[:, None] * s.half[:, None]
+    near = torch.cat([s.p[:, :2] - u, s.zlo[:, None]], dim=1)
+    far = torch.cat([s.p[:, :2] + u, s.zhi[:, None]], dim=1)
+    return near, far
+
+
+def rosette_angles(cfg: LivoxConfig, frame_index: int, frame_s: float) -> np.ndarray:
+    """``(N, 2)`` equidistant angular coordinates (rad; left, up) of one frame's rays."""
+    n = cfg.points_per_frame
+    tau = (frame_index * n + np.arange(n)) * (frame_s / n)
+    # Two prisms at incommensurate rates: petals that never retrace.
+    w1, w2 = 2 * np.pi * 173.7, 2 * np.pi * 127.9
+    zc = 0.5 * (np.exp(1j * w1 * tau) + np.exp(-1j * w2 * tau))
+    half = np.radians(cfg.fov_deg) / 2
+    return np.stack([zc.real * half, zc.imag * half], axis=1)
+
+
+def _angles(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Equidistant coordinates (a left, b up; rad) of sensor-frame directions (x forward)."""
+    ryz = torch.linalg.norm(d[:, 1:], dim=1).clamp(min=1e-9)
+    phi = torch.atan2(ryz, d[:, 0])
+    return phi * d[:, 1] / ryz, phi * d[:, 2] / ryz
+
+
+def render_rosette(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_sensor: np.ndarray,
+                   rays: np.ndarray, cfg: LivoxConfig, gen: torch.Generator, noise: bool = True) -> LidarFrame:
+    """One rosette frame seen from ``T_world_sensor`` (4x4); ``rays`` from :func:`rosette_angles`."""
+    dev = tt.device
+    R = torch.as_tensor(T_world_sensor[:3, :3], dtype=torch.float32, device=dev)
+    eye = torch.as_tensor(T_world_sensor[:3, 3] - origin, dtype=torch.float32, device=dev)
+    near, far = extent_points(Samples(s.p - eye, s.zlo - eye[2], s.zhi - eye[2], s.half, s.cell),
+                              torch.zeros(3, device=dev))
+    dc = (s.p - eye) @ R
+    dn, dfar = near @ R, far @ R
+    rng_c = torch.linalg.norm(dc, dim=1)
+    half_fov = np.radians(cfg.fov_deg) / 2
+    front = (dc[:, 0] > 0.05) & (dn[:, 0] > 0.02) & (dfar[:, 0] > 0.02) & (rng_c > cfg.min_range_m) & (rng_c < cfg.max_range_m)
+    sel = torch.nonzero(front).squeeze(1)
+    ac, bc = _angles(dc[sel])
+    an, bn = _angles(dn[sel])
+    af, bf = _angles(dfar[sel])
+    hw = s.half[sel] / rng_c[sel]
+    inside = (ac.abs() < half_fov + 0.05) & (bc.abs() < half_fov + 0.05)
+    sel, ac, bc, an, bn, af, bf, hw = (x[inside] for x in (sel, ac, bc, an, bn, af, bf, hw))
+    step = np.radians(cfg.bin_deg)
+    n = int(np.ceil(2 * half_fov / step)) + 1
+    to_cell = lambda x: (x + half_fov) / step - 0.5  # noqa: E731
+    a_lo = torch.minimum(torch.minimum(an, af), ac) - hw
+    a_hi = torch.maximum(torch.maximum(an, af), ac) + hw
+    b_lo = torch.minimum(torch.minimum(bn, bf), bc) - hw
+    b_hi = torch.maximum(torch.maximum(bn, bf), bc) + hw
+    u0, nu = box_range(to_cell(a_lo), to_cell(a_hi), 64)
+    v0, nv = box_range(to_cell(b_lo), to_cell(b_hi), 64)
+    buf = splat(n, n, u0, nu, v0, nv, rng_c[sel])
+    valid, win = winners(buf)
+    ra = torch.as_tensor(rays, dtype=torch.float32, device=dev)
+    cu = torch.floor((ra[:, 0] + half_fov) / step).to(torch.int64).clamp(0, n - 1)
+    cv = torch.floor((ra[:, 1] + half_fov) / step).to(torch.int64).clamp(0, n - 1)
+    cell = cv * n + cu
+    hit = valid[cell]
+    w = sel[win[cell[hit]]]
+    r_true = rng_c[w]
+    r = r_true + (cfg.noise_m * torch.randn(r_true.shape, generator=gen, device=dev) if noise else 0.0)
+    keep = torch.ones_like(r, dtype=torch.bool)
+    if noise:
+        wet = tt.cls[s.cell[w]] == PUDDLES
+        keep = ~(wet & (torch.rand(r.shape, generator=gen, device=dev) < cfg.water_dropout))
+    phi = torch.linalg.norm(ra[hit], dim=1)
+    psi = torch.atan2(ra[hit, 1], ra[hit, 0])
+    dirs = torch.stack([torch.cos(phi), torch.sin(phi) * torch.cos(psi), torch.sin(phi) * torch.sin(psi)], dim=1)
+    return LidarFrame((dirs * r[:, None])[keep], None, r_true[keep])

@@ -1,0 +1,176 @@
+"""Opening a simulated run folder (written by :func:`dbff.sources.sim.simulate`) as a :class:`Run`.
+
+Frames load lazily from memory-mapped ``.npy`` files; the truth raster is read by window from its
+zarr group when :meth:`SimTruth.sample_bev` is called. Every missing or malformed file is an
+:class:`~dbff.errors.InputError` naming it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from dbff.errors import InputError
+from dbff.geometry import EgoFrame, Trajectory
+from dbff.grid import BevGrid
+from dbff.sources.base import PointFrame, Run, SensorStream, TimeSeries
+from dbff.sources.sim.writer import FORMAT, VERSION
+
+OUTSIDE_CLS = 255
+"""Class id of BEV cells outside the simulated corridor (their height is NaN, colour black)."""
+
+
+def guess(path: str | Path) -> bool:
+    """True for a folder holding a ``run.json`` whose format is ``dbff-sim``."""
+    meta = Path(path) / "run.json"
+    if not meta.is_file():
+        return False
+    try:
+        return json.loads(meta.read_text()).get("format") == FORMAT
+    except (OSError, ValueError):
+        return False
+
+
+def _load(path: Path, mmap: bool = True, shape_tail: tuple[int, ...] | None = None, what: str = "") -> np.ndarray:
+    if not path.is_file():
+        raise InputError(f"{path}: missing file of the simulated run{f' ({what})' if what else ''}")
+    try:
+        try:
+            arr = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+        except ValueError:
+            if not mmap:
+                raise
+            arr = np.load(path, allow_pickle=False)  # an empty array cannot be memory-mapped
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(f"{path}: not a readable .npy array ({exc})") from exc
+    if shape_tail is not None and (arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail):
+        raise InputError(f"{path}: expected shape (N, {', '.join(map(str, shape_tail))}), got {arr.shape}")
+    return arr
+
+
+def _series(root: Path, meta: dict, key: str) -> TimeSeries:
+    info = meta["series"][key]
+    cols = tuple(info["columns"])
+    arr = _load(root / info["file"], mmap=False, shape_tail=(1 + len(cols),), what=key)
+    return TimeSeries(t=arr[:, 0].copy(), values=arr[:, 1:].copy(), columns=cols, unit=info["unit"])
+
+
+class _FrameLoader:
+    """Loads frame ``i`` of a stream from its memory-mapped arrays."""
+
+    def __init__(self, folder: Path, times: np.ndarray, has_rgb: bool, has_dt: bool) -> None:
+        self.times = times
+        self.points = _load(folder / "points.npy", shape_tail=(3,))
+        self.offsets = np.asarray(_load(folder / "offsets.npy", mmap=False))
+        if self.offsets.shape != (times.shape[0] + 1,) or self.offsets[-1] != self.points.shape[0] \
+                or (np.diff(self.offsets) < 0).any():
+            raise InputError(
+                f"{folder / 'offsets.npy'}: expected {times.shape[0] + 1} non-decreasing offsets ending at "
+                f"{self.points.shape[0]} (the rows of points.npy)"
+            )
+        self.rgb = _load(folder / "rgb.npy", shape_tail=(3,)) if has_rgb else None
+        self.dt = _load(folder / "dt.npy") if has_dt else None
+        for name, arr in (("rgb.npy", self.rgb), ("dt.npy", self.dt)):
+            if arr is not None and arr.shape[0] != self.points.shape[0]:
+                raise InputError(f"{folder / name}: {arr.shape[0]} rows, points.npy has {self.points.shape[0]}")
+
+    def __call__(self, i: int) -> PointFrame:
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return PointFrame(
+            t=float(self.times[i]),
+            xyz=np.array(self.points[a:b], dtype=np.float32),
+            rgb_u8=None if self.rgb is None else np.array(self.rgb[a:b], dtype=np.uint8),
+            dt_s=None if self.dt is None else np.array(self.dt[a:b], dtype=np.float32),
+        )
+
+
+class SimTruth:
+    """The true terrain of a simulated run (implements :class:`dbff.sources.base.TerrainTruth`)."""
+
+    def __init__(self, path: Path) -> None:
+        import zarr
+
+        if not path.exists():
+            raise InputError(f"{path}: missing truth raster of the simulated run")
+        try:
+            group = zarr.open_group(str(path), mode="r")
+            self.height = group["height_m"]
+            self.rgb = group["rgb_u8"]
+            self.cls = group["cls"]
+            attrs = dict(group.attrs)
+            self.x0, self.y0, self.res_m = float(attrs["x0"]), float(attrs["y0"]), float(attrs["res_m"])
+            self.class_names = tuple(attrs["class_names"])
+        except (KeyError, ValueError, OSError, FileNotFoundError) as exc:
+            raise InputError(f"{path}: not a valid truth raster ({exc})") from exc
+        self.path = path
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.height.shape)
+
+    def sample_bev(self, grid: BevGrid, ego: EgoFrame) -> dict[str, np.ndarray]:
+        """Nearest truth cell at each BEV cell centre: ``rgb_u8 (3, H, W)``, ``height_m (H, W)``
+        relative to ``ego.xyz[2]`` (NaN outside the corridor), ``cls (H, W)`` (255 outside)."""
+        x, y = grid.cell_centers()
+        c, s = np.cos(ego.yaw), np.sin(ego.yaw)
+        wx = ego.xyz[0] + c * x - s * y
+        wy = ego.xyz[1] + s * x + c * y
+        j = np.floor((wx - self.x0) / self.res_m).astype(np.int64)
+        i = np.floor((wy - self.y0) / self.res_m).astype(np.int64)
+        ny, nx = self.shape
+        inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+        H, W = grid.shape
+        rgb = np.zeros((3, H, W), np.uint8)
+        height = np.full((H, W), np.nan, np.float32)
+        cls = np.full((H, W), OUTSIDE_CLS, np.uint8)
+        if inside.any():
+            i0, i1 = int(i[inside].min()), int(i[inside].max()) + 1
+            j0, j1 = int(j[inside].min()), int(j[inside].max()) + 1
+            ii, jj = i[inside] - i0, j[inside] - j0
+            height[inside] = np.asarray(self.height[i0:i1, j0:j1])[ii, jj] - np.float32(ego.xyz[2])
+            cls[inside] = np.asarray(self.cls[i0:i1, j0:j1])[ii, jj]
+            rgb[:, inside] = np.asarray(self.rgb[i0:i1, j0:j1])[ii, jj].T
+        return {"rgb_u8": rgb, "height_m": height, "cls": cls}
+
+
+def open_run(path: str | Path, max_gap_s: float = 0.5) -> Run:
+    """Open a simulated run folder."""
+    root = Path(path)
+    meta_path = root / "run.json"
+    if not meta_path.is_file():
+        raise InputError(f"{meta_path}: missing; {root} is not a simulated run (written by `dbff simulate`)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except ValueError as exc:
+        raise InputError(f"{meta_path}: not valid JSON ({exc})") from exc
+    if meta.get("format") != FORMAT:
+        raise InputError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    if int(meta.get("version", -1)) > VERSION:
+        raise InputError(f"{meta_path}: version {meta.get('version')} is newer than this reader ({VERSION})")
+    try:
+        poses = Trajectory.from_array(_load(root / "poses.npy", mmap=False, what="odometry"),
+                                      max_gap_s=max_gap_s, name=str(root / "poses.npy"))
+        true_poses = Trajectory.from_array(_load(root / "true_poses.npy", mmap=False, what="true poses"),
+                                           max_gap_s=max_gap_s, name=str(root / "true_poses.npy"))
+        streams = []
+        for info in meta["streams"]:
+            folder = root / "streams" / info["name"]
+            times = np.asarray(_load(folder / "times.npy", mmap=False), dtype=np.float64)
+            if times.ndim != 1 or (np.diff(times) <= 0).any():
+                raise InputError(f"{folder / 'times.npy'}: frame stamps must be a strictly increasing 1-D array")
+            T = np.asarray(info["T_vehicle_sensor"], dtype=np.float64)
+            if T.shape != (4, 4):
+                raise InputError(f"{meta_path}: stream {info['name']!r} T_vehicle_sensor is not 4x4")
+            loader = _FrameLoader(folder, times, has_rgb=info["kind"] == "stereo",
+                                  has_dt=(folder / "dt.npy").is_file())
+            streams.append(SensorStream(info["name"], info["kind"], T, times, loader))
+        imu, shock, wheel = (_series(root, meta, k) for k in ("imu", "shock", "wheel_speed"))
+    except KeyError as exc:
+        raise InputError(f"{meta_path}: missing field {exc}") from exc
+    truth = SimTruth(root / meta.get("truth", {}).get("file", "truth/terrain.zarr"))
+    return Run(name=meta.get("name", root.name), poses=poses, streams=streams, imu=imu, shock=shock,
+               wheel_speed=wheel, true_poses=true_poses, truth=truth,
+               meta={"source": "sim", "path": str(root), "seed": meta.get("seed"),
+                     "class_names": tuple(meta.get("class_names", ())), "duration_s": meta.get("duration_s")})

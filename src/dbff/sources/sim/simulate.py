@@ -1,0 +1,178 @@
+"""``simulate(cfg, out)``: build the world, drive it, render every sensor frame, write the run."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from dbff.config import write_config
+from dbff.errors import InputError
+from dbff.geometry import make_T
+from dbff.sources.sim.config import SimConfig
+from dbff.sources.sim.lidar import lidar_levels, render_rosette, render_sweep, rosette_angles
+from dbff.sources.sim.render import TerrainTensors, sample_terrain
+from dbff.sources.sim.stereo import render_stereo
+from dbff.sources.sim.vehicle import Drive, drift_poses, pose_array, simulate_drive
+from dbff.sources.sim.world import CLASS_NAMES, Terrain, TrailPath, build_terrain, make_trail
+from dbff.sources.sim.writer import FORMAT, VERSION, StreamWriter, write_json, write_truth
+
+log = logging.getLogger(__name__)
+
+# Camera body (x forward, y left, z up) -> optical frame (z forward, x right, y down).
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def mount_T(xyz_m, rpy_deg, optical: bool = False) -> np.ndarray:
+    """``T_vehicle_sensor`` from a mount position (m) and roll, pitch, yaw (deg, intrinsic z-y-x)."""
+    r = Rotation.from_euler("ZYX", [rpy_deg[2], rpy_deg[1], rpy_deg[0]], degrees=True).as_matrix()
+    if optical:
+        r = r @ R_BODY_OPTICAL
+    return make_T(r, np.asarray(xyz_m, dtype=np.float64))
+
+
+def sensor_mounts(cfg: SimConfig) -> dict[str, np.ndarray]:
+    """``T_vehicle_sensor`` of every enabled stream, by stream name."""
+    out = {}
+    if cfg.stereo.enabled:
+        out["stereo"] = mount_T(cfg.stereo.mount_xyz_m, cfg.stereo.mount_rpy_deg, optical=True)
+    if cfg.velodyne.enabled:
+        for i, m in enumerate(cfg.velodyne.mounts):
+            out[f"velodyne_{i}"] = mount_T(m.xyz_m, m.rpy_deg)
+    if cfg.livox.enabled:
+        out["livox"] = mount_T(cfg.livox.mount_xyz_m, cfg.livox.mount_rpy_deg)
+    return out
+
+
+class World:
+    """The deterministic world and drive of a config (no sensors): trail, terrain, drive."""
+
+    def __init__(self, cfg: SimConfig) -> None:
+        self.cfg = cfg
+        rng = np.random.default_rng([cfg.seed, 0])
+        s_end = cfg.length_m + cfg.world.ahead_m
+        self.trail: TrailPath = make_trail(rng, cfg.world, s_end + 5.0, -cfg.world.behind_m - 5.0)
+        t0 = time.perf_counter()
+        self.terrain: Terrain = build_terrain(cfg.world, self.trail, -cfg.world.behind_m, s_end, cfg.seed)
+        log.info("terrain built in %.1f s", time.perf_counter() - t0)
+        self.drive: Drive = simulate_drive(cfg.vehicle, self.trail, self.terrain, cfg.length_m,
+                                           np.random.default_rng([cfg.seed, 4]))
+        n = int(np.floor(self.drive.t[-1] * cfg.poses_hz + 1e-9)) + 1
+        self.pose_times = np.arange(n) / cfg.poses_hz
+        self.true_poses = pose_array(self.drive, self.pose_times)
+        self.poses = drift_poses(self.true_poses, cfg.drift, np.random.default_rng([cfg.seed, 5]))
+
+
+def _gen(seed: int, frame: int, sensor: int) -> torch.Generator:
+    return torch.Generator().manual_seed((seed * 1_000_003 + frame * 97 + sensor) % (2**63))
+
+
+def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: bool = False) -> Path:
+    """Simulate a run and write it to the folder ``out`` atomically (built next to it, then
+    renamed); refuses an existing ``out`` unless ``overwrite``."""
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise InputError(f"{out}: already exists; choose another --out or pass --overwrite")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    t_start = time.perf_counter()
+    try:
+        meta = _simulate_into(cfg, tmp, progress)
+        meta["wall_s"] = time.perf_counter() - t_start
+        write_json(tmp / "run.json", meta)
+        if out.exists():
+            trash = out.parent / f".{out.name}.old-{os.getpid()}"
+            os.replace(out, trash)
+            os.replace(tmp, out)
+            shutil.rmtree(trash)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("wrote %s in %.1f s", out, time.perf_counter() - t_start)
+    return out
+
+
+def _simulate_into(cfg: SimConfig, root: Path, progress: bool) -> dict:
+    world = World(cfg)
+    drive, terrain = world.drive, world.terrain
+    write_config(cfg, root / "config.yaml")
+    np.save(root / "poses.npy", world.poses)
+    np.save(root / "true_poses.npy", world.true_poses)
+    np.save(root / "imu.npy", drive.imu)
+    np.save(root / "shock.npy", drive.shock)
+    np.save(root / "wheel_speed.npy", drive.wheel_speed)
+    write_truth(root, terrain)
+
+    tt = TerrainTensors(terrain)
+    mounts = sensor_mounts(cfg)
+    writers = {name: StreamWriter(root, name, rgb=name == "stereo", dt=name.startswith("velodyne"))
+               for name in mounts}
+    vcfg, lcfg = cfg.velodyne, cfg.livox
+    sweep_steps = 51
+    frames = range(1, len(world.pose_times) - 1)  # sweeps need poses half a period either side
+    frame_s = 1.0 / cfg.poses_hz
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    columns = (TextColumn("simulating sensors"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, disable=not progress) as bar:
+        task = bar.add_task("frames", total=len(frames))
+        for k in frames:
+            t = float(world.pose_times[k])
+            T_wv = drive.T_world_vehicle(np.array([t]))[0]
+            origin = T_wv[:3, 3].copy()
+            if "stereo" in mounts:
+                f = render_stereo(tt, T_wv @ mounts["stereo"], cfg.stereo, _gen(cfg.seed, k, 0))
+                writers["stereo"].add(t, f.xyz.numpy(), f.rgb_u8.numpy())
+            if vcfg.enabled:
+                s = sample_terrain(tt, origin, lidar_levels(vcfg.sample_rings_m, vcfg.max_range_m + 1.5))
+                times = t - vcfg.sweep_s / 2 + np.linspace(0.0, vcfg.sweep_s, sweep_steps)
+                T_table = drive.T_world_vehicle(times)
+                for i in range(len(vcfg.mounts)):
+                    name = f"velodyne_{i}"
+                    f = render_sweep(tt, s, origin, T_table @ mounts[name], vcfg, _gen(cfg.seed, k, 1 + i))
+                    writers[name].add(t, f.xyz.numpy(), dt=f.dt_s.numpy())
+            if lcfg.enabled:
+                T_ws = T_wv @ mounts["livox"]
+                fwd = T_ws[:3, 0]
+                heading = fwd[:2] / max(np.linalg.norm(fwd[:2]), 1e-9)
+                s = sample_terrain(tt, T_ws[:3, 3], lidar_levels(lcfg.sample_rings_m, lcfg.max_range_m),
+                                   heading, np.radians(lcfg.fov_deg / 2 + 12))
+                f = render_rosette(tt, s, T_ws[:3, 3], T_ws, rosette_angles(lcfg, k, frame_s), lcfg,
+                                   _gen(cfg.seed, k, 9))
+                writers["livox"].add(t, f.xyz.numpy())
+            bar.advance(task)
+    streams = []
+    for name, w in writers.items():
+        info = w.finish()
+        kind = "stereo" if name == "stereo" else "lidar"
+        streams.append({"name": name, "kind": kind, "T_vehicle_sensor": mounts[name].tolist(), **info})
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "name": cfg.name,
+        "seed": cfg.seed,
+        "length_m": cfg.length_m,
+        "duration_s": float(drive.t[-1]),
+        "n_poses": int(len(world.pose_times)),
+        "class_names": list(CLASS_NAMES),
+        "streams": streams,
+        "series": {
+            "imu": {"file": "imu.npy", "columns": ["wx", "wy", "wz", "ax", "ay", "az"], "unit": "rad/s, m/s^2",
+                    "hz": cfg.vehicle.imu_hz},
+            "shock": {"file": "shock.npy", "columns": ["FL", "FR", "RL", "RR"], "unit": "m", "hz": cfg.vehicle.shock_hz},
+            "wheel_speed": {"file": "wheel_speed.npy", "columns": ["FL", "FR", "RL", "RR"], "unit": "m/s",
+                            "hz": cfg.vehicle.wheel_hz},
+        },
+        "truth": {"file": "truth/terrain.zarr", "shape": list(terrain.shape), "res_m": terrain.res_m},
+    }

@@ -1,0 +1,410 @@
+"""The procedural off-road world: a trail through a corridor of terrain classes, as 2 cm rasters.
+
+The raster is world-aligned: cell ``(i, j)`` covers ``x in [x0 + j res, x0 + (j + 1) res)`` and
+``y in [y0 + i res, y0 + (i + 1) res)``; its value holds at the cell centre. ``height_m`` is the top
+surface a sensor sees (ground, or the top of vegetation and rocks), ``rgb_u8`` its colour, ``cls``
+its class id (:data:`CLASS_NAMES`).
+
+The trail is a function ``y = y_c(x)`` (a sum of three sinusoids), so the corridor's bounding box
+stays narrow and the vehicle path is a smooth spline. Everything is built row-tile by row-tile from
+global coarse noise grids (bilinearly upsampled) plus per-cell white noise from a per-tile seeded
+generator, so memory stays at a few bytes per cell and the result is seamless and deterministic.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from dbff.sources.sim.config import WorldConfig
+
+log = logging.getLogger(__name__)
+
+CLASS_NAMES: tuple[str, ...] = (
+    "trail", "gravel", "low_grass", "medium_vegetation", "bushes", "rocks", "puddles", "mud",
+)
+TRAIL, GRAVEL, LOW_GRASS, MEDIUM_VEG, BUSHES, ROCKS, PUDDLES, MUD = range(8)
+
+# Per-class colour palettes (two end colours mixed by a coarse noise) and texture amplitudes.
+_PALETTE_A = np.array([
+    [150, 122, 90],   # trail: dry dirt
+    [152, 148, 140],  # gravel: grey
+    [112, 138, 62],   # low grass: green
+    [78, 110, 48],    # medium vegetation
+    [48, 82, 38],     # bushes
+    [128, 122, 114],  # rocks
+    [58, 64, 70],     # puddles: dark water
+    [92, 70, 48],     # mud
+], dtype=np.float32)
+_PALETTE_B = np.array([
+    [128, 100, 72],
+    [120, 112, 100],
+    [150, 150, 80],   # yellowing grass
+    [104, 118, 58],
+    [62, 96, 44],
+    [150, 140, 120],  # lichen / beige
+    [70, 74, 78],
+    [72, 54, 38],
+], dtype=np.float32)
+# Relative brightness modulation: (mid-scale 8 cm, fine per-cell) amplitudes per class.
+_TEX_MID = np.array([0.10, 0.12, 0.14, 0.16, 0.18, 0.12, 0.01, 0.06], dtype=np.float32)
+_TEX_FINE = np.array([0.06, 0.22, 0.18, 0.16, 0.20, 0.08, 0.004, 0.03], dtype=np.float32)
+
+
+@dataclass
+class Terrain:
+    """True terrain rasters (``(ny, nx)``) and their placement in the world frame."""
+
+    height_m: np.ndarray
+    """``float32`` top-surface height (m)."""
+    rgb_u8: np.ndarray
+    """``(ny, nx, 3)`` uint8 colour."""
+    cls: np.ndarray
+    """``uint8`` class ids, see :data:`CLASS_NAMES`."""
+    x0: float
+    """World x (m) of the raster's first column edge."""
+    y0: float
+    """World y (m) of the raster's first row edge."""
+    res_m: float
+    class_names: tuple[str, ...] = CLASS_NAMES
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height_m.shape
+
+    def cell_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row, column (int64) and inside-mask of world points (m)."""
+        j = np.floor((np.asarray(x, dtype=np.float64) - self.x0) / self.res_m)
+        i = np.floor((np.asarray(y, dtype=np.float64) - self.y0) / self.res_m)
+        ny, nx = self.shape
+        inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+        return np.where(inside, i, 0).astype(np.int64), np.where(inside, j, 0).astype(np.int64), inside
+
+    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear height (m) at world points; edge-clamped outside the raster."""
+        fx = (np.asarray(x, dtype=np.float64) - self.x0) / self.res_m - 0.5
+        fy = (np.asarray(y, dtype=np.float64) - self.y0) / self.res_m - 0.5
+        ny, nx = self.shape
+        j0 = np.clip(np.floor(fx).astype(np.int64), 0, nx - 2)
+        i0 = np.clip(np.floor(fy).astype(np.int64), 0, ny - 2)
+        wx = np.clip(fx - j0, 0.0, 1.0)
+        wy = np.clip(fy - i0, 0.0, 1.0)
+        h = self.height_m
+        top = h[i0, j0] * (1 - wx) + h[i0, j0 + 1] * wx
+        bot = h[i0 + 1, j0] * (1 - wx) + h[i0 + 1, j0 + 1] * wx
+        return top * (1 - wy) + bot * wy
+
+
+@dataclass
+class TrailPath:
+    """The trail centreline ``y = y_c(x)`` and its arc-length parametrisation."""
+
+    amps_m: np.ndarray
+    wavelengths_m: np.ndarray
+    phases: np.ndarray
+    s_table: np.ndarray
+    """Arc length (m) at ``x_table``."""
+    x_table: np.ndarray
+
+    def y(self, x: np.ndarray) -> np.ndarray:
+        """Centreline lateral position (m); zero at x = 0 by construction."""
+        x = np.asarray(x, dtype=np.float64)[..., None]
+        k = 2 * np.pi / self.wavelengths_m
+        return (self.amps_m * (np.sin(k * x + self.phases) - np.sin(self.phases))).sum(-1)
+
+    def dy(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)[..., None]
+        k = 2 * np.pi / self.wavelengths_m
+        return (self.amps_m * k * np.cos(k * x + self.phases)).sum(-1)
+
+    def ddy(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)[..., None]
+        k = 2 * np.pi / self.wavelengths_m
+        return (-self.amps_m * k * k * np.sin(k * x + self.phases)).sum(-1)
+
+    def x_of_s(self, s: np.ndarray) -> np.ndarray:
+        """x (m) of the point at arc length ``s`` (m) from x = 0 (negative s lies behind)."""
+        return np.interp(s, self.s_table, self.x_table)
+
+    def curvature(self, x: np.ndarray) -> np.ndarray:
+        """Signed curvature (1/m) of the centreline (positive: turning left)."""
+        d1, d2 = self.dy(x), self.ddy(x)
+        return d2 / (1 + d1 * d1) ** 1.5
+
+    def heading(self, x: np.ndarray) -> np.ndarray:
+        """Tangent heading (rad) from world +x."""
+        return np.arctan(self.dy(x))
+
+
+def make_trail(rng: np.random.Generator, cfg: WorldConfig, s_end: float, s_start: float) -> TrailPath:
+    """Random centreline whose peak excursion is about ``trail_wiggle_m``; arc length tabulated
+    over ``[s_start, s_end]`` m."""
+    wl = np.array([rng.uniform(140, 220), rng.uniform(70, 110), rng.uniform(40, 60)])
+    amps = np.array([0.5, 0.3, 0.2]) * cfg.trail_wiggle_m * rng.uniform(0.7, 1.0, 3)
+    phases = rng.uniform(0, 2 * np.pi, 3)
+    # Tabulate s(x) on a fine x grid; the centreline has |dy/dx| < 1, so x spans at most s.
+    x = np.arange(s_start - 1.0, s_end + 1.0, 0.01)
+    path = TrailPath(amps, wl, phases, np.zeros(1), np.zeros(1))
+    ds = np.sqrt(1 + path.dy(x) ** 2) * 0.01
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (ds[1:] + ds[:-1]))])
+    s -= np.interp(0.0, x, s)
+    path.s_table, path.x_table = s, x
+    return path
+
+
+def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
+    """Gaussian-filtered white noise with unit standard deviation, float32."""
+    g = ndimage.gaussian_filter(rng.standard_normal(shape).astype(np.float32), sigma, mode="wrap")
+    return (g / max(float(g.std()), 1e-6)).astype(np.float32)
+
+
+class _CoarseField:
+    """A noise grid at ``factor`` truth cells per coarse cell, upsampled bilinearly on demand."""
+
+    def __init__(self, rng: np.random.Generator, shape: tuple[int, int], factor: int, sigma: float):
+        self.factor = factor
+        cshape = (shape[0] // factor + 3, shape[1] // factor + 3)
+        self.grid = _smooth_noise(rng, cshape, sigma)
+
+    def rows(self, r0: int, r1: int, nx: int) -> np.ndarray:
+        """Bilinearly upsampled values for truth rows ``r0:r1`` and all ``nx`` columns."""
+        f = self.factor
+        u = (np.arange(r0, r1) + 0.5) / f
+        v = (np.arange(nx) + 0.5) / f
+        i0 = np.floor(u).astype(np.int64)
+        j0 = np.floor(v).astype(np.int64)
+        wy = (u - i0).astype(np.float32)[:, None]
+        wx = (v - j0).astype(np.float32)[None, :]
+        g = self.grid
+        a = g[i0][:, j0]
+        b = g[i0][:, j0 + 1]
+        c = g[i0 + 1][:, j0]
+        d = g[i0 + 1][:, j0 + 1]
+        return (a * (1 - wx) + b * wx) * (1 - wy) + (c * (1 - wx) + d * wx) * wy
+
+
+def _class_scores(cfg: WorldConfig, dist: np.ndarray, fields: dict[str, np.ndarray]) -> np.ndarray:
+    """Per-cell class ids from smooth class noise and the distance (m) to the trail centreline."""
+    hw = cfg.trail_half_width_m
+    ad = np.abs(dist)
+    near = np.clip(1.0 - (ad - hw) / 4.0, 0.0, 1.0)       # 1 next to the trail, 0 beyond 4 m
+    far = np.clip((ad - hw - 2.0) / 8.0, 0.0, 1.0)        # grows into the corridor
+    w = {
+        GRAVEL: np.log(max(cfg.gravel_weight, 1e-6)),
+        LOW_GRASS: np.log(max(cfg.low_grass_weight, 1e-6)),
+        MEDIUM_VEG: np.log(max(cfg.medium_vegetation_weight, 1e-6)),
+        MUD: np.log(max(cfg.mud_weight, 1e-6)),
+    }
+    s_gravel = w[GRAVEL] + 0.9 * fields["gravel"] + 0.4 * near
+    s_grass = w[LOW_GRASS] + 0.9 * fields["grass"] + 0.8 * near
+    s_med = w[MEDIUM_VEG] + 0.9 * fields["medveg"] + 1.2 * far - 0.6 * near
+    s_mud = w[MUD] + 0.9 * fields["mud"] - 0.5 * far
+    stack = np.stack([s_gravel, s_grass, s_med, s_mud])
+    ids = np.array([GRAVEL, LOW_GRASS, MEDIUM_VEG, MUD], dtype=np.uint8)
+    cls = ids[np.argmax(stack, axis=0)]
+    edge = hw + 0.25 * fields["edge"]
+    on_trail = ad < edge
+    cls = np.where(on_trail, np.uint8(TRAIL), cls)
+    # Mud and gravel patches also cross the trail.
+    cls = np.where(on_trail & (fields["mud"] > 1.6), np.uint8(MUD), cls)
+    cls = np.where(on_trail & (fields["gravel"] > 1.8), np.uint8(GRAVEL), cls)
+    # Puddles sit in low ground, preferably on and by the trail.
+    pud_thr = _normal_quantile(1.0 - cfg.puddle_fraction * 1.5) - 0.8 * near
+    cls = np.where(fields["puddle"] > pud_thr, np.uint8(PUDDLES), cls)
+    return cls
+
+
+def _normal_quantile(p: float) -> float:
+    from scipy.stats import norm
+
+    return float(norm.ppf(min(max(p, 1e-6), 1 - 1e-6)))
+
+
+def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: float, seed: int,
+                  tile_rows: int = 256) -> Terrain:
+    """Rasterise the world over the corridor around the trail from ``s_start`` to ``s_end`` (m)."""
+    res = cfg.res_m
+    x_lo, x_hi = float(trail.x_of_s(s_start)), float(trail.x_of_s(s_end))
+    xs = np.linspace(x_lo, x_hi, 2000)
+    yc = trail.y(xs)
+    x0 = np.floor((x_lo - 2.0) / res) * res
+    y0 = np.floor((yc.min() - cfg.half_width_m) / res) * res
+    nx = int(np.ceil((x_hi + 2.0 - x0) / res))
+    ny = int(np.ceil((yc.max() + cfg.half_width_m - y0) / res))
+    log.info("terrain raster %d x %d cells (%.0f x %.0f m at %.0f cm)", ny, nx, ny * res, nx * res, res * 100)
+
+    rng = np.random.default_rng([seed, 1])
+    shape = (ny, nx)
+    rough = 0.0 if cfg.flat else cfg.roughness
+    und_amp = 0.0 if cfg.flat else cfg.undulation_m
+    # Coarse fields; factor = truth cells per coarse cell, sigma in coarse cells.
+    f_und = _CoarseField(rng, shape, 50, 12.0)      # 1 m grid, ~20-40 m features
+    f_cls = {k: _CoarseField(rng, shape, 10, 12.0) for k in ("gravel", "grass", "medveg", "mud")}
+    f_cls["puddle"] = _CoarseField(rng, shape, 10, 8.0)
+    f_cls["edge"] = _CoarseField(rng, shape, 5, 4.0)
+    f_jit_y = _CoarseField(rng, shape, 2, 1.5)        # ragged class borders (~4-8 cm)
+    f_jit_x = _CoarseField(rng, shape, 2, 1.5)
+    f_hue = _CoarseField(rng, shape, 25, 3.0)         # colour mix, ~1-2 m blotches
+    f_mid = _CoarseField(rng, shape, 4, 1.0)          # 8 cm texture and relief
+    f_mid2 = _CoarseField(rng, shape, 2, 0.8)         # 4 cm detail
+    f_bump = _CoarseField(rng, shape, 15, 1.5)        # 30-60 cm bumps and potholes
+    f_veg = _CoarseField(rng, shape, 8, 1.5)          # vegetation top roughness (16-30 cm)
+
+    height = np.empty(shape, np.float32)
+    rgb = np.empty(shape + (3,), np.uint8)
+    cls = np.empty(shape, np.uint8)
+    xcol = x0 + (np.arange(nx) + 0.5) * res
+    yc_col = trail.y(xcol).astype(np.float32)
+    cos_col = np.cos(trail.heading(xcol)).astype(np.float32)
+    und_c = None
+    for r0 in range(0, ny, tile_rows):
+        r1 = min(r0 + tile_rows, ny)
+        trng = np.random.default_rng([seed, 2, r0])
+        yrow = (y0 + (np.arange(r0, r1) + 0.5) * res).astype(np.float32)[:, None]
+        dist = (yrow - yc_col[None, :]) * cos_col[None, :]
+        # Class map: coarse scores looked up at jittered positions give ragged borders.
+        jy = f_jit_y.rows(r0, r1, nx) * 0.06
+        jx = f_jit_x.rows(r0, r1, nx) * 0.06
+        fields = {k: _lookup_jittered(f, r0, r1, nx, jy / res, jx / res) for k, f in f_cls.items()}
+        c = _class_scores(cfg, dist + jy, fields)
+        # Ground: large-scale undulation, flattened across the trail (a graded track).
+        und = f_und.rows(r0, r1, nx) * und_amp
+        if und_c is None:
+            und_c = _centre_profile(f_und, trail, x0, y0, res, nx) * und_amp
+        wt = np.clip(1.0 - (np.abs(dist) - cfg.trail_half_width_m) / 3.0, 0.0, 1.0) * 0.85
+        g = und * (1 - wt) + und_c[None, :] * wt
+        mid = f_mid.rows(r0, r1, nx)
+        mid2 = f_mid2.rows(r0, r1, nx)
+        white = trng.standard_normal((r1 - r0, nx), dtype=np.float32)
+        bump = f_bump.rows(r0, r1, nx)
+        relief = np.zeros_like(g)
+        relief += np.where(c == TRAIL, 0.012 * mid + 0.025 * bump, 0.0)
+        if cfg.two_track:
+            for side in (-0.65, 0.65):
+                rut = np.exp(-0.5 * ((dist - side) / 0.14) ** 2)
+                relief -= np.where(c == TRAIL, 0.035 * rut, 0.0)
+        relief += np.where(c == GRAVEL, 0.008 * mid2 + 0.006 * white + 0.01 * bump, 0.0)
+        relief += np.where(c == MUD, 0.02 * mid + 0.02 * np.sin(dist * 9.0 + 2.0 * mid) - 0.03, 0.0)
+        relief += np.where(c == LOW_GRASS, 0.008 * bump, 0.0)
+        h = g + rough * relief
+        veg = f_veg.rows(r0, r1, nx)
+        h += np.where(c == LOW_GRASS, 0.05 + 0.015 * mid2 + 0.01 * white, 0.0)
+        h += np.where(c == MEDIUM_VEG, 0.45 + 0.08 * veg + 0.04 * mid + 0.025 * white, 0.0)
+        # Water is flat: the puddle surface sits a few cm below the smoothed ground.
+        h = np.where(c == PUDDLES, g - 0.05, h)
+        height[r0:r1] = h
+        cls[r0:r1] = c
+        # Colour: two-colour mix, then mid and fine brightness texture per class.
+        hue = np.clip(0.5 + 0.35 * f_hue.rows(r0, r1, nx) + 0.15 * mid, 0.0, 1.0)[..., None]
+        base = _PALETTE_A[c] * (1 - hue) + _PALETTE_B[c] * hue
+        bright = 1.0 + _TEX_MID[c] * mid + _TEX_FINE[c] * white
+        # Grass blades: white noise smeared along x (within a tile row, so no seams).
+        blades = ndimage.gaussian_filter1d(trng.standard_normal((r1 - r0, nx), dtype=np.float32), 2.5, axis=1)
+        blades *= 1.0 / max(float(blades.std()), 1e-6)
+        bright += np.where((c == LOW_GRASS) | (c == MEDIUM_VEG), 0.12 * blades, 0.0)
+        if cfg.two_track:
+            bright -= np.where(c == TRAIL, 0.12 * np.exp(-0.5 * ((np.abs(dist) - 0.65) / 0.14) ** 2), 0.0)
+        rgb[r0:r1] = np.clip(base * bright[..., None], 0, 255).astype(np.uint8)
+    terrain = Terrain(height, rgb, cls, float(x0), float(y0), res)
+    _place_objects(terrain, cfg, trail, np.random.default_rng([seed, 3]), rough)
+    return terrain
+
+
+def _lookup_jittered(f: _CoarseField, r0: int, r1: int, nx: int, dy_cells: np.ndarray,
+                     dx_cells: np.ndarray) -> np.ndarray:
+    """Nearest coarse value at jittered truth positions (keeps class borders ragged at 2 cm)."""
+    fct = f.factor
+    i = np.clip(((np.arange(r0, r1)[:, None] + 0.5 + dy_cells) / fct).astype(np.int64), 0, f.grid.shape[0] - 1)
+    j = np.clip(((np.arange(nx)[None, :] + 0.5 + dx_cells) / fct).astype(np.int64), 0, f.grid.shape[1] - 1)
+    return f.grid[i, j]
+
+
+def _centre_profile(f_und: _CoarseField, trail: TrailPath, x0: float, y0: float, res: float,
+                    nx: int) -> np.ndarray:
+    """Undulation along the trail centreline at every raster column (unit amplitude)."""
+    xcol = x0 + (np.arange(nx) + 0.5) * res
+    rows = (trail.y(xcol) - y0) / res - 0.5
+    # Same coarse coordinates as _CoarseField.rows: truth row r sits at (r + 0.5) / factor.
+    u = (rows + 0.5) / f_und.factor
+    v = (np.arange(nx) + 0.5) / f_und.factor
+    return ndimage.map_coordinates(f_und.grid, [u, v], order=1, mode="nearest").astype(np.float32)
+
+
+def _place_objects(t: Terrain, cfg: WorldConfig, trail: TrailPath, rng: np.random.Generator,
+                   rough: float) -> None:
+    """Stamp rocks and bushes (off the trail) and small rocks on the trail into the rasters."""
+    ny, nx = t.shape
+    area = ny * nx * t.res_m ** 2
+    specs = [
+        (ROCKS, cfg.rock_density_per_m2, False),
+        (BUSHES, cfg.bush_density_per_m2, False),
+        (ROCKS, cfg.trail_rock_density_per_m2 * rough, True),
+    ]
+    for cls_id, density, on_trail in specs:
+        n = rng.poisson(density * area)
+        xs = rng.uniform(t.x0, t.x0 + nx * t.res_m, n)
+        ys = rng.uniform(t.y0, t.y0 + ny * t.res_m, n)
+        d = (ys - trail.y(xs)) * np.cos(trail.heading(xs))
+        hw = cfg.trail_half_width_m
+        for x, y, dd in zip(xs, ys, d):
+            if on_trail:
+                # Small rocks between and in the wheel tracks: what the suspension feels.
+                radius, top = rng.uniform(0.05, 0.15), rng.uniform(0.03, 0.08)
+                if abs(dd) < hw - 0.2:
+                    _stamp(t, rng, x, y, ROCKS, radius=radius, top=top)
+                continue
+            if cls_id == ROCKS:
+                top = rng.uniform(0.2, 1.0)
+                radius = top * rng.uniform(0.6, 1.2)
+            else:
+                top, radius = rng.uniform(0.4, 1.0), rng.uniform(0.5, 1.4)
+            # Objects may overhang the trail edge (occluders by the track) but not the wheel tracks.
+            if abs(dd) - 1.35 * radius > hw - 0.3:
+                _stamp(t, rng, x, y, cls_id, radius=radius, top=top)
+
+
+def _stamp(t: Terrain, rng: np.random.Generator, x: float, y: float, cls_id: int, radius: float,
+           top: float) -> None:
+    """One object: an irregular dome (rock: smooth cap; bush: rough, leafy) over the ground."""
+    res = t.res_m
+    r_cells = int(np.ceil(radius * 1.35 / res)) + 1
+    ci, cj = int((y - t.y0) / res), int((x - t.x0) / res)
+    i0, i1 = max(ci - r_cells, 0), min(ci + r_cells + 1, t.shape[0])
+    j0, j1 = max(cj - r_cells, 0), min(cj + r_cells + 1, t.shape[1])
+    if i0 >= i1 or j0 >= j1:
+        return
+    yy = (t.y0 + (np.arange(i0, i1) + 0.5) * res)[:, None] - y
+    xx = (t.x0 + (np.arange(j0, j1) + 0.5) * res)[None, :] - x
+    ang = np.arctan2(yy, xx)
+    k = rng.uniform(0, 2 * np.pi, 3)
+    r_eff = radius * (1 + 0.18 * np.sin(2 * ang + k[0]) + 0.1 * np.sin(3 * ang + k[1]) + 0.06 * np.sin(5 * ang + k[2]))
+    rho = np.sqrt(xx * xx + yy * yy) / r_eff
+    inside = rho < 1.0
+    ground = t.height_m[i0:i1, j0:j1]
+    base = float(np.median(ground))
+    shape_ = np.sqrt(np.clip(1 - rho * rho, 0, 1))
+    n = inside.sum()
+    if cls_id == ROCKS:
+        prof = top * shape_ ** 0.7 * (1 + 0.05 * rng.standard_normal(inside.shape))
+        col_a, col_b = _PALETTE_A[ROCKS], _PALETTE_B[ROCKS]
+        tex = 0.08
+    else:
+        leaf = ndimage.gaussian_filter(rng.standard_normal(inside.shape), 1.5)
+        leaf /= max(leaf.std(), 1e-6)
+        prof = top * shape_ ** 0.5 * (1 + 0.12 * leaf) + 0.03 * rng.standard_normal(inside.shape)
+        col_a, col_b = _PALETTE_A[BUSHES], _PALETTE_B[BUSHES]
+        tex = 0.22
+    surf = (base + prof).astype(np.float32)
+    sel = inside & (surf > ground + 0.01)
+    if n == 0 or not sel.any():
+        return
+    ground[sel] = surf[sel]
+    t.cls[i0:i1, j0:j1][sel] = cls_id
+    mix = rng.uniform(0, 1)
+    # Rocks darken towards their base and brighten on top; bushes are speckled leaves.
+    shade = 0.75 + 0.35 * np.clip(prof / max(top, 1e-3), 0, 1)
+    col = (col_a * (1 - mix) + col_b * mix)[None, None, :] * (shade * (1 + tex * rng.standard_normal(inside.shape)))[..., None]
+    t.rgb_u8[i0:i1, j0:j1][sel] = np.clip(col[sel], 0, 255).astype(np.uint8)
