@@ -67,6 +67,8 @@ _STRATEGIES = ("avg", "idw", "closest")
 _MAX_POINTS = 2**32
 """Closest packs the point index into the low 32 bits of an int64 key."""
 _LOW32 = 0xFFFFFFFF
+_KEY_NONE = torch.iinfo(torch.int64).max
+"""Closest's "no point yet" key."""
 _Z_HALF = 2**15
 """Voxel z slices are clamped to [-_Z_HALF, _Z_HALF) so a voxel id fits an int64."""
 
@@ -256,19 +258,62 @@ class BevMap:
 
 
 class LocalMapper:
-    """Rasterise world-frame clouds into BEV layers in the ego frame of one pose (CPU or CUDA)."""
+    """Rasterise world-frame clouds into BEV layers in the ego frame of one pose (CPU or CUDA).
+
+    One call runs a fixed sequence of whole-tensor operations (no Python loop over points):
+
+    1. ego coordinates in float64 with one ``addmm`` by ``EgoFrame.T_ego_world()``, then the
+       grid's cell formula (``floor(x * inv_res)``, ``floor((y_left - y) * inv_res)``, as in
+       :meth:`BevGrid.cells`);
+    2. the on-grid, finite points of each source are gathered by index, so off-grid points cost
+       nothing further and sources may be interleaved in any order;
+    3. per layer, ``scatter_reduce_(amin)`` (Closest) or ``index_add_`` (Avg, IDW-Avg) into the
+       cells (float32 sums: with heights relative to the ego, the rounding error of a mean of
+       ``n`` points is about ``sqrt(n) * 6e-8`` of the height), ``scatter_add_`` for the counts.
+
+    The mapper keeps scratch buffers between calls (about 40 bytes per point of the largest cloud
+    seen, on its device): allocating fresh ones each call costs more than the arithmetic, because
+    every new page must be faulted in. :meth:`release` frees them. A mapper is not thread-safe;
+    use one per thread or process.
+    """
 
     def __init__(self, grid: BevGrid, cfg: MapperConfig | None = None, device: str | torch.device = "cpu") -> None:
         self.grid = grid
         self.cfg = cfg if cfg is not None else MapperConfig()
         self.device = torch.device(device)
+        self._ws: dict[str, torch.Tensor] = {}
+
+    def release(self) -> None:
+        """Free the scratch buffers (they are re-made on the next call)."""
+        self._ws.clear()
+
+    def _buf(self, name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        """A contiguous scratch tensor of ``shape`` (contents undefined), reused across calls."""
+        need = math.prod(shape)
+        buf = self._ws.get(name)
+        if buf is None or buf.numel() < need or buf.dtype != dtype:
+            buf = torch.empty(need, dtype=dtype, device=self.device)
+            self._ws[name] = buf
+        return buf[:need].view(shape)
+
+    def _ones(self, n: int) -> torch.Tensor:
+        ones = self._ws.get("ones")
+        if ones is None or ones.numel() < n:
+            ones = torch.ones(n, dtype=torch.int32, device=self.device)
+            self._ws["ones"] = ones
+        return ones[:n]
+
+    def _nonzero(self, mask: torch.Tensor, name: str) -> torch.Tensor:
+        """Indices (int64, increasing) where ``mask`` is True, into a reused buffer."""
+        n = int(torch.count_nonzero(mask))  # (bool.sum() first converts to int64: far slower)
+        out = self._buf(name, (n, 1), torch.int64)
+        return torch.nonzero(mask, out=out)[:, 0]
 
     def __call__(self, cloud: PointCloud, ego: EgoFrame) -> BevMap:
         """Map ``cloud`` (any device; moved to the mapper's) in the ego frame ``ego``."""
         cfg, grid, dev = self.cfg, self.grid, self.device
         H, W = grid.shape
         n_cells = H * W
-        dummy = n_cells  # off-grid and dropped points are routed to this extra bin, then discarded
         P = len(cloud)
         if P >= _MAX_POINTS:
             raise InputError(
@@ -276,71 +321,56 @@ class LocalMapper:
                 "the cloud in parts or voxel-downsample it first"
             )
         cloud = cloud.to(dev)
-
-        # Ego-frame coordinates in float64: world coordinates may be large (UTM), and cell edges
-        # must be decided exactly as BevGrid.cells decides them.
-        c, s = math.cos(ego.yaw), math.sin(ego.yaw)
-        x0, y0, z0 = (float(v) for v in np.asarray(ego.xyz, dtype=np.float64).reshape(3))
-        xyz = cloud.xyz
-        dx = xyz[:, 0].to(torch.float64) - x0
-        dy = xyz[:, 1].to(torch.float64) - y0
-        ex = dx * c + dy * s
-        ey = dy * c - dx * s
-        z = (xyz[:, 2].to(torch.float64) - z0).to(torch.float32)
-        row, col, inside = grid.cells(ex, ey)
         rng = cloud.range_m
-        if P and bool((rng < 0).any()):
+        f64, boolean = torch.float64, torch.bool
+
+        # 1. Ego coordinates, float64: E[0] = x_ego, E[1] = -y_ego (the negated row gives
+        #    y_left + (-y_ego), bit-identical to y_left - y_ego, without an extra pass). The
+        #    yaw-only transform's 0 * z term makes a NaN/inf z a NaN coordinate (0 * inf = NaN),
+        #    so z needs no check of its own.
+        T = ego.T_ego_world()
+        A = torch.tensor(np.stack([T[0, :3], -T[1, :3]]), dtype=f64, device=dev)
+        b = torch.tensor([[T[0, 3]], [-T[1, 3]]], dtype=f64, device=dev)
+        xyz = cloud.xyz.to(f64)
+        E = torch.addmm(b, A, xyz.T, out=self._buf("E", (2, P), f64))
+        E[1].add_(grid.y_left_m)
+        E.mul_(grid.inv_res).floor_()  # (col, row) as whole numbers; NaN/inf for bad points
+        lim = torch.tensor([[W], [H]], dtype=f64, device=dev)
+        b1 = torch.ge(E, 0, out=self._buf("b1", (2, P), boolean))
+        b2 = torch.lt(E, lim, out=self._buf("b2", (2, P), boolean))
+        b1 &= b2
+        ok = torch.logical_and(b1[0], b1[1], out=self._buf("ok", (P,), boolean))
+        # Flat index row * W + col, exact in float64. It is finite exactly when the point is
+        # (x * 0 == 0 fails only for NaN and inf); coordinates beyond ~1e300 m overflow it and
+        # count as non-finite too.
+        flat = E[0].add_(E[1], alpha=W)
+        fin = torch.eq(torch.mul(flat, 0.0, out=E[1]), 0.0, out=b2[0])
+        fin &= torch.lt(rng, math.inf, out=b2[1])  # NaN and inf ranges fail
+        ok &= fin
+        n_nonfinite = P - int(torch.count_nonzero(fin))
+        if bool(torch.lt(rng, 0, out=b2[1]).any()):
             raise InputError("PointCloud.range_m: ranges must be >= 0 (|p - sensor origin|)")
-        finite_r = torch.isfinite(rng)
-        nonfinite = ~(torch.isfinite(xyz).all(dim=1) & finite_r)
-        # A finite point whose height overflows float32 cannot be averaged; treat as non-finite.
-        nonfinite |= ~torch.isfinite(z)
-        used = inside & ~nonfinite
-        n_nonfinite = int(nonfinite.sum())
-        n_used = int(used.sum())
-        n_outside = P - n_nonfinite - n_used
-        cell = torch.where(used, row * W + col, torch.full_like(row, dummy))
+        cell = E[1].view(torch.int64)  # E[1] is free now: its storage holds the int64 index
+        cell.copy_(flat)  # garbage where not ok, never read there
 
-        n_voxel_dropped = 0
-        if cfg.voxel_downsample and n_used > 0:
-            keep = self._voxel_keep(cell, z, rng, cloud.source, used)
-            n_voxel_dropped = n_used - int(keep.sum())
-            cell = torch.where(keep, cell, torch.full_like(cell, dummy))
-            n_used -= n_voxel_dropped
-
+        # 2. Gather the used points of each source.
         src = cloud.source
-        is_stereo = src == SOURCE_STEREO
-        is_lidar = src == SOURCE_LIDAR
-        count_stereo = self._count(cell, is_stereo, n_cells)
-        count_lidar = self._count(cell, is_lidar, n_cells)
-        mask_stereo = count_stereo > 0
-        mask_lidar = count_lidar > 0
-        masks = {"stereo": mask_stereo, "lidar": mask_lidar, "all": mask_stereo | mask_lidar}
-        sel = {"stereo": is_stereo, "lidar": is_lidar, "all": None}
+        sel = torch.eq(src, SOURCE_STEREO, out=b2[0])
+        idx_s = self._nonzero(sel.logical_and_(ok), "idx_s")
+        sel = torch.eq(src, SOURCE_LIDAR, out=b2[0])
+        idx_l = self._nonzero(sel.logical_and_(ok), "idx_l")
+        n_used = int(idx_s.numel() + idx_l.numel())
+        n_outside = P - n_nonfinite - n_used
+        cell_s = torch.index_select(cell, 0, idx_s, out=self._buf("cell_s", (idx_s.numel(),), torch.int64))
+        cell_l = torch.index_select(cell, 0, idx_l, out=self._buf("cell_l", (idx_l.numel(),), torch.int64))
 
-        # RGB
-        rgb_sel = sel[cfg.rgb_source]
-        rgb_cell = cell if rgb_sel is None else torch.where(rgb_sel, cell, torch.full_like(cell, dummy))
-        rgb_vals = (
-            cloud.rgb_u8
-            if cloud.rgb_u8 is not None
-            else torch.zeros((P, 3), dtype=torch.uint8, device=dev)
-        )
-        rgb_flat = self._attribute(rgb_cell, rgb_vals.to(torch.float32), rng, cfg.rgb_strategy, n_cells)
-        rgb_mask = masks[cfg.rgb_source].reshape(-1)
-        if cfg.rgb_strategy == "closest":
-            rgb_u8 = rgb_flat.to(torch.uint8)
-        else:
-            rgb_u8 = torch.round(rgb_flat).clamp_(0, 255).to(torch.uint8)
-        rgb_u8 = torch.where(rgb_mask[:, None], rgb_u8, torch.zeros_like(rgb_u8))
-        rgb_u8 = rgb_u8.T.reshape(3, H, W).contiguous()
-
-        # Height
-        h_sel = sel[cfg.height_source]
-        h_cell = cell if h_sel is None else torch.where(h_sel, cell, torch.full_like(cell, dummy))
-        h_flat = self._attribute(h_cell, z[:, None], rng, cfg.height_strategy, n_cells)[:, 0]
-        h_mask = masks[cfg.height_source].reshape(-1)
-        height = torch.where(h_mask, h_flat, torch.zeros_like(h_flat)).reshape(H, W)
+        z0 = float(np.asarray(ego.xyz, dtype=np.float64).reshape(3)[2])
+        n_voxel_dropped = 0
+        if cfg.voxel_downsample:
+            idx_s, cell_s = self._voxel_keep(idx_s, cell_s, xyz, rng, z0)
+            idx_l, cell_l = self._voxel_keep(idx_l, cell_l, xyz, rng, z0)
+            n_voxel_dropped = n_used - int(idx_s.numel() + idx_l.numel())
+            n_used -= n_voxel_dropped
 
         stats = {
             "n_in": P,
@@ -349,80 +379,121 @@ class LocalMapper:
             "n_voxel_dropped": n_voxel_dropped,
             "n_used": n_used,
         }
+        if n_used == 0:
+            return BevMap(
+                torch.zeros((3, H, W), dtype=torch.uint8, device=dev),
+                torch.zeros((H, W), dtype=torch.float32, device=dev),
+                torch.zeros((H, W), dtype=torch.bool, device=dev),
+                torch.zeros((H, W), dtype=torch.bool, device=dev),
+                torch.zeros((H, W), dtype=torch.int32, device=dev),
+                torch.zeros((H, W), dtype=torch.int32, device=dev),
+                stats,
+            )
+
+        # 3. Layers.
+        count_stereo = torch.zeros(n_cells, dtype=torch.int32, device=dev).scatter_add_(0, cell_s, self._ones(cell_s.numel()))
+        count_lidar = torch.zeros(n_cells, dtype=torch.int32, device=dev).scatter_add_(0, cell_l, self._ones(cell_l.numel()))
+        mask_stereo, mask_lidar = count_stereo > 0, count_lidar > 0
+        groups = {"stereo": [(idx_s, cell_s)], "lidar": [(idx_l, cell_l)]}
+        groups["all"] = groups["stereo"] + groups["lidar"]
+        counts = {"stereo": count_stereo, "lidar": count_lidar}
+        masks = {"stereo": mask_stereo, "lidar": mask_lidar, "all": mask_stereo | mask_lidar}
+
+        def count_of(which: str) -> torch.Tensor:
+            return counts[which] if which in counts else count_stereo + count_lidar
+
+        rgb_cols = (
+            [cloud.rgb_u8[:, ch] for ch in range(3)]
+            if cloud.rgb_u8 is not None
+            else [torch.zeros(P, dtype=torch.uint8, device=dev)] * 3
+        )
+        z_col = xyz[:, 2]
+
+        # RGB
+        rgb_mask = masks[cfg.rgb_source]
+        if cfg.rgb_strategy == "closest":
+            winner = self._closest(groups[cfg.rgb_source], rng, n_cells)
+            rgb_u8 = torch.empty((3, n_cells), dtype=torch.uint8, device=dev)
+            for ch in range(3):
+                torch.index_select(rgb_cols[ch], 0, winner, out=rgb_u8[ch])
+        else:
+            means = [
+                self._mean(groups[cfg.rgb_source], count_of(cfg.rgb_source), cfg.rgb_strategy, rng, col, 0.0)
+                for col in rgb_cols
+            ]
+            rgb_u8 = torch.stack(means).round_().to(torch.uint8)
+        rgb_u8.mul_(rgb_mask)
+
+        # Height
+        h_mask = masks[cfg.height_source]
+        if cfg.height_strategy == "closest":
+            winner = self._closest(groups[cfg.height_source], rng, n_cells)
+            height = (torch.index_select(z_col, 0, winner) - z0).to(torch.float32)
+        else:
+            height = self._mean(groups[cfg.height_source], count_of(cfg.height_source), cfg.height_strategy, rng, z_col, z0)
+        height.mul_(h_mask).nan_to_num_(0.0)  # empty cells hold 0/0 (avg, idw) or garbage
         return BevMap(
-            rgb_u8,
-            height.to(torch.float32),
-            mask_stereo,
-            mask_lidar,
-            count_stereo.to(torch.int32),
-            count_lidar.to(torch.int32),
+            rgb_u8.view(3, H, W),
+            height.view(H, W),
+            mask_stereo.view(H, W),
+            mask_lidar.view(H, W),
+            count_stereo.view(H, W),
+            count_lidar.view(H, W),
             stats,
         )
 
     # -- pieces ------------------------------------------------------------------------------
 
-    def _count(self, cell: torch.Tensor, which: torch.Tensor, n_cells: int) -> torch.Tensor:
-        """``(H, W)`` number of points per cell among ``which`` (dummy-bin points are dropped)."""
-        H, W = self.grid.shape
-        idx = cell[which]
-        counts = torch.bincount(idx, minlength=n_cells + 1)[:n_cells]
-        return counts.reshape(H, W)
+    def _closest(self, groups, rng: torch.Tensor, n_cells: int) -> torch.Tensor:
+        """Per cell, the global index of the minimum-range point over ``[(index, cell), ...]``
+        (ties: lowest index); some valid index in empty cells (the caller masks them)."""
+        best = self._buf("best", (n_cells,), torch.int64).fill_(_KEY_NONE)
+        for idx, cell in groups:
+            n = idx.numel()
+            r = torch.index_select(rng, 0, idx, out=self._buf("r", (n,), torch.float32))
+            # Keys: (range bits << 32) | index. Clearing the sign bit turns -0.0 into +0.0.
+            key = self._buf("key", (n,), torch.int64)
+            key.copy_(r.view(torch.int32).bitwise_and_(0x7FFFFFFF))
+            key.bitwise_left_shift_(32).bitwise_or_(idx)
+            best.scatter_reduce_(0, cell, key, reduce="amin", include_self=True)
+        # Empty cells decode to 0xFFFFFFFF; clamping keeps every index valid for the gathers.
+        return best.bitwise_and_(_LOW32).clamp_(max=rng.numel() - 1)
 
-    def _attribute(
-        self, cell: torch.Tensor, values: torch.Tensor, rng: torch.Tensor, strategy: str, n_cells: int
+    def _mean(
+        self, groups, count: torch.Tensor, strategy: str, rng: torch.Tensor, col: torch.Tensor, offset: float
     ) -> torch.Tensor:
-        """Per-cell value ``(n_cells, C)`` of ``values`` ``(P, C)`` under ``strategy`` (float64 for
-        the averages, so RGB is rounded before any float32 cast); undefined (0 or NaN) in cells
-        without points - the caller masks them."""
-        dev = cell.device
-        C = values.shape[1]
-        if strategy == "closest":
-            winner = self._closest(cell, rng, n_cells)
-            has = winner >= 0
-            out = torch.zeros((n_cells, C), dtype=torch.float32, device=dev)
-            out[has] = values[winner[has]].to(torch.float32)
-            return out
-        if strategy == "idw":
-            w = 1.0 / torch.clamp(rng, min=self.cfg.idw_d_min_m)
-        else:
-            w = torch.ones_like(rng)
-        acc = torch.zeros((n_cells + 1, C + 1), dtype=torch.float64, device=dev)
-        acc.index_add_(0, cell, torch.cat([values.to(torch.float64) * w[:, None].to(torch.float64), w[:, None].to(torch.float64)], dim=1))
-        acc = acc[:n_cells]
-        return acc[:, :C] / acc[:, C:]
-
-    def _closest(self, cell: torch.Tensor, rng: torch.Tensor, n_cells: int) -> torch.Tensor:
-        """Index of the minimum-range point of each cell (ties: lowest index), -1 for none."""
-        dev = cell.device
-        key = self._range_key(rng)
-        best = torch.full((n_cells + 1,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=dev)
-        best.scatter_reduce_(0, cell, key, reduce="amin", include_self=True)
-        best = best[:n_cells]
-        winner = best & _LOW32
-        return torch.where(best == torch.iinfo(torch.int64).max, torch.full_like(winner, -1), winner)
-
-    @staticmethod
-    def _range_key(rng: torch.Tensor) -> torch.Tensor:
-        """int64 key ``(float32 range bits << 32) | index``; ranges are >= 0 (checked by the caller;
-        NaN keys are routed to the dummy bin, so their value does not matter)."""
-        P = rng.shape[0]
-        # Clearing the sign bit turns -0.0 into +0.0, which would otherwise beat every range.
-        bits = (rng.contiguous().view(torch.int32) & 0x7FFFFFFF).to(torch.int64)
-        return (bits << 32) | torch.arange(P, dtype=torch.int64, device=rng.device)
+        """Per-cell (IDW-)mean ``(n_cells,)`` float32 of ``col - offset`` over the groups; NaN in
+        empty cells (the caller masks them)."""
+        n_cells = count.numel()
+        acc = torch.zeros(n_cells, dtype=torch.float32, device=self.device)
+        wsum = torch.zeros(n_cells, dtype=torch.float32, device=self.device) if strategy == "idw" else None
+        for idx, cell in groups:
+            n = idx.numel()
+            gathered = torch.index_select(col, 0, idx)
+            v = self._buf("v", (n,), torch.float32)
+            if gathered.dtype == torch.float64:
+                v.copy_(gathered.sub_(offset))  # relative to the ego in float64, then float32
+            else:
+                v.copy_(gathered)
+            if wsum is not None:
+                w = torch.index_select(rng, 0, idx, out=self._buf("r", (n,), torch.float32))
+                w.clamp_(min=self.cfg.idw_d_min_m).reciprocal_()
+                wsum.index_add_(0, cell, w)
+                v.mul_(w)
+            acc.index_add_(0, cell, v)
+        return acc.div_(wsum if wsum is not None else count)
 
     def _voxel_keep(
-        self, cell: torch.Tensor, z: torch.Tensor, rng: torch.Tensor, source: torch.Tensor, used: torch.Tensor
-    ) -> torch.Tensor:
-        """Mask of the points kept by voxel downsampling: the min-range point per (voxel, source)."""
-        inv = self.grid.inv_res
-        zbin = torch.floor(z.to(torch.float64) * inv).clamp_(-_Z_HALF, _Z_HALF - 1).to(torch.int64) + _Z_HALF
-        vox = (cell * (2 * _Z_HALF) + zbin) * 2 + (source != SOURCE_STEREO).to(torch.int64)
-        idx_used = torch.nonzero(used).squeeze(1)
-        vox_u = vox[idx_used]
-        uniq, inverse = torch.unique(vox_u, return_inverse=True)
-        key = self._range_key(rng)[idx_used]
-        best = torch.full((uniq.shape[0],), torch.iinfo(torch.int64).max, dtype=torch.int64, device=cell.device)
-        best.scatter_reduce_(0, inverse, key, reduce="amin", include_self=True)
-        keep = torch.zeros_like(used)
-        keep[best & _LOW32] = True
-        return keep
+        self, idx: torch.Tensor, cell: torch.Tensor, xyz: torch.Tensor, rng: torch.Tensor, z0: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Of one source's points, keep the min-range point per voxel (index order preserved)."""
+        if idx.numel() == 0:
+            return idx, cell
+        z = (xyz[idx, 2] - z0) * self.grid.inv_res
+        zbin = torch.floor(z).clamp_(-_Z_HALF, _Z_HALF - 1).to(torch.int64) + _Z_HALF
+        _, inverse = torch.unique(cell * (2 * _Z_HALF) + zbin, return_inverse=True)
+        best = torch.full((int(inverse.max()) + 1,), _KEY_NONE, dtype=torch.int64, device=self.device)
+        bits = (rng[idx].view(torch.int32) & 0x7FFFFFFF).to(torch.int64)
+        best.scatter_reduce_(0, inverse, (bits << 32) | idx, reduce="amin", include_self=True)
+        kept = torch.sort(best & _LOW32).values
+        return kept, cell[torch.searchsorted(idx, kept)]

@@ -1,0 +1,83 @@
+"""Shared helpers for the benchmark scripts: one JSON line per measurement, a ``--smoke`` flag.
+
+Every benchmark accepts ``--smoke`` (tiny sizes, a few seconds, so CI can run it and it cannot
+rot) and prints lines with the fields ``bench, impl, metric, value, unit, timed_region, n``.
+Benchmarks are measurements, not tests: they assert only that the implementations they compare
+produce the same result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import threading
+import time
+from typing import Any, Callable
+
+import psutil
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    """An argument parser with the common ``--smoke`` flag."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--smoke", action="store_true", help="tiny sizes, a few seconds (for CI)")
+    return p
+
+
+def emit(bench: str, impl: str, metric: str, value: Any, unit: str, timed_region: str, n: int, **extra: Any) -> None:
+    """Print one measurement as a JSON line on stdout (extra fields are appended)."""
+    rec = {
+        "bench": bench,
+        "impl": impl,
+        "metric": metric,
+        "value": value,
+        "unit": unit,
+        "timed_region": timed_region,
+        "n": n,
+    }
+    rec.update(extra)
+    sys.stdout.write(json.dumps(rec) + "\n")
+    sys.stdout.flush()
+
+
+def median_time(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[float, list[float]]:
+    """Median wall time (s) of ``fn()`` over ``repeats`` calls after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+class RssPeak:
+    """Peak resident-set-size growth (bytes) over a ``with`` block, sampled every ``period_s``
+    by a thread (psutil). Work that holds the GIL for long stretches can hide short peaks."""
+
+    def __init__(self, period_s: float = 0.001) -> None:
+        self.period_s = period_s
+        self._proc = psutil.Process()
+        self.peak_delta = 0
+
+    def __enter__(self) -> "RssPeak":
+        self._base = self._proc.memory_info().rss
+        self._peak = self._base
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._peak = max(self._peak, self._proc.memory_info().rss)
+            time.sleep(self.period_s)
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._peak = max(self._peak, self._proc.memory_info().rss)
+        self.peak_delta = self._peak - self._base
