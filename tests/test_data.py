@@ -21,7 +21,7 @@ torch.set_num_threads(2)
 @pytest.fixture(scope="module")
 def store_path(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "d.zarr"
-    generate(make_run(duration_s=8.0), path, SMALL_GRID, MapperConfig(), FusionConfig(sample_every_frames=5, future_m=6.0),
+    generate(make_run(duration_s=10.0), path, SMALL_GRID, MapperConfig(), FusionConfig(sample_every_frames=5, future_m=6.0),
              StoreConfig(rows_per_chunk=64), progress=False)
     # Mark one sample incomplete, as a killed writer would leave it.
     DatasetStore.open(path, mode="r+").group["complete"][2] = False

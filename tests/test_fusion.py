@@ -117,38 +117,46 @@ def test_input_has_no_future_frame_label_has_it():
     assert cols(maps.label.mask_lidar) == {col["past"], col["straddle"], col["future"]}
 
 
-def test_plan_skips_and_counts_poses_without_future():
+def test_plan_skips_and_counts_poses_without_future_or_past():
     # 12 s at 2 m/s, poses at 10 Hz: 121 poses, sampled every 5 -> 25 candidates at t = 0, 0.5,
     # ..., 12 s. With future_m = 8 m the vehicle needs 4 s more: t <= 8 s qualifies (17 samples).
     run = make_run(duration_s=12.0, speed=2.0)
-    cfg = FusionConfig(sample_every_frames=5, future_m=8.0)
-    plan, skipped = plan_runs([run], cfg, SMALL_GRID)
+    cfg = FusionConfig(sample_every_frames=5, future_m=8.0, require_full_past=False)
+    planned = plan_runs([run], cfg, SMALL_GRID)
+    plan = planned.samples
     assert [p.index for p in plan] == list(range(0, 81, 5))
-    assert skipped == 25 - 17
+    assert planned.skipped_no_future == 25 - 17 and planned.skipped_no_past == 0
     assert [p.slot for p in plan] == list(range(17))
     for p in plan:
         assert p.t_start == pytest.approx(p.t - cfg.past_s)
         # Arc length is 3-D and the ground undulates: slightly more than 2 m/s of path.
         assert p.t_end == pytest.approx(p.t + 4.0, abs=0.01) and p.t_end < p.t + 4.0
+    # With the full 4 s past window required, t = 0 ... 3.5 s go too (8 more).
+    full = plan_runs([run], FusionConfig(sample_every_frames=5, future_m=8.0, past_s=4.0), SMALL_GRID)
+    assert [p.index for p in full.samples] == list(range(40, 81, 5))
+    assert (full.skipped_no_past, full.skipped_no_future) == (8, 8)
+    assert [p.slot for p in full.samples] == list(range(9))
     # A stop from 8 s to 13 s, 8 m of future = 4 s of driving, capped at 6.5 s: t <= 4 s reach it
     # by 8 s; t = 5..10 s wait out the stop (>= 7 s); t = 11, 12 s need 6 s and 5 s; t = 13..16 s
     # drive straight through; t >= 17 s run out of path (the run ends at 30 m driven).
     traj = trajectory(duration_s=20.0, speed=2.0, stop=(8.0, 13.0))
     stopped = Run("stop", traj, [])
-    capped = plan_samples(stopped, FusionConfig(sample_every_frames=10, future_m=8.0, future_s_max=6.5), SMALL_GRID)
+    capped = plan_samples(
+        stopped, FusionConfig(sample_every_frames=10, future_m=8.0, future_s_max=6.5, require_full_past=False), SMALL_GRID
+    )
     assert [p.index for p in capped] == [0, 10, 20, 30, 40, 110, 120, 130, 140, 150, 160]
 
 
 def test_plan_every_metres_and_clock_stereo():
     run = make_run(duration_s=12.0, speed=2.0)
-    plan = plan_samples(run, FusionConfig(sample_every_m=3.0, future_m=8.0), SMALL_GRID)
+    plan = plan_samples(run, FusionConfig(sample_every_m=3.0, future_m=8.0, require_full_past=False), SMALL_GRID)
     # Each sample is the first pose at or past the next multiple of 3 m driven.
     s = run.poses.arc_length()
     for k, p in enumerate(plan):
         assert s[p.index] >= 3.0 * k and (p.index == 0 or s[p.index - 1] < 3.0 * k)
     assert len(plan) == 6  # 0, 3, ..., 15 m; 18 m has no 8 m of path left in the 24 m run
     stereo = plan_samples(run, FusionConfig(clock="stereo", sample_every_frames=10, future_m=8.0), SMALL_GRID)
-    assert [p.t for p in stereo] == pytest.approx(list(run.streams[0].times[[0, 10, 20, 30, 40, 50, 60, 70]]))
+    assert [p.t for p in stereo] == pytest.approx(list(run.streams[0].times[[40, 50, 60, 70]]))
     with pytest.raises(InputError, match="sample_every_frames"):
         FusionConfig(sample_every_frames=0)
     with pytest.raises(InputError, match="unique"):
@@ -177,11 +185,11 @@ def test_uncovered_frames_and_nonfinite_points_are_counted_not_fatal(tmp_path):
 def test_label_matches_truth_on_synthetic_world(tmp_path):
     # Registered with exact poses, the label's colours equal the world's checkerboard except in
     # cells that straddle a square edge, and heights are within the ground's variation in a cell.
-    run = make_run(duration_s=8.0, curve_radius=15.0)
+    run = make_run(duration_s=10.0, curve_radius=15.0)
     builder = PairBuilder(run, LocalMapper(SMALL_GRID), FusionConfig(future_m=6.0))
     plan = plan_samples(run, FusionConfig(future_m=6.0), SMALL_GRID)
-    maps = builder.build(plan[3])
-    truth = run.truth.sample_bev(SMALL_GRID, run.true_poses.ego_frame(plan[3].t))
+    maps = builder.build(plan[2])
+    truth = run.truth.sample_bev(SMALL_GRID, run.true_poses.ego_frame(plan[2].t))
     m = maps.label.mask_lidar.numpy()
     assert m.mean() > 0.3
     assert np.abs(maps.label.height_m.numpy() - truth["height_m"])[m].max() < 0.01

@@ -44,14 +44,14 @@ def _files(path: Path) -> dict[str, float]:
 def reference(tmp_path_factory) -> tuple[Path, object]:
     """An uninterrupted run of the synthetic world into a store."""
     path = tmp_path_factory.mktemp("ref") / "ref.zarr"
-    run = make_run(duration_s=10.0)
+    run = make_run(duration_s=12.0)
     summary = generate(run, path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     return path, summary
 
 
 def test_round_trip_matches_the_maps_and_metadata(reference):
     path, summary = reference
-    run = make_run(duration_s=10.0)
+    run = make_run(duration_s=12.0)
     plan = plan_samples(run, FUSION, SMALL_GRID)
     assert summary.planned == summary.written == len(plan) > 5
     store = DatasetStore.open(path)
@@ -84,7 +84,7 @@ def test_round_trip_matches_the_maps_and_metadata(reference):
 def test_rerun_is_idempotent_and_writes_nothing(reference, tmp_path):
     path, _ = reference
     before = _files(path)
-    summary = generate(make_run(duration_s=10.0), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
+    summary = generate(make_run(duration_s=12.0), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     assert summary.written == 0 and summary.skipped_existing == summary.planned
     assert _files(path) == before
 
@@ -100,7 +100,7 @@ def test_incomplete_sample_is_rewritten_in_full(reference, tmp_path):
     store.group["input/height"][3] = 99.0
     store.group["label/rgb"][3] = 1
     store.group["meta/time"][3] = -5.0
-    summary = generate(make_run(duration_s=10.0), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
+    summary = generate(make_run(duration_s=12.0), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     assert summary.written == 1
     assert _all_arrays(path) == _all_arrays(ref)
 
@@ -111,7 +111,7 @@ def test_mismatched_store_is_refused_unless_overwrite(reference, tmp_path):
     ref, _ = reference
     path = tmp_path / "copy.zarr"
     shutil.copytree(ref, path)
-    run = make_run(duration_s=10.0)
+    run = make_run(duration_s=8.0)
     other = FusionConfig(sample_every_frames=5, future_m=6.0, past_s=2.0)
     with pytest.raises(InputError, match="different fusion"):
         generate(run, path, SMALL_GRID, MAPPER, other, STORE, progress=False)
@@ -179,7 +179,7 @@ from _synthetic import SMALL_GRID, make_run
 from dbff.fusion import FusionConfig, generate
 from dbff.mapping import MapperConfig
 from dbff.store import StoreConfig
-run = make_run(duration_s=10.0, loader_delay_s=0.01)  # slow frames so a kill lands mid-run
+run = make_run(duration_s=12.0, loader_delay_s=0.01)  # slow frames so a kill lands mid-run
 generate(run, {out!r}, SMALL_GRID, MapperConfig(), FusionConfig(sample_every_frames=5, future_m=6.0),
          StoreConfig(rows_per_chunk=64), progress=False)
 """

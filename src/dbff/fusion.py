@@ -30,6 +30,7 @@ plan, so samples can be generated in any order or by separate workers.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -56,6 +57,12 @@ log = logging.getLogger(__name__)
 # by their exact capture span.
 SWEEP_SLACK_S = 0.25
 
+# Per-point capture times: the pose is evaluated at knots at most KNOT_S apart across the sweep
+# and each point's transform is interpolated linearly between its two knots. Against an exact
+# per-point slerp the error is about r * (omega * KNOT_S)^2 / 8: 15 um at 30 m range for a yaw rate
+# of 2 rad/s; evaluating scipy's slerp at every point's own time costs 10x more.
+KNOT_S = 0.001
+
 # Frames whose bounding box lies farther than this from the map footprint are not concatenated:
 # their points could not land in the map anyway (the margin absorbs nothing but float rounding).
 PRUNE_MARGIN_M = 0.5
@@ -75,6 +82,9 @@ class FusionConfig:
     """Past window (s) for the input and the label. 4 s: at 3-6 m/s the vehicle was 12-24 m back
     and saw the proximal 6 m from close up (the dense, reliable input the paper describes), while
     older frames only add points behind the vehicle (outside the forward map) and odometry drift."""
+    require_full_past: bool = True
+    """Skip (and count) poses less than ``past_s`` after the trajectory's start: their input would
+    lack history that every later sample has (the very first pose has none at all)."""
     future_m: float = 32.0
     """Distance (m) the vehicle must drive after ``t`` for the label: at least the grid's 30 m
     length, so the label's far end has been seen from close by; 2 m more covers the vehicle's
@@ -140,32 +150,29 @@ class GenerateSummary:
     written: int = 0
     skipped_existing: int = 0
     """Samples already complete in the store (resume)."""
+    skipped_no_past: int = 0
+    """Candidate poses dropped at planning: less than ``past_s`` after the trajectory start (with
+    ``require_full_past``)."""
     skipped_no_future: int = 0
-    """Candidate poses dropped at planning: not ``future_m`` of path ahead within ``future_s_max``."""
+    """Candidate poses dropped at planning (among the rest): not ``future_m`` of path ahead within
+    ``future_s_max``."""
     frames_skipped: int = 0
-    """Distinct frames not registered: their capture time is outside the trajectory or in a gap."""
+    """Distinct frames, within some sample's window, that could not be registered: their capture
+    time is outside the trajectory or in a pose gap."""
     points_nonfinite: int = 0
     """NaN/inf points in the registered frames (passed to the mapper, which drops them)."""
     points_mapped: int = 0
     """Points handed to the mapper, input and label maps together."""
     elapsed_s: float = 0.0
-
-    @property
-    def pairs_per_s(self) -> float:
-        """Written pairs per second of wall time."""
-        return self.written / self.elapsed_s if self.elapsed_s > 0 else 0.0
-
-    @property
-    def points_per_s(self) -> float:
-        """Mapped points per second of wall time."""
-        return self.points_mapped / self.elapsed_s if self.elapsed_s > 0 else 0.0
+    """Wall time (s) of the whole call (planning, mapping, writing)."""
+    pairs_per_s: float = 0.0
+    """Written pairs per second of wall time."""
+    points_per_s: float = 0.0
+    """Mapped points per second of wall time."""
 
     def to_dict(self) -> dict[str, float | int]:
         """Plain form, for logs and JSON."""
-        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        out["pairs_per_s"] = self.pairs_per_s
-        out["points_per_s"] = self.points_per_s
-        return out
+        return dataclasses.asdict(self)
 
 
 # ----------------------------------------------------------------------------------------- planning
@@ -202,8 +209,17 @@ def _time_at_arc(traj: Trajectory, s_m: np.ndarray) -> np.ndarray:
     return out
 
 
-def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> tuple[list[SamplePlan], int]:
-    """Plan one run; returns the samples and the number of candidates without enough future."""
+@dataclass
+class Plan:
+    """The sample axis of a store, and how many candidate poses were left out and why."""
+
+    samples: list[SamplePlan]
+    skipped_no_past: int = 0
+    skipped_no_future: int = 0
+
+
+def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> Plan:
+    """Plan one run, slots numbered from ``slot0``."""
     traj = run.poses
     clock = _clock(run, cfg)
     covered = traj.covers(clock)
@@ -221,8 +237,10 @@ def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> tuple[
         ticks = np.arange(0, len(clock), cfg.sample_every_frames)
         candidates = ticks[covered[ticks]]
     t = clock[candidates]
+    has_past = (t - cfg.past_s >= traj.t[0] - 1e-9) if cfg.require_full_past else np.ones(t.shape, bool)
     t_end = _time_at_arc(traj, s_clock[candidates] + cfg.future_m)
-    ok = np.isfinite(t_end) & (t_end - t <= cfg.future_s_max)
+    has_future = np.isfinite(t_end) & (t_end - t <= cfg.future_s_max)
+    ok = has_past & has_future
     samples = [
         SamplePlan(
             slot=slot0 + n,
@@ -235,13 +253,13 @@ def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> tuple[
         )
         for n, (i, ti, te) in enumerate(zip(candidates[ok], t[ok], t_end[ok]))
     ]
-    return samples, int((~ok).sum())
+    return Plan(samples, int((~has_past).sum()), int((has_past & ~has_future).sum()))
 
 
-def plan_runs(runs: Sequence[Run], cfg: FusionConfig, grid: BevGrid) -> tuple[list[SamplePlan], int]:
+def plan_runs(runs: Sequence[Run], cfg: FusionConfig, grid: BevGrid) -> Plan:
     """Plan several runs into one sample axis (slots in run order, then time order).
 
-    Returns ``(samples, skipped_no_future)``. Run names must be unique: they are the sample ids.
+    Run names must be unique: with the clock index they are the sample ids.
     """
     names = [r.name for r in runs]
     dupes = sorted({n for n in names if names.count(n) > 1})
@@ -252,18 +270,18 @@ def plan_runs(runs: Sequence[Run], cfg: FusionConfig, grid: BevGrid) -> tuple[li
             "fusion.future_m=%.1f m is shorter than the grid's %.1f m: the label's far end will "
             "not have been driven through", cfg.future_m, grid.length_m,
         )
-    samples: list[SamplePlan] = []
-    skipped = 0
+    plan = Plan([])
     for k, run in enumerate(runs):
-        s, n = _plan_one(run, k, cfg, len(samples))
-        samples.extend(s)
-        skipped += n
-    return samples, skipped
+        one = _plan_one(run, k, cfg, len(plan.samples))
+        plan.samples.extend(one.samples)
+        plan.skipped_no_past += one.skipped_no_past
+        plan.skipped_no_future += one.skipped_no_future
+    return plan
 
 
 def plan_samples(run: Run, fusion_cfg: FusionConfig, grid: BevGrid) -> list[SamplePlan]:
     """The samples :func:`generate` will write for one run (known before writing, to preallocate)."""
-    return plan_runs([run], fusion_cfg, grid)[0]
+    return plan_runs([run], fusion_cfg, grid).samples
 
 
 # ------------------------------------------------------------------------------------ registration
@@ -308,32 +326,39 @@ def register_frame(
     if xyz_s.ndim != 2 or xyz_s.shape[1] != 3:
         raise InputError(f"stream {stream.name!r} frame {i}: expected xyz of shape (P, 3), got {xyz_s.shape}")
     P = xyz_s.shape[0]
+    p = xyz_s.astype(np.float64, copy=False)
+    T_vs = np.asarray(stream.T_vehicle_sensor, dtype=np.float64)
+    times = None
+    t_min = t_max = float(frame.t)
     if frame.dt_s is not None:
         dt = np.asarray(frame.dt_s, dtype=np.float64).reshape(-1)
         if dt.shape[0] != P:
             raise InputError(f"stream {stream.name!r} frame {i}: dt_s has {dt.shape[0]} values for {P} points")
         # A NaN offset carries no timing information: use the frame stamp for that point.
         times = float(frame.t) + np.nan_to_num(dt, nan=0.0, posinf=0.0, neginf=0.0)
-        uniq, inv = np.unique(times, return_inverse=True)
+        if P:
+            t_min, t_max = float(times.min()), float(times.max())
+    if t_max > t_min:
+        knots = np.linspace(t_min, t_max, max(2, math.ceil((t_max - t_min) / KNOT_S) + 1))
     else:
-        uniq, inv = np.array([float(frame.t)]), None
-    if uniq.size == 0:
-        uniq = np.array([float(frame.t)])
-    if not traj.covers(uniq).all():
+        knots = np.array([t_min])
+    if not traj.covers(knots).all():
         return None
-    T = traj.T_world_vehicle(uniq) @ np.asarray(stream.T_vehicle_sensor, dtype=np.float64)
+    T = traj.T_world_vehicle(knots) @ T_vs
     T[:, :3, 3] -= origin
-    p = xyz_s.astype(np.float64, copy=False)
-    if inv is None or uniq.size == 1:
+    if len(knots) == 1:
         world = p @ T[0, :3, :3].T + T[0, :3, 3]
     else:
-        world = np.einsum("pij,pj->pi", T[inv, :3, :3], p) + T[inv, :3, 3]
+        k = np.clip(np.searchsorted(knots, times, side="right") - 1, 0, len(knots) - 2)
+        w = ((times - knots[k]) / (knots[k + 1] - knots[k]))[:, None, None]
+        M = T[k, :3, :] * (1.0 - w) + T[k + 1, :3, :] * w
+        world = np.einsum("pij,pj->pi", M[:, :, :3], p) + M[:, :, 3]
     world = world.astype(np.float32)
     range_m = np.sqrt((p * p).sum(axis=1)).astype(np.float32)
     finite = np.isfinite(world).all(axis=1)
     if finite.any():
-        w = world[finite]
-        bbox = np.array([w[:, 0].min(), w[:, 1].min(), w[:, 0].max(), w[:, 1].max()], dtype=np.float64)
+        f = world[finite]
+        bbox = np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
     else:
         bbox = np.full(4, np.nan)
     rgb = None
@@ -350,8 +375,8 @@ def register_frame(
         range_m=range_m,
         rgb_u8=rgb,
         source=SOURCE_STEREO if stream.kind == "stereo" else SOURCE_LIDAR,
-        t_min=float(uniq.min()),
-        t_max=float(uniq.max()),
+        t_min=t_min,
+        t_max=t_max,
         bbox=bbox,
         n_nonfinite=int(P - finite.sum()),
     )
@@ -421,12 +446,7 @@ def _cloud(frames: list[RegisteredFrame]) -> "PointCloud":
     from dbff.mapping import PointCloud
 
     if not frames:
-        return PointCloud(
-            xyz=torch.zeros((0, 3), dtype=torch.float32),
-            range_m=torch.zeros(0, dtype=torch.float32),
-            rgb_u8=torch.zeros((0, 3), dtype=torch.uint8),
-            source=torch.zeros(0, dtype=torch.uint8),
-        )
+        return PointCloud.empty()
     xyz = np.concatenate([f.xyz for f in frames])
     rng = np.concatenate([f.range_m for f in frames])
     rgb = np.concatenate(
@@ -567,7 +587,8 @@ def generate(
     if not runs:
         raise InputError("generate: no runs given")
     store_cfg = store_cfg or StoreConfig()
-    plan, skipped_no_future = plan_runs(runs, fusion_cfg, grid)
+    planned = plan_runs(runs, fusion_cfg, grid)
+    plan = planned.samples
     with_truth = all(r.truth is not None and r.true_poses is not None for r in runs)
     store = DatasetStore.open_or_create(
         store_path,
@@ -581,12 +602,15 @@ def generate(
         overwrite=overwrite,
     )
     done = store.complete_mask()
-    summary = GenerateSummary(planned=len(plan), skipped_no_future=skipped_no_future)
+    summary = GenerateSummary(
+        planned=len(plan), skipped_no_past=planned.skipped_no_past, skipped_no_future=planned.skipped_no_future
+    )
     summary.skipped_existing = int(done.sum())
     todo = [p for p in plan if not done[p.slot]]
     log.info(
-        "%s: %d samples planned (%d already complete, %d poses without %.0f m of future path)",
-        store_path, len(plan), summary.skipped_existing, skipped_no_future, fusion_cfg.future_m,
+        "%s: %d samples planned (%d already complete; skipped %d poses without %.1f s of past and "
+        "%d without %.0f m of future path)", store_path, len(plan), summary.skipped_existing,
+        planned.skipped_no_past, fusion_cfg.past_s, planned.skipped_no_future, fusion_cfg.future_m,
     )
     mapper = LocalMapper(grid, mapper_cfg, device=device)
 
@@ -614,6 +638,9 @@ def generate(
             bar.advance(task)
     close(builder)
     summary.elapsed_s = time.perf_counter() - t_start
+    if summary.elapsed_s > 0:
+        summary.pairs_per_s = summary.written / summary.elapsed_s
+        summary.points_per_s = summary.points_mapped / summary.elapsed_s
     log.info(
         "%s: wrote %d pairs in %.1f s (%.2f pairs/s, %.2e points/s); %d frames skipped (no pose)",
         store_path, summary.written, summary.elapsed_s, summary.pairs_per_s, summary.points_per_s,
