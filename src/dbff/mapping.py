@@ -309,6 +309,16 @@ class LocalMapper:
         out = self._buf(name, (n, 1), torch.int64)
         return torch.nonzero(mask, out=out)[:, 0]
 
+    def _cells_of(self, E: torch.Tensor, idx: torch.Tensor, W: int, name: str) -> torch.Tensor:
+        """int64 cell indices ``floor(v) * W + floor(u)`` of the points ``idx``."""
+        n = idx.numel()
+        uv = self._buf("uv", (2, n), torch.float64)
+        torch.index_select(E[0], 0, idx, out=uv[0])
+        torch.index_select(E[1], 0, idx, out=uv[1])
+        uv.floor_()
+        flat = uv[0].add_(uv[1], alpha=W)
+        return self._buf(name, (n,), torch.int64).copy_(flat)
+
     def __call__(self, cloud: PointCloud, ego: EgoFrame) -> BevMap:
         """Map ``cloud`` (any device; moved to the mapper's) in the ego frame ``ego``."""
         cfg, grid, dev = self.cfg, self.grid, self.device
@@ -324,45 +334,51 @@ class LocalMapper:
         rng = cloud.range_m
         f64, boolean = torch.float64, torch.bool
 
-        # 1. Ego coordinates, float64: E[0] = x_ego, E[1] = -y_ego (the negated row gives
-        #    y_left + (-y_ego), bit-identical to y_left - y_ego, without an extra pass). The
-        #    yaw-only transform's 0 * z term makes a NaN/inf z a NaN coordinate (0 * inf = NaN),
-        #    so z needs no check of its own.
+        # 1. Continuous cell coordinates in float64: E[0] = x_ego * inv_res,
+        #    E[1] = (y_left - y_ego) * inv_res. The ego transform is one addmm (negated y row,
+        #    y_left folded into the offset: for an ego on the world axes this is bit-identical to
+        #    y_left - y_ego). The yaw-only transform's 0 * z term turns a NaN/inf z into a NaN
+        #    coordinate (0 * inf = NaN), so z needs no check of its own. Rows of a (2, P) result
+        #    keep every later operation contiguous with per-row constants.
         T = ego.T_ego_world()
         A = torch.tensor(np.stack([T[0, :3], -T[1, :3]]), dtype=f64, device=dev)
-        b = torch.tensor([[T[0, 3]], [-T[1, 3]]], dtype=f64, device=dev)
+        b = torch.tensor([[T[0, 3]], [grid.y_left_m - T[1, 3]]], dtype=f64, device=dev)
         xyz = cloud.xyz.to(f64)
         E = torch.addmm(b, A, xyz.T, out=self._buf("E", (2, P), f64))
-        E[1].add_(grid.y_left_m)
-        E.mul_(grid.inv_res).floor_()  # (col, row) as whole numbers; NaN/inf for bad points
+        E.mul_(grid.inv_res)
+        # On the grid: 0 <= u < W and 0 <= v < H, which is floor(u) in [0, W) and floor(v) in
+        # [0, H); the floor is taken later, only for the points that are on the grid.
         lim = torch.tensor([[W], [H]], dtype=f64, device=dev)
         b1 = torch.ge(E, 0, out=self._buf("b1", (2, P), boolean))
         b2 = torch.lt(E, lim, out=self._buf("b2", (2, P), boolean))
         b1 &= b2
         ok = torch.logical_and(b1[0], b1[1], out=self._buf("ok", (P,), boolean))
-        # Flat index row * W + col, exact in float64. It is finite exactly when the point is
-        # (x * 0 == 0 fails only for NaN and inf); coordinates beyond ~1e300 m overflow it and
-        # count as non-finite too.
-        flat = E[0].add_(E[1], alpha=W)
-        fin = torch.eq(torch.mul(flat, 0.0, out=E[1]), 0.0, out=b2[0])
-        fin &= torch.lt(rng, math.inf, out=b2[1])  # NaN and inf ranges fail
+
+        # Non-finite points: NaN/inf coordinates are never on the grid (comparisons with NaN
+        # fail, inf is beyond it), so only NaN/inf ranges need masking. Counting the bad
+        # coordinates needs a per-point test only when the sum of E is not finite
+        # (x * 0 == 0 fails only for NaN and inf); coordinates beyond ~1e300 m overflow the
+        # sum and are then tested one by one.
+        fin = torch.lt(rng, math.inf, out=self._buf("fin", (P,), boolean))  # NaN, inf fail
+        if P and not math.isfinite(float(E.sum())):
+            finite = torch.eq(E * 0.0, 0.0)
+            fin &= finite[0] & finite[1]
         ok &= fin
         n_nonfinite = P - int(torch.count_nonzero(fin))
-        if bool(torch.lt(rng, 0, out=b2[1]).any()):
+        lowest = float(rng.min()) if P else 0.0
+        if lowest < 0 or (math.isnan(lowest) and bool((rng < 0).any())):
             raise InputError("PointCloud.range_m: ranges must be >= 0 (|p - sensor origin|)")
-        cell = E[1].view(torch.int64)  # E[1] is free now: its storage holds the int64 index
-        cell.copy_(flat)  # garbage where not ok, never read there
 
-        # 2. Gather the used points of each source.
+        # 2. Gather the used points of each source and their int64 cell indices.
         src = cloud.source
-        sel = torch.eq(src, SOURCE_STEREO, out=b2[0])
+        sel = torch.eq(src, SOURCE_STEREO, out=self._buf("sel", (P,), boolean))
         idx_s = self._nonzero(sel.logical_and_(ok), "idx_s")
-        sel = torch.eq(src, SOURCE_LIDAR, out=b2[0])
+        sel = torch.eq(src, SOURCE_LIDAR, out=sel)
         idx_l = self._nonzero(sel.logical_and_(ok), "idx_l")
         n_used = int(idx_s.numel() + idx_l.numel())
         n_outside = P - n_nonfinite - n_used
-        cell_s = torch.index_select(cell, 0, idx_s, out=self._buf("cell_s", (idx_s.numel(),), torch.int64))
-        cell_l = torch.index_select(cell, 0, idx_l, out=self._buf("cell_l", (idx_l.numel(),), torch.int64))
+        cell_s = self._cells_of(E, idx_s, W, "cell_s")
+        cell_l = self._cells_of(E, idx_l, W, "cell_l")
 
         z0 = float(np.asarray(ego.xyz, dtype=np.float64).reshape(3)[2])
         n_voxel_dropped = 0
