@@ -462,6 +462,16 @@ def _cloud(frames: list[RegisteredFrame]) -> "PointCloud":
 
 
 @dataclass
+class PairClouds:
+    """The clouds of one sample, in the run-local world frame (world minus the run origin)."""
+
+    input: "PointCloud"
+    label: "PointCloud"
+    ego: EgoFrame
+    """Estimated ego frame at ``t``, run-local (its xyz minus the run origin)."""
+
+
+@dataclass
 class PairMaps:
     """The maps of one sample: input, label, and truth (dict of arrays) for simulated runs."""
 
@@ -504,20 +514,26 @@ class PairBuilder:
         picked.sort(key=lambda x: x[:3])
         return [p[3] for p in picked]
 
-    def build(self, sample: SamplePlan) -> PairMaps:
-        """Input, label (and truth) maps of one planned sample."""
+    def clouds(self, sample: SamplePlan) -> PairClouds:
+        """The input and label clouds of one planned sample, with the ego frame to map them in
+        (all in the run-local world frame): e.g. to map them again with other strategies."""
         ego = self.run.poses.ego_frame(sample.t)
         ego_local = EgoFrame(ego.xyz - self.origin, ego.yaw)
         footprint = _footprint_bbox(self.grid, ego_local)
-        inp_frames = self._frames(sample.t_start, sample.t, footprint)
-        lab_frames = self._frames(sample.t_start, sample.t_end, footprint)
-        inp = self.mapper(_cloud(inp_frames), ego_local)
-        lab = self.mapper(_cloud(lab_frames), ego_local)
+        inp = _cloud(self._frames(sample.t_start, sample.t, footprint))
+        lab = _cloud(self._frames(sample.t_start, sample.t_end, footprint))
+        return PairClouds(inp, lab, ego_local)
+
+    def build(self, sample: SamplePlan) -> PairMaps:
+        """Input, label (and truth) maps of one planned sample."""
+        clouds = self.clouds(sample)
+        inp = self.mapper(clouds.input, clouds.ego)
+        lab = self.mapper(clouds.label, clouds.ego)
         truth = None
         if self.run.truth is not None and self.run.true_poses is not None:
             truth = self.run.truth.sample_bev(self.grid, self.run.true_poses.ego_frame(sample.t))
-        n = sum(len(f.range_m) for f in inp_frames) + sum(len(f.range_m) for f in lab_frames)
-        return PairMaps(inp, lab, truth, ego, n)
+        ego = EgoFrame(clouds.ego.xyz + self.origin, clouds.ego.yaw)
+        return PairMaps(inp, lab, truth, ego, len(clouds.input) + len(clouds.label))
 
 
 def _layers(m: "BevMap") -> dict[str, np.ndarray]:
