@@ -182,6 +182,18 @@ def test_paper_defaults_and_voxel_downsampling(voxel):
         assert ref["stats"]["n_voxel_dropped"] > 0
 
 
+@pytest.mark.parametrize("voxel", [False, True])
+def test_chunked_mapping_matches_reference(voxel):
+    """Chunks of 37 points: ties, voxels and cells that span chunk boundaries."""
+    rng = np.random.default_rng(5)
+    ego = EgoFrame(np.zeros(3), 0.0)
+    cloud = random_cloud(rng, 1000, POW2, ego, snap=True)
+    for strategy in STRATEGIES:
+        cfg = MapperConfig(strategy, "all", strategy, "lidar", voxel_downsample=voxel)
+        got = LocalMapper(POW2, cfg, chunk_points=37)(cloud, ego)
+        assert_maps_equal(got, reference_map(POW2, cfg, cloud, ego), cfg)
+
+
 def test_voxel_downsampling_keeps_closest_result():
     rng = np.random.default_rng(3)
     ego = EgoFrame(np.zeros(3), 0.0)
@@ -212,8 +224,9 @@ def test_voxel_downsampling_keeps_closest_result():
     strategy=st.sampled_from(STRATEGIES),
     rgb_source=st.sampled_from(SOURCES),
     height_source=st.sampled_from(SOURCES),
+    chunk=st.integers(1, 50),
 )
-def test_property_against_reference(data, strategy, rgb_source, height_source):
+def test_property_against_reference(data, strategy, rgb_source, height_source, chunk):
     res = POW2.res_m
     xyz = torch.tensor([[(i + f) * res, 0.5 - (j + f) * res, z] for i, j, f, _, _, _, z in data], dtype=torch.float64).reshape(-1, 3)
     r = torch.tensor([d[3] for d in data], dtype=torch.float32)
@@ -222,7 +235,8 @@ def test_property_against_reference(data, strategy, rgb_source, height_source):
     cloud = PointCloud(xyz, r, rgb, src)
     ego = EgoFrame(np.zeros(3), 0.0)
     cfg = MapperConfig(strategy, rgb_source, strategy, height_source)
-    assert_maps_equal(LocalMapper(POW2, cfg)(cloud, ego), reference_map(POW2, cfg, cloud, ego), cfg)
+    got = LocalMapper(POW2, cfg, chunk_points=chunk)(cloud, ego)
+    assert_maps_equal(got, reference_map(POW2, cfg, cloud, ego), cfg)
 
 
 # -- hand-computed cases ---------------------------------------------------------------------
@@ -324,6 +338,8 @@ def test_cloud_helpers_and_errors():
         PointCloud.from_origin(np.zeros((2, 3)), np.zeros(2))
     with pytest.raises(InputError, match=">= 0"):
         LocalMapper(SMALL)(PointCloud(torch.zeros(1, 3), torch.tensor([-1.0]), None, torch.zeros(1, dtype=torch.uint8)), EgoFrame(np.zeros(3), 0.0))
+    with pytest.raises(InputError, match="source"):
+        LocalMapper(SMALL)(PointCloud(torch.zeros(1, 3), torch.ones(1), None, torch.full((1,), 2, dtype=torch.uint8)), EgoFrame(np.zeros(3), 0.0))
     with pytest.raises(InputError, match="rgb_strategy"):
         MapperConfig(rgb_strategy="median")
     with pytest.raises(InputError, match="height_source"):

@@ -260,27 +260,43 @@ class BevMap:
 class LocalMapper:
     """Rasterise world-frame clouds into BEV layers in the ego frame of one pose (CPU or CUDA).
 
-    One call runs a fixed sequence of whole-tensor operations (no Python loop over points):
+    A call is a fixed sequence of whole-tensor operations (no Python loop over points), run over
+    the cloud in chunks of ``chunk_points`` (default 2**24, so scratch memory stays bounded for
+    huge accumulated clouds; smaller chunks did not pay on the CPU: every operation is an
+    OpenMP region, and thousands of short regions stall badly when the cores are shared).
+    Per chunk:
 
-    1. ego coordinates in float64 with one ``addmm`` by ``EgoFrame.T_ego_world()``, then the
-       grid's cell formula (``floor(x * inv_res)``, ``floor((y_left - y) * inv_res)``, as in
-       :meth:`BevGrid.cells`);
-    2. the on-grid, finite points of each source are gathered by index, so off-grid points cost
-       nothing further and sources may be interleaved in any order;
-    3. per layer, ``scatter_reduce_(amin)`` (Closest) or ``index_add_`` (Avg, IDW-Avg) into the
-       cells (float32 sums: with heights relative to the ego, the rounding error of a mean of
-       ``n`` points is about ``sqrt(n) * 6e-8`` of the height), ``scatter_add_`` for the counts.
+    1. continuous cell coordinates in float64 with one matmul by ``EgoFrame.T_ego_world()``
+       and the grid's scale; the on-grid test on them;
+    2. the on-grid, finite points of each source are gathered by index (sources may be
+       interleaved in any order) and their cells computed with the grid's formula
+       (``floor(x * inv_res)``, ``floor((y_left - y) * inv_res)``, as :meth:`BevGrid.cells`);
+    3. per layer, ``scatter_reduce_(amin)`` (Closest) or ``scatter_add_`` (Avg, IDW-Avg; counts)
+       into the cells. Sums are float32: with heights relative to the ego, the rounding error
+       of a mean of ``n`` points is about ``sqrt(n) * 6e-8`` of it.
 
-    The mapper keeps scratch buffers between calls (about 40 bytes per point of the largest cloud
-    seen, on its device): allocating fresh ones each call costs more than the arithmetic, because
-    every new page must be faulted in. :meth:`release` frees them. A mapper is not thread-safe;
-    use one per thread or process.
+    With voxel downsampling, the gathered points of all chunks are collected first (a voxel may
+    span chunks), thinned, and then attributed.
+
+    The mapper keeps its scratch buffers between calls (about 40 bytes per point of the largest
+    chunk, on its device): fresh ones each call would cost more than the arithmetic, because
+    every new page must be faulted in. :meth:`release` frees them. A mapper is not
+    thread-safe; use one per thread or process.
     """
 
-    def __init__(self, grid: BevGrid, cfg: MapperConfig | None = None, device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self,
+        grid: BevGrid,
+        cfg: MapperConfig | None = None,
+        device: str | torch.device = "cpu",
+        chunk_points: int = 1 << 24,
+    ) -> None:
+        if chunk_points < 1:
+            raise InputError(f"LocalMapper: chunk_points must be >= 1, got {chunk_points}")
         self.grid = grid
         self.cfg = cfg if cfg is not None else MapperConfig()
         self.device = torch.device(device)
+        self.chunk_points = int(chunk_points)
         self._ws: dict[str, torch.Tensor] = {}
 
     def release(self) -> None:
@@ -303,22 +319,6 @@ class LocalMapper:
             self._ws["ones"] = ones
         return ones[:n]
 
-    def _nonzero(self, mask: torch.Tensor, name: str) -> torch.Tensor:
-        """Indices (int64, increasing) where ``mask`` is True, into a reused buffer."""
-        n = int(torch.count_nonzero(mask))  # (bool.sum() first converts to int64: far slower)
-        out = self._buf(name, (n, 1), torch.int64)
-        return torch.nonzero(mask, out=out)[:, 0]
-
-    def _cells_of(self, E: torch.Tensor, idx: torch.Tensor, W: int, name: str) -> torch.Tensor:
-        """int64 cell indices ``floor(v) * W + floor(u)`` of the points ``idx``."""
-        n = idx.numel()
-        uv = self._buf("uv", (2, n), torch.float64)
-        torch.index_select(E[0], 0, idx, out=uv[0])
-        torch.index_select(E[1], 0, idx, out=uv[1])
-        uv.floor_()
-        flat = uv[0].add_(uv[1], alpha=W)
-        return self._buf(name, (n,), torch.int64).copy_(flat)
-
     def __call__(self, cloud: PointCloud, ego: EgoFrame) -> BevMap:
         """Map ``cloud`` (any device; moved to the mapper's) in the ego frame ``ego``."""
         cfg, grid, dev = self.cfg, self.grid, self.device
@@ -331,63 +331,54 @@ class LocalMapper:
                 "the cloud in parts or voxel-downsample it first"
             )
         cloud = cloud.to(dev)
-        rng = cloud.range_m
-        f64, boolean = torch.float64, torch.bool
-
-        # 1. Continuous cell coordinates in float64: E[0] = x_ego * inv_res,
-        #    E[1] = (y_left - y_ego) * inv_res. The ego transform is one addmm (negated y row,
-        #    y_left folded into the offset: for an ego on the world axes this is bit-identical to
-        #    y_left - y_ego). The yaw-only transform's 0 * z term turns a NaN/inf z into a NaN
-        #    coordinate (0 * inf = NaN), so z needs no check of its own. Rows of a (2, P) result
-        #    keep every later operation contiguous with per-row constants.
-        T = ego.T_ego_world()
-        A = torch.tensor(np.stack([T[0, :3], -T[1, :3]]), dtype=f64, device=dev)
-        b = torch.tensor([[T[0, 3]], [grid.y_left_m - T[1, 3]]], dtype=f64, device=dev)
-        xyz = cloud.xyz.to(f64)
-        E = torch.addmm(b, A, xyz.T, out=self._buf("E", (2, P), f64))
-        E.mul_(grid.inv_res)
-        # On the grid: 0 <= u < W and 0 <= v < H, which is floor(u) in [0, W) and floor(v) in
-        # [0, H); the floor is taken later, only for the points that are on the grid.
-        lim = torch.tensor([[W], [H]], dtype=f64, device=dev)
-        b1 = torch.ge(E, 0, out=self._buf("b1", (2, P), boolean))
-        b2 = torch.lt(E, lim, out=self._buf("b2", (2, P), boolean))
-        b1 &= b2
-        ok = torch.logical_and(b1[0], b1[1], out=self._buf("ok", (P,), boolean))
-
-        # Non-finite points: NaN/inf coordinates are never on the grid (comparisons with NaN
-        # fail, inf is beyond it), so only NaN/inf ranges need masking. Counting the bad
-        # coordinates needs a per-point test only when the sum of E is not finite
-        # (x * 0 == 0 fails only for NaN and inf); coordinates beyond ~1e300 m overflow the
-        # sum and are then tested one by one.
-        fin = torch.lt(rng, math.inf, out=self._buf("fin", (P,), boolean))  # NaN, inf fail
-        if P and not math.isfinite(float(E.sum())):
-            finite = torch.eq(E * 0.0, 0.0)
-            fin &= finite[0] & finite[1]
-        ok &= fin
-        n_nonfinite = P - int(torch.count_nonzero(fin))
-        lowest = float(rng.min()) if P else 0.0
+        xyz, rng, src = cloud.xyz.to(torch.float64), cloud.range_m, cloud.source
+        # One pass over the ranges decides whether any per-point range test is needed.
+        lowest, highest = (float(v) for v in torch.aminmax(rng)) if P else (0.0, 0.0)
         if lowest < 0 or (math.isnan(lowest) and bool((rng < 0).any())):
             raise InputError("PointCloud.range_m: ranges must be >= 0 (|p - sensor origin|)")
+        check_range = not (math.isfinite(lowest) and math.isfinite(highest))
+        if P and int(src.max()) > SOURCE_LIDAR:
+            raise InputError(
+                f"PointCloud.source: values must be {SOURCE_STEREO} (stereo) or {SOURCE_LIDAR} (lidar), "
+                f"got {int(src.max())}"
+            )
 
-        # 2. Gather the used points of each source and their int64 cell indices.
-        src = cloud.source
-        sel = torch.eq(src, SOURCE_STEREO, out=self._buf("sel", (P,), boolean))
-        idx_s = self._nonzero(sel.logical_and_(ok), "idx_s")
-        sel = torch.eq(src, SOURCE_LIDAR, out=sel)
-        idx_l = self._nonzero(sel.logical_and_(ok), "idx_l")
-        n_used = int(idx_s.numel() + idx_l.numel())
-        n_outside = P - n_nonfinite - n_used
-        cell_s = self._cells_of(E, idx_s, W, "cell_s")
-        cell_l = self._cells_of(E, idx_l, W, "cell_l")
-
+        # The ego transform and the grid's scale as one affine map to continuous cell
+        # coordinates: row 0 -> x_ego, row 1 -> y_left - y_ego (negated y row, y_left folded into
+        # the offset: for an ego on the world axes this is bit-identical to y_left - y_ego).
+        T = ego.T_ego_world()
+        A = torch.tensor(np.stack([T[0, :3], -T[1, :3]]), dtype=torch.float64, device=dev)
+        b = torch.tensor([[T[0, 3]], [grid.y_left_m - T[1, 3]]], dtype=torch.float64, device=dev)
+        lim = torch.tensor([[W], [H]], dtype=torch.float64, device=dev)
         z0 = float(np.asarray(ego.xyz, dtype=np.float64).reshape(3)[2])
+
+        acc = _Accumulators(self, cfg, n_cells, cloud, xyz, z0)
+        chunk = self.chunk_points
+        n_nonfinite = 0
+        n_used = 0
+        collected: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {"stereo": [], "lidar": []}
+        for start in range(0, P, chunk):
+            end = min(P, start + chunk)
+            parts, bad = self._bin_chunk(xyz[start:end], rng[start:end], src[start:end], start, A, b, lim, check_range)
+            n_nonfinite += bad
+            for name, (idx, cell) in parts.items():
+                n_used += idx.numel()
+                if cfg.voxel_downsample:
+                    collected[name].append((idx.clone(), cell.clone()))
+            if not cfg.voxel_downsample:
+                acc.add(parts)
+        n_outside = P - n_nonfinite - n_used
         n_voxel_dropped = 0
         if cfg.voxel_downsample:
-            idx_s, cell_s = self._voxel_keep(idx_s, cell_s, xyz, rng, z0)
-            idx_l, cell_l = self._voxel_keep(idx_l, cell_l, xyz, rng, z0)
-            n_voxel_dropped = n_used - int(idx_s.numel() + idx_l.numel())
-            n_used -= n_voxel_dropped
-
+            parts = {}
+            for name, pieces in collected.items():
+                idx = torch.cat([p[0] for p in pieces]) if pieces else torch.zeros(0, dtype=torch.int64, device=dev)
+                cell = torch.cat([p[1] for p in pieces]) if pieces else torch.zeros(0, dtype=torch.int64, device=dev)
+                parts[name] = self._voxel_keep(idx, cell, xyz, rng, z0)
+            n_kept = sum(p[0].numel() for p in parts.values())
+            n_voxel_dropped = n_used - n_kept
+            n_used = n_kept
+            acc.add(parts)
         stats = {
             "n_in": P,
             "n_nonfinite": n_nonfinite,
@@ -395,109 +386,60 @@ class LocalMapper:
             "n_voxel_dropped": n_voxel_dropped,
             "n_used": n_used,
         }
-        if n_used == 0:
-            return BevMap(
-                torch.zeros((3, H, W), dtype=torch.uint8, device=dev),
-                torch.zeros((H, W), dtype=torch.float32, device=dev),
-                torch.zeros((H, W), dtype=torch.bool, device=dev),
-                torch.zeros((H, W), dtype=torch.bool, device=dev),
-                torch.zeros((H, W), dtype=torch.int32, device=dev),
-                torch.zeros((H, W), dtype=torch.int32, device=dev),
-                stats,
-            )
+        return acc.finish(H, W, stats)
 
-        # 3. Layers.
-        count_stereo = torch.zeros(n_cells, dtype=torch.int32, device=dev).scatter_add_(0, cell_s, self._ones(cell_s.numel()))
-        count_lidar = torch.zeros(n_cells, dtype=torch.int32, device=dev).scatter_add_(0, cell_l, self._ones(cell_l.numel()))
-        mask_stereo, mask_lidar = count_stereo > 0, count_lidar > 0
-        groups = {"stereo": [(idx_s, cell_s)], "lidar": [(idx_l, cell_l)]}
-        groups["all"] = groups["stereo"] + groups["lidar"]
-        counts = {"stereo": count_stereo, "lidar": count_lidar}
-        masks = {"stereo": mask_stereo, "lidar": mask_lidar, "all": mask_stereo | mask_lidar}
-
-        def count_of(which: str) -> torch.Tensor:
-            return counts[which] if which in counts else count_stereo + count_lidar
-
-        rgb_cols = (
-            [cloud.rgb_u8[:, ch] for ch in range(3)]
-            if cloud.rgb_u8 is not None
-            else [torch.zeros(P, dtype=torch.uint8, device=dev)] * 3
-        )
-        z_col = xyz[:, 2]
-
-        # RGB
-        rgb_mask = masks[cfg.rgb_source]
-        if cfg.rgb_strategy == "closest":
-            winner = self._closest(groups[cfg.rgb_source], rng, n_cells)
-            rgb_u8 = torch.empty((3, n_cells), dtype=torch.uint8, device=dev)
-            for ch in range(3):
-                torch.index_select(rgb_cols[ch], 0, winner, out=rgb_u8[ch])
-        else:
-            means = [
-                self._mean(groups[cfg.rgb_source], count_of(cfg.rgb_source), cfg.rgb_strategy, rng, col, 0.0)
-                for col in rgb_cols
-            ]
-            rgb_u8 = torch.stack(means).round_().to(torch.uint8)
-        rgb_u8.mul_(rgb_mask)
-
-        # Height
-        h_mask = masks[cfg.height_source]
-        if cfg.height_strategy == "closest":
-            winner = self._closest(groups[cfg.height_source], rng, n_cells)
-            height = (torch.index_select(z_col, 0, winner) - z0).to(torch.float32)
-        else:
-            height = self._mean(groups[cfg.height_source], count_of(cfg.height_source), cfg.height_strategy, rng, z_col, z0)
-        height.mul_(h_mask).nan_to_num_(0.0)  # empty cells hold 0/0 (avg, idw) or garbage
-        return BevMap(
-            rgb_u8.view(3, H, W),
-            height.view(H, W),
-            mask_stereo.view(H, W),
-            mask_lidar.view(H, W),
-            count_stereo.view(H, W),
-            count_lidar.view(H, W),
-            stats,
-        )
-
-    # -- pieces ------------------------------------------------------------------------------
-
-    def _closest(self, groups, rng: torch.Tensor, n_cells: int) -> torch.Tensor:
-        """Per cell, the global index of the minimum-range point over ``[(index, cell), ...]``
-        (ties: lowest index); some valid index in empty cells (the caller masks them)."""
-        best = self._buf("best", (n_cells,), torch.int64).fill_(_KEY_NONE)
-        for idx, cell in groups:
-            n = idx.numel()
-            r = torch.index_select(rng, 0, idx, out=self._buf("r", (n,), torch.float32))
-            # Keys: (range bits << 32) | index. Clearing the sign bit turns -0.0 into +0.0.
-            key = self._buf("key", (n,), torch.int64)
-            key.copy_(r.view(torch.int32).bitwise_and_(0x7FFFFFFF))
-            key.bitwise_left_shift_(32).bitwise_or_(idx)
-            best.scatter_reduce_(0, cell, key, reduce="amin", include_self=True)
-        # Empty cells decode to 0xFFFFFFFF; clamping keeps every index valid for the gathers.
-        return best.bitwise_and_(_LOW32).clamp_(max=rng.numel() - 1)
-
-    def _mean(
-        self, groups, count: torch.Tensor, strategy: str, rng: torch.Tensor, col: torch.Tensor, offset: float
-    ) -> torch.Tensor:
-        """Per-cell (IDW-)mean ``(n_cells,)`` float32 of ``col - offset`` over the groups; NaN in
-        empty cells (the caller masks them)."""
-        n_cells = count.numel()
-        acc = torch.zeros(n_cells, dtype=torch.float32, device=self.device)
-        wsum = torch.zeros(n_cells, dtype=torch.float32, device=self.device) if strategy == "idw" else None
-        for idx, cell in groups:
-            n = idx.numel()
-            gathered = torch.index_select(col, 0, idx)
-            v = self._buf("v", (n,), torch.float32)
-            if gathered.dtype == torch.float64:
-                v.copy_(gathered.sub_(offset))  # relative to the ego in float64, then float32
+    def _bin_chunk(
+        self,
+        xyz: torch.Tensor,
+        rng: torch.Tensor,
+        src: torch.Tensor,
+        start: int,
+        A: torch.Tensor,
+        b: torch.Tensor,
+        lim: torch.Tensor,
+        check_range: bool,
+    ) -> tuple[dict[str, tuple[torch.Tensor, torch.Tensor]], int]:
+        """Global indices and int64 cells of the used points of each source in one chunk, and
+        the chunk's number of non-finite points. The tensors live in reused buffers."""
+        n = xyz.shape[0]
+        W = self.grid.n_cols
+        E = torch.mm(A, xyz.T, out=self._buf("E", (2, n), torch.float64))
+        E.add_(b).mul_(self.grid.inv_res)  # (mm + add is cheaper than addmm, which copies b first)
+        # On the grid: 0 <= u < W and 0 <= v < H, i.e. floor(u) in [0, W), floor(v) in [0, H).
+        b1 = torch.ge(E, 0, out=self._buf("b1", (2, n), torch.bool))
+        b1 &= torch.lt(E, lim, out=self._buf("b2", (2, n), torch.bool))
+        ok = torch.logical_and(b1[0], b1[1], out=self._buf("ok", (n,), torch.bool))
+        # NaN/inf coordinates are never on the grid (comparisons with NaN fail, inf is beyond
+        # it; the transform's 0 * z term makes a NaN/inf z a NaN coordinate), so they only need
+        # counting, and only when the chunk's sum is not finite (x * 0 == 0 fails only for NaN
+        # and inf; coordinates beyond ~1e300 m overflow the sum, are tested, and count too).
+        fin = None
+        if check_range:
+            fin = torch.lt(rng, math.inf, out=self._buf("fin", (n,), torch.bool))  # NaN, inf fail
+        if not math.isfinite(float(E.sum())):
+            finite = torch.eq(E * 0.0, 0.0)
+            fin = finite[0] & finite[1] if fin is None else fin.logical_and_(finite[0]).logical_and_(finite[1])
+        bad = 0
+        if fin is not None:
+            ok &= fin
+            bad = n - int(torch.count_nonzero(fin))
+        parts = {}
+        sel = self._buf("sel", (n,), torch.bool)
+        is_lidar = src.view(torch.bool)  # sources are 0/1 (checked by the caller)
+        for name in ("stereo", "lidar"):
+            if name == "stereo":
+                torch.gt(ok, is_lidar, out=sel)  # ok and not lidar
             else:
-                v.copy_(gathered)
-            if wsum is not None:
-                w = torch.index_select(rng, 0, idx, out=self._buf("r", (n,), torch.float32))
-                w.clamp_(min=self.cfg.idw_d_min_m).reciprocal_()
-                wsum.index_add_(0, cell, w)
-                v.mul_(w)
-            acc.index_add_(0, cell, v)
-        return acc.div_(wsum if wsum is not None else count)
+                torch.logical_and(ok, is_lidar, out=sel)
+            k = int(torch.count_nonzero(sel))
+            idx = torch.nonzero(sel, out=self._buf("idx_" + name, (k, 1), torch.int64))[:, 0]
+            uv = self._buf("uv", (2, k), torch.float64)
+            torch.index_select(E[0], 0, idx, out=uv[0])
+            torch.index_select(E[1], 0, idx, out=uv[1])
+            flat = uv.floor_()[0].add_(uv[1], alpha=W)  # row * W + col, exact in float64
+            cell = self._buf("cell_" + name, (k,), torch.int64).copy_(flat)
+            parts[name] = (idx.add_(start), cell)
+        return parts, bad
 
     def _voxel_keep(
         self, idx: torch.Tensor, cell: torch.Tensor, xyz: torch.Tensor, rng: torch.Tensor, z0: float
@@ -509,7 +451,128 @@ class LocalMapper:
         zbin = torch.floor(z).clamp_(-_Z_HALF, _Z_HALF - 1).to(torch.int64) + _Z_HALF
         _, inverse = torch.unique(cell * (2 * _Z_HALF) + zbin, return_inverse=True)
         best = torch.full((int(inverse.max()) + 1,), _KEY_NONE, dtype=torch.int64, device=self.device)
-        bits = (rng[idx].view(torch.int32) & 0x7FFFFFFF).to(torch.int64)
-        best.scatter_reduce_(0, inverse, (bits << 32) | idx, reduce="amin", include_self=True)
+        best.scatter_reduce_(0, inverse, _range_key(rng[idx], idx), reduce="amin", include_self=True)
         kept = torch.sort(best & _LOW32).values
         return kept, cell[torch.searchsorted(idx, kept)]
+
+
+def _range_key(r: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Closest's int64 keys ``(range bits << 32) | index`` (ranges >= 0, so their IEEE bits
+    order like the values; clearing the sign bit turns -0.0 into +0.0). ``r`` is modified."""
+    key = torch.empty(r.shape, dtype=torch.int64, device=r.device) if out is None else out
+    key.copy_(r.view(torch.int32).bitwise_and_(0x7FFFFFFF))
+    return key.bitwise_left_shift_(32).bitwise_or_(idx)
+
+
+class _Accumulators:
+    """Per-cell sums and minima of one call, filled chunk by chunk, then turned into a BevMap."""
+
+    def __init__(self, mapper: LocalMapper, cfg: MapperConfig, n_cells: int, cloud: PointCloud, xyz: torch.Tensor, z0: float) -> None:
+        dev = mapper.device
+        self.m, self.cfg, self.n_cells, self.z0 = mapper, cfg, n_cells, z0
+        self.rng = cloud.range_m
+        self.P = len(cloud)
+        self.z_col = xyz[:, 2]
+        self.rgb_cols = (
+            [cloud.rgb_u8[:, ch] for ch in range(3)]
+            if cloud.rgb_u8 is not None
+            else [torch.zeros(self.P, dtype=torch.uint8, device=dev)] * 3
+        )
+        self.count = {
+            name: torch.zeros(n_cells, dtype=torch.int32, device=dev) for name in ("stereo", "lidar")
+        }
+        # per layer: Closest keeps a best key per cell; Avg/IDW sums per channel (+ weights)
+        self.layers = {}
+        for layer, strategy, channels in (("rgb", cfg.rgb_strategy, 3), ("height", cfg.height_strategy, 1)):
+            if strategy == "closest":
+                state = mapper._buf("best_" + layer, (n_cells,), torch.int64).fill_(_KEY_NONE)
+            else:
+                sums = mapper._buf("sum_" + layer, (channels, n_cells), torch.float32).zero_()
+                wsum = mapper._buf("w_" + layer, (n_cells,), torch.float32).zero_() if strategy == "idw" else None
+                state = (sums, wsum)
+            self.layers[layer] = state
+
+    def _groups(self, parts: dict, source: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return [parts[source]] if source != "all" else [parts["stereo"], parts["lidar"]]
+
+    def add(self, parts: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """Accumulate the used points ``{source: (global index, cell)}`` of one chunk."""
+        m, cfg = self.m, self.cfg
+        for name, (idx, cell) in parts.items():
+            self.count[name].scatter_add_(0, cell, m._ones(idx.numel()))
+        for layer, strategy, source in (
+            ("rgb", cfg.rgb_strategy, cfg.rgb_source),
+            ("height", cfg.height_strategy, cfg.height_source),
+        ):
+            state = self.layers[layer]
+            for idx, cell in self._groups(parts, source):
+                k = idx.numel()
+                if k == 0:
+                    continue
+                r = torch.index_select(self.rng, 0, idx, out=m._buf("r", (k,), torch.float32))
+                if strategy == "closest":
+                    key = _range_key(r, idx, out=m._buf("key", (k,), torch.int64))
+                    state.scatter_reduce_(0, cell, key, reduce="amin", include_self=True)
+                    continue
+                sums, wsum = state
+                w = None
+                if wsum is not None:
+                    w = r.clamp_(min=cfg.idw_d_min_m).reciprocal_()
+                    wsum.scatter_add_(0, cell, w)  # (faster than index_add_ for 1-D)
+                v = m._buf("v", (k,), torch.float32)
+                if layer == "height":
+                    # relative to the ego in float64, then float32
+                    v.copy_(torch.index_select(self.z_col, 0, idx, out=m._buf("z", (k,), torch.float64)).sub_(self.z0))
+                    cols = [v]
+                else:
+                    cols = []
+                for ch in range(sums.shape[0]):
+                    if layer == "rgb":
+                        v.copy_(torch.index_select(self.rgb_cols[ch], 0, idx, out=m._buf("c", (k,), torch.uint8)))
+                    if w is not None:
+                        v.mul_(w)
+                    sums[ch].scatter_add_(0, cell, v)
+
+    def finish(self, H: int, W: int, stats: dict[str, int]) -> BevMap:
+        cfg, n_cells = self.cfg, self.n_cells
+        count_s, count_l = self.count["stereo"], self.count["lidar"]
+        mask = {"stereo": count_s > 0, "lidar": count_l > 0}
+        mask["all"] = mask["stereo"] | mask["lidar"]
+
+        def count_of(source: str) -> torch.Tensor:
+            return self.count[source] if source != "all" else count_s + count_l
+
+        def winner(best: torch.Tensor) -> torch.Tensor:
+            # empty cells decode to 0xFFFFFFFF; clamping keeps every index valid for the gathers
+            return best.bitwise_and_(_LOW32).clamp_(max=max(self.P - 1, 0))
+
+        def means(layer: str, source: str) -> torch.Tensor:
+            sums, wsum = self.layers[layer]
+            return sums / (wsum if wsum is not None else count_of(source))
+
+        if stats["n_used"] == 0:  # nothing to gather from (the cloud may be empty)
+            rgb_u8 = torch.zeros((3, n_cells), dtype=torch.uint8, device=count_s.device)
+            height = torch.zeros(n_cells, dtype=torch.float32, device=count_s.device)
+        else:
+            if cfg.rgb_strategy == "closest":
+                win = winner(self.layers["rgb"])
+                rgb_u8 = torch.empty((3, n_cells), dtype=torch.uint8, device=count_s.device)
+                for ch in range(3):
+                    torch.index_select(self.rgb_cols[ch], 0, win, out=rgb_u8[ch])
+            else:
+                rgb_u8 = means("rgb", cfg.rgb_source).round_().nan_to_num_(0.0).to(torch.uint8)
+            rgb_u8.mul_(mask[cfg.rgb_source])
+            if cfg.height_strategy == "closest":
+                height = (torch.index_select(self.z_col, 0, winner(self.layers["height"])) - self.z0).to(torch.float32)
+            else:
+                height = means("height", cfg.height_source)[0]
+            height.mul_(mask[cfg.height_source]).nan_to_num_(0.0)  # empty cells hold 0/0 or garbage
+        return BevMap(
+            rgb_u8.view(3, H, W),
+            height.view(H, W),
+            mask["stereo"].view(H, W),
+            mask["lidar"].view(H, W),
+            count_s.view(H, W),
+            count_l.view(H, W),
+            stats,
+        )
