@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import threading
@@ -42,16 +43,24 @@ def emit(bench: str, impl: str, metric: str, value: Any, unit: str, timed_region
     sys.stdout.flush()
 
 
-def median_time(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[float, list[float]]:
-    """Median wall time (s) of ``fn()`` over ``repeats`` calls after ``warmup`` untimed calls."""
+def median_time(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[float, list[float], list[float]]:
+    """Median wall time (s) of ``fn()`` over ``repeats`` calls after ``warmup`` untimed calls,
+    with every call's wall time and process CPU time (s; all threads, so on shared cores it
+    shows how much of the wall time the process actually ran)."""
     for _ in range(warmup):
         fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
+        cpu.append(time.process_time() - c0)
+    return statistics.median(times), times, cpu
+
+
+def load_average() -> float:
+    """1-minute load average: other work on the machine's cores during the measurement."""
+    return os.getloadavg()[0]
 
 
 class RssPeak:

@@ -49,7 +49,7 @@ import torch
 from scipy.stats import binned_statistic_2d, binned_statistic_dd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RssPeak, emit, median_time, parser  # noqa: E402
+from _common import RssPeak, emit, load_average, median_time, parser  # noqa: E402
 
 from dbff.geometry import EgoFrame  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
@@ -313,9 +313,9 @@ def main() -> None:
     extra = {"device": str(dev), "threads": args.threads, "torch": torch.__version__}
     result = run_mapper().numpy()
     inside = result["stats"]["n_used"] / n
-    t_med, times = median_time(run_mapper, args.repeats, warmup=1)
+    t_med, times, cpu = median_time(run_mapper, args.repeats, warmup=1)
     emit(BENCH, "dbff.LocalMapper", "throughput", n / t_med, "points/s", region, n,
-         median_s=t_med, times_s=times, inside_fraction=inside, **extra)
+         median_s=t_med, times_s=times, cpu_s=cpu, inside_fraction=inside, load_avg_1min=load_average(), **extra)
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
         run_mapper()
@@ -335,8 +335,9 @@ def main() -> None:
             return fn(data, ego, grid, cfg.idw_d_min_m)
 
         check_same(name, result, run_baseline())
-        b_med, b_times = median_time(run_baseline, args.baseline_repeats, warmup=0)
-        emit(BENCH, name, "throughput", n / b_med, "points/s", what, n, median_s=b_med, times_s=b_times)
+        b_med, b_times, b_cpu = median_time(run_baseline, args.baseline_repeats, warmup=0)
+        emit(BENCH, name, "throughput", n / b_med, "points/s", what, n, median_s=b_med, times_s=b_times,
+             cpu_s=b_cpu, load_avg_1min=load_average())
         emit(BENCH, "dbff.LocalMapper", f"speedup_vs_{name}", b_med / t_med, "x",
              "ratio of median times, same run, same points and layers", n, **extra)
         with RssPeak() as mem:

@@ -360,7 +360,10 @@ def test_float32_world_points_and_map_to():
 def test_cuda_matches_cpu(strategy):
     rng = np.random.default_rng(11)
     ego = EgoFrame(np.array([1.0, 2.0, 0.3]), 0.9)
-    cloud = random_cloud(rng, 200_000, BevGrid(), ego, snap=True)
+    # continuous positions: snapped ones sit within rounding of a cell edge after the rotated
+    # round trip, where CPU and GPU matmuls may legitimately disagree; discrete ranges for ties
+    cloud = random_cloud(rng, 200_000, BevGrid(), ego, snap=False)
+    cloud.range_m = torch.from_numpy(rng.choice(np.array([0.5, 1.0, 2.0], np.float32), len(cloud)))
     cfg = MapperConfig(strategy, "stereo", strategy, "lidar")
     cpu = LocalMapper(BevGrid(), cfg, "cpu")(cloud, ego)
     gpu = LocalMapper(BevGrid(), cfg, "cuda")(cloud, ego)

@@ -536,7 +536,7 @@ class _Accumulators:
     def finish(self, H: int, W: int, stats: dict[str, int]) -> BevMap:
         cfg, n_cells = self.cfg, self.n_cells
         count_s, count_l = self.count["stereo"], self.count["lidar"]
-        mask = {"stereo": count_s > 0, "lidar": count_l > 0}
+        mask = {"stereo": count_s.bool(), "lidar": count_l.bool()}  # (cheaper than > 0)
         mask["all"] = mask["stereo"] | mask["lidar"]
 
         def count_of(source: str) -> torch.Tensor:
