@@ -147,26 +147,27 @@ def save_attribution(
     maps: Mapping[str, Mapping[str, np.ndarray]],
     grid: BevGrid,
     path: Path,
-    errors: Mapping[str, float] | None = None,
-    crop_m: tuple[float, float] | None = (14.0, 30.0),
+    notes: Mapping[str, str] | None = None,
+    crop_m: tuple[float, float] | None = (8.0, 11.0),
+    crop_half_width_m: float = 1.5,
 ) -> Path:
     """The paper's attribution comparison: RGB from the same stereo points with Avg, IDW-Avg and
-    Closest (plus the truth when given), full map on top and a far crop below."""
+    Closest (plus the truth when given), full map on top and a native-resolution crop below."""
     plt = _plt()
     names = list(maps)
-    fig, axes = plt.subplots(2, len(names), figsize=(4.4 * len(names), 8.4), squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(2, len(names), figsize=(4.4 * len(names), 9.0), squeeze=False, constrained_layout=True)
     for j, name in enumerate(names):
         m = maps[name]
         img = rgb_image(m["rgb_u8"], m.get("mask_stereo"))
-        title = name + (f"\nRGB MAE vs truth {errors[name]:.4f}" if errors and name in errors else "")
+        title = name + (f"\n{notes[name]}" if notes and name in notes else "")
         axes[0, j].imshow(img, extent=_extent(grid), interpolation="nearest")
         _decorate(axes[0, j], grid, title)
         if crop_m is not None:
             cs = grid.cols_between(*crop_m)
-            r0, r1 = int(grid.n_rows * 0.35), int(grid.n_rows * 0.65)
-            y0 = grid.y_left_m - r1 * grid.res_m
-            y1 = grid.y_left_m - r0 * grid.res_m
-            axes[1, j].imshow(img[r0:r1, cs], extent=[crop_m[0], crop_m[1], y0, y1], interpolation="nearest")
+            r0 = max(int(round((grid.y_left_m - crop_half_width_m) / grid.res_m)), 0)
+            r1 = min(int(round((grid.y_left_m + crop_half_width_m) / grid.res_m)), grid.n_rows)
+            axes[1, j].imshow(img[r0:r1, cs], extent=[crop_m[0], crop_m[1], -crop_half_width_m, crop_half_width_m],
+                              interpolation="nearest")
             axes[1, j].set_title(f"{name}, {crop_m[0]:g}-{crop_m[1]:g} m ahead", fontsize=9)
             axes[1, j].set_xlabel("forward (m)")
     return _save(fig, path)

@@ -6,7 +6,7 @@ Writes into the output folder:
 * ``zoom_<i>.png``: native-resolution 3 m x 3 m RGB crops near and far;
 * ``range_profile.png`` (+ ``range_profile.json``): observed fraction and error against the
   truth versus forward distance, input vs label, over evenly spread samples;
-* ``attribution_<i>.png``: the same stereo points of sample ``i``'s input rasterised with Avg,
+* ``attribution_<i>.png``: the same stereo points of sample ``i``'s label rasterised with Avg,
   IDW-Avg and Closest (needs the source run: recorded in the store, or ``--run``);
 * ``config.yaml``: what was drawn, from which store, with which options.
 """
@@ -106,8 +106,14 @@ def show_store(
     return written
 
 
-def attribution_maps(store, index: int, run_path: Path, device: str = "cpu") -> dict[str, dict[str, np.ndarray]]:
-    """RGB of sample ``index``'s input from the same stereo points with each strategy."""
+def attribution_maps(
+    store, index: int, run_path: Path, device: str = "cpu", which: str = "label"
+) -> dict[str, dict[str, np.ndarray]]:
+    """RGB of sample ``index`` from the same stereo points (of its ``label`` or ``input`` window)
+    with each attribution strategy.
+
+    The label is the default: it holds every view of a cell, near and far, which is where the
+    strategies differ (the paper's figure compares label-making strategies)."""
     import dataclasses
 
     from dbff.config import from_dict
@@ -127,7 +133,8 @@ def attribution_maps(store, index: int, run_path: Path, device: str = "cpu") -> 
     builder = PairBuilder(run, LocalMapper(store.grid, base_cfg, device=device), fusion_cfg)
     ego = run.poses.ego_frame(sample.t)
     ego_local = EgoFrame(ego.xyz - builder.origin, ego.yaw)
-    cloud = _cloud(builder._frames(sample.t_start, sample.t, _footprint_bbox(store.grid, ego_local)))
+    t_end = sample.t_end if which == "label" else sample.t
+    cloud = _cloud(builder._frames(sample.t_start, t_end, _footprint_bbox(store.grid, ego_local)))
     out = {}
     for name, strategy in (("Avg", "avg"), ("IDW-Avg", "idw"), ("Closest", "closest")):
         cfg = dataclasses.replace(base_cfg, rgb_strategy=strategy, rgb_source="stereo")
@@ -140,11 +147,26 @@ def _attribution(store, index: int, run_path: Path, truth, out: Path, device: st
     from dbff import figures
 
     maps = attribution_maps(store, index, run_path, device)
-    errors = {}
+    notes = {}
     if truth is not None:
         for name, m in maps.items():
             mask = m["mask_stereo"]
             diff = np.abs(m["rgb_u8"].astype(np.float64) - truth["rgb_u8"].astype(np.float64)).mean(0) / 255.0
-            errors[name] = float(diff[mask].mean()) if mask.any() else float("nan")
+            mae = float(diff[mask].mean()) if mask.any() else float("nan")
+            notes[name] = f"RGB MAE vs truth {mae:.4f}, detail kept {detail_ratio(m['rgb_u8'], truth['rgb_u8'], mask):.0%}"
         maps = {**maps, "truth": truth}
-    return figures.save_attribution(maps, store.grid, out / f"attribution_{index}.png", errors=errors)
+    return figures.save_attribution(maps, store.grid, out / f"attribution_{index}.png", notes=notes)
+
+
+def detail_ratio(rgb_u8: np.ndarray, truth_rgb_u8: np.ndarray, mask: np.ndarray) -> float:
+    """Fine texture kept: mean |difference| of grey levels between forward neighbours, over
+    neighbour pairs observed in the map, relative to the same in the truth (1 = as sharp as the
+    terrain; averaging many noisy views blurs it below 1). MAE alone rewards blur, this does not."""
+    def grey(x):
+        return x.astype(np.float64).mean(0)
+
+    both = mask[:, 1:] & mask[:, :-1]
+    if not both.any():
+        return float("nan")
+    g, t = grey(rgb_u8), grey(truth_rgb_u8)
+    return float(np.abs(np.diff(g, axis=1))[both].mean() / max(np.abs(np.diff(t, axis=1))[both].mean(), 1e-9))
