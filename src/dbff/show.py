@@ -117,8 +117,7 @@ def attribution_maps(
     import dataclasses
 
     from dbff.config import from_dict
-    from dbff.fusion import FusionConfig, PairBuilder, _cloud, _footprint_bbox, plan_samples
-    from dbff.geometry import EgoFrame
+    from dbff.fusion import FusionConfig, PairBuilder, plan_samples
     from dbff.mapping import LocalMapper, MapperConfig
     from dbff.sources import open_run
 
@@ -131,14 +130,12 @@ def attribution_maps(
     if sample is None:
         raise InputError(f"{run_path}: sample {index} (clock index {int(meta['frame_index'])}) is not in this run's plan")
     builder = PairBuilder(run, LocalMapper(store.grid, base_cfg, device=device), fusion_cfg)
-    ego = run.poses.ego_frame(sample.t)
-    ego_local = EgoFrame(ego.xyz - builder.origin, ego.yaw)
-    t_end = sample.t_end if which == "label" else sample.t
-    cloud = _cloud(builder._frames(sample.t_start, t_end, _footprint_bbox(store.grid, ego_local)))
+    clouds = builder.clouds(sample)
+    cloud = clouds.label if which == "label" else clouds.input
     out = {}
     for name, strategy in (("Avg", "avg"), ("IDW-Avg", "idw"), ("Closest", "closest")):
         cfg = dataclasses.replace(base_cfg, rgb_strategy=strategy, rgb_source="stereo")
-        m = LocalMapper(store.grid, cfg, device=device)(cloud, ego_local).to("cpu")
+        m = LocalMapper(store.grid, cfg, device=device)(cloud, clouds.ego).to("cpu")
         out[name] = {"rgb_u8": m.rgb_u8.numpy(), "height_m": m.height_m.numpy(), "mask_stereo": m.mask_stereo.numpy()}
     return out
 
