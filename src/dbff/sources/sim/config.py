@@ -50,11 +50,11 @@ class WorldConfig:
     """Relative area weight of gravel patches off the trail."""
     low_grass_weight: float = 1.0
     """Relative area weight of low grass."""
-    medium_vegetation_weight: float = 0.9
+    medium_vegetation_weight: float = 0.7
     """Relative area weight of medium vegetation (0.3-0.6 m)."""
     mud_weight: float = 0.35
     """Relative area weight of mud."""
-    puddle_fraction: float = 0.04
+    puddle_fraction: float = 0.025
     """Approximate fraction of the corridor covered by puddles (favouring the trail and low ground)."""
     rock_density_per_m2: float = 0.012
     """Rocks (0.2-1.0 m tall) per square metre off the trail."""
@@ -74,7 +74,7 @@ class VehicleConfig:
     """Longitudinal acceleration (m/s^2)."""
     a_brake_mps2: float = 2.5
     """Longitudinal deceleration (m/s^2)."""
-    a_lat_max_mps2: float = 1.6
+    a_lat_max_mps2: float = 2.5
     """Lateral acceleration limit (m/s^2) that sets the speed in curves."""
     rest_s: float = 1.0
     """Time at rest before moving off (s)."""
@@ -215,7 +215,7 @@ class LivoxConfig:
     noise_m: float = 0.02
     max_range_m: float = 45.0
     min_range_m: float = 0.5
-    bin_deg: float = 0.25
+    bin_deg: float = 0.4
     """Angular cell of the z-buffer (deg)."""
     water_dropout: float = 0.8
     mount_xyz_m: tuple[float, float, float] = (1.1, 0.0, 1.3)

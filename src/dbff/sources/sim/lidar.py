@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from dbff.sources.sim.config import LivoxConfig, VelodyneConfig
-from dbff.sources.sim.render import Samples, TerrainTensors, box_range, extent_points, splat, winners
+from dbff.sources.sim.render import Samples, TerrainTensors, box_range, extent_points, interp_depth, splat, take, winners
 from dbff.sources.sim.world import PUDDLES
 
 
@@ -49,58 +49,83 @@ def render_sweep(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_sen
     n_beam = elev.shape[0]
     d_az = 2 * np.pi / n_az
     M = T_world_sensor.shape[0]
-    Rs = torch.as_tensor(T_world_sensor[:, :3, :3], dtype=torch.float32, device=dev)
-    ps = torch.as_tensor(T_world_sensor[:, :3, 3] - origin, dtype=torch.float32, device=dev)
     mid = M // 2
-    # Azimuth at the stamp places each sample in the sweep (bin 0 fires first, looking backwards).
-    d0 = (s.p - ps[mid]) @ Rs[mid]
-    keep = (d0 * d0).sum(1) < (cfg.max_range_m + 1.0) ** 2
-    idx = torch.nonzero(keep).squeeze(1)
-    az0 = torch.atan2(d0[idx, 1], d0[idx, 0])
-    frac = torch.remainder(np.pi - az0, 2 * np.pi) / (2 * np.pi)
-    m = torch.clamp(torch.round(frac * (M - 1)).to(torch.int64), 0, M - 1)
-    R, p0 = Rs[m], ps[m]
-    eye = p0  # per-sample sensor position (relative to origin)
-    sub = Samples(s.p[idx], s.zlo[idx], s.zhi[idx], s.half[idx], s.cell[idx])
-    near, far = _extent_from(sub, eye)
-    to_s = lambda q: torch.einsum("pi,pij->pj", q - p0, R)  # noqa: E731  (R^T (q - p))
-    dc, dn, dfar = to_s(sub.p), to_s(near), to_s(far)
-    rng_c = torch.linalg.norm(dc, dim=1)
-    rho_c = torch.linalg.norm(dc[:, :2], dim=1).clamp(min=1e-3)
+    R_mid = T_world_sensor[mid, :3, :3]
+    # Sensor-frame angular velocity over the sweep: R_m ~ R_mid exp([w] tau_m), so a point q seen
+    # at firing time m is R_m^T q ~ d - tau_m (w x d) with d = R_mid^T q (first order; w tau < 0.02).
+    rel = T_world_sensor[0, :3, :3].T @ T_world_sensor[-1, :3, :3]
+    w_vec = torch.as_tensor(_rotvec(rel) / cfg.sweep_s, dtype=torch.float32, device=dev)
+    Rm = torch.as_tensor(R_mid, dtype=torch.float32, device=dev)
+    ps = torch.as_tensor(T_world_sensor[:, :3, 3] - origin, dtype=torch.float32, device=dev)
+    tau = torch.linspace(-cfg.sweep_s / 2, cfg.sweep_s / 2, M, device=dev)
+
+    def to_sensor(q: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        d = (q - take(ps, m)) @ Rm
+        return d - take(tau, m)[:, None] * torch.linalg.cross(w_vec.expand_as(d), d)
+
+    # Place each sample in the sweep by its azimuth at the stamp (bin 0 fires first, backwards).
+    d0 = (s.p - ps[mid]) @ Rm
+    rho0 = d0[:, 0] ** 2 + d0[:, 1] ** 2
+    idx = torch.nonzero(rho0 < (cfg.max_range_m + 1.0) ** 2).squeeze(1)
+    d0 = take(d0, idx)
+    frac = torch.remainder(np.pi - torch.atan2(d0[:, 1], d0[:, 0]), 2 * np.pi) / (2 * np.pi)
+    m = torch.round(frac * (M - 1)).to(torch.int64).clamp_(0, M - 1)
+    sub = Samples(*(take(x, idx) for x in (s.p, s.zlo, s.zhi, s.half, s.cell)))
+    dc = to_sensor(sub.p, m)
+    rho_c = torch.sqrt(dc[:, 0] ** 2 + dc[:, 1] ** 2).clamp(min=1e-3)
     e_c = torch.atan2(dc[:, 2], rho_c)
+    # Cheap first-order bound of the box's elevation span; boxes that span no beam are dropped
+    # before the exact corner computation (most far ground lies between the beams' rings).
+    dz = torch.maximum(sub.zhi - sub.p[:, 2], sub.p[:, 2] - sub.zlo)
+    span = 1.2 * (dz + sub.half * dc[:, 2].abs() / rho_c) / rho_c + 1e-4
+    nb0 = torch.searchsorted(elev, e_c + span, right=True) - torch.searchsorted(elev, e_c - span)
+    rng_c2 = (dc * dc).sum(1)
+    ok = (nb0 > 0) & (rng_c2 > cfg.min_range_m ** 2) & (rng_c2 < cfg.max_range_m ** 2)
+    keep = torch.nonzero(ok).squeeze(1)
+    sub = Samples(*(take(x, keep) for x in (sub.p, sub.zlo, sub.zhi, sub.half, sub.cell)))
+    m, dc, rho_c = take(m, keep), take(dc, keep), take(rho_c, keep)
+    near, far = _extent_from(sub, take(ps, m))
+    dn, dfar = to_sensor(near, m), to_sensor(far, m)
     e_n = torch.atan2(dn[:, 2], torch.linalg.norm(dn[:, :2], dim=1))
     e_f = torch.atan2(dfar[:, 2], torch.linalg.norm(dfar[:, :2], dim=1))
+    e_c = torch.atan2(dc[:, 2], rho_c)
     e_lo = torch.minimum(torch.minimum(e_n, e_f), e_c)
     e_hi = torch.maximum(torch.maximum(e_n, e_f), e_c)
     b_lo = torch.searchsorted(elev, e_lo)
-    b_hi = torch.searchsorted(elev, e_hi, right=True) - 1
-    nb = b_hi - b_lo + 1
-    az = torch.atan2(dc[:, 1], dc[:, 0])
-    pos = torch.remainder(np.pi - az, 2 * np.pi) / d_az - 0.5  # continuous bin coordinate
+    nb = (torch.searchsorted(elev, e_hi, right=True) - b_lo).clamp(min=0)
+    pos = torch.remainder(np.pi - torch.atan2(dc[:, 1], dc[:, 0]), 2 * np.pi) / d_az - 0.5
     hw = sub.half / rho_c / d_az
-    ok = (nb > 0) & (rng_c > cfg.min_range_m) & (rng_c < cfg.max_range_m)
-    sel = torch.nonzero(ok).squeeze(1)
-    a0, na = box_range(pos[sel] - hw[sel], pos[sel] + hw[sel], 64)
-    buf = splat(n_az, n_beam, a0, na, b_lo[sel], nb[sel].clamp(max=n_beam), rng_c[sel], wrap_u=True)
-    valid, win = winners(buf)
+    r_n, r_f = torch.linalg.norm(dn, dim=1), torch.linalg.norm(dfar, dim=1)
+    a0, na = box_range(pos - hw, pos + hw, 64)
+    # A beam crosses the box where its elevation lies between the near-low and far-high corners.
+    depth = interp_depth(e_n, e_f, r_n, r_f, lambda u, v: elev.index_select(0, v))
+    buf = splat(n_az, n_beam, a0, na, b_lo, nb, depth, wrap_u=True)
+    valid, win, rng_img = winners(buf)
     # Scan order: by firing (azimuth bin), then beam.
     valid = valid.view(n_beam, n_az).T.reshape(-1)
     win = win.view(n_beam, n_az).T.reshape(-1)
+    rng_img = rng_img.view(n_beam, n_az).T.reshape(-1)
     cells = torch.nonzero(valid).squeeze(1)
-    w = sel[win[cells]]
+    w = take(win, cells)
     bins = torch.div(cells, n_beam, rounding_mode="floor")
     beams = cells % n_beam
-    r_true = rng_c[w]
+    r_true = take(rng_img, cells)
     r = r_true + (cfg.noise_m * torch.randn(r_true.shape, generator=gen, device=dev) if noise else 0.0)
     keep = torch.ones_like(r, dtype=torch.bool)
     if noise:
-        wet = tt.cls[sub.cell[w]] == PUDDLES
+        wet = take(tt.cls, take(sub.cell, w)) == PUDDLES
         keep = ~(wet & (torch.rand(r.shape, generator=gen, device=dev) < cfg.water_dropout))
     a = np.pi - (bins.to(torch.float32) + 0.5) * d_az
-    e = elev[beams]
+    e = take(elev, beams)
     dirs = torch.stack([torch.cos(e) * torch.cos(a), torch.cos(e) * torch.sin(a), torch.sin(e)], dim=1)
     dt = (-0.5 + (bins.to(torch.float32) + 0.5) / n_az) * cfg.sweep_s
     return LidarFrame((dirs * r[:, None])[keep], dt[keep], r_true[keep])
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
 
 
 def _extent_from(s: Samples, eye: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -160,15 +185,17 @@ def render_rosette(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_s
     b_hi = torch.maximum(torch.maximum(bn, bf), bc) + hw
     u0, nu = box_range(to_cell(a_lo), to_cell(a_hi), 64)
     v0, nv = box_range(to_cell(b_lo), to_cell(b_hi), 64)
-    buf = splat(n, n, u0, nu, v0, nv, rng_c[sel])
-    valid, win = winners(buf)
+    r_n, r_f = take(torch.linalg.norm(dn, dim=1), sel), take(torch.linalg.norm(dfar, dim=1), sel)
+    depth = interp_depth(to_cell(bn), to_cell(bf), r_n, r_f, lambda u, v: v)
+    buf = splat(n, n, u0, nu, v0, nv, depth)
+    valid, win, rng_img = winners(buf)
     ra = torch.as_tensor(rays, dtype=torch.float32, device=dev)
     cu = torch.floor((ra[:, 0] + half_fov) / step).to(torch.int64).clamp(0, n - 1)
     cv = torch.floor((ra[:, 1] + half_fov) / step).to(torch.int64).clamp(0, n - 1)
     cell = cv * n + cu
     hit = valid[cell]
     w = sel[win[cell[hit]]]
-    r_true = rng_c[w]
+    r_true = rng_img[cell[hit]]
     r = r_true + (cfg.noise_m * torch.randn(r_true.shape, generator=gen, device=dev) if noise else 0.0)
     keep = torch.ones_like(r, dtype=torch.bool)
     if noise:

@@ -13,6 +13,7 @@ sensors, so world coordinates of hundreds of metres lose no precision.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -22,6 +23,37 @@ from dbff.sources.sim.world import Terrain
 IDX_BITS = 23
 """Low bits of a z-buffer key hold the sample index (up to 8.4 M samples per render)."""
 EMPTY = torch.iinfo(torch.int64).max
+DEPTH_SCALE = 10000.0
+"""Depth quantum of the z-buffer keys: 0.1 mm (up to 800 m fits above the index bits)."""
+HALF_FOOTPRINT = 0.71
+"""Half-size of a sample's footprint in lattice strides (0.5 tiles along the axes, 0.71 also along
+diagonals). Boxes overlap; since each write's depth is interpolated across its box (a slanted
+surface, not a card), the nearest box gives the right depth where boxes of one surface overlap."""
+
+
+DepthFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``depth(sample_index, u, v) -> depth (m)`` of each z-buffer write."""
+
+
+def interp_depth(c_lo: torch.Tensor, c_hi: torch.Tensor, d_lo: torch.Tensor, d_hi: torch.Tensor,
+                 coord: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], inverse: bool = False) -> DepthFn:
+    """Depth varying linearly (or, ``inverse``, its reciprocal: perspective-correct for a pinhole)
+    between ``d_lo`` at cell coordinate ``c_lo`` and ``d_hi`` at ``c_hi`` along ``coord(u, v)``."""
+    a = 1.0 / d_lo if inverse else d_lo
+    b = 1.0 / d_hi if inverse else d_hi
+    span = c_hi - c_lo
+    flat = span.abs() < 1e-6
+    # A box with no extent along the coordinate takes the mean depth of its two corners.
+    slope = torch.where(flat, torch.zeros_like(span), 1.0 / torch.where(flat, torch.ones_like(span), span))
+    base = torch.where(flat, 0.5 * (a + b), a)
+    diff = torch.where(flat, torch.zeros_like(a), b - a)
+
+    def fn(rep: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        w = ((coord(u, v).to(torch.float32) - c_lo.index_select(0, rep)) * slope.index_select(0, rep)).clamp_(0.0, 1.0)
+        x = base.index_select(0, rep).addcmul_(w, diff.index_select(0, rep))
+        return x.reciprocal_() if inverse else x
+
+    return fn
 
 
 class TerrainTensors:
@@ -102,7 +134,7 @@ def sample_terrain(tt: TerrainTensors, origin: np.ndarray, levels: list[tuple[fl
             lo, hi = torch.minimum(lo, nb), torch.maximum(hi, nb)
         oz = float(origin[2])
         p = torch.stack([dx.index_select(0, kj), dy.index_select(0, ki), z - oz], dim=1)
-        half = torch.full((p.shape[0],), 0.71 * k * tt.res, dtype=torch.float32, device=dev)
+        half = torch.full((p.shape[0],), HALF_FOOTPRINT * k * tt.res, dtype=torch.float32, device=dev)
         parts.append(Samples(p, lo - oz, hi - oz, half, cell))
     if not parts:
         empty = torch.zeros(0, device=dev)
@@ -122,41 +154,48 @@ def extent_points(s: Samples, eye: torch.Tensor) -> tuple[torch.Tensor, torch.Te
 
 
 def splat(n_cells_u: int, n_cells_v: int, u_lo: torch.Tensor, n_u: torch.Tensor, v_lo: torch.Tensor,
-          n_v: torch.Tensor, depth: torch.Tensor, wrap_u: bool = False) -> torch.Tensor:
-    """Z-buffer of boxes ``[u_lo, u_lo + n_u) x [v_lo, v_lo + n_v)`` (cells) at ``depth`` (m):
-    returns the ``(n_cells_v * n_cells_u,)`` int64 keys (``EMPTY`` where nothing landed); the
-    winner's sample index is ``key & (2**IDX_BITS - 1)``."""
-    dev = depth.device
-    P = depth.shape[0]
+          n_v: torch.Tensor, depth: DepthFn, wrap_u: bool = False) -> torch.Tensor:
+    """Z-buffer of boxes ``[u_lo, u_lo + n_u) x [v_lo, v_lo + n_v)`` (cells). ``depth(sample, u, v)``
+    gives the depth (m, >= 0) of each write, so a box can be a slanted surface (ground seen at a
+    grazing angle) rather than a flat card. Returns the ``(n_cells_v * n_cells_u,)`` int64 keys
+    (``EMPTY`` where nothing landed); decode with :func:`winners`."""
+    P = u_lo.shape[0]
+    dev = u_lo.device
     buf = torch.full((n_cells_u * n_cells_v,), EMPTY, dtype=torch.int64, device=dev)
     if P == 0:
         return buf
     if P >= 1 << IDX_BITS:
         raise ValueError(f"too many samples for one z-buffer: {P}")
+    # Clip boxes to the image first, so no write needs a bounds check.
+    v0 = v_lo.clamp(min=0)
+    n_v = ((v_lo + n_v).clamp(max=n_cells_v) - v0).clamp(min=0)
+    if wrap_u:
+        u0 = u_lo
+    else:
+        u0 = u_lo.clamp(min=0)
+        n_u = ((u_lo + n_u).clamp(max=n_cells_u) - u0).clamp(min=0)
     counts = n_u * n_v
     rep = torch.repeat_interleave(torch.arange(P, device=dev), counts)
     starts = torch.cumsum(counts, 0) - counts
     local = torch.arange(rep.shape[0], device=dev) - starts.index_select(0, rep)
-    nu = n_u.index_select(0, rep)
+    nu = n_u.index_select(0, rep).clamp(min=1)
     dv = torch.div(local, nu, rounding_mode="floor")
-    u = u_lo.index_select(0, rep) + (local - dv * nu)
-    v = v_lo.index_select(0, rep) + dv
+    u = u0.index_select(0, rep) + (local - dv * nu)
+    v = v0.index_select(0, rep) + dv
     if wrap_u:
         u = u % n_cells_u
-        ok = (v >= 0) & (v < n_cells_v)
-    else:
-        ok = (u >= 0) & (u < n_cells_u) & (v >= 0) & (v < n_cells_v)
-    key = (torch.round(depth * 1000.0).to(torch.int64) << IDX_BITS) | torch.arange(P, device=dev)
-    oki = torch.nonzero(ok).squeeze(1)
-    flat = (v * n_cells_u + u).index_select(0, oki)
-    buf.scatter_reduce_(0, flat, key.index_select(0, rep.index_select(0, oki)), reduce="amin")
+    d = depth(rep, u, v)
+    key = (torch.round(d.clamp(min=0) * DEPTH_SCALE).to(torch.int64) << IDX_BITS) | rep
+    buf.scatter_reduce_(0, v * n_cells_u + u, key, reduce="amin")
     return buf
 
 
-def winners(buf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(valid mask, sample index)`` per cell of a z-buffer from :func:`splat`."""
+def winners(buf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(valid mask, sample index, depth (m, 0.1 mm steps))`` per cell of a z-buffer from :func:`splat`."""
     valid = buf != EMPTY
-    return valid, torch.where(valid, buf & ((1 << IDX_BITS) - 1), torch.zeros_like(buf))
+    idx = torch.where(valid, buf & ((1 << IDX_BITS) - 1), torch.zeros_like(buf))
+    depth = torch.where(valid, (buf >> IDX_BITS).to(torch.float32) / DEPTH_SCALE, torch.zeros((), device=buf.device))
+    return valid, idx, depth
 
 
 def take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,8 @@ import torch
 import torch.nn.functional as F
 
 from dbff.sources.sim.config import StereoConfig
-from dbff.sources.sim.render import TerrainTensors, box_range, extent_points, sample_terrain, splat, take, winners
+from dbff.sources.sim.render import (TerrainTensors, box_range, extent_points, interp_depth, sample_terrain, splat,
+                                     take, winners)
 
 
 @dataclass
@@ -90,13 +91,14 @@ def render_stereo(tt: TerrainTensors, T_world_cam: np.ndarray, cfg: StereoConfig
     v_hi = torch.maximum(torch.maximum(vn, vf), vc)
     vis = (uc + hu > -0.5) & (uc - hu < W - 0.5) & (v_hi > -0.5) & (v_lo < H - 0.5)
     sel = torch.nonzero(vis).squeeze(1)
-    uc, hu, v_lo, v_hi, z = (take(x, sel) for x in (uc, hu, v_lo, v_hi, z))
+    uc, hu, v_lo, v_hi, vn, vf, zn, zf = (take(x, sel) for x in (uc, hu, v_lo, v_hi, vn, vf, pn[:, 2], pf[:, 2]))
     u0, nu = box_range(uc - hu, uc + hu, 48)
     v0, nv = box_range(v_lo, v_hi, 200)
-    buf = splat(W, H, u0, nu, v0, nv, z)
-    valid, win = winners(buf)
+    # Depth runs from the near-low to the far-high corner; 1/z is affine in image rows.
+    buf = splat(W, H, u0, nu, v0, nv, interp_depth(vn, vf, zn, zf, lambda u, v: v, inverse=True))
+    valid, win, depth = winners(buf)
     cell = take(take(s.cell, s_idx), sel)
-    depth = torch.where(valid, take(z, win), torch.zeros((), device=dev)).view(H, W)
+    depth = depth.view(H, W)
     rgb = take(tt.rgb, take(cell, win)).view(H, W, 3)
     valid = valid.view(H, W)
     depth_obs = depth.clone()

@@ -52,6 +52,19 @@ _PALETTE_B = np.array([
 # Relative brightness modulation: (mid-scale 8 cm, fine per-cell) amplitudes per class.
 _TEX_MID = np.array([0.10, 0.12, 0.14, 0.16, 0.18, 0.12, 0.01, 0.06], dtype=np.float32)
 _TEX_FINE = np.array([0.06, 0.22, 0.18, 0.16, 0.20, 0.08, 0.004, 0.03], dtype=np.float32)
+_TEX_BLADE = np.array([0, 0, 0.12, 0.12, 0, 0, 0, 0], dtype=np.float32)
+# Ground relief (m per unit noise, scaled by ``roughness``): trail bumps and potholes, gravel grit.
+#                    trail  gravel lowgr  medveg bushes rocks  puddle mud
+_REL_MID = np.array([0.012, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.02], dtype=np.float32)
+_REL_MID2 = np.array([0.0, 0.008, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_REL_WHITE = np.array([0.0, 0.006, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_REL_BUMP = np.array([0.025, 0.01, 0.008, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+# Canopy over the ground (m): low grass ~5 cm, medium vegetation 0.3-0.6 m with rough tops.
+_CANOPY = np.array([0.0, 0.0, 0.05, 0.45, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_CAN_VEG = np.array([0.0, 0.0, 0.0, 0.08, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_CAN_MID = np.array([0.0, 0.0, 0.0, 0.04, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_CAN_MID2 = np.array([0.0, 0.0, 0.015, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
+_CAN_WHITE = np.array([0.0, 0.0, 0.01, 0.025, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)
 
 
 @dataclass
@@ -142,8 +155,10 @@ class TrailPath:
 def make_trail(rng: np.random.Generator, cfg: WorldConfig, s_end: float, s_start: float) -> TrailPath:
     """Random centreline whose peak excursion is about ``trail_wiggle_m``; arc length tabulated
     over ``[s_start, s_end]`` m."""
-    wl = np.array([rng.uniform(140, 220), rng.uniform(70, 110), rng.uniform(40, 60)])
-    amps = np.array([0.5, 0.3, 0.2]) * cfg.trail_wiggle_m * rng.uniform(0.7, 1.0, 3)
+    # Curvature peaks near 0.025 1/m (40 m radius) for the default wiggle: curves to slow for,
+    # straights long enough to reach top speed.
+    wl = np.array([rng.uniform(140, 220), rng.uniform(80, 120), rng.uniform(50, 70)])
+    amps = np.array([0.55, 0.33, 0.12]) * cfg.trail_wiggle_m * rng.uniform(0.7, 1.0, 3)
     phases = rng.uniform(0, 2 * np.pi, 3)
     # Tabulate s(x) on a fine x grid; the centreline has |dy/dx| < 1, so x spans at most s.
     x = np.arange(s_start - 1.0, s_end + 1.0, 0.01)
@@ -171,19 +186,22 @@ class _CoarseField:
 
     def rows(self, r0: int, r1: int, nx: int) -> np.ndarray:
         """Bilinearly upsampled values for truth rows ``r0:r1`` and all ``nx`` columns."""
+        return self.at(np.arange(r0, r1), np.arange(nx))
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Bilinear values on the outer grid of truth ``rows`` x ``cols`` (cell indices)."""
         f = self.factor
-        u = (np.arange(r0, r1) + 0.5) / f
-        v = (np.arange(nx) + 0.5) / f
+        u = (rows + 0.5) / f
+        v = (cols + 0.5) / f
         i0 = np.floor(u).astype(np.int64)
         j0 = np.floor(v).astype(np.int64)
         wy = (u - i0).astype(np.float32)[:, None]
         wx = (v - j0).astype(np.float32)[None, :]
         g = self.grid
-        a = g[i0][:, j0]
-        b = g[i0][:, j0 + 1]
-        c = g[i0 + 1][:, j0]
-        d = g[i0 + 1][:, j0 + 1]
-        return (a * (1 - wx) + b * wx) * (1 - wy) + (c * (1 - wx) + d * wx) * wy
+        top, bot = g[i0], g[i0 + 1]
+        a = top[:, j0] * (1 - wx) + top[:, j0 + 1] * wx
+        b = bot[:, j0] * (1 - wx) + bot[:, j0 + 1] * wx
+        return a * (1 - wy) + b * wy
 
 
 def _class_scores(cfg: WorldConfig, dist: np.ndarray, fields: dict[str, np.ndarray]) -> np.ndarray:
@@ -260,16 +278,24 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
     yc_col = trail.y(xcol).astype(np.float32)
     cos_col = np.cos(trail.heading(xcol)).astype(np.float32)
     und_c = None
+    # The class map is decided on a 10 cm lattice, then looked up at jittered 2 cm positions, which
+    # gives ragged borders at full resolution for the cost of one gather per cell.
+    cf = 5
+    crow = np.arange(0, ny + cf, cf) + cf // 2
+    ccol = np.arange(0, nx + cf, cf) + cf // 2
+    cx = x0 + (ccol + 0.5) * res
+    cdist = ((y0 + (crow[:, None] + 0.5) * res) - trail.y(cx)[None, :]) * np.cos(trail.heading(cx))[None, :]
+    cls_coarse = _class_scores(cfg, cdist.astype(np.float32), {k: f.at(crow, ccol) for k, f in f_cls.items()})
     for r0 in range(0, ny, tile_rows):
         r1 = min(r0 + tile_rows, ny)
         trng = np.random.default_rng([seed, 2, r0])
         yrow = (y0 + (np.arange(r0, r1) + 0.5) * res).astype(np.float32)[:, None]
         dist = (yrow - yc_col[None, :]) * cos_col[None, :]
-        # Class map: coarse scores looked up at jittered positions give ragged borders.
-        jy = f_jit_y.rows(r0, r1, nx) * 0.06
-        jx = f_jit_x.rows(r0, r1, nx) * 0.06
-        fields = {k: _lookup_jittered(f, r0, r1, nx, jy / res, jx / res) for k, f in f_cls.items()}
-        c = _class_scores(cfg, dist + jy, fields)
+        jy = f_jit_y.rows(r0, r1, nx) * (0.06 / res)
+        jx = f_jit_x.rows(r0, r1, nx) * (0.06 / res)
+        ci = np.clip(((np.arange(r0, r1)[:, None] + jy) / cf).astype(np.int64), 0, cls_coarse.shape[0] - 1)
+        cj = np.clip(((np.arange(nx)[None, :] + jx) / cf).astype(np.int64), 0, cls_coarse.shape[1] - 1)
+        c = cls_coarse[ci, cj]
         # Ground: large-scale undulation, flattened across the trail (a graded track).
         und = f_und.rows(r0, r1, nx) * und_amp
         if und_c is None:
@@ -280,46 +306,35 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
         mid2 = f_mid2.rows(r0, r1, nx)
         white = trng.standard_normal((r1 - r0, nx), dtype=np.float32)
         bump = f_bump.rows(r0, r1, nx)
-        relief = np.zeros_like(g)
-        relief += np.where(c == TRAIL, 0.012 * mid + 0.025 * bump, 0.0)
-        if cfg.two_track:
-            for side in (-0.65, 0.65):
-                rut = np.exp(-0.5 * ((dist - side) / 0.14) ** 2)
-                relief -= np.where(c == TRAIL, 0.035 * rut, 0.0)
-        relief += np.where(c == GRAVEL, 0.008 * mid2 + 0.006 * white + 0.01 * bump, 0.0)
-        relief += np.where(c == MUD, 0.02 * mid + 0.02 * np.sin(dist * 9.0 + 2.0 * mid) - 0.03, 0.0)
-        relief += np.where(c == LOW_GRASS, 0.008 * bump, 0.0)
-        h = g + rough * relief
         veg = f_veg.rows(r0, r1, nx)
-        h += np.where(c == LOW_GRASS, 0.05 + 0.015 * mid2 + 0.01 * white, 0.0)
-        h += np.where(c == MEDIUM_VEG, 0.45 + 0.08 * veg + 0.04 * mid + 0.025 * white, 0.0)
+        # Per-class relief and canopy as look-up tables of coefficients (one gather per term).
+        h = g + rough * (_REL_MID[c] * mid + _REL_MID2[c] * mid2 + _REL_WHITE[c] * white + _REL_BUMP[c] * bump)
+        h += _CANOPY[c] + _CAN_VEG[c] * veg + _CAN_MID[c] * mid + _CAN_MID2[c] * mid2 + _CAN_WHITE[c] * white
+        trail_m = c == TRAIL
+        if cfg.two_track and rough > 0:
+            # Two-track ruts where the wheels run (|d| = track / 2 = 0.65 m).
+            rut = np.exp(-0.5 * ((np.abs(dist[trail_m]) - 0.65) / 0.14) ** 2)
+            h[trail_m] -= rough * 0.035 * rut
+        mud_m = c == MUD
+        h[mud_m] += rough * (0.02 * np.sin(dist[mud_m] * 9.0 + 2.0 * mid[mud_m]) - 0.03)
         # Water is flat: the puddle surface sits a few cm below the smoothed ground.
-        h = np.where(c == PUDDLES, g - 0.05, h)
+        pud_m = c == PUDDLES
+        h[pud_m] = g[pud_m] - 0.05
         height[r0:r1] = h
         cls[r0:r1] = c
         # Colour: two-colour mix, then mid and fine brightness texture per class.
         hue = np.clip(0.5 + 0.35 * f_hue.rows(r0, r1, nx) + 0.15 * mid, 0.0, 1.0)[..., None]
         base = _PALETTE_A[c] * (1 - hue) + _PALETTE_B[c] * hue
-        bright = 1.0 + _TEX_MID[c] * mid + _TEX_FINE[c] * white
         # Grass blades: white noise smeared along x (within a tile row, so no seams).
         blades = ndimage.gaussian_filter1d(trng.standard_normal((r1 - r0, nx), dtype=np.float32), 2.5, axis=1)
         blades *= 1.0 / max(float(blades.std()), 1e-6)
-        bright += np.where((c == LOW_GRASS) | (c == MEDIUM_VEG), 0.12 * blades, 0.0)
+        bright = 1.0 + _TEX_MID[c] * mid + _TEX_FINE[c] * white + _TEX_BLADE[c] * blades
         if cfg.two_track:
-            bright -= np.where(c == TRAIL, 0.12 * np.exp(-0.5 * ((np.abs(dist) - 0.65) / 0.14) ** 2), 0.0)
+            bright[trail_m] -= 0.12 * np.exp(-0.5 * ((np.abs(dist[trail_m]) - 0.65) / 0.14) ** 2)
         rgb[r0:r1] = np.clip(base * bright[..., None], 0, 255).astype(np.uint8)
     terrain = Terrain(height, rgb, cls, float(x0), float(y0), res)
     _place_objects(terrain, cfg, trail, np.random.default_rng([seed, 3]), rough)
     return terrain
-
-
-def _lookup_jittered(f: _CoarseField, r0: int, r1: int, nx: int, dy_cells: np.ndarray,
-                     dx_cells: np.ndarray) -> np.ndarray:
-    """Nearest coarse value at jittered truth positions (keeps class borders ragged at 2 cm)."""
-    fct = f.factor
-    i = np.clip(((np.arange(r0, r1)[:, None] + 0.5 + dy_cells) / fct).astype(np.int64), 0, f.grid.shape[0] - 1)
-    j = np.clip(((np.arange(nx)[None, :] + 0.5 + dx_cells) / fct).astype(np.int64), 0, f.grid.shape[1] - 1)
-    return f.grid[i, j]
 
 
 def _centre_profile(f_und: _CoarseField, trail: TrailPath, x0: float, y0: float, res: float,

@@ -1,0 +1,335 @@
+"""The built-in world: determinism, physics of the drive, sensor models against truth, run folder I/O."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from scipy import signal
+
+from dbff.config import from_dict, load_yaml
+from dbff.errors import InputError
+from dbff.geometry import EgoFrame, make_T
+from dbff.grid import BevGrid
+from dbff.sources import open_run
+from dbff.sources.sim import SimConfig, simulate
+from dbff.sources.sim import reader
+from dbff.sources.sim.config import LivoxConfig, StereoConfig, VelodyneConfig, VehicleConfig, WorldConfig
+from dbff.sources.sim.lidar import lidar_levels, render_rosette, render_sweep, rosette_angles
+from dbff.sources.sim.render import TerrainTensors, sample_terrain
+from dbff.sources.sim.simulate import World, mount_T
+from dbff.sources.sim.stereo import render_stereo
+from dbff.sources.sim.world import BUSHES, CLASS_NAMES, GRAVEL, ROCKS, TRAIL, Terrain
+
+
+def tiny_cfg(seed: int = 0, length_m: float = 6.0, **world) -> SimConfig:
+    """A few metres of a narrow world with low-resolution sensors: seconds to simulate."""
+    return SimConfig(
+        seed=seed,
+        length_m=length_m,
+        world=WorldConfig(half_width_m=14.0, ahead_m=22.0, behind_m=4.0, **world),
+        vehicle=VehicleConfig(rest_s=0.6, a_accel_mps2=3.0),
+        stereo=StereoConfig(decimation=4, max_range_m=22.0, sample_rings_m=(5.0, 10.0, 16.0)),
+        velodyne=VelodyneConfig(n_azimuth=450, max_range_m=22.0),
+        livox=LivoxConfig(points_per_frame=2000, max_range_m=22.0, bin_deg=0.5),
+    )
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "run"
+    simulate(tiny_cfg(), out, progress=False)
+    return out
+
+
+def flat_terrain(size_m: float = 60.0, res: float = 0.02, seed: int = 0) -> Terrain:
+    """Flat gravel (strong texture, so the stereo matcher never drops for lack of it) at z = 0,
+    spanning x in [-5, size_m - 5), y in [-size_m / 2, size_m / 2)."""
+    n = int(round(size_m / res))
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(60, 200, (n, n, 3), dtype=np.uint8)
+    return Terrain(np.zeros((n, n), np.float32), rgb, np.full((n, n), GRAVEL, np.uint8), -5.0, -size_m / 2, res)
+
+
+# --- determinism -------------------------------------------------------------------------------
+
+
+def test_same_seed_identical_other_seed_different(run_dir, tmp_path):
+    again = simulate(tiny_cfg(), tmp_path / "again", progress=False)
+    other = simulate(tiny_cfg(seed=1), tmp_path / "other", progress=False)
+    for rel in ("poses.npy", "true_poses.npy", "imu.npy", "shock.npy", "streams/stereo/points.npy",
+                "streams/stereo/rgb.npy", "streams/velodyne_0/points.npy", "streams/velodyne_0/dt.npy",
+                "streams/livox/points.npy"):
+        np.testing.assert_array_equal(np.load(run_dir / rel), np.load(again / rel), err_msg=rel)
+    a, b = np.load(run_dir / "streams/stereo/points.npy"), np.load(other / "streams/stereo/points.npy")
+    assert a.shape != b.shape or not np.array_equal(a, b)
+    assert not np.array_equal(np.load(run_dir / "imu.npy"), np.load(other / "imu.npy"))
+
+
+# --- drive physics -----------------------------------------------------------------------------
+
+
+def test_imu_at_rest_reads_gravity_on_z():
+    for flat in (True, False):
+        cfg = tiny_cfg(length_m=4.0, flat=flat)
+        world = World(cfg)
+        imu = world.drive.imu
+        rest = imu[(imu[:, 0] > 0.1) & (imu[:, 0] < cfg.vehicle.rest_s - 0.1)]
+        assert len(rest) > 50
+        f = rest[:, 4:7].mean(0)
+        np.testing.assert_allclose(np.linalg.norm(f), 9.81, atol=0.01)
+        np.testing.assert_allclose(rest[:, 1:4].mean(0), 0.0, atol=0.002)
+        # Gravity seen in the vehicle frame: R^T (0, 0, g) with the true attitude at rest.
+        R = world.drive.rot[0].as_matrix()
+        np.testing.assert_allclose(f, R.T @ [0, 0, 9.81], atol=0.01)
+        if flat:
+            np.testing.assert_allclose(f, [0, 0, 9.81], atol=0.01)
+        assert world.drive.speed.max() > 4.0  # then it drives off
+
+
+def _bandpower_z(world: World) -> float:
+    """Welch PSD of vertical specific force over the moving part, integrated over 1-30 Hz."""
+    imu = world.drive.imu
+    moving = imu[imu[:, 0] > world.cfg.vehicle.rest_s + 0.5]
+    fs = world.cfg.vehicle.imu_hz
+    f, p = signal.welch(moving[:, 6] - moving[:, 6].mean(), fs=fs, nperseg=fs)
+    band = (f >= 1) & (f <= 30)
+    return float(np.trapezoid(p[band], f[band]))
+
+
+def test_flat_terrain_drops_vertical_bandpower():
+    rough = _bandpower_z(World(tiny_cfg(length_m=25.0)))
+    flat = _bandpower_z(World(tiny_cfg(length_m=25.0, flat=True)))
+    assert rough > 0.1
+    assert flat < 0.2 * rough
+
+
+def test_drifted_poses_close_but_not_equal():
+    world = World(tiny_cfg(length_m=25.0))
+    est, true = world.poses, world.true_poses
+    dist = np.linalg.norm(np.diff(true[:, 1:4], axis=0), axis=1).sum()
+    err = np.linalg.norm(est[:, 1:4] - true[:, 1:4], axis=1)
+    assert err[0] == 0.0
+    assert 0.0 < err.max() < 0.02 * dist + 0.05
+    # Standing still does not drift.
+    rest = true[:, 0] < world.cfg.vehicle.rest_s - 0.1
+    assert err[rest].max() < 1e-6
+
+
+def test_speed_profile_spans_rest_to_top_speed():
+    world = World(SimConfig(length_m=120.0, world=WorldConfig(half_width_m=6.0, ahead_m=2.0, behind_m=2.0)))
+    v = world.drive.speed
+    assert v[0] == 0.0 and v.max() > 10.0 and v.max() <= 12.0 + 1e-6
+
+
+# --- terrain truth -----------------------------------------------------------------------------
+
+
+def test_rocks_and_bushes_stand_above_the_trail():
+    world = World(tiny_cfg(length_m=4.0, undulation_m=0.0, rock_density_per_m2=0.05, bush_density_per_m2=0.05))
+    t = world.terrain
+    trail = np.median(t.height_m[t.cls == TRAIL])
+    for cls_id in (ROCKS, BUSHES):
+        tops = t.height_m[t.cls == cls_id]
+        assert tops.size > 1000, CLASS_NAMES[cls_id]
+        assert np.percentile(tops, 90) > trail + 0.2, CLASS_NAMES[cls_id]
+    assert set(np.unique(t.cls)) <= set(range(len(CLASS_NAMES)))
+
+
+# --- stereo ------------------------------------------------------------------------------------
+
+
+def test_stereo_depth_noise_grows_with_range_squared():
+    cfg = StereoConfig(dropout=0.0, texture_dropout=0.0, flying_prob=0.0, max_range_m=30.0)
+    tt = TerrainTensors(flat_terrain())
+    T = make_T(np.eye(3), np.zeros(3)) @ mount_T((0.0, 0.0, 1.6), (0.0, 12.0, 0.0), optical=True)
+    f = render_stereo(tt, T, cfg, torch.Generator().manual_seed(0))
+    z_obs = f.xyz[:, 2].numpy()
+    z_true = f.depth_true.view(-1)[f.pix].numpy()
+    # The noise-free z-buffer depth of a flat plane equals the ray-plane intersection.
+    H, W = f.depth_true.shape
+    assert (f.depth_true > 0).float().mean() > 0.4
+    expected = cfg.sigma_disparity_px / (cfg.fx_px * cfg.baseline_m)
+    ratios = []
+    for z0 in (4.0, 8.0, 16.0):
+        sel = np.abs(z_true - z0) < 0.25
+        assert sel.sum() > 500
+        err = z_obs[sel] - z_true[sel]
+        ratios.append(err.std() / z0 ** 2)
+        assert abs(err.mean()) < 3 * err.std() / np.sqrt(sel.sum()) + 0.01
+    np.testing.assert_allclose(ratios, expected, rtol=0.15)
+
+
+def test_stereo_points_lie_on_the_surface_near_the_camera():
+    cfg = StereoConfig(sigma_disparity_px=0.0, dropout=0.0, texture_dropout=0.0, flying_prob=0.0)
+    tt = TerrainTensors(flat_terrain())
+    T = mount_T((0.0, 0.0, 1.6), (0.0, 12.0, 0.0), optical=True)
+    f = render_stereo(tt, T, cfg, torch.Generator().manual_seed(0))
+    world = f.xyz.numpy().astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    near = np.linalg.norm(world[:, :2], axis=1) < 10
+    assert np.abs(world[near, 2]).max() < 0.01
+
+
+# --- occlusion ---------------------------------------------------------------------------------
+
+
+def test_ground_behind_a_tall_rock_is_not_observed():
+    """A 1.2 m block 8 m ahead hides the ground right behind it from every sensor; without the
+    block that ground is observed."""
+
+    def observed_behind(terrain: Terrain) -> dict[str, int]:
+        tt = TerrainTensors(terrain)
+        T_wv = np.eye(4)
+        gen = torch.Generator().manual_seed(0)
+        counts = {}
+        T = T_wv @ mount_T((0.6, 0.0, 1.6), (0.0, 12.0, 0.0), optical=True)
+        p = render_stereo(tt, T, StereoConfig(), gen).xyz.numpy()
+        counts["stereo"] = _in_shadow(p @ T[:3, :3].T + T[:3, 3])
+        vc = VelodyneConfig()
+        Tv = mount_T((0.2, 0.0, 1.8), (0.0, 0.0, 0.0))
+        s = sample_terrain(tt, np.zeros(3), lidar_levels(vc.sample_rings_m, vc.max_range_m + 1.5))
+        fr = render_sweep(tt, s, np.zeros(3), np.repeat(Tv[None], 51, axis=0), vc, gen)
+        counts["velodyne"] = _in_shadow(fr.xyz.numpy() @ Tv[:3, :3].T + Tv[:3, 3])
+        lc = LivoxConfig(points_per_frame=40000)
+        Tl = mount_T(lc.mount_xyz_m, lc.mount_rpy_deg)
+        s = sample_terrain(tt, Tl[:3, 3], lidar_levels(lc.sample_rings_m, lc.max_range_m))
+        fr = render_rosette(tt, s, Tl[:3, 3], Tl, rosette_angles(lc, 0, 0.4), lc, gen)
+        counts["livox"] = _in_shadow(fr.xyz.numpy() @ Tl[:3, :3].T + Tl[:3, 3])
+        return counts
+
+    open_ground = flat_terrain(seed=1)
+    blocked = flat_terrain(seed=1)
+    res = blocked.res_m
+    # Block: x in [8, 8.6), |y| < 1 m, 1.2 m tall.
+    j0, j1 = int((8.0 - blocked.x0) / res), int((8.6 - blocked.x0) / res)
+    i0, i1 = int((-1.0 - blocked.y0) / res), int((1.0 - blocked.y0) / res)
+    blocked.height_m[i0:i1, j0:j1] = 1.2
+    blocked.cls[i0:i1, j0:j1] = ROCKS
+    seen_open, seen_blocked = observed_behind(open_ground), observed_behind(blocked)
+    for name in seen_open:
+        assert seen_open[name] > 20, name
+        assert seen_blocked[name] == 0, name
+
+
+def _in_shadow(world_xyz: np.ndarray) -> int:
+    """Points on the ground just behind the block (x in [8.8, 10.5] m, |y| < 0.5 m, z < 0.3 m):
+    from 1.6-1.8 m up, a 1.2 m block at 8.6 m shadows the ground to beyond 20 m."""
+    x, y, z = world_xyz.T
+    return int(((x > 8.8) & (x < 10.5) & (np.abs(y) < 0.5) & (z < 0.3)).sum())
+
+
+# --- LiDAR -------------------------------------------------------------------------------------
+
+
+def test_sweep_points_have_time_offsets_and_sit_on_the_ground(run_dir):
+    run = open_run(run_dir)
+    stream = next(s for s in run.streams if s.name == "velodyne_0")
+    truth = run.truth
+    cfg = VelodyneConfig()
+    errs = []
+    for i in range(len(stream)):
+        f = stream.frame(i)
+        assert f.dt_s is not None and f.dt_s.shape == (len(f),)
+        assert np.all(np.abs(f.dt_s) <= cfg.sweep_s / 2)
+        T = run.true_poses.T_world_vehicle(f.t + f.dt_s.astype(np.float64)) @ stream.T_vehicle_sensor
+        p = np.einsum("pij,pj->pi", T[:, :3, :3], f.xyz.astype(np.float64)) + T[:, :3, 3]
+        near = np.linalg.norm(f.xyz, axis=1) < 15
+        errs.append(p[near, 2] - _truth_height(truth, p[near, 0], p[near, 1]))
+    err = np.concatenate(errs)
+    assert np.median(np.abs(err)) < 0.05
+
+
+def _truth_height(truth: reader.SimTruth, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    h = np.asarray(truth.height[...])
+    j = np.floor((x - truth.x0) / truth.res_m).astype(int)
+    i = np.floor((y - truth.y0) / truth.res_m).astype(int)
+    return h[np.clip(i, 0, h.shape[0] - 1), np.clip(j, 0, h.shape[1] - 1)]
+
+
+# --- run folder --------------------------------------------------------------------------------
+
+
+def test_reader_round_trip(run_dir):
+    assert reader.guess(run_dir)
+    run = open_run(run_dir)
+    assert run.meta["source"] == "sim"
+    assert [s.name for s in run.streams] == ["stereo", "velodyne_0", "velodyne_1", "livox"]
+    assert [s.kind for s in run.streams] == ["stereo", "lidar", "lidar", "lidar"]
+    true = np.load(run_dir / "true_poses.npy")
+    np.testing.assert_allclose(run.true_poses.to_array(), true)
+    assert run.poses.t.shape == run.true_poses.t.shape
+    for s in run.streams:
+        assert s.T_vehicle_sensor.shape == (4, 4)
+        assert len(s) == len(run.poses) - 2
+        f = s.frame(len(s) // 2)
+        assert f.xyz.dtype == np.float32 and f.xyz.shape[1] == 3 and len(f) > 100
+        assert (f.rgb_u8 is not None) == (s.kind == "stereo")
+        assert (f.dt_s is not None) == s.name.startswith("velodyne")
+        assert run.poses.covers(np.array([f.t]))[0]
+    assert isinstance(run.streams[0].loader.points, np.memmap)  # lazy
+    assert run.imu.columns == ("wx", "wy", "wz", "ax", "ay", "az") and run.imu.values.shape[1] == 6
+    assert run.shock.values.shape[1] == 4 and run.wheel_speed.values.shape[1] == 4
+    assert np.all(np.diff(run.imu.t) > 0)
+
+
+def test_truth_sample_bev_matches_nearest_cell(run_dir):
+    run = open_run(run_dir)
+    grid = BevGrid(length_m=4.0, width_m=2.0, res_m=0.1, proximal_m=1.0)
+    pose = run.true_poses.to_array()[len(run.true_poses) // 2]
+    ego = EgoFrame.from_pose(pose[1:4], pose[4:8])
+    bev = run.truth.sample_bev(grid, ego)
+    assert bev["rgb_u8"].shape == (3, 20, 40) and bev["height_m"].shape == (20, 40) and bev["cls"].shape == (20, 40)
+    h = np.asarray(run.truth.height[...])
+    rgb = np.asarray(run.truth.rgb[...])
+    # Slow reference: one cell at a time.
+    for r, c in ((0, 0), (19, 39), (10, 3), (5, 30)):
+        x = (c + 0.5) * grid.res_m
+        y = grid.y_left_m - (r + 0.5) * grid.res_m
+        wx = ego.xyz[0] + np.cos(ego.yaw) * x - np.sin(ego.yaw) * y
+        wy = ego.xyz[1] + np.sin(ego.yaw) * x + np.cos(ego.yaw) * y
+        i, j = int(np.floor((wy - run.truth.y0) / run.truth.res_m)), int(np.floor((wx - run.truth.x0) / run.truth.res_m))
+        assert bev["height_m"][r, c] == pytest.approx(h[i, j] - ego.xyz[2], abs=1e-5)
+        assert tuple(bev["rgb_u8"][:, r, c]) == tuple(rgb[i, j])
+    # The vehicle stands on the trail: ground right ahead is near ego height.
+    assert abs(np.median(bev["height_m"][:, :10])) < 0.15
+
+
+def test_missing_and_corrupt_files_are_named(run_dir, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    (broken / "poses.npy").unlink()
+    with pytest.raises(InputError, match="poses.npy"):
+        open_run(broken)
+    shutil.copy(run_dir / "poses.npy", broken / "poses.npy")
+    np.save(broken / "streams" / "livox" / "offsets.npy", np.array([0, 5]))
+    with pytest.raises(InputError, match=r"livox.*offsets.npy"):
+        open_run(broken)
+    (broken / "run.json").write_text("{not json")
+    with pytest.raises(InputError, match="run.json"):
+        reader.open_run(broken)
+    assert not reader.guess(broken)
+    with pytest.raises(InputError, match="run.json"):
+        reader.open_run(tmp_path)
+
+
+def test_existing_output_refused_unless_overwrite(run_dir, tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    with pytest.raises(InputError, match="already exists"):
+        simulate(tiny_cfg(length_m=2.0), out, progress=False)
+    simulate(tiny_cfg(length_m=2.0), out, progress=False, overwrite=True)
+    assert reader.guess(out)
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
+
+
+def test_presets_load():
+    for name in ("small", "sim"):
+        cfg = from_dict(SimConfig, load_yaml(name)["sim"], "sim")
+        assert cfg.length_m > 0
+    assert from_dict(SimConfig, {"world": {"flat": True}, "velodyne": {"mounts": [{"xyz_m": [0, 0, 2]}]}}).world.flat
+    with pytest.raises(InputError, match="unknown key"):
+        from_dict(SimConfig, {"world": {"bumpiness": 1}})
+    assert replace(SimConfig(), seed=3).seed == 3
