@@ -1,7 +1,8 @@
 """Future-fusion dataset generation end to end: pairs/s, points/s and peak RSS of ``generate()``.
 
-Source: the built-in simulator when it is importable (``dbff.sources.sim``: a short run simulated
-into a temporary folder first, untimed), else the synthetic run of the test-suite
+Source: ``--run PATH`` (an existing run folder, e.g. from ``dbff simulate``), else the built-in
+simulator when it is importable (``dbff.sources.sim``: an 80 m run simulated into a temporary
+folder first, untimed; minutes on 2 cores), else the synthetic run of the test-suite
 (``tests/_synthetic.py``: procedural ground, a coloured stereo stream and a LiDAR stream with
 per-point times, frames generated in memory before timing); the ``impl`` field says which. Timed region: one ``generate()`` call into a fresh
 store: planning, frame loading and registration, input and label mapping, truth sampling and the
@@ -11,8 +12,11 @@ Reported: ``pairs_per_s``, ``points_per_s`` (points handed to the mapper, input 
 ``s_per_pair``, ``peak_rss`` (the process's peak RSS, getrusage) and ``rss_growth`` (peak RSS
 growth during the call, psutil thread every 1 ms), plus ``store_bytes_per_pair`` (compressed size on disk).
 
-    python benchmarks/bench_generate.py            # default 30 m x 30 m grid at 2 cm
-    python benchmarks/bench_generate.py --smoke    # 8 m x 8 m at 4 cm, a few seconds
+    python benchmarks/bench_generate.py                      # default 30 m x 30 m grid at 2 cm
+    python benchmarks/bench_generate.py --run runs/sim0      # an existing run
+    python benchmarks/bench_generate.py --smoke              # synthetic, 8 m x 8 m at 4 cm, seconds
+
+``--smoke`` always uses the synthetic run: simulating even a short run takes minutes.
 """
 
 from __future__ import annotations
@@ -37,16 +41,15 @@ from dbff.store import StoreConfig  # noqa: E402
 BENCH = "generate"
 
 
-def _sim_run(tmp: Path, smoke: bool):
+def _sim_run(tmp: Path):
     """A simulated run (None if the simulator is not available)."""
     try:
         from dbff.sources.sim import SimConfig, simulate
         from dbff.sources.sim.reader import open_run
     except ImportError:
         return None
-    cfg = SimConfig(seed=0, length_m=40.0 if smoke else 80.0)
     out = tmp / "sim"
-    simulate(cfg, out, progress=False)
+    simulate(SimConfig(seed=0, length_m=80.0), out, progress=False)
     return open_run(out)
 
 
@@ -55,7 +58,7 @@ def _synthetic_run(smoke: bool):
     from _synthetic import make_run
 
     if smoke:
-        run = make_run(duration_s=8.0, speed=2.0, n_stereo=2000, n_lidar=2000)
+        run = make_run(duration_s=10.0, speed=2.0, n_stereo=2000, n_lidar=2000)
     else:
         # Per 10 Hz frame: a dense stereo cloud and one spinning LiDAR sweep with per-point times.
         run = make_run(duration_s=20.0, speed=4.0, n_stereo=60_000, n_lidar=30_000, reach_m=32.0)
@@ -72,6 +75,7 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--synthetic", action="store_true", help="use the synthetic run even if the simulator exists")
+    p.add_argument("--run", type=Path, default=None, help="an existing run folder to generate from")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
@@ -84,11 +88,18 @@ def main() -> None:
         fusion = FusionConfig(sample_every_frames=10)
     with tempfile.TemporaryDirectory(prefix="bench_generate_") as tmp_s:
         tmp = Path(tmp_s)
-        run = None if args.synthetic else _sim_run(tmp, args.smoke)
-        impl = "dbff.generate[sim]"
+        if args.run is not None:
+            from dbff.sources import open_run
+
+            run, impl = open_run(args.run), f"dbff.generate[run {args.run.name}]"
+        elif args.smoke or args.synthetic:
+            run, impl = None, ""
+        else:
+            run, impl = _sim_run(tmp), "dbff.generate[sim, 80 m]"
         if run is None:
             run = _synthetic_run(args.smoke)
-            impl = "dbff.generate[synthetic: tests/_synthetic.py, simulator not importable]"
+            why = "smoke" if args.smoke else ("--synthetic" if args.synthetic else "simulator not importable")
+            impl = f"dbff.generate[synthetic: tests/_synthetic.py, {why}]"
         store = tmp / "bench.zarr"
         with RssPeak() as rss:
             t0 = time.perf_counter()

@@ -326,7 +326,9 @@ def register_frame(
     if xyz_s.ndim != 2 or xyz_s.shape[1] != 3:
         raise InputError(f"stream {stream.name!r} frame {i}: expected xyz of shape (P, 3), got {xyz_s.shape}")
     P = xyz_s.shape[0]
-    p = xyz_s.astype(np.float64, copy=False)
+    # float32 throughout: sensor-frame points are float32 already and the result is run-local
+    # (metres to kilometres), where float32 resolves 0.1 mm.
+    p = xyz_s.astype(np.float32, copy=False)
     T_vs = np.asarray(stream.T_vehicle_sensor, dtype=np.float64)
     times = None
     t_min = t_max = float(frame.t)
@@ -346,21 +348,27 @@ def register_frame(
         return None
     T = traj.T_world_vehicle(knots) @ T_vs
     T[:, :3, 3] -= origin
-    if len(knots) == 1:
-        world = p @ T[0, :3, :3].T + T[0, :3, 3]
-    else:
-        k = np.clip(np.searchsorted(knots, times, side="right") - 1, 0, len(knots) - 2)
-        w = ((times - knots[k]) / (knots[k + 1] - knots[k]))[:, None, None]
-        M = T[k, :3, :] * (1.0 - w) + T[k + 1, :3, :] * w
-        world = np.einsum("pij,pj->pi", M[:, :, :3], p) + M[:, :, 3]
-    world = world.astype(np.float32)
-    range_m = np.sqrt((p * p).sum(axis=1)).astype(np.float32)
-    finite = np.isfinite(world).all(axis=1)
-    if finite.any():
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf points stay NaN/inf, by design
+        if len(knots) == 1:
+            world = p @ T[0, :3, :3].T.astype(np.float32)
+            world += T[0, :3, 3].astype(np.float32)
+        else:
+            k = np.clip(np.searchsorted(knots, times, side="right") - 1, 0, len(knots) - 2)
+            w = ((times - knots[k]) / (knots[k + 1] - knots[k])).astype(np.float32)[:, None, None]
+            T32 = T[:, :3, :].astype(np.float32)
+            M = T32[k] * (1.0 - w) + T32[k + 1] * w
+            world = np.einsum("pij,pj->pi", M[:, :, :3], p) + M[:, :, 3]
+        range_m = np.sqrt(np.einsum("ij,ij->i", p, p))
+        lo, hi = world.min(axis=0, initial=np.inf), world.max(axis=0, initial=-np.inf)
+    if np.isfinite(lo).all() and np.isfinite(hi).all():
+        n_nonfinite = 0
+        bbox = np.array([lo[0], lo[1], hi[0], hi[1]], dtype=np.float64)
+    else:  # some NaN/inf points (or none at all): bound the finite ones
+        finite = np.isfinite(world).all(axis=1)
+        n_nonfinite = int(P - finite.sum())
         f = world[finite]
-        bbox = np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
-    else:
-        bbox = np.full(4, np.nan)
+        bbox = (np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
+                if len(f) else np.full(4, np.nan))
     rgb = None
     if stream.kind == "stereo":
         if frame.rgb_u8 is None:
@@ -378,7 +386,7 @@ def register_frame(
         t_min=t_min,
         t_max=t_max,
         bbox=bbox,
-        n_nonfinite=int(P - finite.sum()),
+        n_nonfinite=n_nonfinite,
     )
 
 

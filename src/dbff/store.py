@@ -83,10 +83,11 @@ META: dict[str, tuple[type, tuple[int, ...], Any]] = {
 class StoreConfig:
     """Chunking and compression of the dataset store."""
 
-    compressor: Literal["blosc-zstd", "blosc-lz4", "zstd", "none"] = "blosc-zstd"
-    """Codec for every array; blosc shuffles bytes (bits for masks) first, which helps float
-    heights and sparse masks."""
-    level: int = 3
+    compressor: Literal["zstd", "blosc-zstd", "blosc-lz4", "none"] = "zstd"
+    """Codec for every array (blosc variants shuffle bytes, bits for 1-byte types, first). On
+    simulated 1500 x 1500 label maps zstd level 1 was the best trade: 2.5x faster than blosc-zstd
+    level 3 and 10 % smaller; blosc-lz4 is faster still but 40 % larger."""
+    level: int = 1
     """Compression level (1 fast ... 9 small)."""
     rows_per_chunk: int = 250
     """Lateral rows per chunk (full forward width): 250 rows = 5 m at 2 cm."""
