@@ -198,3 +198,10 @@ def test_label_matches_truth_on_synthetic_world(tmp_path):
     # The input is a subset of the label (same frames up to t, plus the future).
     assert not (maps.input.mask_lidar.numpy() & ~m).any()
     assert maps.label.mask_lidar.sum() > maps.input.mask_lidar.sum()
+
+
+def test_a_run_too_short_for_the_windows_is_a_clear_error(tmp_path):
+    run = make_run(duration_s=5.0)
+    with pytest.raises(InputError, match="no pose to sample.*past_s=4.0.*future_m=32.0"):
+        generate(run, tmp_path / "s.zarr", SMALL_GRID, MapperConfig(), FusionConfig(), progress=False)
+    assert not (tmp_path / "s.zarr").exists()

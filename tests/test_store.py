@@ -58,7 +58,11 @@ def test_round_trip_matches_the_maps_and_metadata(reference):
     assert store.n == len(plan) and store.complete_mask().all()
     assert store.run_names == ["synth"] and store.grid == SMALL_GRID and store.with_truth
     assert store.attrs["fusion"]["future_m"] == 6.0 and store.attrs["mapper"]["rgb_strategy"] == "closest"
-    assert (path / "config.yaml").exists()
+    # The effective config doubles as a preset.
+    from dbff.config import load_config
+
+    assert load_config(FusionConfig, path / "config.yaml", section="fusion") == FUSION
+    assert load_config(StoreConfig, path / "config.yaml", section="store") == STORE
     k = 4
     maps = PairBuilder(run, LocalMapper(SMALL_GRID, MAPPER), FUSION).build(plan[k])
     for section, m in (("input", maps.input), ("label", maps.label)):

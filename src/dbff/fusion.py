@@ -405,6 +405,8 @@ class FrameCache:
         self.skipped: set[tuple[int, int]] = set()
         self.seen: set[tuple[int, int]] = set()
         self.points_nonfinite = 0
+        self.reloads = 0
+        """Frames registered again after eviction (the budget is smaller than one sample's window)."""
 
     def get(self, s: int, i: int) -> RegisteredFrame | None:
         """The registered frame, or None if it cannot be registered."""
@@ -420,7 +422,9 @@ class FrameCache:
             self.skipped.add(key)
             log.debug("skipping %s frame %d: capture time not covered by the trajectory", self.run.streams[s].name, i)
             return None
-        if key not in self.seen:
+        if key in self.seen:
+            self.reloads += 1
+        else:
             self.seen.add(key)
             self.points_nonfinite += reg.n_nonfinite
         self._lru[key] = reg
@@ -613,6 +617,13 @@ def generate(
     store_cfg = store_cfg or StoreConfig()
     planned = plan_runs(runs, fusion_cfg, grid)
     plan = planned.samples
+    if not plan:
+        raise InputError(
+            f"{', '.join(r.name for r in runs)}: no pose to sample: {planned.skipped_no_past} candidate "
+            f"poses lack fusion.past_s={fusion_cfg.past_s} s of history and {planned.skipped_no_future} "
+            f"lack fusion.future_m={fusion_cfg.future_m} m of path ahead (within fusion.future_s_max="
+            f"{fusion_cfg.future_s_max} s); use a longer run or shorter windows"
+        )
     with_truth = all(r.truth is not None and r.true_poses is not None for r in runs)
     store = DatasetStore.open_or_create(
         store_path,
@@ -646,6 +657,12 @@ def generate(
         if b is not None:
             summary.frames_skipped += len(b.cache.skipped)
             summary.points_nonfinite += b.cache.points_nonfinite
+            if b.cache.reloads:
+                log.warning(
+                    "run %s: %d frames were registered more than once; raise fusion.cache_mb "
+                    "(now %g MiB) above one sample's label window", b.run.name, b.cache.reloads,
+                    fusion_cfg.cache_mb,
+                )
 
     columns = (TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar:

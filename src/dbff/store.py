@@ -240,11 +240,9 @@ class DatasetStore:
             "plan_sha256": plan_fingerprint(plan),
         }
         root.attrs.update(attrs)
-        write_config(
-            {"grid": grid, "mapper": mapper_cfg, "fusion": fusion_cfg, "store": store_cfg},
-            path / "config.yaml",
-            extra={"dbff_version": dbff.__version__, "runs": list(run_names), "n_samples": n},
-        )
+        # Only the config sections, so the file doubles as a preset (``--preset <store>/config.yaml``);
+        # versions and run names are in the root attributes.
+        write_config({"grid": grid, "mapper": mapper_cfg, "fusion": fusion_cfg, "store": store_cfg}, path / "config.yaml")
         # Set last: a store killed while being created is recognisably unfinished and recreated.
         root.attrs["initialized"] = True
         log.info("%s: created for %d samples of %d x %d", path, n, H, W)
