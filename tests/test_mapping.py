@@ -39,7 +39,7 @@ def reference_map(grid: BevGrid, cfg: MapperConfig, cloud: PointCloud, ego: EgoF
     rgb = None if cloud.rgb_u8 is None else cloud.rgb_u8.cpu().numpy()
     T = ego.T_ego_world()
     stats = {"n_in": len(cloud), "n_nonfinite": 0, "n_outside": 0, "n_voxel_dropped": 0, "n_used": 0}
-    pts = []  # (index, row, col, z_m, range, source)
+    pts = []  # (index, row, col, z_m, range, source, voxel z slice)
     for i in range(len(cloud)):
         p = xyz_w[i]
         if not (np.isfinite(p).all() and math.isfinite(float(rng[i]))):
@@ -52,12 +52,13 @@ def reference_map(grid: BevGrid, cfg: MapperConfig, cloud: PointCloud, ego: EgoF
             stats["n_outside"] += 1
             continue
         z = float(np.float32(p[2] - ego.xyz[2]))
-        pts.append((i, row, col, z, float(rng[i]), int(src[i])))
+        zbin = math.floor((p[2] - ego.xyz[2]) * grid.inv_res)  # voxel slice from the float64 height
+        pts.append((i, row, col, z, float(rng[i]), int(src[i]), zbin))
     if cfg.voxel_downsample:
         best: dict[tuple, tuple] = {}
         for pt in pts:
-            i, row, col, z, r, s = pt
-            key = (row, col, math.floor(z * grid.inv_res), s)
+            i, row, col, z, r, s, zbin = pt
+            key = (row, col, zbin, s)
             if key not in best or r < best[key][4]:
                 best[key] = pt
         kept = sorted(best.values())
@@ -66,7 +67,7 @@ def reference_map(grid: BevGrid, cfg: MapperConfig, cloud: PointCloud, ego: EgoF
     stats["n_used"] = len(pts)
 
     count = {0: np.zeros((H, W), np.int32), 1: np.zeros((H, W), np.int32)}
-    for _, row, col, _, _, s in pts:
+    for _, row, col, _, _, s, _ in pts:
         count[s][row, col] += 1
 
     def want(s: int, which: str) -> bool:
@@ -87,7 +88,7 @@ def reference_map(grid: BevGrid, cfg: MapperConfig, cloud: PointCloud, ego: EgoF
 
     rgb_cells: dict[tuple[int, int], list] = {}
     h_cells: dict[tuple[int, int], list] = {}
-    for i, row, col, z, r, s in pts:
+    for i, row, col, z, r, s, _ in pts:
         if want(s, cfg.rgb_source):
             colour = (0, 0, 0) if rgb is None else tuple(int(c) for c in rgb[i])
             rgb_cells.setdefault((row, col), []).append((colour, r))

@@ -36,11 +36,12 @@ finite points outside the grid are counted in ``stats["n_outside"]``. An empty c
 empty map. The same code runs on CPU and CUDA: every tensor is created on the mapper's device.
 
 Voxel downsampling (``MapperConfig.voxel_downsample``): before attribution, points are binned into
-3-D voxels of ``res_m`` in the ego frame (the grid's cells in x/y, ``res_m`` slices in z, so
-several heights in one cell stay resolvable), one voxel per source, and only the minimum-range
-point of each voxel is kept (ties to the earliest). This is how accumulated clouds are thinned
-(CMU's mapper downsamples at 2 cm); Closest results are unchanged by it, averages and counts are
-then over voxels rather than raw points. z slices are clamped to +-2**15 voxels (655 m at 2 cm).
+3-D voxels of ``res_m`` in the ego frame (the grid's cells in x/y and ``res_m`` slices of the
+float64 height relative to the ego, so several heights in one cell stay resolvable), one voxel
+per source, and only the minimum-range point of each voxel is kept (ties to the earliest). This
+is how accumulated clouds are thinned (CMU's mapper downsamples at 2 cm); Closest results are
+unchanged by it, averages and counts are then over voxels rather than raw points. z slices are
+clamped to +-2**15 voxels (655 m at 2 cm).
 """
 
 from __future__ import annotations
