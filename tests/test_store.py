@@ -237,3 +237,19 @@ def test_resume_after_sigkill_is_identical_to_an_uninterrupted_run(reference, tm
     assert len(set(ids)) == len(ids) == n  # every sample exactly once
     assert not list(out.rglob("*.partial"))
     assert _all_arrays(out) == _all_arrays(ref)  # byte for byte, every array
+
+
+@pytest.mark.slow
+def test_generate_at_the_full_default_grid(tmp_path):
+    # The paper's 1500 x 1500 grid end to end on the synthetic world (sensors reach 32 m): the
+    # label is denser than the input far out, and both read back at full size.
+    grid = BevGrid()
+    run = make_run(duration_s=14.0, speed=5.0, n_stereo=20_000, n_lidar=20_000, reach_m=32.0)
+    fusion = FusionConfig(sample_every_frames=20)
+    summary = generate(run, tmp_path / "full.zarr", grid, MAPPER, fusion, progress=False)
+    assert summary.written == summary.planned >= 2
+    store = DatasetStore.open(tmp_path / "full.zarr")
+    far = grid.cols_between(24.0, 30.0)
+    inp, lab = store.read_layers("input", 0), store.read_layers("label", 0)
+    assert inp["rgb"].shape == (3, 1500, 1500) and lab["height"].shape == (1500, 1500)
+    assert lab["mask_lidar"][:, far].mean() > 2 * inp["mask_lidar"][:, far].mean()

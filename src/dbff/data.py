@@ -144,7 +144,10 @@ class BevPairDataset(Dataset):
         return int(self.slots.shape[0])
 
     def set_epoch(self, epoch: int) -> None:
-        """Change the window offsets for a new epoch (call in every worker via the sampler/loop)."""
+        """Draw new window offsets for ``epoch``. Call it before iterating a DataLoader: workers
+        get a copy of the dataset when an epoch's iteration starts (with
+        ``persistent_workers=True`` they keep the copy of the first epoch, so the offsets would not
+        change)."""
         self.epoch = int(epoch)
 
     def _open(self) -> DatasetStore:
