@@ -16,10 +16,11 @@ source. What each timed region computes, from the same world-frame float64 array
     ``LocalMapper(grid)(cloud, ego)`` with the paper defaults -> ``BevMap`` (on ``--device``).
 ``scipy.binned_statistic_2d``
     numpy world -> ego transform and finite / on-grid filter (scipy's last bin is closed, so the far
-    edges must be cut first); per source one ``binned_statistic_2d(..., 'count')`` whose binning
-    is reused (``binned_statistic_result``) for: stereo ``'min'`` of range, then ``'min'`` of the
-    point index over the points whose range equals their cell's minimum (the earliest closest
-    point) -> colour; LiDAR ``'sum'`` of ``[w * z, w]`` -> height.
+    edges must be cut first); per source one ``'count'`` by ``binned_statistic_dd`` (the engine
+    of ``binned_statistic_2d``; it can reuse one binning through ``binned_statistic_result``)
+    whose binning is reused for: stereo ``'min'`` of range, then a ``binned_statistic_2d``
+    ``'min'`` of the point index over the points whose range equals their cell's minimum (the
+    earliest closest point) -> colour; LiDAR ``'sum'`` of ``[w * z, w]`` -> height.
 ``numpy.ufunc.at``
     the same transform and filter; flat cell index; ``np.add.at`` counts; ``np.minimum.at`` of
     range, then of the index of the tying points -> colour; ``np.add.at`` of ``w * z`` and ``w``.
@@ -27,7 +28,8 @@ source. What each timed region computes, from the same world-frame float64 array
 All three results are asserted equal (counts, masks and RGB exactly; height to 1e-5 m).
 Times: median of ``--repeats`` after one warm-up for LocalMapper, median of ``--baseline-repeats``
 for the baselines (their first, checked run is the warm-up). Peak memory: RSS growth over one
-untimed call, sampled by a thread every 1 ms (psutil), for every implementation; for the numpy and
+untimed call, sampled by a thread every 1 ms (psutil), for every implementation (for LocalMapper
+after the warm-up, plus the scratch buffers it keeps between calls); for the numpy and
 scipy paths also the tracemalloc peak (numpy reports its buffers to tracemalloc; torch does not);
 on CUDA, ``torch.cuda.max_memory_allocated``.
 
@@ -323,7 +325,9 @@ def main() -> None:
     else:
         with RssPeak() as mem:
             run_mapper()
-        emit(BENCH, "dbff.LocalMapper", "peak_rss_delta", mem.peak_delta, "bytes", region, n, **extra)
+        emit(BENCH, "dbff.LocalMapper", "peak_rss_delta", mem.peak_delta, "bytes", region + " (after warm-up)", n, **extra)
+    emit(BENCH, "dbff.LocalMapper", "scratch_bytes", mapper.scratch_bytes, "bytes",
+         "scratch buffers the mapper keeps between calls (allocated by the warm-up)", n, **extra)
     if args.no_baselines:
         return
 

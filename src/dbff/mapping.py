@@ -62,7 +62,6 @@ SourceSel = Literal["stereo", "lidar", "all"]
 
 SOURCE_STEREO = 0
 SOURCE_LIDAR = 1
-_SOURCE_NAMES = {"stereo": SOURCE_STEREO, "lidar": SOURCE_LIDAR}
 _STRATEGIES = ("avg", "idw", "closest")
 
 _MAX_POINTS = 2**32
@@ -303,6 +302,11 @@ class LocalMapper:
     def release(self) -> None:
         """Free the scratch buffers (they are re-made on the next call)."""
         self._ws.clear()
+
+    @property
+    def scratch_bytes(self) -> int:
+        """Bytes held in scratch buffers between calls."""
+        return sum(t.numel() * t.element_size() for t in self._ws.values())
 
     def _buf(self, name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         """A contiguous scratch tensor of ``shape`` (contents undefined), reused across calls."""
