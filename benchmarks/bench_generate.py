@@ -76,6 +76,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--synthetic", action="store_true", help="use the synthetic run even if the simulator exists")
     p.add_argument("--run", type=Path, default=None, help="an existing run folder to generate from")
+    p.add_argument("--every", type=int, default=5, help="fusion.sample_every_frames (full mode)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
@@ -85,7 +86,7 @@ def main() -> None:
         fusion = FusionConfig(sample_every_frames=5, future_m=8.0)
     else:
         grid = BevGrid()
-        fusion = FusionConfig(sample_every_frames=10)
+        fusion = FusionConfig(sample_every_frames=args.every)
     with tempfile.TemporaryDirectory(prefix="bench_generate_") as tmp_s:
         tmp = Path(tmp_s)
         if args.run is not None:

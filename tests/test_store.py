@@ -29,6 +29,7 @@ TESTS = Path(__file__).resolve().parent
 FUSION = FusionConfig(sample_every_frames=5, future_m=6.0)
 MAPPER = MapperConfig()
 STORE = StoreConfig(rows_per_chunk=64)
+SPARSE = dict(n_stereo=300, n_lidar=300)  # the store tests need content, not density
 
 
 def _all_arrays(path: Path) -> dict[str, bytes]:
@@ -44,14 +45,14 @@ def _files(path: Path) -> dict[str, float]:
 def reference(tmp_path_factory) -> tuple[Path, object]:
     """An uninterrupted run of the synthetic world into a store."""
     path = tmp_path_factory.mktemp("ref") / "ref.zarr"
-    run = make_run(duration_s=12.0)
+    run = make_run(duration_s=12.0, **SPARSE)
     summary = generate(run, path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     return path, summary
 
 
 def test_round_trip_matches_the_maps_and_metadata(reference):
     path, summary = reference
-    run = make_run(duration_s=12.0)
+    run = make_run(duration_s=12.0, **SPARSE)
     plan = plan_samples(run, FUSION, SMALL_GRID)
     assert summary.planned == summary.written == len(plan) > 5
     store = DatasetStore.open(path)
@@ -88,7 +89,7 @@ def test_round_trip_matches_the_maps_and_metadata(reference):
 def test_rerun_is_idempotent_and_writes_nothing(reference, tmp_path):
     path, _ = reference
     before = _files(path)
-    summary = generate(make_run(duration_s=12.0), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
+    summary = generate(make_run(duration_s=12.0, **SPARSE), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     assert summary.written == 0 and summary.skipped_existing == summary.planned
     assert _files(path) == before
 
@@ -104,7 +105,7 @@ def test_incomplete_sample_is_rewritten_in_full(reference, tmp_path):
     store.group["input/height"][3] = 99.0
     store.group["label/rgb"][3] = 1
     store.group["meta/time"][3] = -5.0
-    summary = generate(make_run(duration_s=12.0), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
+    summary = generate(make_run(duration_s=12.0, **SPARSE), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     assert summary.written == 1
     assert _all_arrays(path) == _all_arrays(ref)
 
@@ -115,7 +116,7 @@ def test_mismatched_store_is_refused_unless_overwrite(reference, tmp_path):
     ref, _ = reference
     path = tmp_path / "copy.zarr"
     shutil.copytree(ref, path)
-    run = make_run(duration_s=8.0)
+    run = make_run(duration_s=8.0, **SPARSE)
     other = FusionConfig(sample_every_frames=5, future_m=6.0, past_s=2.0)
     with pytest.raises(InputError, match="different fusion"):
         generate(run, path, SMALL_GRID, MAPPER, other, STORE, progress=False)
@@ -134,7 +135,7 @@ def test_mismatched_store_is_refused_unless_overwrite(reference, tmp_path):
 
 def test_interrupted_creation_is_recreated(tmp_path):
     path = tmp_path / "s.zarr"
-    run = make_run(duration_s=8.0)
+    run = make_run(duration_s=8.0, **SPARSE)
     generate(run, path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     meta = json.loads((path / "zarr.json").read_text())
     del meta["attributes"]["initialized"]  # as if killed while creating the arrays
@@ -148,7 +149,7 @@ def test_counts_saturate_and_several_runs_share_one_store(tmp_path):
 
     counts = np.array([[0, 5, 70000, 2**31 - 1]], dtype=np.int32)
     assert _as_layer(counts, np.uint16, 0, 1, 4, "x").tolist() == [[0, 5, COUNT_MAX, COUNT_MAX]]
-    runs = [make_run("a", duration_s=8.0), make_run("b", duration_s=9.0, curve_radius=12.0, seed=3)]
+    runs = [make_run("a", duration_s=8.0, **SPARSE), make_run("b", duration_s=9.0, curve_radius=12.0, seed=3, **SPARSE)]
     path = tmp_path / "two.zarr"
     summary = generate(runs, path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     store = DatasetStore.open(path)
@@ -183,7 +184,7 @@ from _synthetic import SMALL_GRID, make_run
 from dbff.fusion import FusionConfig, generate
 from dbff.mapping import MapperConfig
 from dbff.store import StoreConfig
-run = make_run(duration_s=12.0, loader_delay_s=0.01)  # slow frames so a kill lands mid-run
+run = make_run(duration_s=12.0, n_stereo=300, n_lidar=300, loader_delay_s=0.01)  # slow frames: a kill lands mid-run
 generate(run, {out!r}, SMALL_GRID, MapperConfig(), FusionConfig(sample_every_frames=5, future_m=6.0),
          StoreConfig(rows_per_chunk=64), progress=False)
 """
@@ -192,8 +193,8 @@ generate(run, {out!r}, SMALL_GRID, MapperConfig(), FusionConfig(sample_every_fra
 def _n_complete(path: Path) -> int:
     # Complete flags are one chunk file per sample, written only when True (empty chunks are not
     # stored): counting files polls progress without opening zarr in this process.
-    d = path / "complete" / "c"
-    return sum(1 for p in d.iterdir() if not p.name.endswith(".partial")) if d.exists() else 0
+    d = path / "complete"
+    return sum(1 for p in d.glob("c.*") if not p.name.endswith(".partial")) if d.exists() else 0
 
 
 def _run_and_kill(script: Path, out: Path, kill_after: int, timeout_s: float = 120.0) -> int:

@@ -20,7 +20,7 @@ sample's run is ``runs[meta/run_index]``), a fingerprint of the sample plan, the
 the format version. The effective config is also written as YAML inside the store folder,
 ``<store>/config.yaml``, so it travels with the data.
 
-Chunks: one sample per chunk along N, so separate writers (zarr 3 has no synchronizers) never
+Chunks (flat file names, ``<array>/c.<i>.<j>...``): one sample per chunk along N, so separate writers (zarr 3 has no synchronizers) never
 share a chunk; map layers are chunked by ``rows_per_chunk`` lateral rows x the full forward width,
 so a strip (all 30 m forward, a few metres lateral) reads only a few chunks. Completeness is the
 ``complete`` flag, never chunk existence (empty chunks are not written). Chunk files are written
@@ -34,6 +34,7 @@ import asyncio
 import hashlib
 import json
 import logging
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -205,12 +206,19 @@ class DatasetStore:
                     raise InputError(f"{path}: exists and is not a zarr store; refusing to replace it")
                 if not (overwrite or _is_unfinished(path)):
                     raise InputError(f"{path}: already exists; pass overwrite=True (--overwrite) to replace it")
-            shutil.rmtree(path)
+            # Move it aside first (atomic), so a kill during the deletion never leaves a
+            # half-deleted store at ``path`` that looks initialised.
+            trash = path.with_name(f".{path.name}.old-{os.getpid()}")
+            os.replace(path, trash)
+            shutil.rmtree(trash)
         n = len(plan)
         H, W = grid.shape
         rows = min(store_cfg.rows_per_chunk, H)
         root = zarr.open_group(str(path), mode="w", zarr_format=3)
         cfg = {"write_empty_chunks": False}
+        # Flat chunk names ("c.12.0.0") rather than nested folders: one folder per array instead of
+        # one per sample and row block; creating and deleting them dominated small writes.
+        keys = {"name": "default", "separator": "."}
         sections = {"input": MAP_LAYERS, "label": MAP_LAYERS}
         if with_truth:
             sections["truth"] = TRUTH_LAYERS
@@ -219,14 +227,14 @@ class DatasetStore:
             for name, (dtype, ch) in layers.items():
                 shape = (n, ch, H, W) if ch else (n, H, W)
                 chunks = (1, ch, rows, W) if ch else (1, rows, W)
-                g.create_array(name, shape=shape, dtype=dtype, chunks=chunks,
+                g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, chunk_key_encoding=keys,
                                compressors=_codecs(store_cfg, dtype), fill_value=0, config=cfg)
         meta = root.require_group("meta")
         for name, (dtype, tail, fill) in META.items():
-            meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail,
+            meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail, chunk_key_encoding=keys,
                               compressors=None, fill_value=fill, config=cfg)
-        root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), compressors=None,
-                          fill_value=False, config=cfg)
+        root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=keys,
+                          compressors=None, fill_value=False, config=cfg)
         attrs = {
             "format_version": FORMAT_VERSION,
             "dbff_version": dbff.__version__,
