@@ -49,7 +49,9 @@ def interp_depth(c_lo: torch.Tensor, c_hi: torch.Tensor, d_lo: torch.Tensor, d_h
     diff = torch.where(flat, torch.zeros_like(a), b - a)
 
     def fn(rep: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        w = ((coord(u, v).to(torch.float32) - c_lo.index_select(0, rep)) * slope.index_select(0, rep)).clamp_(0.0, 1.0)
+        # Cells just outside a box smaller than a cell extrapolate its slope (exact on a plane);
+        # the clamp bounds how far.
+        w = ((coord(u, v).to(torch.float32) - c_lo.index_select(0, rep)) * slope.index_select(0, rep)).clamp_(-1.0, 2.0)
         x = base.index_select(0, rep).addcmul_(w, diff.index_select(0, rep))
         return x.reciprocal_() if inverse else x
 

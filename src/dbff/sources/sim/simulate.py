@@ -85,6 +85,10 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
         shutil.rmtree(tmp)
     tmp.mkdir()
     t_start = time.perf_counter()
+    # Per-frame tensors hold ~1e5 elements: intra-op threads cost more in synchronisation than they
+    # gain (4-6x slower with 2 threads on 2 busy cores, measured), so render single-threaded.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         meta = _simulate_into(cfg, tmp, progress)
         meta["wall_s"] = time.perf_counter() - t_start
@@ -99,6 +103,8 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        torch.set_num_threads(threads)
     log.info("wrote %s in %.1f s", out, time.perf_counter() - t_start)
     return out
 
