@@ -5,7 +5,8 @@ For each sampled pose time ``t`` (every ``k`` clock ticks or every ``d`` metres 
 * **input** = points of the frames captured within ``[t - past_s, t]``;
 * **label** = points of the frames captured within ``[t - past_s, t_end]``, where ``t_end`` is the
   time at which the vehicle has driven ``future_m`` past its position at ``t`` (capped at
-  ``t + future_s_max``); poses without that much future path are skipped and counted;
+  ``t + future_s_max``); poses without that much future path are skipped and counted, and so
+  are poses less than ``past_s`` after the trajectory start (``require_full_past``);
 
 both rasterised by :class:`~dbff.mapping.LocalMapper` in the ego frame of the *estimated* pose at
 ``t``. Truth layers (simulated runs) are sampled at the *true* ego frame at ``t``.
@@ -25,7 +26,10 @@ run origin): this halves memory and keeps millimetre precision for kilometre-sca
 frame handed to the mapper is shifted by the same origin, so the maps are unchanged.
 
 Sample identity is ``(run name, clock index)`` and each sample's slot in the store comes from the
-plan, so samples can be generated in any order or by separate workers.
+plan, so samples can be generated in any order or by separate workers: :func:`plan_runs` fixes the
+sample axis, :meth:`DatasetStore.open_or_create <dbff.store.DatasetStore.open_or_create>`
+preallocates it, and a worker builds its slots with :class:`PairBuilder` and writes them with
+:func:`sample_record` + ``DatasetStore.write_sample`` (what :func:`generate` does in one process).
 """
 
 from __future__ import annotations
@@ -238,7 +242,8 @@ def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> Plan:
         candidates = ticks[covered[ticks]]
     t = clock[candidates]
     has_past = (t - cfg.past_s >= traj.t[0] - 1e-9) if cfg.require_full_past else np.ones(t.shape, bool)
-    t_end = _time_at_arc(traj, s_clock[candidates] + cfg.future_m)
+    # max(): with future_m = 0 a vehicle standing still would otherwise map to the stop's start.
+    t_end = np.maximum(_time_at_arc(traj, s_clock[candidates] + cfg.future_m), t)
     has_future = np.isfinite(t_end) & (t_end - t <= cfg.future_s_max)
     ok = has_past & has_future
     samples = [
