@@ -22,19 +22,20 @@ from dbff.sources.sim.lidar import lidar_levels, render_rosette, render_sweep, r
 from dbff.sources.sim.render import TerrainTensors, sample_terrain
 from dbff.sources.sim.simulate import World, mount_T
 from dbff.sources.sim.stereo import render_stereo
-from dbff.sources.sim.world import BUSHES, CLASS_NAMES, GRAVEL, ROCKS, TRAIL, Terrain
+from dbff.sources.sim.vehicle import speed_profile
+from dbff.sources.sim.world import BUSHES, CLASS_NAMES, GRAVEL, ROCKS, TRAIL, Terrain, make_trail
 
 
-def tiny_cfg(seed: int = 0, length_m: float = 6.0, **world) -> SimConfig:
-    """A few metres of a narrow world with low-resolution sensors: seconds to simulate."""
+def tiny_cfg(seed: int = 0, length_m: float = 4.0, half_width_m: float = 12.0, **world) -> SimConfig:
+    """A few metres of a narrow world with low-resolution, short-range sensors: seconds to simulate."""
     return SimConfig(
         seed=seed,
         length_m=length_m,
-        world=WorldConfig(half_width_m=14.0, ahead_m=22.0, behind_m=4.0, **world),
+        world=WorldConfig(half_width_m=half_width_m, ahead_m=16.0, behind_m=3.0, **world),
         vehicle=VehicleConfig(rest_s=0.6, a_accel_mps2=3.0),
-        stereo=StereoConfig(decimation=4, max_range_m=22.0, sample_rings_m=(5.0, 10.0, 16.0)),
-        velodyne=VelodyneConfig(n_azimuth=450, max_range_m=22.0),
-        livox=LivoxConfig(points_per_frame=2000, max_range_m=22.0, bin_deg=0.5),
+        stereo=StereoConfig(decimation=4, max_range_m=16.0, sample_rings_m=(4.0, 8.0, 12.0)),
+        velodyne=VelodyneConfig(n_azimuth=450, max_range_m=16.0, sample_rings_m=(6.0, 12.0)),
+        livox=LivoxConfig(points_per_frame=2000, max_range_m=16.0, bin_deg=0.6, sample_rings_m=(6.0, 12.0)),
     )
 
 
@@ -45,7 +46,7 @@ def run_dir(tmp_path_factory):
     return out
 
 
-def flat_terrain(size_m: float = 60.0, res: float = 0.02, seed: int = 0) -> Terrain:
+def flat_terrain(size_m: float = 40.0, res: float = 0.02, seed: int = 0) -> Terrain:
     """Flat gravel (strong texture, so the stereo matcher never drops for lack of it) at z = 0,
     spanning x in [-5, size_m - 5), y in [-size_m / 2, size_m / 2)."""
     n = int(round(size_m / res))
@@ -59,14 +60,16 @@ def flat_terrain(size_m: float = 60.0, res: float = 0.02, seed: int = 0) -> Terr
 
 def test_same_seed_identical_other_seed_different(run_dir, tmp_path):
     again = simulate(tiny_cfg(), tmp_path / "again", progress=False)
-    other = simulate(tiny_cfg(seed=1), tmp_path / "other", progress=False)
+    other = simulate(tiny_cfg(seed=1, length_m=1.0), tmp_path / "other", progress=False)
     for rel in ("poses.npy", "true_poses.npy", "imu.npy", "shock.npy", "streams/stereo/points.npy",
                 "streams/stereo/rgb.npy", "streams/velodyne_0/points.npy", "streams/velodyne_0/dt.npy",
                 "streams/livox/points.npy"):
         np.testing.assert_array_equal(np.load(run_dir / rel), np.load(again / rel), err_msg=rel)
     a, b = np.load(run_dir / "streams/stereo/points.npy"), np.load(other / "streams/stereo/points.npy")
-    assert a.shape != b.shape or not np.array_equal(a, b)
-    assert not np.array_equal(np.load(run_dir / "imu.npy"), np.load(other / "imu.npy"))
+    n = min(len(a), len(b))
+    assert not np.array_equal(a[:n], b[:n])
+    h_a, h_b = reader.SimTruth(run_dir / "truth/terrain.zarr"), reader.SimTruth(other / "truth/terrain.zarr")
+    assert not np.array_equal(np.asarray(h_a.height[:100, :100]), np.asarray(h_b.height[:100, :100]))
 
 
 # --- drive physics -----------------------------------------------------------------------------
@@ -74,7 +77,7 @@ def test_same_seed_identical_other_seed_different(run_dir, tmp_path):
 
 def test_imu_at_rest_reads_gravity_on_z():
     for flat in (True, False):
-        cfg = tiny_cfg(length_m=4.0, flat=flat)
+        cfg = tiny_cfg(length_m=2.0, half_width_m=3.0, flat=flat)
         world = World(cfg)
         imu = world.drive.imu
         rest = imu[(imu[:, 0] > 0.1) & (imu[:, 0] < cfg.vehicle.rest_s - 0.1)]
@@ -87,7 +90,7 @@ def test_imu_at_rest_reads_gravity_on_z():
         np.testing.assert_allclose(f, R.T @ [0, 0, 9.81], atol=0.01)
         if flat:
             np.testing.assert_allclose(f, [0, 0, 9.81], atol=0.01)
-        assert world.drive.speed.max() > 4.0  # then it drives off
+        assert world.drive.speed.max() > 2.0  # then it drives off
 
 
 def _bandpower_z(world: World) -> float:
@@ -101,14 +104,14 @@ def _bandpower_z(world: World) -> float:
 
 
 def test_flat_terrain_drops_vertical_bandpower():
-    rough = _bandpower_z(World(tiny_cfg(length_m=25.0)))
-    flat = _bandpower_z(World(tiny_cfg(length_m=25.0, flat=True)))
+    rough = _bandpower_z(World(tiny_cfg(length_m=25.0, half_width_m=3.0)))
+    flat = _bandpower_z(World(tiny_cfg(length_m=25.0, half_width_m=3.0, flat=True)))
     assert rough > 0.1
     assert flat < 0.2 * rough
 
 
 def test_drifted_poses_close_but_not_equal():
-    world = World(tiny_cfg(length_m=25.0))
+    world = World(tiny_cfg(length_m=25.0, half_width_m=3.0))
     est, true = world.poses, world.true_poses
     dist = np.linalg.norm(np.diff(true[:, 1:4], axis=0), axis=1).sum()
     err = np.linalg.norm(est[:, 1:4] - true[:, 1:4], axis=1)
@@ -120,16 +123,24 @@ def test_drifted_poses_close_but_not_equal():
 
 
 def test_speed_profile_spans_rest_to_top_speed():
-    world = World(SimConfig(length_m=120.0, world=WorldConfig(half_width_m=6.0, ahead_m=2.0, behind_m=2.0)))
-    v = world.drive.speed
-    assert v[0] == 0.0 and v.max() > 10.0 and v.max() <= 12.0 + 1e-6
+    cfg = SimConfig(length_m=150.0, vehicle=VehicleConfig(stop_at_m=60.0))
+    trail = make_trail(np.random.default_rng([cfg.seed, 0]), cfg.world, 200.0, -10.0)
+    v, s = speed_profile(cfg.vehicle, trail, cfg.length_m, 1e-3)
+    assert v[0] == 0.0 and v.max() > 11.5 and v.max() <= 12.0 + 1e-6
+    # It slows for curves: speed is lower where the trail bends most.
+    kappa = np.abs(trail.curvature(trail.x_of_s(s)))
+    moving = s > 40
+    assert v[moving][kappa[moving] > np.percentile(kappa[moving], 90)].mean() < v[moving].max() - 1.0
+    # And it stops at 60 m for stop_s.
+    stopped = (v < 1e-3) & (s > 55) & (s < 65)
+    assert stopped.sum() * 1e-3 > 0.8 * cfg.vehicle.stop_s
 
 
 # --- terrain truth -----------------------------------------------------------------------------
 
 
 def test_rocks_and_bushes_stand_above_the_trail():
-    world = World(tiny_cfg(length_m=4.0, undulation_m=0.0, rock_density_per_m2=0.05, bush_density_per_m2=0.05))
+    world = World(tiny_cfg(length_m=1.0, undulation_m=0.0, rock_density_per_m2=0.05, bush_density_per_m2=0.05))
     t = world.terrain
     trail = np.median(t.height_m[t.cls == TRAIL])
     for cls_id in (ROCKS, BUSHES):
@@ -319,8 +330,8 @@ def test_existing_output_refused_unless_overwrite(run_dir, tmp_path):
     out = tmp_path / "r"
     out.mkdir()
     with pytest.raises(InputError, match="already exists"):
-        simulate(tiny_cfg(length_m=2.0), out, progress=False)
-    simulate(tiny_cfg(length_m=2.0), out, progress=False, overwrite=True)
+        simulate(tiny_cfg(length_m=0.5), out, progress=False)
+    simulate(tiny_cfg(length_m=0.5, half_width_m=4.0), out, progress=False, overwrite=True)
     assert reader.guess(out)
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
 

@@ -73,9 +73,11 @@ def _gen(seed: int, frame: int, sensor: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + frame * 97 + sensor) % (2**63))
 
 
-def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: bool = False) -> Path:
+def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: bool = False,
+             workers: int | None = None) -> Path:
     """Simulate a run and write it to the folder ``out`` atomically (built next to it, then
-    renamed); refuses an existing ``out`` unless ``overwrite``."""
+    renamed); refuses an existing ``out`` unless ``overwrite``. Sensor frames render in
+    ``workers`` processes (default: min(2, CPU count)); the result does not depend on it."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise InputError(f"{out}: already exists; choose another --out or pass --overwrite")
@@ -90,7 +92,8 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        meta = _simulate_into(cfg, tmp, progress)
+        n_workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+        meta = _simulate_into(cfg, tmp, progress, n_workers)
         meta["wall_s"] = time.perf_counter() - t_start
         write_json(tmp / "run.json", meta)
         if out.exists():
@@ -109,7 +112,81 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
     return out
 
 
-def _simulate_into(cfg: SimConfig, root: Path, progress: bool) -> dict:
+class _FrameRenderer:
+    """Renders every sensor of one frame; built once, then called per frame (in workers too)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.cfg = world.cfg
+        self.tt = TerrainTensors(world.terrain)
+        self.mounts = sensor_mounts(world.cfg)
+
+    def __call__(self, k: int) -> dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
+        """``{stream: (xyz, rgb or None, dt or None)}`` for frame ``k`` (numpy arrays)."""
+        cfg, drive, tt, mounts = self.cfg, self.world.drive, self.tt, self.mounts
+        vcfg, lcfg = cfg.velodyne, cfg.livox
+        t = float(self.world.pose_times[k])
+        T_wv = drive.T_world_vehicle(np.array([t]))[0]
+        origin = T_wv[:3, 3].copy()
+        out = {}
+        if "stereo" in mounts:
+            f = render_stereo(tt, T_wv @ mounts["stereo"], cfg.stereo, _gen(cfg.seed, k, 0))
+            out["stereo"] = (f.xyz.numpy(), f.rgb_u8.numpy(), None)
+        if vcfg.enabled:
+            # One set of samples serves both heads (they sit a metre apart).
+            s = sample_terrain(tt, origin, lidar_levels(vcfg.sample_rings_m, vcfg.max_range_m + 1.5))
+            times = t - vcfg.sweep_s / 2 + np.linspace(0.0, vcfg.sweep_s, SWEEP_POSES)
+            T_table = drive.T_world_vehicle(times)
+            for i in range(len(vcfg.mounts)):
+                name = f"velodyne_{i}"
+                f = render_sweep(tt, s, origin, T_table @ mounts[name], vcfg, _gen(cfg.seed, k, 1 + i))
+                out[name] = (f.xyz.numpy(), None, f.dt_s.numpy())
+        if lcfg.enabled:
+            T_ws = T_wv @ mounts["livox"]
+            fwd = T_ws[:3, 0]
+            heading = fwd[:2] / max(np.linalg.norm(fwd[:2]), 1e-9)
+            s = sample_terrain(tt, T_ws[:3, 3], lidar_levels(lcfg.sample_rings_m, lcfg.max_range_m),
+                               heading, np.radians(lcfg.fov_deg / 2 + 12))
+            f = render_rosette(tt, s, T_ws[:3, 3], T_ws, rosette_angles(lcfg, k, 1.0 / cfg.poses_hz), lcfg,
+                               _gen(cfg.seed, k, 9))
+            out["livox"] = (f.xyz.numpy(), None, None)
+        return out
+
+
+SWEEP_POSES = 51
+"""True poses per spinning sweep (every 2 ms at 10 Hz) for the per-point motion."""
+
+_WORKER_RENDERER: _FrameRenderer | None = None
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+
+
+def _worker_frame(k: int):
+    assert _WORKER_RENDERER is not None
+    return _WORKER_RENDERER(k)
+
+
+def _frame_results(renderer: _FrameRenderer, frames: range, workers: int):
+    """Frame results in order, rendered in ``workers`` forked processes (or in-process for 1).
+    Workers inherit the world copy-on-write; results come back as arrays, written here in order."""
+    if workers <= 1 or len(frames) < 4:
+        for k in frames:
+            yield renderer(k)
+        return
+    import multiprocessing as mp
+
+    global _WORKER_RENDERER
+    _WORKER_RENDERER = renderer
+    try:
+        with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+            yield from pool.imap(_worker_frame, frames, chunksize=2)
+    finally:
+        _WORKER_RENDERER = None
+
+
+def _simulate_into(cfg: SimConfig, root: Path, progress: bool, workers: int) -> dict:
     world = World(cfg)
     drive, terrain = world.drive, world.terrain
     write_config(cfg, root / "config.yaml")
@@ -118,46 +195,24 @@ def _simulate_into(cfg: SimConfig, root: Path, progress: bool) -> dict:
     np.save(root / "imu.npy", drive.imu)
     np.save(root / "shock.npy", drive.shock)
     np.save(root / "wheel_speed.npy", drive.wheel_speed)
-    write_truth(root, terrain)
 
-    tt = TerrainTensors(terrain)
-    mounts = sensor_mounts(cfg)
+    renderer = _FrameRenderer(world)
+    mounts = renderer.mounts
     writers = {name: StreamWriter(root, name, rgb=name == "stereo", dt=name.startswith("velodyne"))
                for name in mounts}
-    vcfg, lcfg = cfg.velodyne, cfg.livox
-    sweep_steps = 51
     frames = range(1, len(world.pose_times) - 1)  # sweeps need poses half a period either side
-    frame_s = 1.0 / cfg.poses_hz
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     columns = (TextColumn("simulating sensors"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar:
         task = bar.add_task("frames", total=len(frames))
-        for k in frames:
+        for k, result in zip(frames, _frame_results(renderer, frames, workers)):
             t = float(world.pose_times[k])
-            T_wv = drive.T_world_vehicle(np.array([t]))[0]
-            origin = T_wv[:3, 3].copy()
-            if "stereo" in mounts:
-                f = render_stereo(tt, T_wv @ mounts["stereo"], cfg.stereo, _gen(cfg.seed, k, 0))
-                writers["stereo"].add(t, f.xyz.numpy(), f.rgb_u8.numpy())
-            if vcfg.enabled:
-                s = sample_terrain(tt, origin, lidar_levels(vcfg.sample_rings_m, vcfg.max_range_m + 1.5))
-                times = t - vcfg.sweep_s / 2 + np.linspace(0.0, vcfg.sweep_s, sweep_steps)
-                T_table = drive.T_world_vehicle(times)
-                for i in range(len(vcfg.mounts)):
-                    name = f"velodyne_{i}"
-                    f = render_sweep(tt, s, origin, T_table @ mounts[name], vcfg, _gen(cfg.seed, k, 1 + i))
-                    writers[name].add(t, f.xyz.numpy(), dt=f.dt_s.numpy())
-            if lcfg.enabled:
-                T_ws = T_wv @ mounts["livox"]
-                fwd = T_ws[:3, 0]
-                heading = fwd[:2] / max(np.linalg.norm(fwd[:2]), 1e-9)
-                s = sample_terrain(tt, T_ws[:3, 3], lidar_levels(lcfg.sample_rings_m, lcfg.max_range_m),
-                                   heading, np.radians(lcfg.fov_deg / 2 + 12))
-                f = render_rosette(tt, s, T_ws[:3, 3], T_ws, rosette_angles(lcfg, k, frame_s), lcfg,
-                                   _gen(cfg.seed, k, 9))
-                writers["livox"].add(t, f.xyz.numpy())
+            for name, (xyz, rgb, dt) in result.items():
+                writers[name].add(t, xyz, rgb, dt)
             bar.advance(task)
+    # After the frame loop: zarr starts an event-loop thread, which must not exist when forking.
+    write_truth(root, terrain)
     streams = []
     for name, w in writers.items():
         info = w.finish()

@@ -197,11 +197,11 @@ class _CoarseField:
         j0 = np.floor(v).astype(np.int64)
         wy = (u - i0).astype(np.float32)[:, None]
         wx = (v - j0).astype(np.float32)[None, :]
-        g = self.grid
-        top, bot = g[i0], g[i0 + 1]
-        a = top[:, j0] * (1 - wx) + top[:, j0 + 1] * wx
-        b = bot[:, j0] * (1 - wx) + bot[:, j0 + 1] * wx
-        return a * (1 - wy) + b * wy
+        # Interpolate along columns on the few coarse rows involved, then gather whole rows.
+        ia = int(i0.min())
+        band = self.grid[ia:int(i0.max()) + 2]
+        cols_i = band[:, j0] * (1 - wx) + band[:, j0 + 1] * wx
+        return cols_i[i0 - ia] * (1 - wy) + cols_i[i0 + 1 - ia] * wy
 
 
 def _class_scores(cfg: WorldConfig, dist: np.ndarray, fields: dict[str, np.ndarray]) -> np.ndarray:
