@@ -313,9 +313,12 @@ class DatasetStore:
         }
         diff = [k for k, v in want.items() if store.attrs.get(k) != v]
         if diff:
-            detail = "; ".join(f"{k}: stored {store.attrs.get(k)!r}, now {want[k]!r}" for k in diff[:3])
+            have, now = _flat({k: store.attrs.get(k) for k in diff}), _flat({k: want[k] for k in diff})
+            keys = [k for k in dict.fromkeys([*have, *now]) if have.get(k) != now.get(k)]
+            named = [k for k in keys if k.split(".")[0] not in ("n_samples", "plan_sha256")] or keys
+            detail = "; ".join(f"{k}: stored {have.get(k)!r}, now {now.get(k)!r}" for k in named[:4])
             raise InputError(
-                f"{path}: existing store was made with a different {', '.join(diff)} ({detail}); "
+                f"{path}: existing store was made with a different {', '.join(_what(diff))} ({detail}); "
                 "pass overwrite=True (--overwrite) to replace it, or write to another path"
             )
         _remove_partials(path)
@@ -393,6 +396,23 @@ def _as_layer(a: np.ndarray, dtype: type, ch: int, H: int, W: int, where: str) -
     if np.dtype(dtype) == np.uint16 and a.dtype != np.uint16:
         a = np.minimum(a, COUNT_MAX)
     return a.astype(dtype, copy=False)
+
+
+def _what(keys: list[str]) -> list[str]:
+    """Attribute names as a user reads them (the plan's two attributes are one thing)."""
+    names = {"n_samples": "sample plan", "plan_sha256": "sample plan", "runs": "run list", "with_truth": "truth setting"}
+    return list(dict.fromkeys(names.get(k, k) for k in keys))
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mapping -> ``{"fusion.past_s": 4.0, ...}``."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _is_unfinished(path: Path) -> bool:
