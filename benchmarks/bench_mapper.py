@@ -26,7 +26,8 @@ source. What each timed region computes, from the same world-frame float64 array
     range, then of the index of the tying points -> colour; ``np.add.at`` of ``w * z`` and ``w``.
 
 All three results are asserted equal (counts, masks and RGB exactly; height to 1e-5 m).
-Times: median of ``--repeats`` after one warm-up for LocalMapper, median of ``--baseline-repeats``
+Times: median of ``--repeats`` after one warm-up for LocalMapper (at ``--threads``, and on the CPU
+also at 1 thread, in the same run), median of ``--baseline-repeats``
 for the baselines (their first, checked run is the warm-up). Peak memory: RSS growth over one
 untimed call, sampled by a thread every 1 ms (psutil), for every implementation (for LocalMapper
 after the warm-up, plus the scratch buffers it keeps between calls); for the numpy and
@@ -318,6 +319,15 @@ def main() -> None:
     t_med, times, cpu = median_time(run_mapper, args.repeats, warmup=1)
     emit(BENCH, "dbff.LocalMapper", "throughput", n / t_med, "points/s", region, n,
          median_s=t_med, times_s=times, cpu_s=cpu, inside_fraction=inside, load_avg_1min=load_average(), **extra)
+    # On cores shared with other work, OpenMP regions stall whenever one of their threads is
+    # descheduled; the single-thread figure in the same run shows how much that costs.
+    t_one = None
+    if dev.type == "cpu" and args.threads != 1:
+        torch.set_num_threads(1)
+        t_one, times1, cpu1 = median_time(run_mapper, args.repeats, warmup=1)
+        torch.set_num_threads(args.threads)
+        emit(BENCH, "dbff.LocalMapper", "throughput", n / t_one, "points/s", region, n, median_s=t_one,
+             times_s=times1, cpu_s=cpu1, load_avg_1min=load_average(), **{**extra, "threads": 1})
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
         run_mapper()
@@ -344,6 +354,9 @@ def main() -> None:
              cpu_s=b_cpu, load_avg_1min=load_average())
         emit(BENCH, "dbff.LocalMapper", f"speedup_vs_{name}", b_med / t_med, "x",
              "ratio of median times, same run, same points and layers", n, **extra)
+        if t_one is not None:
+            emit(BENCH, "dbff.LocalMapper", f"speedup_vs_{name}", b_med / t_one, "x",
+                 "ratio of median times, same run, same points and layers", n, **{**extra, "threads": 1})
         with RssPeak() as mem:
             run_baseline()
         emit(BENCH, name, "peak_rss_delta", mem.peak_delta, "bytes", what, n)
