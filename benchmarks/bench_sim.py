@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, parser  # noqa: E402
@@ -31,13 +30,18 @@ from dbff.sources.sim.config import LivoxConfig, StereoConfig, VelodyneConfig, W
 from dbff.sources.sim.simulate import World  # noqa: E402
 
 
+def _children_cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _smoke_cfg() -> SimConfig:
     return SimConfig(
         length_m=3.0,
         world=WorldConfig(half_width_m=10.0, ahead_m=15.0, behind_m=3.0),
-        stereo=StereoConfig(decimation=8, max_range_m=15.0),
-        velodyne=VelodyneConfig(n_azimuth=360, max_range_m=15.0),
-        livox=LivoxConfig(points_per_frame=1000, max_range_m=15.0, bin_deg=1.0),
+        stereo=StereoConfig(decimation=8, max_range_m=15.0, sample_rings_m=(3.0, 6.0, 10.0)),
+        velodyne=VelodyneConfig(n_azimuth=360, max_range_m=15.0, sample_rings_m=(5.0, 10.0)),
+        livox=LivoxConfig(points_per_frame=1000, max_range_m=15.0, bin_deg=1.0, sample_rings_m=(5.0, 10.0)),
     )
 
 
@@ -45,9 +49,8 @@ def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--length", type=float, default=150.0, help="metres to drive (default 150)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="frame-rendering processes (default 2)")
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
     cfg = _smoke_cfg() if args.smoke else SimConfig(seed=args.seed, length_m=args.length)
     impl = "dbff.sim"
     region_world = "World(cfg): trail, terrain raster, drive, drift (no sensors, no writes)"
@@ -57,14 +60,15 @@ def main() -> None:
          length_m=cfg.length_m)
     with tempfile.TemporaryDirectory(prefix="bench_sim_") as tmp:
         out = Path(tmp) / "run"
-        t0, c0 = time.perf_counter(), time.process_time()
-        simulate(cfg, out, progress=False)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
+        simulate(cfg, out, progress=False, workers=args.workers)
+        wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0 + _children_cpu() - k0  # frame workers are child processes
         meta = json.loads((out / "run.json").read_text())
         n_frames = meta["streams"][0]["n_frames"] if meta["streams"] else 0
         region = "simulate(cfg, out): world, drive, all sensor frames, all writes"
         emit("sim", impl, "simulate_s", round(wall, 2), "s", region, 1, length_m=cfg.length_m,
-             cpu_s=round(cpu, 2), threads=args.threads)
+             cpu_s=round(cpu, 2), workers=args.workers)
         emit("sim", impl, "s_per_frame", round(wall / max(n_frames, 1), 3), "s", region, n_frames)
         for s in meta["streams"]:
             counts = np.diff(np.load(out / "streams" / s["name"] / "offsets.npy"))

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from scipy import signal
+from scipy import ndimage, signal
 
 from dbff.config import from_dict, load_yaml
 from dbff.errors import InputError
@@ -23,7 +23,7 @@ from dbff.sources.sim.render import TerrainTensors, sample_terrain
 from dbff.sources.sim.simulate import World, mount_T
 from dbff.sources.sim.stereo import render_stereo
 from dbff.sources.sim.vehicle import speed_profile
-from dbff.sources.sim.world import BUSHES, CLASS_NAMES, GRAVEL, ROCKS, TRAIL, Terrain, make_trail
+from dbff.sources.sim.world import BUSHES, CLASS_NAMES, GRAVEL, ROCKS, TRAIL, Terrain, _CoarseField, make_trail
 
 
 def tiny_cfg(seed: int = 0, length_m: float = 4.0, half_width_m: float = 12.0, **world) -> SimConfig:
@@ -59,7 +59,7 @@ def flat_terrain(size_m: float = 40.0, res: float = 0.02, seed: int = 0) -> Terr
 
 
 def test_same_seed_identical_other_seed_different(run_dir, tmp_path):
-    again = simulate(tiny_cfg(), tmp_path / "again", progress=False)
+    again = simulate(tiny_cfg(), tmp_path / "again", progress=False, workers=1)  # fixture: 2 workers
     other = simulate(tiny_cfg(seed=1, length_m=1.0), tmp_path / "other", progress=False)
     for rel in ("poses.npy", "true_poses.npy", "imu.npy", "shock.npy", "streams/stereo/points.npy",
                 "streams/stereo/rgb.npy", "streams/velodyne_0/points.npy", "streams/velodyne_0/dt.npy",
@@ -344,3 +344,11 @@ def test_presets_load():
     with pytest.raises(InputError, match="unknown key"):
         from_dict(SimConfig, {"world": {"bumpiness": 1}})
     assert replace(SimConfig(), seed=3).seed == 3
+
+
+def test_coarse_noise_upsampling_matches_scipy_bilinear():
+    f = _CoarseField(np.random.default_rng(0), (300, 400), 7, 1.0)
+    rows, cols = np.arange(13, 200), np.arange(400)
+    u, v = np.meshgrid((rows + 0.5) / 7, (cols + 0.5) / 7, indexing="ij")
+    ref = ndimage.map_coordinates(f.grid.astype(np.float64), [u, v], order=1)
+    np.testing.assert_allclose(f.rows(13, 200, 400), ref, atol=1e-5)
