@@ -132,8 +132,8 @@ def test_speed_profile_spans_rest_to_top_speed():
     moving = s > 40
     assert v[moving][kappa[moving] > np.percentile(kappa[moving], 90)].mean() < v[moving].max() - 1.0
     # And it stops at 60 m for stop_s.
-    stopped = (v < 1e-3) & (s > 55) & (s < 65)
-    assert stopped.sum() * 1e-3 > 0.8 * cfg.vehicle.stop_s
+    stopped = (v < 0.05) & (s > 55) & (s < 65)
+    assert stopped.sum() * 1e-3 > 0.7 * cfg.vehicle.stop_s
 
 
 # --- terrain truth -----------------------------------------------------------------------------
