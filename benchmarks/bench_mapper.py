@@ -131,8 +131,13 @@ def stereo_frame(rng: np.random.Generator, k: int, n: int) -> tuple[np.ndarray, 
 
 def lidar_frame(rng: np.random.Generator, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``n`` ground returns (world, m) of two spinning LiDARs and their ranges, in firing order."""
-    n_ground = int((LIDAR_ELEV < 0).sum())
-    n_az = max(16, int(math.ceil(n / (2 * n_ground) * 1.05)))
+    # beams that reach the ground within range, per azimuth, decide the azimuth resolution that
+    # yields n returns (a denser sweep than a real VLP-32C's: fewer frames for the same points)
+    hits_per_az = sum(
+        int(((LIDAR_ELEV < 0) & (m[2] / np.maximum(-np.sin(LIDAR_ELEV), 1e-3) < LIDAR_RANGE_M)).sum())
+        for m in LIDAR_MOUNTS
+    )
+    n_az = max(16, int(math.ceil(n / max(hits_per_az, 1))))
     az = np.linspace(0.0, 2 * math.pi, n_az, endpoint=False)
     A, E = np.meshgrid(az, LIDAR_ELEV, indexing="ij")  # all beams at one azimuth, then the next
     d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
@@ -146,6 +151,7 @@ def lidar_frame(rng: np.random.Generator, k: int, n: int) -> tuple[np.ndarray, n
         rngs.append(t_n)
     p_v = np.concatenate(pts)
     r = np.concatenate(rngs)
+    assert p_v.shape[0] >= n, "LiDAR sweep too coarse for the requested points"
     keep = _subsample(rng, p_v.shape[0], n)
     p_w = _to_world(p_v[keep], k)
     p_w[:, 2] += terrain_z(p_w[:, 0], p_w[:, 1])
@@ -164,11 +170,13 @@ def make_cloud(n_stereo: int, n_lidar: int, frames: int, seed: int = 0) -> dict[
         p, r = lidar_frame(rng, k, int(nl[k]))
         xyz.append(p), rr.append(r), rgb.append(np.zeros((len(r), 3), np.uint8))
         src.append(np.full(len(r), SOURCE_LIDAR, np.uint8))
+    src_all = np.concatenate(src)
+    assert (src_all == SOURCE_STEREO).sum() == n_stereo and (src_all == SOURCE_LIDAR).sum() == n_lidar
     return {
         "xyz": np.concatenate(xyz),
         "range_m": np.concatenate(rr),
         "rgb_u8": np.concatenate(rgb),
-        "source": np.concatenate(src),
+        "source": src_all,
     }
 
 
