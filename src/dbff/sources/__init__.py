@@ -78,3 +78,6 @@ def open_run(path: str | Path, source: str | None = None, **options) -> Run:
 
 
 register("sim", "dbff's built-in off-road world (a folder written by `dbff simulate`)", "dbff.sources.sim.reader")
+register("tartandrive", "TartanDrive 2.0 processed run folder (kitti/all_topics/<run>/)", "dbff.sources.tartandrive")
+register("kitti", "KITTI odometry sequence folder (sequences/NN/ with velodyne/, calib.txt, times.txt)", "dbff.sources.kitti")
+register("folder", "plain folder: poses.txt/.csv + clouds/ with .npy/.ply/.pcd per frame", "dbff.sources.folder")
