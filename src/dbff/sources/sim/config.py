@@ -38,7 +38,7 @@ class WorldConfig:
     """Flat ground: no undulation, no trail bumps or ruts (objects and vegetation still stand)."""
     roughness: float = 1.0
     """Scale of the small-scale relief of the ground (trail bumps, ruts, gravel, mud); 0 is smooth."""
-    undulation_m: float = 0.6
+    undulation_m: float = 0.4
     """Standard deviation (m) of the large-scale ground undulation (wavelengths of tens of m)."""
     trail_half_width_m: float = 1.7
     """Half-width (m) of the drivable trail."""

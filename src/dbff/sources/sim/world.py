@@ -259,7 +259,7 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
     rough = 0.0 if cfg.flat else cfg.roughness
     und_amp = 0.0 if cfg.flat else cfg.undulation_m
     # Coarse fields; factor = truth cells per coarse cell, sigma in coarse cells.
-    f_und = _CoarseField(rng, shape, 50, 12.0)      # 1 m grid, ~20-40 m features
+    f_und = _CoarseField(rng, shape, 50, 16.0)      # 1 m grid, ~30-50 m features
     f_cls = {k: _CoarseField(rng, shape, 10, 12.0) for k in ("gravel", "grass", "medveg", "mud")}
     f_cls["puddle"] = _CoarseField(rng, shape, 10, 8.0)
     f_cls["edge"] = _CoarseField(rng, shape, 5, 4.0)
