@@ -62,7 +62,7 @@ def check_increasing(t: np.ndarray, where: str | Path, *, allow_equal: bool = Fa
         i = int(bad[0])
         what = "goes backwards" if t[i + 1] < t[i] else "repeats"
         raise InputError(
-            f"{where}: timestamp {i + 1} ({t[i + 1]!r} s) {what} after timestamp {i} ({t[i]!r} s); "
+            f"{where}: timestamp {i + 1} ({float(t[i + 1])!r} s) {what} after timestamp {i} ({float(t[i])!r} s); "
             "timestamps must be strictly increasing"
         )
 

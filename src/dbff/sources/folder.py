@@ -279,7 +279,7 @@ def _stream(folder: Path, name: str, cfg: FolderConfig) -> SensorStream:
             raise InputError(f"{folder / 'timestamps.txt'}: {len(times)} stamps for {len(files)} cloud files in {folder}")
         check_increasing(times, folder / "timestamps.txt")
     else:
-        stamped = sorted((_stamp_from_name(p), p.name, p) for p in files)
+        stamped = sorted((_stamp_from_name(p), p.name, p) for p in sorted(files))
         files = [p for _, _, p in stamped]
         times = np.array([t for t, _, _ in stamped], dtype=np.float64)
         for i in np.flatnonzero(np.diff(times) <= 0):
