@@ -352,3 +352,32 @@ def test_coarse_noise_upsampling_matches_scipy_bilinear():
     u, v = np.meshgrid((rows + 0.5) / 7, (cols + 0.5) / 7, indexing="ij")
     ref = ndimage.map_coordinates(f.grid.astype(np.float64), [u, v], order=1)
     np.testing.assert_allclose(f.rows(13, 200, 400), ref, atol=1e-5)
+
+
+def test_sweep_motion_distortion_is_undone_by_per_point_time():
+    """Driving away at 12 m/s from a 1 m wall 4 m behind (where the sweep starts and ends): the
+    wall's points registered with the pose at their firing time lie on the wall; with the
+    frame-stamp pose they smear by up to +/-0.6 m."""
+    terrain = flat_terrain(seed=2)
+    j_wall = int((-4.0 - terrain.x0) / terrain.res_m)
+    terrain.height_m[:, j_wall - 25:j_wall] = 1.0
+    tt = TerrainTensors(terrain)
+    cfg = VelodyneConfig(noise_m=0.0)
+    mount = mount_T((0.2, 0.0, 1.8), (0.0, 0.0, 0.0))
+    dts = np.linspace(-cfg.sweep_s / 2, cfg.sweep_s / 2, 51)
+    table = np.stack([make_T(np.eye(3), np.array([12.0 * t, 0.0, 0.0])) @ mount for t in dts])
+    s = sample_terrain(tt, np.zeros(3), lidar_levels(cfg.sample_rings_m, cfg.max_range_m + 1.5))
+    fr = render_sweep(tt, s, np.zeros(3), table, cfg, torch.Generator().manual_seed(0), noise=False)
+    xyz, dt = fr.xyz.numpy().astype(np.float64), fr.dt_s.numpy()
+    idx = np.clip(np.rint((dt - dts[0]) / (dts[1] - dts[0])).astype(int), 0, len(dts) - 1)
+    per_point = np.einsum("pij,pj->pi", table[idx, :3, :3], xyz) + table[idx, :3, 3]
+    stamp = xyz @ table[25, :3, :3].T + table[25, :3, 3]
+    wall_x = terrain.x0 + j_wall * terrain.res_m
+
+    def wall_error(p: np.ndarray) -> np.ndarray:
+        face = (p[:, 2] > 0.2) & (p[:, 2] < 0.8) & (np.abs(p[:, 1]) < 3) & (p[:, 0] > -6) & (p[:, 0] < -2)
+        assert face.sum() > 50
+        return np.abs(p[face, 0] - wall_x)
+
+    assert np.median(wall_error(per_point)) < 0.03
+    assert np.percentile(wall_error(stamp), 90) > 0.3

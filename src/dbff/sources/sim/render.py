@@ -125,14 +125,16 @@ def sample_terrain(tt: TerrainTensors, origin: np.ndarray, levels: list[tuple[fl
             continue
         ki = torch.div(flat_keep, jj.shape[0], rounding_mode="floor")
         kj = flat_keep - ki * jj.shape[0]
-        cell = ii.index_select(0, ki) * tt.nx + jj.index_select(0, kj)
+        i, j = ii.index_select(0, ki), jj.index_select(0, kj)
+        cell = i * tt.nx + j
         # 1-D gathers (index_select) are several times faster than 2-D advanced indexing.
         h = tt.h_flat
-        n_cells = h.shape[0]
         z = h.index_select(0, cell)
         lo = hi = z
-        for off in (k, -k, k * tt.nx, -k * tt.nx):
-            nb = h.index_select(0, (cell + off).clamp(0, n_cells - 1))
+        row = i * tt.nx
+        for nb_cell in (row + (j + k).clamp(max=tt.nx - 1), row + (j - k).clamp(min=0),
+                        (i + k).clamp(max=tt.ny - 1) * tt.nx + j, (i - k).clamp(min=0) * tt.nx + j):
+            nb = h.index_select(0, nb_cell)
             lo, hi = torch.minimum(lo, nb), torch.maximum(hi, nb)
         oz = float(origin[2])
         p = torch.stack([dx.index_select(0, kj), dy.index_select(0, ki), z - oz], dim=1)
