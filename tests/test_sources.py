@@ -19,7 +19,6 @@ from scipy.spatial.transform import Rotation
 from _formats import (
     IMAGE_H,
     IMAGE_W,
-    TR,
     lidar_camera_run,
     shifted_run,
     without_point_times,
@@ -31,13 +30,14 @@ from _formats import (
 )
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run
 from dbff.errors import InputError
-from dbff.fusion import FusionConfig, PairBuilder, plan_samples
+from dbff.fusion import FusionConfig, PairBuilder, generate, plan_samples
 from dbff.mapping import LocalMapper, MapperConfig
 from dbff.sources import get_source, guess_source, open_run, sources
 from dbff.sources._common import Extrinsic, decode_packed_rgb
 from dbff.sources.folder import read_cloud
 from dbff.sources.kitti import colour_points
 from dbff.sources.tartandrive import CAMERA_T_CAMERA_VEHICLE, TartanDriveConfig
+from dbff.store import DatasetStore
 
 torch.set_num_threads(2)
 
@@ -108,6 +108,14 @@ def test_tartandrive_round_trip_drops_repeated_frames(tmp_path, synth):
     # Float32 points are stored exactly and the 100 Hz odometry keeps the 10 Hz knots, so the maps
     # agree to rounding.
     assert_same_maps(expected, _maps(got))
+    # The same through fusion.generate and the store: identical masks and colours.
+    stores = {}
+    for name, r in (("orig", run), ("read", got)):
+        generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), FUSION, progress=False)
+        stores[name] = DatasetStore.open(tmp_path / f"{name}.zarr")
+    for layer in ("input/rgb", "input/mask_stereo", "input/mask_lidar", "label/rgb", "label/mask_lidar"):
+        np.testing.assert_array_equal(stores["orig"].array(layer)[:], stores["read"].array(layer)[:], err_msg=layer)
+    np.testing.assert_allclose(stores["orig"].array("label/height")[:], stores["read"].array("label/height")[:], atol=1e-5)
 
 
 def test_tartandrive_default_extrinsics_and_a_missing_one_fails(tmp_path, synth):
@@ -178,6 +186,12 @@ def test_tartandrive_errors_name_the_folder_file_and_row(tmp_path):
     shutil.rmtree(tmp_path / "e" / "stereo_colored_point_cloud")
     with pytest.raises(InputError, match="no point-cloud folder"):
         open_run(tmp_path / "e", source="tartandrive")
+
+
+def test_preset_holds_the_defaults():
+    from dbff.config import from_dict, load_yaml
+
+    assert from_dict(TartanDriveConfig, load_yaml("tartandrive")["tartandrive"], "tartandrive") == TartanDriveConfig()
 
 
 def test_packed_rgb_decodes_pcl_bits():

@@ -187,7 +187,8 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
                 cols[f] = cols[f].astype(np.float32) if types[j] == "F" else cols[f].astype(np.uint32)
     elif kind == "binary":
         try:
-            dtype = np.dtype([(f, f"<{t.lower()}{s}", (c,) if c > 1 else ()) for f, s, t, c in zip(fields, sizes, types, counts)])
+            dtype = np.dtype([(f, f"<{t.lower()}{s}", (c,) if c > 1 else ())
+                              for f, s, t, c in zip(fields, sizes, types, counts)])
         except TypeError as exc:
             raise InputError(f"{path}: unsupported field type/size ({exc})") from exc
         if len(data) < pos + n * dtype.itemsize:
@@ -276,7 +277,9 @@ def _stream(folder: Path, name: str, cfg: FolderConfig) -> SensorStream:
         files.sort(key=lambda p: p.name)
         times = read_timestamps(folder / "timestamps.txt")
         if len(times) != len(files):
-            raise InputError(f"{folder / 'timestamps.txt'}: {len(times)} stamps for {len(files)} cloud files in {folder}")
+            raise InputError(
+                f"{folder / 'timestamps.txt'}: {len(times)} stamps for {len(files)} cloud files in {folder}"
+            )
         check_increasing(times, folder / "timestamps.txt")
     else:
         stamped = sorted((_stamp_from_name(p), p.name, p) for p in sorted(files))
@@ -314,7 +317,8 @@ def _config(root: Path, options: dict) -> FolderConfig:
     if not isinstance(extr, dict):
         raise InputError("config folder.extrinsics: expected a mapping of stream name -> extrinsic")
     cfg = from_dict(FolderConfig, data, "folder")
-    parsed = {k: v if isinstance(v, Extrinsic) else from_dict(Extrinsic, v, f"folder.extrinsics.{k}") for k, v in extr.items()}
+    parsed = {k: v if isinstance(v, Extrinsic) else from_dict(Extrinsic, v, f"folder.extrinsics.{k}")
+              for k, v in extr.items()}
     return FolderConfig(extrinsics=parsed, kinds=cfg.kinds, max_gap_s=cfg.max_gap_s)
 
 

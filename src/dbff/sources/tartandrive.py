@@ -132,7 +132,9 @@ def _stream(root: Path, name: str, cfg: TartanDriveConfig) -> tuple[SensorStream
     files = sorted(folder.glob("*.npy"))
     t = read_timestamps(folder / "timestamps.txt")
     if t.shape[0] != len(files):
-        raise InputError(f"{folder / 'timestamps.txt'}: {t.shape[0]} timestamps for {len(files)} .npy files in {folder}")
+        raise InputError(
+            f"{folder / 'timestamps.txt'}: {t.shape[0]} timestamps for {len(files)} .npy files in {folder}"
+        )
     keep = _series_keep(t, folder / "timestamps.txt") & ~repeats_previous(files)
     kept_files = [f for f, k in zip(files, keep) if k]
     extrinsic: Extrinsic = getattr(cfg, name)
