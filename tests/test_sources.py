@@ -410,3 +410,18 @@ def test_guesses_are_specific(tmp_path, synth):
         get_source("rosbag")
     with pytest.raises(InputError, match="cannot tell which format"):
         guess_source(tmp_path)
+
+
+@pytest.mark.slow
+def test_cli_generate_guesses_the_format(tmp_path, synth):
+    import subprocess
+    import sys
+
+    run, _ = synth
+    write_folder(run, tmp_path / "run", "pcd_binary")
+    grid = ["grid.length_m=8", "grid.width_m=8", "grid.res_m=0.04", "grid.proximal_m=2", "fusion.past_s=1",
+            "fusion.future_m=2", "fusion.future_s_max=5", "fusion.sample_every_frames=8", "fusion.clock=stereo"]
+    args = [sys.executable, "-m", "dbff", "generate", str(tmp_path / "run"), "--out", str(tmp_path / "s.zarr")]
+    res = subprocess.run(args + [a for g in grid for a in ("--set", g)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert DatasetStore.open(tmp_path / "s.zarr").array("input/mask_lidar").shape[0] == 2
