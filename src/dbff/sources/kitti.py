@@ -23,8 +23,9 @@ with ``[u v w] = P2 @ Tr @ p``; its pixel is ``(row, col) = (floor(v/w + 0.5), f
 (integer pixel coordinates at pixel centres), the image size comes from the PNG. A per-pixel depth
 test keeps only the points within ``depth_tolerance_m`` of the nearest point in their pixel, so a
 point hidden behind a nearer one does not take its colour; points behind the camera, outside the
-image or occluded stay out of the RGB stream. KITTI scans carry no per-point time: each is
-registered at its frame stamp.
+image or occluded stay out of the RGB stream. The coloured points are a subset of the LiDAR
+stream's, so keep ``mapper.height_source`` at ``lidar`` (not ``all``, which would count them twice).
+KITTI scans carry no per-point time: each is registered at its frame stamp.
 """
 
 from __future__ import annotations

@@ -22,7 +22,9 @@ Extrinsics come from :class:`TartanDriveConfig` (preset ``configs/tartandrive.ya
 cloud is in the left camera's *optical* frame (z forward, x right, y down). REFERENCE's "vehicle-to-
 camera" numbers p, q are taken as ``T_camera_vehicle`` (vehicle coordinates -> optical
 coordinates): only in that direction does the rotation map vehicle +x (forward) to the optical +z
-axis (pitched 13 deg down), vehicle +y to optical -x and vehicle +z to optical -y. The LiDAR
+axis (pitched 13 deg down), vehicle +y to optical -x and vehicle +z to optical -y. The translation
+is read in the same direction (an assumption: it puts the camera at about (-0.09, 0.17, -0.14) m in
+the vehicle frame, i.e. near the odometry frame's origin on the sensor head). The LiDAR
 defaults (identity: clouds already in the odometry's vehicle frame) and the IMU's (axes = vehicle
 axes) are assumptions, not published values: override them for your platform.
 """
