@@ -90,12 +90,19 @@ def save_zoom(
     maps: Mapping[str, Mapping[str, np.ndarray]],
     grid: BevGrid,
     path: Path,
-    windows_m: tuple[tuple[float, float], ...] = ((3.0, 6.0), (26.0, 29.0)),
-    half_width_m: float = 1.5,
+    windows_m: tuple[tuple[float, float], ...] | None = None,
+    half_width_m: float | None = None,
 ) -> Path:
-    """Native-resolution RGB crops (3 m x 3 m) near and far, one row per window, a column per map."""
+    """Native-resolution RGB crops near and far (default: 3 m x 3 m at 3-6 m and 26-29 m ahead
+    on the paper's grid, scaled to smaller grids), one row per window, a column per map."""
     plt = _plt()
     names = [k for k in ("input", "label", "truth", "prediction") if k in maps]
+    side = min(3.0, grid.length_m / 4, grid.width_m / 2)
+    if windows_m is None:
+        near = min(grid.length_m * 0.1, grid.length_m - side)
+        far = grid.length_m * 0.97 - side
+        windows_m = ((near, near + side), (far, far + side))
+    half_width_m = side / 2 if half_width_m is None else half_width_m
     fig, axes = plt.subplots(len(windows_m), len(names), figsize=(3.2 * len(names), 3.3 * len(windows_m)),
                              squeeze=False, constrained_layout=True)
     r0 = max(int(round((grid.y_left_m - half_width_m) / grid.res_m)), 0)
@@ -106,7 +113,7 @@ def save_zoom(
             m = maps[name]
             img = rgb_image(m["rgb_u8"], m.get("mask_stereo"))[r0:r1, cs]
             axes[i, j].imshow(img, extent=[x0, x1, -half_width_m, half_width_m], interpolation="nearest")
-            axes[i, j].set_title(f"{name}, {x0:g}-{x1:g} m ahead", fontsize=9)
+            axes[i, j].set_title(f"{name}, {x0:.3g}-{x1:.3g} m ahead", fontsize=9)
             axes[i, j].set_xlabel("forward (m)")
     return _save(fig, path)
 
@@ -148,13 +155,17 @@ def save_attribution(
     grid: BevGrid,
     path: Path,
     notes: Mapping[str, str] | None = None,
-    crop_m: tuple[float, float] | None = (8.0, 11.0),
-    crop_half_width_m: float = 1.5,
+    crop_m: tuple[float, float] | None = None,
+    crop_half_width_m: float | None = None,
 ) -> Path:
     """The paper's attribution comparison: RGB from the same stereo points with Avg, IDW-Avg and
     Closest (plus the truth when given), full map on top and a native-resolution crop below."""
     plt = _plt()
     names = list(maps)
+    side = min(3.0, grid.length_m / 4, grid.width_m / 2)
+    if crop_m is None:  # 8-11 m ahead on the paper's grid: mid-range, where the strategies differ
+        crop_m = (grid.length_m * 0.27, grid.length_m * 0.27 + side)
+    crop_half_width_m = side / 2 if crop_half_width_m is None else crop_half_width_m
     fig, axes = plt.subplots(2, len(names), figsize=(4.4 * len(names), 9.0), squeeze=False, constrained_layout=True)
     for j, name in enumerate(names):
         m = maps[name]
@@ -162,13 +173,13 @@ def save_attribution(
         title = name + (f"\n{notes[name]}" if notes and name in notes else "")
         axes[0, j].imshow(img, extent=_extent(grid), interpolation="nearest")
         _decorate(axes[0, j], grid, title)
-        if crop_m is not None:
+        if crop_m:
             cs = grid.cols_between(*crop_m)
             r0 = max(int(round((grid.y_left_m - crop_half_width_m) / grid.res_m)), 0)
             r1 = min(int(round((grid.y_left_m + crop_half_width_m) / grid.res_m)), grid.n_rows)
             axes[1, j].imshow(img[r0:r1, cs], extent=[crop_m[0], crop_m[1], -crop_half_width_m, crop_half_width_m],
                               interpolation="nearest")
-            axes[1, j].set_title(f"{name}, {crop_m[0]:g}-{crop_m[1]:g} m ahead", fontsize=9)
+            axes[1, j].set_title(f"{name}, {crop_m[0]:.3g}-{crop_m[1]:.3g} m ahead", fontsize=9)
             axes[1, j].set_xlabel("forward (m)")
     return _save(fig, path)
 
