@@ -157,6 +157,16 @@ def test_tartandrive_errors_name_the_folder_file_and_row(tmp_path):
     d = _tiny_td(tmp_path / "a")
     run = open_run(tmp_path / "a")
     assert run.meta["duplicate_poses"] == 0 and run.imu is None
+    odom_t = tmp_path / "a" / "super_odom" / "timestamps.txt"
+    t = np.arange(0, 1.0, 0.01)
+    t[5] = t[4]  # a repeated odometry row
+    odom_t.write_text("\n".join(repr(float(v)) for v in t))
+    assert open_run(tmp_path / "a").meta["duplicate_poses"] == 1
+    t[5] = t[3]
+    odom_t.write_text("\n".join(repr(float(v)) for v in t))
+    with pytest.raises(InputError, match=r"super_odom/timestamps.txt: timestamp 5 \(0.03 s\) goes backwards"):
+        open_run(tmp_path / "a")
+    odom_t.write_text("\n".join(repr(float(v)) for v in np.arange(0, 1.0, 0.01)))
     with pytest.raises(InputError, match="run 'a' has no 'imu'"):
         run.require("imu")
     (d / "timestamps.txt").write_text("0.1\n0.3\n0.2\n0.4\n")
@@ -350,6 +360,19 @@ def test_cloud_files_agree_across_formats(tmp_path):
     (tmp_path / "cut.ply").write_bytes(data[:-5])
     with pytest.raises(InputError, match="cut.ply: truncated"):
         read_cloud(tmp_path / "cut.ply")
+    # A LiDAR PCD as drivers write it: extra fields of mixed sizes, a COUNT > 1 field, padding.
+    rec = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"),
+                             ("_", "u1", (2,)), ("time", "<f8")])
+    rec["x"], rec["y"], rec["z"], rec["ring"], rec["time"] = [1, 2, 3, 4], 5, [6, 7, 8, np.nan], 3, 0.25
+    head = ("VERSION 0.7\nFIELDS x y z intensity ring _ time\nSIZE 4 4 4 4 2 1 8\nTYPE F F F F U U F\n"
+            "COUNT 1 1 1 1 1 2 1\nWIDTH 4\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\nDATA binary\n")
+    (tmp_path / "velo.pcd").write_bytes(head.encode() + rec.tobytes())
+    got_xyz, got_rgb = read_cloud(tmp_path / "velo.pcd")
+    assert got_rgb is None
+    np.testing.assert_array_equal(got_xyz, np.stack([rec["x"], rec["y"], rec["z"]], 1))
+    ascii_rows = "\n".join(f"{r['x']} {r['y']} {r['z']} 0 3 0 0 0.25" for r in rec)
+    (tmp_path / "velo_ascii.pcd").write_text(head.replace("DATA binary", "DATA ascii") + ascii_rows + "\n")
+    np.testing.assert_array_equal(read_cloud(tmp_path / "velo_ascii.pcd")[0], got_xyz)
     np.save(tmp_path / "bad.npy", np.zeros((3, 5)))
     with pytest.raises(InputError, match=r"bad.npy: expected a \(P, 3\), \(P, 4\) or \(P, 6\) array"):
         read_cloud(tmp_path / "bad.npy")
@@ -382,6 +405,12 @@ def test_folder_errors_and_pose_gaps(tmp_path):
     (tmp_path / "d" / "clouds").mkdir(parents=True)
     with pytest.raises(InputError, match="missing poses.txt"):
         open_run(tmp_path / "d", source="folder")
+    # A flat clouds/ folder whose clouds carry colours is a stereo stream.
+    _tiny_folder(tmp_path / "f")
+    for i in range(3):
+        np.save(tmp_path / "f" / "clouds" / f"{i:06d}.npy", np.ones((3, 6), np.float32))
+    assert open_run(tmp_path / "f").streams[0].kind == "stereo"
+    assert open_run(tmp_path / "f", kinds={"clouds": "lidar"}).streams[0].kind == "lidar"
     _tiny_folder(tmp_path / "e")
     with pytest.raises(InputError, match="config names stream 'lidar', which has no folder"):
         open_run(tmp_path / "e", kinds={"lidar": "stereo"})

@@ -167,6 +167,7 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         n = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
     except (KeyError, ValueError, IndexError) as exc:
         raise InputError(f"{path}: bad PCD header ({exc})") from exc
+    fields = [f if f != "_" else f"_pad{j}" for j, f in enumerate(fields)]  # PCL names padding "_"
     if not len(fields) == len(sizes) == len(types) == len(counts):
         raise InputError(f"{path}: FIELDS, SIZE, TYPE and COUNT have different lengths")
     kind = header["DATA"][0].lower()
