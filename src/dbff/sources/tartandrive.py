@@ -75,7 +75,9 @@ class TartanDriveConfig:
     max_gap_s: float = 0.5
     """Longest pose gap (s) interpolated across; frames inside longer gaps are skipped and counted."""
     stereo: Extrinsic = CAMERA_T_CAMERA_VEHICLE
+    """Mounting of the stereo cloud's frame (the left camera's optical frame)."""
     velodyne_0: Extrinsic = field(default_factory=Extrinsic)
+    """Mountings of the LiDAR clouds' frames (identity: an assumption, see the module docstring)."""
     velodyne_1: Extrinsic = field(default_factory=Extrinsic)
     livox: Extrinsic = field(default_factory=Extrinsic)
     imu: Extrinsic = field(default_factory=Extrinsic)
