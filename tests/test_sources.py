@@ -243,6 +243,8 @@ def test_kitti_round_trip_coloured_lidar(tmp_path):
     assert_same_maps(_maps(reference), _maps(got), height_atol=1e-5)
     with pytest.raises(InputError, match="has no 'imu'"):
         got.require("imu")
+    with pytest.raises(InputError, match="a KITTI dataset root; open one sequence folder"):
+        open_run(tmp_path / "dataset", source="kitti")
 
 
 def test_kitti_projection_hand_computed():

@@ -185,6 +185,8 @@ def open_run(path: str | Path, config: KittiConfig | None = None, **options) -> 
 
     seq = Path(path)
     cfg = config if config is not None else from_dict(KittiConfig, options, "kitti")
+    if (seq / "sequences").is_dir():
+        raise InputError(f"{seq}: a KITTI dataset root; open one sequence folder, e.g. {seq / 'sequences' / '00'}")
     calib_path = seq / "calib.txt"
     calib = read_calib(calib_path)
     Tr = np.eye(4)
