@@ -188,9 +188,12 @@ def write_kitti(run: Run, root: Path, seq: str = "00", depth_tolerance_m: float 
 _PLY_TYPE = {np.dtype("float32"): "float", np.dtype("uint8"): "uchar"}
 
 
-def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, fmt: str) -> None:
-    """PLY with vertex x y z (+ red green blue); fmt ascii | binary_little_endian | binary_big_endian."""
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, fmt: str, time: np.ndarray | None = None) -> None:
+    """PLY with vertex x y z (+ red green blue, + float time); fmt ascii | binary_little_endian |
+    binary_big_endian."""
     cols = [("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2])]
+    if time is not None:
+        cols.append(("time", time.astype(np.float32)))
     if rgb is not None:
         cols += [("red", rgb[:, 0]), ("green", rgb[:, 1]), ("blue", rgb[:, 2])]
     head = ["ply", f"format {fmt} 1.0", "comment written by dbff tests", f"element vertex {len(xyz)}"]
@@ -209,9 +212,9 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, fmt: str) -> 
             fh.write(rec.tobytes())
 
 
-def write_pcd(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, data: str) -> None:
-    """PCD v0.7 with x y z (+ packed float rgb); data ascii | binary."""
-    fields = ["x", "y", "z"] + (["rgb"] if rgb is not None else [])
+def write_pcd(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, data: str, time: np.ndarray | None = None) -> None:
+    """PCD v0.7 with x y z (+ packed float rgb, + float time); data ascii | binary."""
+    fields = ["x", "y", "z"] + (["rgb"] if rgb is not None else []) + (["time"] if time is not None else [])
     n = len(xyz)
     head = ["# .PCD v0.7 - Point Cloud Data file format", "VERSION 0.7", "FIELDS " + " ".join(fields),
             "SIZE " + " ".join("4" for _ in fields), "TYPE " + " ".join("F" for _ in fields),
@@ -220,6 +223,8 @@ def write_pcd(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, data: str) ->
     table = xyz.astype("<f4")
     if rgb is not None:
         table = np.concatenate([table, packed_rgb(rgb)[:, None]], axis=1)
+    if time is not None:
+        table = np.concatenate([table, time.astype("<f4")[:, None]], axis=1)
     with open(path, "wb") as fh:
         fh.write(("\n".join(head) + "\n").encode())
         if data == "ascii":
@@ -229,11 +234,13 @@ def write_pcd(path: Path, xyz: np.ndarray, rgb: np.ndarray | None, data: str) ->
             fh.write(np.ascontiguousarray(table).tobytes())
 
 
-def write_folder(run: Run, out: Path, fmt: str, naming: str = "timestamps", poses: str = "poses.txt") -> None:
+def write_folder(run: Run, out: Path, fmt: str, naming: str = "timestamps", poses: str = "poses.txt",
+                 point_time: bool = False) -> None:
     """Plain folder layout: ``poses.txt``/``poses.csv``, ``clouds/<stream>/`` with one file per frame
     in ``fmt`` (npy | ply_ascii | ply_binary | ply_binary_big | pcd_ascii | pcd_binary), frame stamps
     in ``timestamps.txt`` (naming="timestamps"), in the file names as seconds ("seconds") or as
-    integer nanoseconds ("nanos"); ``folder.yaml`` with each stream's extrinsic."""
+    integer nanoseconds ("nanos"); ``folder.yaml`` with each stream's extrinsic. ``point_time``:
+    .ply/.pcd frames with per-point times get a "time" field (named in ``folder.yaml``)."""
     out.mkdir(parents=True)
     sep = "," if poses.endswith(".csv") else " "
     rows = run.poses.to_array()
@@ -260,11 +267,13 @@ def write_folder(run: Run, out: Path, fmt: str, naming: str = "timestamps", pose
                 np.save(d / f"{stem}.npy", arr)
             elif fmt.startswith("ply"):
                 kind = {"ply_ascii": "ascii", "ply_binary": "binary_little_endian", "ply_binary_big": "binary_big_endian"}[fmt]
-                write_ply(d / f"{stem}.ply", f.xyz, f.rgb_u8, kind)
+                write_ply(d / f"{stem}.ply", f.xyz, f.rgb_u8, kind, f.dt_s if point_time else None)
             else:
-                write_pcd(d / f"{stem}.pcd", f.xyz, f.rgb_u8, fmt.split("_")[1])
+                write_pcd(d / f"{stem}.pcd", f.xyz, f.rgb_u8, fmt.split("_")[1], f.dt_s if point_time else None)
         if naming == "timestamps":
             _stamps(d / "timestamps.txt", s.times)
+    if point_time:
+        yaml_lines += ["point_time_field:"] + [f"  {s.name}: time" for s in run.streams if s.frame(0).dt_s is not None]
     (out / "folder.yaml").write_text("\n".join(yaml_lines) + "\n")
 
 

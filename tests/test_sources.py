@@ -332,6 +332,17 @@ def test_folder_round_trip(tmp_path, synth, fmt, naming, poses):
         assert_same_maps(expected, _maps(got), height_atol=1e-5)
 
 
+@pytest.mark.parametrize("fmt", ["pcd_binary", "ply_ascii"])
+def test_folder_round_trip_with_per_point_time(tmp_path, fmt):
+    # The original LiDAR sweeps carry per-point offsets dt_s; a "time" field keeps them.
+    run = make_run(duration_s=4.0, n_stereo=600, n_lidar=600, with_truth=False)
+    write_folder(run, tmp_path / "run", fmt, point_time=True)
+    got = open_run(tmp_path / "run")
+    f = got.streams[0].frame(3)
+    np.testing.assert_array_equal(f.dt_s, run.streams[1].frame(3).dt_s)
+    assert_same_maps(_maps(run), _maps(got), height_atol=1e-5)
+
+
 def test_cloud_files_agree_across_formats(tmp_path):
     rng = np.random.default_rng(0)
     xyz = rng.normal(size=(50, 3)).astype(np.float32)
@@ -344,7 +355,7 @@ def test_cloud_files_agree_across_formats(tmp_path):
         write_pcd(tmp_path / f"{kind}.pcd", xyz, rgb, kind)
         paths.append(tmp_path / f"{kind}.pcd")
     for p in paths:
-        got_xyz, got_rgb = read_cloud(p)
+        got_xyz, got_rgb, _ = read_cloud(p)
         np.testing.assert_array_equal(got_xyz, xyz, err_msg=p.name)
         np.testing.assert_array_equal(got_rgb, rgb, err_msg=p.name)
     write_pcd(tmp_path / "plain.pcd", xyz, None, "binary")
@@ -369,8 +380,8 @@ def test_cloud_files_agree_across_formats(tmp_path):
     head = ("VERSION 0.7\nFIELDS x y z intensity ring _ time\nSIZE 4 4 4 4 2 1 8\nTYPE F F F F U U F\n"
             "COUNT 1 1 1 1 1 2 1\nWIDTH 4\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\nDATA binary\n")
     (tmp_path / "velo.pcd").write_bytes(head.encode() + rec.tobytes())
-    got_xyz, got_rgb = read_cloud(tmp_path / "velo.pcd")
-    assert got_rgb is None
+    got_xyz, got_rgb, dt = read_cloud(tmp_path / "velo.pcd", time_field="time", time_scale_s=2.0)
+    assert got_rgb is None and dt.tolist() == [0.5] * 4
     np.testing.assert_array_equal(got_xyz, np.stack([rec["x"], rec["y"], rec["z"]], 1))
     ascii_rows = "\n".join(f"{r['x']} {r['y']} {r['z']} 0 3 0 0 0.25" for r in rec)
     (tmp_path / "velo_ascii.pcd").write_text(head.replace("DATA binary", "DATA ascii") + ascii_rows + "\n")

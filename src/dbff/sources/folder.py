@@ -11,20 +11,23 @@ Layout::
                                        it each file name is its stamp: seconds with a decimal point
                                        (1623456789.100000.pcd) or integer nanoseconds
                                        (1623456789100000000.pcd)
-    <run>/folder.yaml                  optional: fields of FolderConfig (extrinsics, kinds, max_gap_s)
+    <run>/folder.yaml                  optional: fields of FolderConfig (extrinsics, kinds, max_gap_s,
+                                       point_time_field, point_time_scale_s)
 
 Cloud files: ``.npy`` with 3 columns (x y z), 4 (x y z + packed-float rgb, PCL 0x00RRGGBB bits) or
 6 (x y z r g b, 0-255); ``.ply`` (ascii, binary little/big endian) with vertex properties x y z and
 optional red green blue (or r g b) uchar; ``.pcd`` (ascii or binary; not binary_compressed) with
-fields x y z and optional rgb / rgba (packed) or r g b. Points are in the stream's sensor frame:
+fields x y z and optional rgb / rgba (packed) or r g b, and optionally a per-point time field named
+in ``point_time_field``. Points are in the stream's sensor frame:
 the vehicle frame unless ``extrinsics`` says otherwise. A stream is of kind "stereo" (feeds RGB
 layers) when ``kinds`` says so, or when its folder name starts with "stereo", or for the flat
-"clouds" stream when its first cloud has colours; otherwise "lidar". These formats carry no
-per-point time, so each cloud is registered at its frame stamp.
+"clouds" stream when its first cloud has colours; otherwise "lidar". Without a per-point time field
+each cloud is registered at its frame stamp.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +54,11 @@ class FolderConfig:
     """Stream name -> "stereo" or "lidar", overriding the folder-name rule."""
     max_gap_s: float = 0.5
     """Longest pose gap (s) interpolated across; frames inside longer gaps are skipped and counted."""
+    point_time_field: dict[str, str] = field(default_factory=dict)
+    """Stream name -> PLY/PCD field holding each point's time offset from the frame stamp (e.g.
+    ``time`` from Velodyne drivers, ``t`` from Ouster's): the sweep is then registered per point."""
+    point_time_scale_s: float = 1.0
+    """Seconds per unit of the per-point time field (1e-9 for nanoseconds)."""
 
 
 def guess(path: str | Path) -> bool:
@@ -69,23 +77,35 @@ _PLY_TYPES = {
 }
 
 
-def _fields_to_cloud(get, names: set[str], path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """xyz (float32) and optional rgb (uint8) from named columns, ``get(name) -> (P,) array``."""
+Cloud = tuple[np.ndarray, "np.ndarray | None", "np.ndarray | None"]
+"""``(xyz (P, 3) float32, rgb (P, 3) uint8 or None, dt_s (P,) float32 or None)``."""
+
+
+def _fields_to_cloud(get, names: set[str], path: Path, time_field: str | None, time_scale_s: float) -> Cloud:
+    """The cloud from named columns, ``get(name) -> (P,) array``."""
     if not {"x", "y", "z"} <= names:
         raise InputError(f"{path}: needs x, y and z fields, found {sorted(names)}")
     xyz = np.stack([np.asarray(get(a), dtype=np.float32) for a in "xyz"], axis=1)
+    dt = None
+    if time_field is not None:
+        if time_field not in names:
+            raise InputError(f"{path}: no per-point time field {time_field!r} (fields: {sorted(names)})")
+        dt = (np.asarray(get(time_field), dtype=np.float64) * time_scale_s).astype(np.float32)
+    rgb = None
     for r, g, b in (("red", "green", "blue"), ("r", "g", "b")):
         if {r, g, b} <= names:
-            rgb = np.stack([np.asarray(get(c)) for c in (r, g, b)], axis=1)
-            return xyz, np.clip(rgb, 0, 255).astype(np.uint8)
-    for packed in ("rgb", "rgba"):
-        if packed in names:
-            return xyz, decode_packed_rgb(np.asarray(get(packed)))
-    return xyz, None
+            rgb = np.clip(np.stack([np.asarray(get(c)) for c in (r, g, b)], axis=1), 0, 255).astype(np.uint8)
+            break
+    else:
+        for packed in ("rgb", "rgba"):
+            if packed in names:
+                rgb = decode_packed_rgb(np.asarray(get(packed)))
+                break
+    return xyz, rgb, dt
 
 
-def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(P, 3)`` float32 xyz and optional ``(P, 3)`` uint8 rgb of a PLY file's vertices."""
+def read_ply(path: Path, time_field: str | None = None, time_scale_s: float = 1.0) -> Cloud:
+    """The cloud of a PLY file's vertices (ascii or binary)."""
     data = path.read_bytes()
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
@@ -140,11 +160,11 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
             raise InputError(f"{path}: truncated: {count} vertices need {count * dtype.itemsize} bytes")
         rec = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
         cols = {p: rec[p] for p, _ in props}
-    return _fields_to_cloud(cols.__getitem__, set(cols), path)
+    return _fields_to_cloud(cols.__getitem__, set(cols), path, time_field, time_scale_s)
 
 
-def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(P, 3)`` float32 xyz and optional ``(P, 3)`` uint8 rgb of a PCD file (ascii or binary)."""
+def read_pcd(path: Path, time_field: str | None = None, time_scale_s: float = 1.0) -> Cloud:
+    """The cloud of a PCD file (ascii or binary)."""
     data = path.read_bytes()
     header, pos = {}, 0
     while True:
@@ -198,28 +218,31 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         cols = {f: (rec[f] if rec[f].ndim == 1 else rec[f][:, 0]) for f in fields}
     else:
         raise InputError(f"{path}: PCD DATA {kind!r} is not supported (use ascii or binary)")
-    return _fields_to_cloud(cols.__getitem__, set(cols), path)
+    return _fields_to_cloud(cols.__getitem__, set(cols), path, time_field, time_scale_s)
 
 
-def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """xyz ``(P, 3)`` float32 and optional rgb ``(P, 3)`` uint8 of one cloud file."""
+def read_cloud(path: Path, time_field: str | None = None, time_scale_s: float = 1.0) -> Cloud:
+    """One cloud file; ``time_field`` names a per-point time column (.ply/.pcd only), offsets from
+    the frame stamp in units of ``time_scale_s`` seconds."""
     if not path.is_file():
         raise InputError(f"{path}: missing cloud file")
     if path.suffix == ".ply":
-        return read_ply(path)
+        return read_ply(path, time_field, time_scale_s)
     if path.suffix == ".pcd":
-        return read_pcd(path)
+        return read_pcd(path, time_field, time_scale_s)
+    if time_field is not None:
+        raise InputError(f"{path}: .npy clouds have no named fields, so no per-point time {time_field!r}")
     arr = load_npy(path)
     if arr.size == 0:
-        return np.zeros((0, 3), np.float32), None
+        return np.zeros((0, 3), np.float32), None, None
     if arr.ndim != 2 or arr.shape[1] not in (3, 4, 6):
         raise InputError(f"{path}: expected a (P, 3), (P, 4) or (P, 6) array, got shape {arr.shape}")
     xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
     if arr.shape[1] == 4:
-        return xyz, decode_packed_rgb(np.asarray(arr[:, 3], dtype=np.float32))
+        return xyz, decode_packed_rgb(np.asarray(arr[:, 3], dtype=np.float32)), None
     if arr.shape[1] == 6:
-        return xyz, np.clip(arr[:, 3:], 0, 255).astype(np.uint8)
-    return xyz, None
+        return xyz, np.clip(arr[:, 3:], 0, 255).astype(np.uint8), None
+    return xyz, None, None
 
 
 # --- folder -----------------------------------------------------------------------------------
@@ -264,12 +287,12 @@ def read_poses_file(path: Path, max_gap_s: float) -> Trajectory:
 
 
 class _Loader:
-    def __init__(self, files: list[Path], times: np.ndarray) -> None:
-        self.files, self.times = files, times
+    def __init__(self, files: list[Path], times: np.ndarray, time_field: str | None, time_scale_s: float) -> None:
+        self.files, self.times, self.time_field, self.time_scale_s = files, times, time_field, time_scale_s
 
     def __call__(self, i: int) -> PointFrame:
-        xyz, rgb = read_cloud(self.files[i])
-        return PointFrame(float(self.times[i]), xyz, rgb)
+        xyz, rgb, dt = read_cloud(self.files[i], self.time_field, self.time_scale_s)
+        return PointFrame(float(self.times[i]), xyz, rgb, dt)
 
 
 def _stream(folder: Path, name: str, cfg: FolderConfig) -> SensorStream:
@@ -297,7 +320,8 @@ def _stream(folder: Path, name: str, cfg: FolderConfig) -> SensorStream:
     if kind not in ("stereo", "lidar"):
         raise InputError(f"folder.kinds.{name}: {kind!r} is not 'stereo' or 'lidar'")
     extrinsic = cfg.extrinsics.get(name, Extrinsic())
-    return SensorStream(name, kind, extrinsic.T_vehicle_sensor(), times, _Loader(files, times))
+    loader = _Loader(files, times, cfg.point_time_field.get(name), cfg.point_time_scale_s)
+    return SensorStream(name, kind, extrinsic.T_vehicle_sensor(), times, loader)
 
 
 def _config(root: Path, options: dict) -> FolderConfig:
@@ -320,7 +344,7 @@ def _config(root: Path, options: dict) -> FolderConfig:
     cfg = from_dict(FolderConfig, data, "folder")
     parsed = {k: v if isinstance(v, Extrinsic) else from_dict(Extrinsic, v, f"folder.extrinsics.{k}")
               for k, v in extr.items()}
-    return FolderConfig(extrinsics=parsed, kinds=cfg.kinds, max_gap_s=cfg.max_gap_s)
+    return dataclasses.replace(cfg, extrinsics=parsed)
 
 
 def open_run(path: str | Path, config: FolderConfig | None = None, **options) -> Run:
@@ -336,7 +360,7 @@ def open_run(path: str | Path, config: FolderConfig | None = None, **options) ->
         raise InputError(f"{clouds}: missing cloud folder")
     subdirs = sorted(p for p in clouds.iterdir() if p.is_dir())
     streams = [_stream(d, d.name, cfg) for d in subdirs] if subdirs else [_stream(clouds, "clouds", cfg)]
-    unknown = sorted((set(cfg.extrinsics) | set(cfg.kinds)) - {s.name for s in streams})
+    unknown = sorted((set(cfg.extrinsics) | set(cfg.kinds) | set(cfg.point_time_field)) - {s.name for s in streams})
     if unknown:
         raise InputError(f"{root}: config names stream {unknown[0]!r}, which has no folder (streams: "
                          f"{', '.join(s.name for s in streams)})")
