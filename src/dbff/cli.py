@@ -74,13 +74,14 @@ def _root(
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
 ) -> None:
     """Build future-fusion BEV datasets from off-road logs (or the built-in world) and look at them."""
+    from rich.console import Console
     from rich.logging import RichHandler
 
     _STATE["debug"] = debug
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(message)s",
-        handlers=[RichHandler(show_path=False, rich_tracebacks=debug)],
+        handlers=[RichHandler(console=Console(stderr=True), show_path=False, rich_tracebacks=debug)],
         force=True,
     )
 

@@ -1,0 +1,54 @@
+"""Shared fixtures: one tiny simulated run (and its dataset) per test session, built through the
+real command line, for the end-to-end tests."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TINY_PRESET = """\
+# A tiny world for tests: 30 m of trail, decimated sensors, a 12 m x 12 m grid at 4 cm.
+grid: {length_m: 12.0, width_m: 12.0, res_m: 0.04, proximal_m: 2.4}
+sim:
+  name: tiny
+  seed: 3
+  length_m: 30.0
+  stereo: {decimation: 4}
+  velodyne: {n_azimuth: 600}
+fusion: {past_s: 2.0, future_m: 13.0, sample_every_frames: 3}
+"""
+
+
+def run_dbff(*args: object, timeout: float = 900) -> subprocess.CompletedProcess:
+    """Run the real ``dbff`` command line in a subprocess."""
+    return subprocess.run(
+        [sys.executable, "-m", "dbff", *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_preset(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("preset") / "tiny.yaml"
+    path.write_text(TINY_PRESET)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, tiny_preset) -> Path:
+    """A tiny simulated run folder, written by `dbff simulate`."""
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    res = run_dbff("simulate", "--preset", tiny_preset, "--out", out)
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory, tiny_preset, tiny_run) -> Path:
+    """The tiny run's future-fusion dataset, written by `dbff generate`."""
+    out = tmp_path_factory.mktemp("data") / "tiny.zarr"
+    res = run_dbff("generate", tiny_run, "--preset", tiny_preset, "--out", out)
+    assert res.returncode == 0, res.stderr
+    return out
