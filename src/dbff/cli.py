@@ -86,16 +86,26 @@ def _root(
     )
 
 
+CONFIG_SECTIONS = ("grid", "sim", "mapper", "fusion", "store")
+"""Pipeline sections of a preset; each registered reader may also have a section of its own
+(``tartandrive:``, ``kitti:``, ``folder:``...) with its options. ``sim`` configures the
+simulator, not its reader."""
+
+
 def _section(preset: str | None, overrides: list[str] | None, section: str) -> dict:
     from dbff.config import apply_overrides, load_yaml
+    from dbff.errors import InputError
+    from dbff.sources import sources
 
     data = apply_overrides(load_yaml(preset), overrides)
-    unknown = sorted(set(data) - {"grid", "sim", "mapper", "fusion", "store", "show"})
+    known = [*CONFIG_SECTIONS, *sorted(n for n in sources() if n not in CONFIG_SECTIONS)]
+    unknown = sorted(set(data) - set(known))
     if unknown:
-        from dbff.errors import InputError
-
-        raise InputError(f"config: unknown section {unknown[0]!r} (known: grid, sim, mapper, fusion, store, show)")
-    return data.get(section) or {}
+        raise InputError(f"config: unknown section {unknown[0]!r} (known: {', '.join(known)})")
+    value = data.get(section) or {}
+    if not isinstance(value, dict):
+        raise InputError(f"config: section {section!r} must be a mapping, got {value!r}")
+    return dict(value)
 
 
 def _grid(preset: str | None, overrides: list[str] | None):
@@ -141,18 +151,24 @@ def generate(
     """Future fusion: per sampled pose, an input map (past points) and a label map (past + future).
 
     Resumable: run it again after an interruption and it completes the missing samples only.
+    The reader is guessed from each path (or forced with --source); its options come from the
+    preset's section of the same name (e.g. `tartandrive:`).
     """
     from dbff.config import from_dict
     from dbff.fusion import FusionConfig, generate as run_generate
     from dbff.mapping import MapperConfig
-    from dbff.sources import open_run
+    from dbff.sources import get_source, guess_source, open_run
     from dbff.store import StoreConfig
 
     grid = _grid(preset, set_)
     mapper_cfg = from_dict(MapperConfig, _section(preset, set_, "mapper"), "mapper")
     fusion_cfg = from_dict(FusionConfig, _section(preset, set_, "fusion"), "fusion")
     store_cfg = from_dict(StoreConfig, _section(preset, set_, "store"), "store")
-    opened = [open_run(p, source=source) for p in runs]
+    opened = []
+    for p in runs:
+        src = get_source(source) if source else guess_source(p)
+        options = {} if src.name in CONFIG_SECTIONS else _section(preset, set_, src.name)
+        opened.append(open_run(p, source=src.name, **options))
     summary = run_generate(
         opened if len(opened) > 1 else opened[0],
         out,
