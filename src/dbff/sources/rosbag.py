@@ -1,0 +1,466 @@
+"""ROS logs: TartanDrive 2.0 raw ROS1 bags, ROS2 bag folders and ``.mcap`` files, read with the
+``rosbags`` package (``pip install 'dbff[ros]'``; no ROS install).
+
+Accepted paths: one ``.bag``; a folder of ``.bag`` files (TartanDrive splits a run into
+``<name>_<i>.bag``; they are read as one log, messages merged by time); a ROS2 bag folder (holding
+``metadata.yaml``); one ``.mcap`` file.
+
+Topics (defaults: TartanDrive 2.0, REFERENCE.md section 2; every one overridable in
+:class:`RosbagConfig`, an empty string switches one off):
+
+    /deep_cloud                    sensor_msgs/PointCloud2 x y z rgb   -> stream "stereo"
+    /velodyne_1/velodyne_points    sensor_msgs/PointCloud2             -> stream "velodyne_0"
+    /velodyne_2/velodyne_points    sensor_msgs/PointCloud2             -> stream "velodyne_1"
+    /livox/lidar                   sensor_msgs/PointCloud2             -> stream "livox"
+    /integrated_to_init            nav_msgs/Odometry (required)        -> Run.poses
+    /multisense/imu/imu_data       sensor_msgs/Imu (optional)          -> Run.imu
+    /shock_pos                     racepak/rp_shock_sensors (optional) -> Run.shock
+    /tf_static                     tf2_msgs/TFMessage (optional)       -> sensor extrinsics
+
+Message types come from the definitions stored in the log (ROS1 connection records, ROS2/mcap
+schemas), so TartanDrive's own ``racepak/rp_shock_sensors`` (no header: stamped with the bag's
+receive time; fields ``front_left front_right rear_left rear_right``, or else its first four
+numeric fields in that order) needs no ROS package. A log without stored definitions falls back to
+the standard ROS1 Noetic / ROS2 Humble types.
+
+PointCloud2 is decoded from its field table (name, offset, datatype, count), ``point_step``,
+``row_step``, ``height x width`` and ``is_bigendian``: x y z float32 or float64, ``rgb`` (or
+``rgba``) packed PCL-style (``0x00RRGGBB`` bits of a float32), padding and other fields skipped,
+NaN points kept (the mapper counts them). Per-point time, where a cloud has one of the fields
+``time``, ``t``, ``offset_time``, ``timestamp`` (first found), becomes ``PointFrame.dt_s`` relative
+to the header stamp: float fields are seconds and integer fields nanoseconds, relative to the header
+stamp (velodyne_pointcloud ``time`` float32 s; Ouster ``t`` uint32 ns; Livox ``offset_time`` uint32
+ns), except ``timestamp``, which holds absolute stamps (float s or integer ns; Hesai, Livox driver 2).
+
+Each cloud topic is placed by its ``header.frame_id``: identity when it is the odometry's
+``child_frame_id`` (the vehicle frame); else the chain of ``/tf_static`` transforms linking it to
+that frame; else :attr:`RosbagConfig.extrinsics`; else an error naming the frame and the topic.
+The IMU's frame is placed the same way (rotation only); an IMU that cannot be placed is left out
+with a warning.
+
+Stamps are header stamps. A stamp equal to its predecessor on the same topic is a repeated message:
+dropped (the first kept) and counted in ``run.meta["dropped_repeated_frames"]`` /
+``["duplicate_poses"]``, as the TartanDrive processed reader does; one that goes backwards is an
+error naming the topic and the message index.
+
+Laziness and memory: opening a run reads every message of the cloud topics once (one sequential pass
+over the log: header stamps and frame ids only, clouds are not kept) and all odometry, IMU, shock and
+tf messages (small). A frame is decoded on demand by reading the message again at its receive time
+(the readers' time index makes that a seek, not a scan). Loaders keep one reader open per process
+and reopen it after pickling, so a Run can be shipped to workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dbff.errors import InputError, require
+from dbff.geometry import Trajectory, T_from_xyz_quat, invert_T
+from dbff.sources._common import check_increasing, decode_packed_rgb, uncovered_frames
+from dbff.sources.base import PointFrame, Run, SensorStream, SensorKind, TimeSeries
+
+log = logging.getLogger(__name__)
+
+CLOUD_STREAMS: dict[str, SensorKind] = {"stereo": "stereo", "velodyne_0": "lidar", "velodyne_1": "lidar", "livox": "lidar"}
+"""Stream name (a :class:`RosbagConfig` field holding its topic) -> kind."""
+
+TIME_FIELDS = ("time", "t", "offset_time", "timestamp")
+"""Per-point time fields looked for, in this order (units: see the module docstring)."""
+
+_PC2_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+"""sensor_msgs/PointField datatype -> numpy type (INT8 ... FLOAT64)."""
+
+
+@dataclass(frozen=True)
+class FrameExtrinsic:
+    """A frame's pose in the vehicle frame (``T_vehicle_frame``), for frames ``/tf_static`` does
+    not link to the vehicle; ``inverse: true`` says the numbers are ``T_frame_vehicle``."""
+
+    frame: str
+    xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    inverse: bool = False
+
+    def T_vehicle_frame(self) -> np.ndarray:
+        q = np.asarray(self.quat_xyzw, dtype=np.float64)
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > 1e-3:
+            raise InputError(f"extrinsic of frame {self.frame!r}: quat_xyzw has norm {norm:.4f}, expected 1")
+        T = T_from_xyz_quat(np.asarray(self.xyz_m, dtype=np.float64), q / norm)
+        return invert_T(T) if self.inverse else T
+
+
+@dataclass(frozen=True)
+class RosbagConfig:
+    """How a ROS log is read (section ``rosbag`` of a config; options of ``open_run``)."""
+
+    stereo: str = "/deep_cloud"
+    """Coloured stereo cloud topic (PointCloud2 with packed ``rgb``)."""
+    velodyne_0: str = "/velodyne_1/velodyne_points"
+    velodyne_1: str = "/velodyne_2/velodyne_points"
+    livox: str = "/livox/lidar"
+    odometry: str = "/integrated_to_init"
+    """nav_msgs/Odometry topic used as the run's (estimated) poses (required)."""
+    imu: str = "/multisense/imu/imu_data"
+    shock: str = "/shock_pos"
+    tf_static: str = "/tf_static"
+    extrinsics: tuple[FrameExtrinsic, ...] = ()
+    """Mountings of frames ``/tf_static`` does not link to the odometry's child frame."""
+    point_time: bool = True
+    """Use per-point time fields where a cloud has one (false: register each cloud at its stamp)."""
+    max_gap_s: float = 0.5
+    """Longest pose gap (s) interpolated across; frames inside longer gaps are skipped and counted."""
+    shock_scale_m: float = 1.0
+    """Multiplies shock values to give metres (TartanDrive does not state the unit)."""
+
+
+# ------------------------------------------------------------------------------------ the log
+
+
+def bag_paths(path: Path) -> list[Path]:
+    """The files/folders ``rosbags`` opens for ``path`` (see the module docstring)."""
+    if path.is_file() and path.suffix in (".bag", ".mcap"):
+        return [path]
+    if path.is_dir():
+        if (path / "metadata.yaml").is_file():
+            return [path]
+        bags = sorted(path.glob("*.bag"))
+        if bags:
+            return bags
+    raise InputError(f"{path}: not a ROS log (a .bag, a folder of .bag files, a ROS2 bag folder or a .mcap)")
+
+
+def guess(path: str | Path) -> bool:
+    """True for a ``.bag`` or ``.mcap`` file, a ROS2 bag folder or a folder holding ``.bag`` files."""
+    try:
+        bag_paths(Path(path))
+    except InputError:
+        return False
+    return True
+
+
+class _Log:
+    """The opened log, shared by a run's loaders: one reader per process, reopened after pickling."""
+
+    def __init__(self, paths: list[Path]) -> None:
+        self.paths = paths
+        self._reader = None
+        self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict:
+        return {"paths": self.paths}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["paths"])
+
+    @property
+    def where(self) -> str:
+        return str(self.paths[0]) if len(self.paths) == 1 else f"{self.paths[0].parent} ({len(self.paths)} bags)"
+
+    def reader(self):
+        if self._reader is None:
+            self._reader = _open_reader(self.paths)
+        return self._reader
+
+    def connections(self, topic: str) -> list:
+        return [c for c in self.reader().connections if c.topic == topic]
+
+    def messages(self, topic: str):
+        """``(receive time ns, message)`` of one topic in receive order; read errors name the file."""
+        conns = self.connections(topic)
+        reader = self.reader()
+        try:
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                yield t_ns, reader.deserialize(raw, conn.msgtype)
+        except Exception as exc:  # rosbags raises its own error types (and struct/zlib ones) on bad data
+            raise InputError(f"{self.where}: cannot read topic {topic} ({type(exc).__name__}: {exc}); "
+                             "the bag is truncated or corrupt") from exc
+
+    def message_at(self, topic: str, t_ns: int, nth: int):
+        """The ``nth`` message of ``topic`` received at ``t_ns``."""
+        with self._lock:
+            reader = self.reader()
+            try:
+                got = [(c, raw) for c, _, raw in reader.messages(connections=self.connections(topic), start=t_ns, stop=t_ns + 1)]
+                conn, raw = got[nth]
+                return reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:
+                raise InputError(f"{self.where}: cannot read the message of topic {topic} at {t_ns} ns "
+                                 f"({type(exc).__name__}: {exc})") from exc
+
+
+def _open_reader(paths: list[Path]):
+    require("rosbags", "ros")
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    ros2 = paths[0].suffix != ".bag"
+    default = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    reader = AnyReader(paths, default_typestore=default)
+    try:
+        reader.open()
+    except Exception as exc:  # AnyReaderError, or struct/zstd/lz4 errors from a cut file
+        where = paths[0] if len(paths) == 1 else ", ".join(p.name for p in paths)
+        raise InputError(f"{where}: not a readable ROS bag ({type(exc).__name__}: {exc}); truncated or corrupt?") from exc
+    return reader
+
+
+# --------------------------------------------------------------------------------- PointCloud2
+
+
+def _stamp(header) -> float:
+    return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
+
+
+def _frame(frame_id: str) -> str:
+    """Frame ids compared without ROS1's optional leading slash."""
+    return frame_id.lstrip("/")
+
+
+def decode_pointcloud2(msg, point_time: bool = True, where: str = "") -> PointFrame:
+    """A PointCloud2 message as a :class:`PointFrame` (sensor frame): see the module docstring."""
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in "xyz" if n not in fields]
+    if missing:
+        raise InputError(f"{where}: PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(fields)})")
+    order = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+
+    def want(name: str) -> None:
+        f = fields[name]
+        if f.datatype not in _PC2_DTYPES:
+            raise InputError(f"{where}: PointCloud2 field {name!r} has unknown datatype {f.datatype}")
+        names.append(name)
+        formats.append((order + _PC2_DTYPES[f.datatype], (f.count,)) if f.count > 1 else order + _PC2_DTYPES[f.datatype])
+        offsets.append(f.offset)
+
+    for n in "xyz":
+        want(n)
+    rgb_name = next((n for n in ("rgb", "rgba") if n in fields), None)
+    if rgb_name:
+        want(rgb_name)
+    time_name = next((n for n in TIME_FIELDS if n in fields), None) if point_time else None
+    if time_name:
+        want(time_name)
+    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    data = np.asarray(msg.data, dtype=np.uint8)
+    n = width * height
+    row_step = int(msg.row_step) if height > 1 else width * step
+    if n and (row_step < width * step or data.size < (height - 1) * row_step + width * step):
+        raise InputError(f"{where}: PointCloud2 data has {data.size} bytes, too few for {height} x {width} "
+                         f"points of {step} bytes (row_step {msg.row_step})")
+    if n == 0:
+        rec = np.zeros(0, dtype=dtype)
+    elif height == 1 or row_step == width * step:
+        rec = data[: n * step].view(dtype)
+    else:  # rows padded at their ends
+        rows = np.lib.stride_tricks.as_strided(data, (height, width * step), (row_step, 1))
+        rec = np.ascontiguousarray(rows).reshape(-1).view(dtype)
+    xyz = np.stack([rec[c] for c in "xyz"], axis=1).astype(np.float32)
+    rgb = decode_packed_rgb(np.asarray(rec[rgb_name]).astype(rec[rgb_name].dtype.newbyteorder("="))) if rgb_name else None
+    dt = None
+    if time_name:
+        raw = np.asarray(rec[time_name], dtype=np.float64)
+        scale = 1.0 if rec[time_name].dtype.kind == "f" else 1e-9
+        if time_name == "timestamp":  # absolute stamps
+            stamp = _stamp(msg.header)
+            dt = (raw * scale - stamp).astype(np.float32)
+        else:
+            dt = (raw * scale).astype(np.float32)
+    return PointFrame(_stamp(msg.header), xyz, rgb, dt)
+
+
+# -------------------------------------------------------------------------------- transforms
+
+
+def _static_tree(log_: _Log, topic: str) -> dict[str, list[tuple[str, np.ndarray]]]:
+    """Undirected graph of ``/tf_static``: frame -> [(neighbour, T_frame_neighbour)]."""
+    graph: dict[str, list[tuple[str, np.ndarray]]] = {}
+    if not topic or not log_.connections(topic):
+        return graph
+    for _, msg in log_.messages(topic):
+        for tr in msg.transforms:
+            parent, child = _frame(tr.header.frame_id), _frame(tr.child_frame_id)
+            r, q = tr.transform.translation, tr.transform.rotation
+            T = T_from_xyz_quat(np.array([r.x, r.y, r.z]), np.array([q.x, q.y, q.z, q.w]))
+            graph.setdefault(parent, []).append((child, T))
+            graph.setdefault(child, []).append((parent, invert_T(T)))
+    return graph
+
+
+def _T_vehicle(frame: str, vehicle: str, graph: dict, cfg: RosbagConfig, topic: str, where: str) -> np.ndarray:
+    """``T_vehicle_frame``: identity, else ``/tf_static``, else the config, else an error."""
+    if frame == vehicle:
+        return np.eye(4)
+    # Breadth-first from the vehicle frame: T_vehicle_node accumulated along the path.
+    seen, queue = {vehicle: np.eye(4)}, deque([vehicle])
+    while queue:
+        node = queue.popleft()
+        for nb, T in graph.get(node, ()):
+            if nb not in seen:
+                seen[nb] = seen[node] @ T
+                if nb == frame:
+                    return seen[nb]
+                queue.append(nb)
+    for e in cfg.extrinsics:
+        if _frame(e.frame) == frame:
+            return e.T_vehicle_frame()
+    raise InputError(
+        f"{where}: topic {topic} is in frame {frame!r}, which {cfg.tf_static or '/tf_static'} does not link to the "
+        f"vehicle frame {vehicle!r} (the odometry's child_frame_id) and rosbag.extrinsics does not give"
+    )
+
+
+# ---------------------------------------------------------------------------------- reading
+
+
+def _keep_increasing(t: np.ndarray, where: str) -> np.ndarray:
+    """Rows to keep: a repeated stamp is a repeated message (dropped); backwards is an error."""
+    check_increasing(t, where, allow_equal=True)
+    return np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
+
+
+class _CloudLoader:
+    def __init__(self, log_: _Log, topic: str, keys: list[tuple[int, int]], point_time: bool) -> None:
+        self.log, self.topic, self.keys, self.point_time = log_, topic, keys, point_time
+
+    def __call__(self, i: int) -> PointFrame:
+        t_ns, nth = self.keys[i]
+        msg = self.log.message_at(self.topic, t_ns, nth)
+        return decode_pointcloud2(msg, self.point_time, f"{self.log.where}: topic {self.topic} message {i}")
+
+
+def _cloud_stream(log_: _Log, name: str, topic: str, vehicle: str, graph: dict, cfg: RosbagConfig):
+    """``(stream, n_dropped)``; frame stamps and ids from one pass over the topic."""
+    stamps, keys, frames = [], [], set()
+    last_ns, nth = None, 0
+    for t_ns, msg in log_.messages(topic):
+        nth = nth + 1 if t_ns == last_ns else 0
+        last_ns = t_ns
+        stamps.append(_stamp(msg.header))
+        keys.append((t_ns, nth))
+        frames.add(_frame(msg.header.frame_id))
+    if len(frames) > 1:
+        raise InputError(f"{log_.where}: topic {topic} changes frame ({', '.join(sorted(frames))}); one frame per topic")
+    t = np.asarray(stamps, dtype=np.float64)
+    keep = _keep_increasing(t, f"{log_.where}: topic {topic} header stamps")
+    T = _T_vehicle(frames.pop(), vehicle, graph, cfg, topic, log_.where) if frames else np.eye(4)
+    kept = [k for k, ok in zip(keys, keep) if ok]
+    stream = SensorStream(name, CLOUD_STREAMS[name], T, t[keep], _CloudLoader(log_, topic, kept, cfg.point_time))
+    return stream, int((~keep).sum())
+
+
+def _poses(log_: _Log, cfg: RosbagConfig) -> tuple[Trajectory, str, int]:
+    t, xyz, quat, child = [], [], [], set()
+    for _, m in log_.messages(cfg.odometry):
+        p, q = m.pose.pose.position, m.pose.pose.orientation
+        t.append(_stamp(m.header))
+        xyz.append((p.x, p.y, p.z))
+        quat.append((q.x, q.y, q.z, q.w))
+        child.add(_frame(m.child_frame_id))
+    if len(child) > 1:
+        raise InputError(f"{log_.where}: topic {cfg.odometry} changes child_frame_id ({', '.join(sorted(child))})")
+    t_arr = np.asarray(t, dtype=np.float64)
+    keep = _keep_increasing(t_arr, f"{log_.where}: topic {cfg.odometry} header stamps")
+    traj = Trajectory(t_arr[keep], np.asarray(xyz)[keep].reshape(-1, 3), np.asarray(quat)[keep].reshape(-1, 4),
+                      max_gap_s=cfg.max_gap_s, name=f"{log_.where}: topic {cfg.odometry}")
+    return traj, (child.pop() if child else ""), int((~keep).sum())
+
+
+def _imu(log_: _Log, cfg: RosbagConfig, vehicle: str, graph: dict) -> TimeSeries | None:
+    t, v, frames = [], [], set()
+    for _, m in log_.messages(cfg.imu):
+        w, a = m.angular_velocity, m.linear_acceleration
+        t.append(_stamp(m.header))
+        v.append((w.x, w.y, w.z, a.x, a.y, a.z))
+        frames.add(_frame(m.header.frame_id))
+    if not t:
+        return None
+    t_arr = np.asarray(t, dtype=np.float64)
+    keep = _keep_increasing(t_arr, f"{log_.where}: topic {cfg.imu} header stamps")
+    try:
+        if len(frames) > 1:
+            raise InputError(f"{log_.where}: topic {cfg.imu} changes frame ({', '.join(sorted(frames))})")
+        R = _T_vehicle(frames.pop(), vehicle, graph, cfg, cfg.imu, log_.where)[:3, :3]
+    except InputError as exc:
+        log.warning("%s; the run is read without IMU", exc)
+        return None
+    vals = np.asarray(v, dtype=np.float64)[keep]
+    vals = np.concatenate([vals[:, :3] @ R.T, vals[:, 3:] @ R.T], axis=1)
+    return TimeSeries(t_arr[keep], vals, ("wx", "wy", "wz", "ax", "ay", "az"), "rad/s, m/s^2")
+
+
+def _shock_values(msg) -> tuple[float, float, float, float]:
+    names = ("front_left", "front_right", "rear_left", "rear_right")
+    if all(hasattr(msg, n) for n in names):
+        return tuple(float(getattr(msg, n)) for n in names)
+    numeric = [v for k, v in vars(msg).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    if len(numeric) < 4:
+        raise InputError(f"shock message {type(msg).__name__} has fewer than 4 numeric fields")
+    return tuple(float(v) for v in numeric[:4])
+
+
+def _shock(log_: _Log, cfg: RosbagConfig) -> TimeSeries | None:
+    t, v = [], []
+    for t_ns, m in log_.messages(cfg.shock):  # no header: receive time
+        t.append(1e-9 * t_ns)
+        v.append(_shock_values(m))
+    if not t:
+        return None
+    t_arr = np.asarray(t, dtype=np.float64)
+    keep = _keep_increasing(t_arr, f"{log_.where}: topic {cfg.shock} receive times")
+    return TimeSeries(t_arr[keep], np.asarray(v)[keep] * cfg.shock_scale_m, ("FL", "FR", "RL", "RR"), "m")
+
+
+def open_run(path: str | Path, config: RosbagConfig | None = None, **options) -> Run:
+    """Open a ROS log as a :class:`Run` (options: fields of :class:`RosbagConfig`)."""
+    from dbff.config import from_dict
+
+    path = Path(path)
+    cfg = config if config is not None else from_dict(RosbagConfig, options, "rosbag")
+    log_ = _Log(bag_paths(path))
+    topics = sorted({c.topic for c in log_.reader().connections})
+    present = ", ".join(topics) or "none"
+    if not cfg.odometry or cfg.odometry not in topics:
+        raise InputError(f"{log_.where}: missing odometry topic {cfg.odometry!r} (required); topics present: {present}")
+    poses, vehicle, dup_poses = _poses(log_, cfg)
+    graph = _static_tree(log_, cfg.tf_static)
+
+    wanted = {name: getattr(cfg, name) for name in CLOUD_STREAMS if getattr(cfg, name)}
+    missing = [topic for topic in wanted.values() if topic not in topics]
+    if len(missing) == len(wanted):
+        raise InputError(f"{log_.where}: none of the cloud topics {', '.join(wanted.values()) or '(none configured)'} "
+                         f"is in the log; topics present: {present}")
+    if missing:
+        log.info("%s: no messages on %s", log_.where, ", ".join(missing))
+    streams, dropped = [], {}
+    for name, topic in wanted.items():
+        if topic in topics:
+            stream, n_drop = _cloud_stream(log_, name, topic, vehicle, graph, cfg)
+            streams.append(stream)
+            dropped[name] = n_drop
+
+    imu = _imu(log_, cfg, vehicle, graph) if cfg.imu in topics else None
+    try:
+        shock = _shock(log_, cfg) if cfg.shock in topics else None
+    except InputError as exc:
+        log.warning("%s: topic %s: %s; the run is read without shock travel", log_.where, cfg.shock, exc)
+        shock = None
+    meta = {
+        "format": "rosbag",
+        "bags": [str(p) for p in log_.paths],
+        "vehicle_frame": vehicle,
+        "missing_topics": missing,
+        "dropped_repeated_frames": dropped,
+        "frames_outside_poses": {s.name: uncovered_frames(poses, s.times) for s in streams},
+        "duplicate_poses": dup_poses,
+    }
+    name = path.stem if path.is_file() else path.name
+    return Run(name=name, poses=poses, streams=streams, imu=imu, shock=shock, meta=meta)
