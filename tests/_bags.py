@@ -133,21 +133,30 @@ def bag_messages(run: Run, m: _Msgs, tf: bool = True, shock: bool = True):
     return out
 
 
+def messages(kind: str = "ros1") -> _Msgs:
+    """A message factory for a ROS1 ("ros1") or ROS2 log."""
+    ros2 = kind != "ros1"
+    return _Msgs(_typestore(ros2), ros2)
+
+
 def write_bag(run: Run, out: Path, kind: str = "ros1", split: int = 1, **opts) -> Path:
     """Write ``run`` as ``kind`` ("ros1": ``split`` files ``<name>_<i>.bag`` in the folder ``out``;
     "sqlite3" / "mcap": a ROS2 bag folder ``out``). Returns the path to open."""
-    ros2 = kind != "ros1"
-    m = _Msgs(_typestore(ros2), ros2)
-    msgs = bag_messages(run, m, **opts)
+    m = messages(kind)
+    return write_messages(m, bag_messages(run, m, **opts), out, kind, split, run.name)
+
+
+def write_messages(m: _Msgs, msgs: list, out: Path, kind: str = "ros1", split: int = 1, name: str = "run") -> Path:
+    """Write ``(topic, msgtype, receive time s, message)`` tuples (see :func:`write_bag`)."""
     t0 = 0.0005  # receive a little after the stamp (and never at time 0)
-    if not ros2:
+    if kind == "ros1":
         from rosbags.rosbag1 import Writer
 
         out.mkdir(parents=True)
         bounds = np.linspace(msgs[0][2], msgs[-1][2] + 1e-6, split + 1)
         for i in range(split):
             part = [x for x in msgs if bounds[i] <= x[2] < bounds[i + 1]] if split > 1 else msgs
-            with Writer(out / f"{run.name}_{i}.bag") as w:
+            with Writer(out / f"{name}_{i}.bag") as w:
                 conns = {}
                 for topic, msgtype, t, msg in part:
                     if topic not in conns:
