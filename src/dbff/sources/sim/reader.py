@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dbff.errors import InputError
+from dbff.sources._common import load_npy
 from dbff.geometry import EgoFrame, Trajectory
 from dbff.grid import BevGrid
 from dbff.sources.base import PointFrame, Run, SensorStream, TimeSeries
@@ -34,20 +35,8 @@ def guess(path: str | Path) -> bool:
 
 
 def _load(path: Path, mmap: bool = True, shape_tail: tuple[int, ...] | None = None, what: str = "") -> np.ndarray:
-    if not path.is_file():
-        raise InputError(f"{path}: missing file of the simulated run{f' ({what})' if what else ''}")
-    try:
-        try:
-            arr = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-        except ValueError:
-            if not mmap:
-                raise
-            arr = np.load(path, allow_pickle=False)  # an empty array cannot be memory-mapped
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: not a readable .npy array ({exc})") from exc
-    if shape_tail is not None and (arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail):
-        raise InputError(f"{path}: expected shape (N, {', '.join(map(str, shape_tail))}), got {arr.shape}")
-    return arr
+    """A run array (memory-mapped by default); errors name the file."""
+    return load_npy(path, shape_tail, what=what or "of the simulated run", mmap=mmap)
 
 
 def _series(root: Path, meta: dict, key: str) -> TimeSeries:
