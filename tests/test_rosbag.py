@@ -176,6 +176,10 @@ def test_pointcloud2_packed_rgb_and_absolute_timestamp():
     f = decode_pointcloud2(msg)
     assert f.rgb_u8.tolist() == [[255, 128, 1], [0x12, 0x34, 0x56]]
     assert f.dt_s.tolist() == [0.25, 0.0]  # absolute stamps made relative to the header's
+    big = struct.pack(">fffIfd", 1.0, 2.0, 3.0, 0x00FF8001, 0.0, 10.25) + struct.pack(">fffIfd", 0, 0, 0, 0x00123456, 0.0, 10.0)
+    g = decode_pointcloud2(SimpleNamespace(**{**vars(msg), "is_bigendian": True, "data": np.frombuffer(big, np.uint8)}))
+    np.testing.assert_array_equal(g.xyz, f.xyz)
+    assert g.rgb_u8.tolist() == f.rgb_u8.tolist() and g.dt_s.tolist() == f.dt_s.tolist()
 
 
 # ------------------------------------------------------------------------------ robustness

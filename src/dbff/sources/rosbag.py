@@ -264,7 +264,12 @@ def decode_pointcloud2(msg, point_time: bool = True, where: str = "") -> PointFr
         rows = np.lib.stride_tricks.as_strided(data, (height, width * step), (row_step, 1))
         rec = np.ascontiguousarray(rows).reshape(-1).view(dtype)
     xyz = np.stack([rec[c] for c in "xyz"], axis=1).astype(np.float32)
-    rgb = decode_packed_rgb(np.asarray(rec[rgb_name]).astype(rec[rgb_name].dtype.newbyteorder("="))) if rgb_name else None
+    rgb = None
+    if rgb_name:
+        col = np.ascontiguousarray(rec[rgb_name])
+        # The colour's bits as a native uint32 (a float conversion could alter them).
+        bits = col.view(order + "u4") if col.dtype.itemsize == 4 else col
+        rgb = decode_packed_rgb(bits.astype(np.uint32))
     dt = None
     if time_name:
         raw = np.asarray(rec[time_name], dtype=np.float64)
