@@ -256,6 +256,18 @@ def test_repeated_stamps_dropped_backwards_ones_named(tmp_path):
     assert len(got.streams[0].frame(3)) == 0 and got.streams[0].frame(3).rgb_u8.shape == (0, 3)
 
 
+def test_cloud_in_the_vehicle_frame_needs_no_transform(tmp_path):
+    def vehicle_frame(m, msgs):  # no /tf_static; the LiDAR publishes in the odometry's child frame
+        for x in msgs:
+            if x[0] == "/velodyne_1/velodyne_points":
+                x[3].header.frame_id = "/base_link"  # ROS1's optional leading slash
+        return [x for x in msgs if x[0] not in ("/tf_static", "/deep_cloud")]
+
+    got = open_run(_small_log(tmp_path, edit=vehicle_frame))
+    assert [s.name for s in got.streams] == ["velodyne_0"] and got.imu is None
+    np.testing.assert_array_equal(got.streams[0].T_vehicle_sensor, np.eye(4))
+
+
 def test_missing_rosbags_names_the_extra(tmp_path, monkeypatch):
     import sys
 
