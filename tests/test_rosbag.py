@@ -111,12 +111,15 @@ def test_frames_without_tf_need_the_config_and_an_inverted_one_fails(tmp_path, s
         assert_same_maps(expected, _maps(open_run(path, extrinsics=wrong)), mask_frac=1e-3, height_atol=1e-4, rgb_frac=1e-3)
 
 
-def test_bare_mcap_file_and_pickled_loaders(tmp_path, synth):
+@pytest.mark.parametrize("kind,suffix", [("mcap", "mcap"), ("sqlite3", "db3")])
+def test_bare_storage_file_and_pickled_loaders(tmp_path, synth, kind, suffix):
     run, _ = synth
-    folder = write_bag(run, tmp_path / "run", "mcap")
-    (mcap,) = folder.glob("*.mcap")
-    assert guess_source(mcap).name == "rosbag"
-    got = open_run(mcap)
+    folder = write_bag(run, tmp_path / "run", kind)
+    (file,) = folder.glob(f"*.{suffix}")  # without its metadata.yaml: definitions from the file itself
+    (folder / "metadata.yaml").unlink()
+    assert guess_source(file).name == "rosbag"
+    got = open_run(file)
+    assert got.shock is not None
     stream = got.streams[1]
     copy = pickle.loads(pickle.dumps(stream))  # e.g. shipped to a worker: reopens the log there
     np.testing.assert_array_equal(copy.frame(5).xyz, stream.frame(5).xyz)

@@ -81,4 +81,4 @@ register("sim", "dbff's built-in off-road world (a folder written by `dbff simul
 register("tartandrive", "TartanDrive 2.0 processed run folder (kitti/all_topics/<run>/)", "dbff.sources.tartandrive")
 register("kitti", "KITTI odometry sequence folder (sequences/NN/ with velodyne/, calib.txt, times.txt)", "dbff.sources.kitti")
 register("folder", "plain folder: poses.txt/.csv + clouds/ with .npy/.ply/.pcd per frame", "dbff.sources.folder")
-register("rosbag", "ROS log: a .bag, a folder of .bag files, a ROS2 bag folder or a .mcap (pip install 'dbff[ros]')", "dbff.sources.rosbag")
+register("rosbag", "ROS log: a .bag, a folder of .bag files, a ROS2 bag folder, a .mcap or .db3 (pip install 'dbff[ros]')", "dbff.sources.rosbag")

@@ -3,7 +3,7 @@
 
 Accepted paths: one ``.bag``; a folder of ``.bag`` files (TartanDrive splits a run into
 ``<name>_<i>.bag``; they are read as one log, messages merged by time); a ROS2 bag folder (holding
-``metadata.yaml``); one ``.mcap`` file.
+``metadata.yaml``); one ROS2 storage file (``.mcap`` or ``.db3``).
 
 Topics (defaults: TartanDrive 2.0, REFERENCE.md section 2; every one overridable in
 :class:`RosbagConfig`, an empty string switches one off):
@@ -125,7 +125,7 @@ class RosbagConfig:
 
 def bag_paths(path: Path) -> list[Path]:
     """The files/folders ``rosbags`` opens for ``path`` (see the module docstring)."""
-    if path.is_file() and path.suffix in (".bag", ".mcap"):
+    if path.is_file() and path.suffix in (".bag", ".mcap", ".db3"):
         return [path]
     if path.is_dir():
         if (path / "metadata.yaml").is_file():
@@ -133,11 +133,11 @@ def bag_paths(path: Path) -> list[Path]:
         bags = sorted(path.glob("*.bag"))
         if bags:
             return bags
-    raise InputError(f"{path}: not a ROS log (a .bag, a folder of .bag files, a ROS2 bag folder or a .mcap)")
+    raise InputError(f"{path}: not a ROS log (a .bag, a folder of .bag files, a ROS2 bag folder, a .mcap or a .db3)")
 
 
 def guess(path: str | Path) -> bool:
-    """True for a ``.bag`` or ``.mcap`` file, a ROS2 bag folder or a folder holding ``.bag`` files."""
+    """True for a ``.bag``, ``.mcap`` or ``.db3`` file, a ROS2 bag folder or a folder holding ``.bag`` files."""
     try:
         bag_paths(Path(path))
     except InputError:
