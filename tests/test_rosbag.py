@@ -207,6 +207,16 @@ def test_truncated_and_corrupt_bags_name_the_file(tmp_path):
     bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 8)
     with pytest.raises(InputError, match=r"run_0.bag: not a readable ROS bag"):
         open_run(folder)
+    # A damaged message inside an intact split run: the error names the bag file and the topic.
+    folder = write_bag(make_run(duration_s=1.0, n_stereo=50, n_lidar=50, with_truth=False), tmp_path / "split", split=2)
+    bag = folder / "synth_1.bag"
+    data = bytearray(bag.read_bytes())
+    at = data.rfind(b"\x0a\x00\x00\x00velodyne_1")  # a cloud's frame_id, length-prefixed
+    data[at:at + 4] = b"\xff\xff\xff\x00"
+    bag.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"split/synth_1.bag: topic /velodyne_1/velodyne_points message \d+ "
+                                         r"\(sensor_msgs/msg/PointCloud2\) does not decode"):
+        open_run(folder)
     (tmp_path / "x.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
     with pytest.raises(InputError, match=r"x.mcap: not a readable ROS bag"):
         open_run(tmp_path / "x.mcap")

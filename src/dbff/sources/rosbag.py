@@ -52,6 +52,7 @@ and reopen it after pickling, so a Run can be shipped to workers.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 from collections import deque
@@ -175,12 +176,26 @@ class _Log:
         """``(receive time ns, message)`` of one topic in receive order; read errors name the file."""
         conns = self.connections(topic)
         reader = self.reader()
-        try:
-            for conn, t_ns, raw in reader.messages(connections=conns):
-                yield t_ns, reader.deserialize(raw, conn.msgtype)
-        except Exception as exc:  # rosbags raises its own error types (and struct/zlib ones) on bad data
-            raise InputError(f"{self.where}: cannot read topic {topic} ({type(exc).__name__}: {exc}); "
-                             "the bag is truncated or corrupt") from exc
+        stream = reader.messages(connections=conns)
+        for k in itertools.count():
+            try:
+                conn, t_ns, raw = next(stream)
+            except StopIteration:
+                return
+            except Exception as exc:  # rosbags raises its own error types (and struct/zlib ones) on bad data
+                raise InputError(f"{self.where}: cannot read topic {topic} after {k} messages "
+                                 f"({type(exc).__name__}: {exc}); the log is truncated or corrupt") from exc
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:
+                raise InputError(f"{self._file(conn)}: topic {topic} message {k} ({conn.msgtype}) does not decode "
+                                 f"({type(exc).__name__}: {exc}); the log is corrupt") from exc
+            yield t_ns, msg
+
+    def _file(self, conn) -> str:
+        """The file a connection belongs to (split ROS1 runs), else the log."""
+        path = getattr(getattr(conn, "owner", None), "path", None)
+        return str(path) if path is not None else self.where
 
     def message_at(self, topic: str, t_ns: int, nth: int):
         """The ``nth`` message of ``topic`` received at ``t_ns``."""
@@ -189,10 +204,14 @@ class _Log:
             try:
                 got = [(c, raw) for c, _, raw in reader.messages(connections=self.connections(topic), start=t_ns, stop=t_ns + 1)]
                 conn, raw = got[nth]
+            except Exception as exc:
+                raise InputError(f"{self.where}: cannot read the message of topic {topic} received at {t_ns} ns "
+                                 f"({type(exc).__name__}: {exc}); the log is truncated or corrupt") from exc
+            try:
                 return reader.deserialize(raw, conn.msgtype)
             except Exception as exc:
-                raise InputError(f"{self.where}: cannot read the message of topic {topic} at {t_ns} ns "
-                                 f"({type(exc).__name__}: {exc})") from exc
+                raise InputError(f"{self._file(conn)}: topic {topic} message received at {t_ns} ns does not decode "
+                                 f"({type(exc).__name__}: {exc}); the log is corrupt") from exc
 
 
 def _open_reader(paths: list[Path]):
