@@ -128,7 +128,8 @@ def bag_messages(run: Run, m: _Msgs, tf: bool = True, shock: bool = True):
     if shock:
         S = m.T[SHOCK_TYPE]
         for k, t in enumerate(np.arange(run.poses.t[0], run.poses.t[-1], 0.02)):
-            out.append(("/shock_pos", SHOCK_TYPE, float(t) + 0.002, S(front_left=1.0 + k, front_right=2.0, rear_left=3.0, rear_right=4.0)))
+            shock = S(front_left=1.0 + k, front_right=2.0, rear_left=3.0, rear_right=4.0)
+            out.append(("/shock_pos", SHOCK_TYPE, float(t) + 0.002, shock))
     out.sort(key=lambda x: x[2])
     return out
 

@@ -252,7 +252,8 @@ def test_repeated_stamps_dropped_backwards_ones_named(tmp_path):
             if x[0] == "/deep_cloud":
                 if k == 4:
                     c = x[3]
-                    x = (x[0], x[1], x[2], m.cloud(0.2, c.header.frame_id, np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), None))
+                    cloud = m.cloud(0.2, c.header.frame_id, np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), None)
+                    x = (x[0], x[1], x[2], cloud)
                 k += 1
             out.append(x)
         return out
