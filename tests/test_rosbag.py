@@ -163,6 +163,8 @@ def test_pointcloud2_big_endian_padded_rows_and_livox_time():
     short = SimpleNamespace(**{**vars(msg), "data": msg.data[:-10]})
     with pytest.raises(InputError, match="too few for 2 x 2 points"):
         decode_pointcloud2(short, where="x.bag: topic /livox/lidar")
+    with pytest.raises(InputError, match="do not fit point_step 20"):
+        decode_pointcloud2(SimpleNamespace(**{**vars(msg), "point_step": 20}))
     nox = SimpleNamespace(**{**vars(msg), "fields": msg.fields[1:]})
     with pytest.raises(InputError, match="no x field"):
         decode_pointcloud2(nox)

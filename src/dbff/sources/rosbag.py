@@ -268,7 +268,11 @@ def decode_pointcloud2(msg, point_time: bool = True, where: str = "") -> PointFr
     if time_name:
         want(time_name)
     step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
-    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    try:
+        dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    except ValueError as exc:  # a field that overlaps the next point
+        table = ", ".join(f"{n}@{o}" for n, o in zip(names, offsets))
+        raise InputError(f"{where}: PointCloud2 fields ({table}) do not fit point_step {step} ({exc})") from exc
     data = np.asarray(msg.data, dtype=np.uint8)
     n = width * height
     row_step = int(msg.row_step) if height > 1 else width * step
