@@ -45,9 +45,12 @@ error naming the topic and the message index.
 
 Laziness and memory: opening a run reads every message of the cloud topics once (one sequential pass
 over the log: header stamps and frame ids only, clouds are not kept) and all odometry, IMU, shock and
-tf messages (small). A frame is decoded on demand by reading the message again at its receive time
-(the readers' time index makes that a seek, not a scan). Loaders keep one reader open per process
-and reopen it after pickling, so a Run can be shipped to workers.
+tf messages (small). A frame is decoded on demand by reading the message again at its receive time:
+ROS1 bags, sqlite3 and indexed mcap files seek to it through their time index (one chunk is
+decompressed, about 4 ms for a 60k-point cloud); an mcap written without a summary section is
+scanned from its start on each load (re-index it, e.g. ``mcap recover``). Memory: one decompressed
+chunk plus the decoded cloud. Loaders keep one reader open per process (loads are serialised by a
+lock) and reopen it after pickling, so a Run can be shipped to workers.
 """
 
 from __future__ import annotations
