@@ -140,14 +140,16 @@ def messages(kind: str = "ros1") -> _Msgs:
     return _Msgs(_typestore(ros2), ros2)
 
 
-def write_bag(run: Run, out: Path, kind: str = "ros1", split: int = 1, **opts) -> Path:
-    """Write ``run`` as ``kind`` ("ros1": ``split`` files ``<name>_<i>.bag`` in the folder ``out``;
-    "sqlite3" / "mcap": a ROS2 bag folder ``out``). Returns the path to open."""
+def write_bag(run: Run, out: Path, kind: str = "ros1", split: int = 1, compression: str | None = None, **opts) -> Path:
+    """Write ``run`` as ``kind`` ("ros1": ``split`` files ``<name>_<i>.bag`` in the folder ``out``,
+    chunks compressed with ``compression`` "lz4" or "bz2" if given; "sqlite3" / "mcap": a ROS2 bag
+    folder ``out``). Returns the path to open."""
     m = messages(kind)
-    return write_messages(m, bag_messages(run, m, **opts), out, kind, split, run.name)
+    return write_messages(m, bag_messages(run, m, **opts), out, kind, split, run.name, compression)
 
 
-def write_messages(m: _Msgs, msgs: list, out: Path, kind: str = "ros1", split: int = 1, name: str = "run") -> Path:
+def write_messages(m: _Msgs, msgs: list, out: Path, kind: str = "ros1", split: int = 1, name: str = "run",
+                   compression: str | None = None) -> Path:
     """Write ``(topic, msgtype, receive time s, message)`` tuples (see :func:`write_bag`)."""
     t0 = 0.0005  # receive a little after the stamp (and never at time 0)
     if kind == "ros1":
@@ -157,7 +159,10 @@ def write_messages(m: _Msgs, msgs: list, out: Path, kind: str = "ros1", split: i
         bounds = np.linspace(msgs[0][2], msgs[-1][2] + 1e-6, split + 1)
         for i in range(split):
             part = [x for x in msgs if bounds[i] <= x[2] < bounds[i + 1]] if split > 1 else msgs
-            with Writer(out / f"{name}_{i}.bag") as w:
+            w = Writer(out / f"{name}_{i}.bag")
+            if compression:
+                w.set_compression(Writer.CompressionFormat[compression.upper()])
+            with w:
                 conns = {}
                 for topic, msgtype, t, msg in part:
                     if topic not in conns:

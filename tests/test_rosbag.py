@@ -76,8 +76,11 @@ def test_round_trip(tmp_path, synth, kind, split):
 
 
 def test_generate_through_the_store_matches_the_original(tmp_path, synth):
+    # Through fusion.generate and the store, from a split, lz4-compressed ROS1 run.
     run, _ = synth
-    got = open_run(write_bag(run, tmp_path / "run", "ros1", split=2))
+    folder = write_bag(run, tmp_path / "run", "ros1", split=2, compression="lz4")
+    assert b"compression=lz4" in (folder / "synth_0.bag").read_bytes()  # chunk headers say so
+    got = open_run(folder)
     stores = {}
     for name, r in (("orig", run), ("read", got)):
         generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), FUSION, progress=False)
