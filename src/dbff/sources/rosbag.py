@@ -320,7 +320,8 @@ def _static_tree(log_: _Log, topic: str) -> dict[str, list[tuple[str, np.ndarray
         for tr in msg.transforms:
             parent, child = _frame(tr.header.frame_id), _frame(tr.child_frame_id)
             r, q = tr.transform.translation, tr.transform.rotation
-            T = T_from_xyz_quat(np.array([r.x, r.y, r.z]), np.array([q.x, q.y, q.z, q.w]))
+            quat = np.array([q.x, q.y, q.z, q.w])
+            T = T_from_xyz_quat(np.array([r.x, r.y, r.z]), quat / np.linalg.norm(quat))
             graph.setdefault(parent, []).append((child, T))
             graph.setdefault(child, []).append((parent, invert_T(T)))
     return graph
@@ -345,7 +346,8 @@ def _T_vehicle(frame: str, vehicle: str, graph: dict, cfg: RosbagConfig, topic: 
             return e.T_vehicle_frame()
     raise InputError(
         f"{where}: topic {topic} is in frame {frame!r}, which {cfg.tf_static or '/tf_static'} does not link to the "
-        f"vehicle frame {vehicle!r} (the odometry's child_frame_id) and rosbag.extrinsics does not give"
+        f"vehicle frame {vehicle!r} (the odometry's child_frame_id); give its mounting in rosbag.extrinsics "
+        f"(frame: {frame}, xyz_m, quat_xyzw)"
     )
 
 
