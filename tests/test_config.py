@@ -62,3 +62,15 @@ def test_presets_and_grid_section(tmp_path):
         load_config(BevGrid, "nope")
     with pytest.raises(InputError, match=r"not a whole number of cells of res_m=0.07"):
         load_config(BevGrid, f, ["res_m=0.07"], section="grid")
+
+
+def test_atomic_writes_get_normal_permissions(tmp_path):
+    import os
+
+    from dbff.config import atomic_write_text
+
+    atomic_write_text(tmp_path / "a.txt", "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~mask
+    assert not list(tmp_path.glob(".a.txt.*")), "no temporary file left behind"

@@ -186,11 +186,25 @@ def load_config(cls: type[T], preset: str | Path | None = None, overrides: list[
     return from_dict(cls, data)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_temp(path: Path, suffix: str = "") -> tuple[int, str]:
+    """A temporary file beside ``path`` (for write-then-rename), with the permissions a plain
+    ``open()`` would give (mkstemp's are owner-only)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{Path(path).name}.", suffix=suffix, dir=Path(path).parent)
+    os.fchmod(fd, 0o666 & ~_umask())
+    return fd, tmp
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write a text file atomically (temp file in the same folder, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    fd, tmp = atomic_temp(path)
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)

@@ -190,12 +190,13 @@ def _observed_fraction(mask) -> float | None:
 
 def _save(fig, path: Path) -> Path:
     import os
-    import tempfile
+
+    from dbff.config import atomic_temp
 
     plt = _plt()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    fd, tmp = atomic_temp(path, suffix=".png")
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=120)
