@@ -16,6 +16,7 @@ from dbff.sources.base import Run
 
 SHOCK_MSGDEF = "float32 front_left\nfloat32 front_right\nfloat32 rear_left\nfloat32 rear_right\n"
 SHOCK_TYPE = "racepak/msg/rp_shock_sensors"
+WHEEL_TYPE = "racepak/msg/rp_wheel_encoders"
 
 VEHICLE = "base_link"
 T_VEH_HEAD = make_T(Rotation.from_euler("zyx", [0.1, -0.05, 0.02]), np.array([0.2, 0.0, 1.0]))
@@ -30,6 +31,7 @@ def _typestore(ros2: bool):
 
     ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
     ts.register(get_types_from_msg(SHOCK_MSGDEF, SHOCK_TYPE))
+    ts.register(get_types_from_msg(SHOCK_MSGDEF, WHEEL_TYPE))  # same four corners, in rpm
     if "tf2_msgs/msg/TFMessage" not in ts.types:  # not in rosbags' Noetic store
         ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms\n", "tf2_msgs/msg/TFMessage"))
     return ts
@@ -130,6 +132,8 @@ def bag_messages(run: Run, m: _Msgs, tf: bool = True, shock: bool = True):
         for k, t in enumerate(np.arange(run.poses.t[0], run.poses.t[-1], 0.02)):
             shock = S(front_left=1.0 + k, front_right=2.0, rear_left=3.0, rear_right=4.0)
             out.append(("/shock_pos", SHOCK_TYPE, float(t) + 0.002, shock))
+            wheel = m.T[WHEEL_TYPE](front_left=60.0, front_right=60.0, rear_left=120.0, rear_right=0.0)
+            out.append(("/wheel_rpm", WHEEL_TYPE, float(t) + 0.003, wheel))
     out.sort(key=lambda x: x[2])
     return out
 

@@ -72,6 +72,9 @@ def test_round_trip(tmp_path, synth, kind, split):
     np.testing.assert_allclose(got.imu.values[0], [0, 0, 0.1, 0, 0, 9.81], atol=1e-12)
     assert got.shock.columns == ("FL", "FR", "RL", "RR")
     np.testing.assert_array_equal(got.shock.values[:2], [[1, 2, 3, 4], [2, 2, 3, 4]])
+    assert got.wheel_speed is None  # no wheel radius given
+    wheel = open_run(path, wheel_radius_m=0.5).wheel_speed.values[0]
+    np.testing.assert_allclose(wheel, [np.pi, np.pi, 2 * np.pi, 0.0])  # 60 rpm at r = 0.5 m: pi m/s
     assert_same_maps(expected, _maps(got), height_atol=1e-5)
 
 
@@ -230,7 +233,7 @@ def test_truncated_and_corrupt_bags_name_the_file(tmp_path):
 def test_missing_topics_are_named_with_the_topics_present(tmp_path):
     path = _small_log(tmp_path, "sqlite3")
     with pytest.raises(InputError, match=r"missing odometry topic '/odom' \(required\); topics present: /deep_cloud, "
-                                         r"/integrated_to_init, /multisense/imu/imu_data"):
+                                         r"/integrated_to_init, /multisense/imu/imu_data, /shock_pos, /tf_static"):
         open_run(path, odometry="/odom")
     with pytest.raises(InputError, match=r"none of the cloud topics /a, /b is in the log; topics present: /deep_cloud"):
         open_run(path, stereo="/a", velodyne_0="/b", velodyne_1="", livox="")

@@ -24,8 +24,10 @@ rosbag:
   odometry: /integrated_to_init
   imu: /multisense/imu/imu_data
   shock: /shock_pos
+  wheel_rpm: /wheel_rpm
   tf_static: /tf_static
   extrinsics: []
   point_time: true
   max_gap_s: 0.5
   shock_scale_m: 1.0
+  wheel_radius_m: null

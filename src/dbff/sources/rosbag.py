@@ -15,12 +15,14 @@ Topics (defaults: TartanDrive 2.0, REFERENCE.md section 2; every one overridable
     /integrated_to_init            nav_msgs/Odometry (required)        -> Run.poses
     /multisense/imu/imu_data       sensor_msgs/Imu (optional)          -> Run.imu
     /shock_pos                     racepak/rp_shock_sensors (optional) -> Run.shock
+    /wheel_rpm                     racepak/rp_wheel_encoders (optional) -> Run.wheel_speed, given a
+                                   wheel radius
     /tf_static                     tf2_msgs/TFMessage (optional)       -> sensor extrinsics
 
 Message types come from the definitions stored in the log (ROS1 connection records, ROS2/mcap
-schemas), so TartanDrive's own ``racepak/rp_shock_sensors`` (no header: stamped with the bag's
-receive time; fields ``front_left front_right rear_left rear_right``, or else its first four
-numeric fields in that order) needs no ROS package. A log without stored definitions falls back to
+schemas), so TartanDrive's own racepak messages (no header: stamped with the bag's receive time;
+fields ``front_left front_right rear_left rear_right``, or else the first four numeric fields in
+that order) need no ROS package. A log without stored definitions falls back to
 the standard ROS1 Noetic / ROS2 Humble types.
 
 PointCloud2 is decoded from its field table (name, offset, datatype, count), ``point_step``,
@@ -113,6 +115,7 @@ class RosbagConfig:
     """nav_msgs/Odometry topic used as the run's (estimated) poses (required)."""
     imu: str = "/multisense/imu/imu_data"
     shock: str = "/shock_pos"
+    wheel_rpm: str = "/wheel_rpm"
     tf_static: str = "/tf_static"
     extrinsics: tuple[FrameExtrinsic, ...] = ()
     """Mountings of frames ``/tf_static`` does not link to the odometry's child frame."""
@@ -122,6 +125,8 @@ class RosbagConfig:
     """Longest pose gap (s) interpolated across; frames inside longer gaps are skipped and counted."""
     shock_scale_m: float = 1.0
     """Multiplies shock values to give metres (TartanDrive does not state the unit)."""
+    wheel_radius_m: float | None = None
+    """Wheel radius (m) turning ``wheel_rpm`` into m/s; None leaves ``Run.wheel_speed`` empty."""
 
 
 # ------------------------------------------------------------------------------------ the log
@@ -430,26 +435,28 @@ def _imu(log_: _Log, cfg: RosbagConfig, vehicle: str, graph: dict) -> TimeSeries
     return TimeSeries(t_arr[keep], vals, ("wx", "wy", "wz", "ax", "ay", "az"), "rad/s, m/s^2")
 
 
-def _shock_values(msg) -> tuple[float, float, float, float]:
+def _corner_values(msg) -> tuple[float, float, float, float]:
+    """FL FR RL RR of a racepak message."""
     names = ("front_left", "front_right", "rear_left", "rear_right")
     if all(hasattr(msg, n) for n in names):
         return tuple(float(getattr(msg, n)) for n in names)
     numeric = [v for k, v in vars(msg).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
     if len(numeric) < 4:
-        raise InputError(f"shock message {type(msg).__name__} has fewer than 4 numeric fields")
+        raise InputError(f"message {type(msg).__name__} has fewer than 4 numeric fields")
     return tuple(float(v) for v in numeric[:4])
 
 
-def _shock(log_: _Log, cfg: RosbagConfig) -> TimeSeries | None:
+def _corners(log_: _Log, topic: str, scale: float, unit: str) -> TimeSeries | None:
+    """A racepak four-corner series (shock travel, wheel rpm) times ``scale``."""
     t, v = [], []
-    for t_ns, m in log_.messages(cfg.shock):  # no header: receive time
+    for t_ns, m in log_.messages(topic):  # no header: receive time
         t.append(1e-9 * t_ns)
-        v.append(_shock_values(m))
+        v.append(_corner_values(m))
     if not t:
         return None
     t_arr = np.asarray(t, dtype=np.float64)
-    keep = _keep_increasing(t_arr, f"{log_.where}: topic {cfg.shock} receive times")
-    return TimeSeries(t_arr[keep], np.asarray(v)[keep] * cfg.shock_scale_m, ("FL", "FR", "RL", "RR"), "m")
+    keep = _keep_increasing(t_arr, f"{log_.where}: topic {topic} receive times")
+    return TimeSeries(t_arr[keep], np.asarray(v)[keep] * scale, ("FL", "FR", "RL", "RR"), unit)
 
 
 def open_run(path: str | Path, config: RosbagConfig | None = None, **options) -> Run:
@@ -481,11 +488,16 @@ def open_run(path: str | Path, config: RosbagConfig | None = None, **options) ->
             dropped[name] = n_drop
 
     imu = _imu(log_, cfg, vehicle, graph) if cfg.imu in topics else None
-    try:
-        shock = _shock(log_, cfg) if cfg.shock in topics else None
-    except InputError as exc:
-        log.warning("%s: topic %s: %s; the run is read without shock travel", log_.where, cfg.shock, exc)
-        shock = None
+    series = {"shock": None, "wheel_speed": None}
+    wanted_series = {"shock": (cfg.shock, cfg.shock_scale_m, "m")}
+    if cfg.wheel_radius_m is not None:
+        wanted_series["wheel_speed"] = (cfg.wheel_rpm, 2.0 * np.pi * cfg.wheel_radius_m / 60.0, "m/s")
+    for field_name, (topic, scale, unit) in wanted_series.items():
+        if topic in topics:
+            try:
+                series[field_name] = _corners(log_, topic, scale, unit)
+            except InputError as exc:
+                log.warning("%s: topic %s: %s; the run is read without %s", log_.where, topic, exc, field_name)
     meta = {
         "format": "rosbag",
         "bags": [str(p) for p in log_.paths],
@@ -496,4 +508,5 @@ def open_run(path: str | Path, config: RosbagConfig | None = None, **options) ->
         "duplicate_poses": dup_poses,
     }
     name = path.stem if path.is_file() else path.name
-    return Run(name=name, poses=poses, streams=streams, imu=imu, shock=shock, meta=meta)
+    return Run(name=name, poses=poses, streams=streams, imu=imu, shock=series["shock"],
+               wheel_speed=series["wheel_speed"], meta=meta)
