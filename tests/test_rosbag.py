@@ -191,6 +191,9 @@ def test_pointcloud2_packed_rgb_and_absolute_timestamp():
     g = decode_pointcloud2(SimpleNamespace(**{**vars(msg), "is_bigendian": True, "data": np.frombuffer(big, np.uint8)}))
     np.testing.assert_array_equal(g.xyz, f.xyz)
     assert g.rgb_u8.tolist() == f.rgb_u8.tolist() and g.dt_s.tolist() == f.dt_s.tolist()
+    ns = struct.pack("<fffIfd", 1.0, 2.0, 3.0, 0, 0.0, 10.25e9) * 2  # nanoseconds in a float field
+    with pytest.raises(InputError, match="per-point time field 'timestamp' is up to 1.03e\\+10 s from the header"):
+        decode_pointcloud2(SimpleNamespace(**{**vars(msg), "data": np.frombuffer(ns, np.uint8)}))
 
 
 # ------------------------------------------------------------------------------ robustness

@@ -29,10 +29,12 @@ PointCloud2 is decoded from its field table (name, offset, datatype, count), ``p
 ``row_step``, ``height x width`` and ``is_bigendian``: x y z float32 or float64, ``rgb`` (or
 ``rgba``) packed PCL-style (``0x00RRGGBB`` bits of a float32), padding and other fields skipped,
 NaN points kept (the mapper counts them). Per-point time, where a cloud has one of the fields
-``time``, ``t``, ``offset_time``, ``timestamp`` (first found), becomes ``PointFrame.dt_s`` relative
-to the header stamp: float fields are seconds and integer fields nanoseconds, relative to the header
+``time``, ``t``, ``offset_time``, ``timestamp`` (first found), becomes ``PointFrame.dt_s`` (s from
+the header stamp): float fields are seconds and integer fields nanoseconds, relative to the header
 stamp (velodyne_pointcloud ``time`` float32 s; Ouster ``t`` uint32 ns; Livox ``offset_time`` uint32
-ns), except ``timestamp``, which holds absolute stamps (float s or integer ns; Hesai, Livox driver 2).
+ns), except ``timestamp``, which holds absolute stamps (float s or integer ns, as Hesai's driver).
+Offsets beyond ``MAX_POINT_DT_S`` mean the unit was misread: an error (``point_time: false`` reads
+such clouds without per-point time).
 
 Each cloud topic is placed by its ``header.frame_id``: identity when it is the odometry's
 ``child_frame_id`` (the vehicle frame); else the chain of ``/tf_static`` transforms linking it to
@@ -78,6 +80,9 @@ CLOUD_STREAMS: dict[str, SensorKind] = {"stereo": "stereo", "velodyne_0": "lidar
 
 TIME_FIELDS = ("time", "t", "offset_time", "timestamp")
 """Per-point time fields looked for, in this order (units: see the module docstring)."""
+
+MAX_POINT_DT_S = 10.0
+"""Largest plausible per-point offset (s) from the header stamp (sweeps last ~0.1 s)."""
 
 _PC2_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 """sensor_msgs/PointField datatype -> numpy type (INT8 ... FLOAT64)."""
@@ -310,6 +315,10 @@ def decode_pointcloud2(msg, point_time: bool = True, where: str = "") -> PointFr
             dt = (raw * scale - stamp).astype(np.float32)
         else:
             dt = (raw * scale).astype(np.float32)
+        worst = float(np.nanmax(np.abs(dt))) if dt.size else 0.0
+        if worst > MAX_POINT_DT_S:
+            raise InputError(f"{where}: per-point time field {time_name!r} is up to {worst:.3g} s from the header "
+                             "stamp; its unit is not understood (set rosbag.point_time: false to ignore it)")
     return PointFrame(_stamp(msg.header), xyz, rgb, dt)
 
 
@@ -435,23 +444,25 @@ def _imu(log_: _Log, cfg: RosbagConfig, vehicle: str, graph: dict) -> TimeSeries
     return TimeSeries(t_arr[keep], vals, ("wx", "wy", "wz", "ax", "ay", "az"), "rad/s, m/s^2")
 
 
-def _corner_values(msg) -> tuple[float, float, float, float]:
-    """FL FR RL RR of a racepak message."""
+def _corner_values(msg) -> tuple[float, float, float, float] | None:
+    """FL FR RL RR of a racepak message, or None when it has no four numeric fields."""
     names = ("front_left", "front_right", "rear_left", "rear_right")
     if all(hasattr(msg, n) for n in names):
         return tuple(float(getattr(msg, n)) for n in names)
     numeric = [v for k, v in vars(msg).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
-    if len(numeric) < 4:
-        raise InputError(f"message {type(msg).__name__} has fewer than 4 numeric fields")
-    return tuple(float(v) for v in numeric[:4])
+    return tuple(float(v) for v in numeric[:4]) if len(numeric) >= 4 else None
 
 
 def _corners(log_: _Log, topic: str, scale: float, unit: str) -> TimeSeries | None:
     """A racepak four-corner series (shock travel, wheel rpm) times ``scale``."""
     t, v = [], []
     for t_ns, m in log_.messages(topic):  # no header: receive time
+        values = _corner_values(m)
+        if values is None:
+            log.warning("%s: topic %s: %s has no four numeric fields; left out", log_.where, topic, type(m).__name__)
+            return None
         t.append(1e-9 * t_ns)
-        v.append(_corner_values(m))
+        v.append(values)
     if not t:
         return None
     t_arr = np.asarray(t, dtype=np.float64)
@@ -494,10 +505,7 @@ def open_run(path: str | Path, config: RosbagConfig | None = None, **options) ->
         wanted_series["wheel_speed"] = (cfg.wheel_rpm, 2.0 * np.pi * cfg.wheel_radius_m / 60.0, "m/s")
     for field_name, (topic, scale, unit) in wanted_series.items():
         if topic in topics:
-            try:
-                series[field_name] = _corners(log_, topic, scale, unit)
-            except InputError as exc:
-                log.warning("%s: topic %s: %s; the run is read without %s", log_.where, topic, exc, field_name)
+            series[field_name] = _corners(log_, topic, scale, unit)
     meta = {
         "format": "rosbag",
         "bags": [str(p) for p in log_.paths],
