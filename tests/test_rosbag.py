@@ -118,7 +118,7 @@ def test_frames_without_tf_need_the_config_and_an_inverted_one_fails(tmp_path, s
 
 
 @pytest.mark.parametrize("kind,suffix", [("mcap", "mcap"), ("sqlite3", "db3")])
-def test_bare_storage_file_and_pickled_loaders(tmp_path, synth, kind, suffix):
+def test_bare_storage_file_and_pickled_loaders(tmp_path, monkeypatch, synth, kind, suffix):
     run, _ = synth
     folder = write_bag(run, tmp_path / "run", kind)
     (file,) = folder.glob(f"*.{suffix}")  # without its metadata.yaml: definitions from the file itself
@@ -129,6 +129,13 @@ def test_bare_storage_file_and_pickled_loaders(tmp_path, synth, kind, suffix):
     stream = got.streams[1]
     copy = pickle.loads(pickle.dumps(stream))  # e.g. shipped to a worker: reopens the log there
     np.testing.assert_array_equal(copy.frame(5).xyz, stream.frame(5).xyz)
+    assert copy.loader.log._reader is not stream.loader.log._reader
+    # In a forked worker (another pid) the inherited reader, whose file offsets the parent shares,
+    # is replaced by the worker's own.
+    inherited = stream.loader.log._reader
+    monkeypatch.setattr("os.getpid", lambda: -1)
+    stream.frame(0)
+    assert stream.loader.log._reader is not inherited
 
 
 # ----------------------------------------------------------------------------- PointCloud2

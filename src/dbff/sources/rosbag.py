@@ -54,13 +54,14 @@ ROS1 bags, sqlite3 and indexed mcap files seek to it through their time index (o
 decompressed, about 4 ms for a 60k-point cloud); an mcap written without a summary section is
 scanned from its start on each load (re-index it, e.g. ``mcap recover``). Memory: one decompressed
 chunk plus the decoded cloud. Loaders keep one reader open per process (loads are serialised by a
-lock) and reopen it after pickling, so a Run can be shipped to workers.
+lock; a forked or unpickled copy opens its own), so a Run can be shipped to workers.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
+import os
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -165,6 +166,7 @@ class _Log:
     def __init__(self, paths: list[Path]) -> None:
         self.paths = paths
         self._reader = None
+        self._pid = 0
         self._lock = threading.Lock()
 
     def __getstate__(self) -> dict:
@@ -178,8 +180,9 @@ class _Log:
         return str(self.paths[0]) if len(self.paths) == 1 else f"{self.paths[0].parent} ({len(self.paths)} bags)"
 
     def reader(self):
-        if self._reader is None:
-            self._reader = _open_reader(self.paths)
+        # A forked worker must not share the parent's file offsets: it opens its own reader.
+        if self._reader is None or self._pid != os.getpid():
+            self._reader, self._pid = _open_reader(self.paths), os.getpid()
         return self._reader
 
     def connections(self, topic: str) -> list:
