@@ -448,8 +448,8 @@ def test_guesses_are_specific(tmp_path, synth):
         accepted = [s for s, src in sources().items() if src.guess(path)]
         assert accepted == [name], (name, accepted)
     assert not any(src.guess(tmp_path) for src in sources().values())
-    with pytest.raises(InputError, match="known sources: folder, kitti, sim, tartandrive"):
-        get_source("rosbag")
+    with pytest.raises(InputError, match="known sources: folder, kitti, rosbag, sim, tartandrive"):
+        get_source("nope")
     with pytest.raises(InputError, match="cannot tell which format"):
         guess_source(tmp_path)
 
