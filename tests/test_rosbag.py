@@ -15,13 +15,12 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from _bags import CLOUD_TOPICS, bag_messages, messages, write_bag, write_messages  # noqa: E402
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run  # noqa: E402
-from test_sources import assert_same_maps  # noqa: E402
+from test_sources import assert_same_generation, assert_same_maps  # noqa: E402
 from dbff.errors import InputError, MissingDependencyError  # noqa: E402
 from dbff.fusion import FusionConfig, PairBuilder, generate, plan_samples  # noqa: E402
 from dbff.mapping import LocalMapper, MapperConfig  # noqa: E402
 from dbff.sources import guess_source, open_run  # noqa: E402
 from dbff.sources.rosbag import RosbagConfig, decode_pointcloud2  # noqa: E402
-from dbff.store import DatasetStore  # noqa: E402
 
 # As test_sources' FUSION, with a past window that does not end on a frame stamp: bag stamps are
 # whole nanoseconds, so a frame exactly on the window's edge could fall either side of it.
@@ -84,13 +83,7 @@ def test_generate_through_the_store_matches_the_original(tmp_path, synth):
     folder = write_bag(run, tmp_path / "run", "ros1", split=2, compression="lz4")
     assert b"compression=lz4" in (folder / "synth_0.bag").read_bytes()  # chunk headers say so
     got = open_run(folder)
-    stores = {}
-    for name, r in (("orig", run), ("read", got)):
-        generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), FUSION, progress=False)
-        stores[name] = DatasetStore.open(tmp_path / f"{name}.zarr")
-    for layer in ("input/rgb", "input/mask_stereo", "input/mask_lidar", "label/rgb", "label/mask_lidar"):
-        np.testing.assert_array_equal(stores["orig"].array(layer)[:], stores["read"].array(layer)[:], err_msg=layer)
-    np.testing.assert_allclose(stores["orig"].array("label/height")[:], stores["read"].array("label/height")[:], atol=1e-5)
+    assert_same_generation(run, got, tmp_path, FUSION)
 
 
 def _extrinsic(frame, T, inverse=False):

@@ -95,6 +95,18 @@ def assert_same_maps(expected, got, *, mask_frac: float = 0.0, height_atol: floa
 # -------------------------------------------------------------------------------- TartanDrive
 
 
+
+def assert_same_generation(run, got, tmp_path, fusion) -> None:
+    """``fusion.generate`` of the original and the read-back run give the same stores: identical
+    masks and colours, heights within float32 rounding."""
+    stores = {}
+    for name, r in (("orig", run), ("read", got)):
+        generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), fusion, progress=False)
+        stores[name] = DatasetStore.open(tmp_path / f"{name}.zarr")
+    for layer in ("input/rgb", "input/mask_stereo", "input/mask_lidar", "label/rgb", "label/mask_lidar"):
+        np.testing.assert_array_equal(stores["orig"].array(layer)[:], stores["read"].array(layer)[:], err_msg=layer)
+    np.testing.assert_allclose(stores["orig"].array("label/height")[:], stores["read"].array("label/height")[:], atol=1e-5)
+
 def test_tartandrive_round_trip_drops_repeated_frames(tmp_path, synth):
     run, expected = synth
     write_tartandrive(run, tmp_path / "run", TD_FOLDERS, repeat_after=(3, 11))
@@ -109,13 +121,7 @@ def test_tartandrive_round_trip_drops_repeated_frames(tmp_path, synth):
     # agree to rounding.
     assert_same_maps(expected, _maps(got))
     # The same through fusion.generate and the store: identical masks and colours.
-    stores = {}
-    for name, r in (("orig", run), ("read", got)):
-        generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), FUSION, progress=False)
-        stores[name] = DatasetStore.open(tmp_path / f"{name}.zarr")
-    for layer in ("input/rgb", "input/mask_stereo", "input/mask_lidar", "label/rgb", "label/mask_lidar"):
-        np.testing.assert_array_equal(stores["orig"].array(layer)[:], stores["read"].array(layer)[:], err_msg=layer)
-    np.testing.assert_allclose(stores["orig"].array("label/height")[:], stores["read"].array("label/height")[:], atol=1e-5)
+    assert_same_generation(run, got, tmp_path, FUSION)
 
 
 def test_tartandrive_default_extrinsics_and_a_missing_one_fails(tmp_path, synth):

@@ -71,7 +71,7 @@ import numpy as np
 
 from dbff.errors import InputError, require
 from dbff.geometry import Trajectory, T_from_xyz_quat, invert_T
-from dbff.sources._common import check_increasing, decode_packed_rgb, uncovered_frames
+from dbff.sources._common import Extrinsic, check_increasing, decode_packed_rgb, uncovered_frames
 from dbff.sources.base import PointFrame, Run, SensorStream, SensorKind, TimeSeries
 
 log = logging.getLogger(__name__)
@@ -100,12 +100,11 @@ class FrameExtrinsic:
     inverse: bool = False
 
     def T_vehicle_frame(self) -> np.ndarray:
-        q = np.asarray(self.quat_xyzw, dtype=np.float64)
-        norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > 1e-3:
-            raise InputError(f"extrinsic of frame {self.frame!r}: quat_xyzw has norm {norm:.4f}, expected 1")
-        T = T_from_xyz_quat(np.asarray(self.xyz_m, dtype=np.float64), q / norm)
-        return invert_T(T) if self.inverse else T
+        """``(4, 4)`` frame-to-vehicle transform."""
+        try:
+            return Extrinsic(self.xyz_m, self.quat_xyzw, self.inverse).T_vehicle_sensor()
+        except InputError as exc:
+            raise InputError(f"extrinsic of frame {self.frame!r}: {exc}") from None
 
 
 @dataclass(frozen=True)
