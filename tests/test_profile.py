@@ -25,6 +25,12 @@ def test_hand_computed_profile():
     truth = {"rgb_u8": np.full((3, 2, 4), 100, np.uint8), "height_m": np.zeros((2, 4), np.float32)}
     s = {"input": layers(ms, ml, h_in, 151), "label": layers(np.ones((2, 4), bool), ml, h_in * 0, 100), "truth": truth}
     prof = range_profile([s, s], grid, bin_m=1.0)
+    # A cell with unknown truth (NaN) is not scored, and does not poison its bin.
+    truth_nan = {**truth, "height_m": truth["height_m"].copy()}
+    truth_nan["height_m"][1, 2] = np.nan
+    s_nan = {**s, "truth": truth_nan}
+    assert np.isnan(range_profile([s_nan], grid).mae("input", "height")[2])
+    assert range_profile([s_nan], grid).mae("input", "height")[0] == pytest.approx(0.5)
     np.testing.assert_allclose(prof.observed_fraction("input", "stereo"), [1.0, 0.5, 0.0, 0.5])
     np.testing.assert_allclose(prof.observed_fraction("input", "lidar"), [0.5, 0.0, 0.5, 0.5])
     np.testing.assert_allclose(prof.observed_fraction("input", "any"), [1.0, 0.5, 0.5, 0.5])

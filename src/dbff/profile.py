@@ -23,7 +23,7 @@ class RangeProfile:
     """``(B,)`` number of cells per bin, over all samples."""
     sums: dict[str, np.ndarray] = field(repr=False)
     """``"{which}/{quantity}"`` -> ``(B,)`` sums; quantities: ``obs_stereo``, ``obs_lidar``, ``obs_any``,
-    ``abs_err_height`` (m, over LiDAR-observed cells with truth), ``n_err_height``,
+    ``abs_err_height`` (m, over LiDAR-observed cells with a finite true height), ``n_err_height``,
     ``abs_err_rgb`` ([0, 1] units, mean over channels, stereo-observed cells), ``n_err_rgb``."""
     n_samples: int = 0
 
@@ -96,9 +96,12 @@ def range_profile(samples, grid: BevGrid, bin_m: float = 1.0) -> RangeProfile:
             add(f"{which}/obs_any", (ms | ml).sum(0))
             if truth is None:
                 continue
-            err_h = np.abs(np.asarray(m["height_m"], np.float64) - np.asarray(truth["height_m"], np.float64))
-            add(f"{which}/abs_err_height", np.where(ml, err_h, 0.0).sum(0))
-            add(f"{which}/n_err_height", ml.sum(0))
+            # Truth can be unknown (NaN height) outside a simulated world's corridor: not scored.
+            true_h = np.asarray(truth["height_m"], np.float64)
+            scored = ml & np.isfinite(true_h)
+            err_h = np.abs(np.asarray(m["height_m"], np.float64) - true_h)
+            add(f"{which}/abs_err_height", np.where(scored, err_h, 0.0).sum(0))
+            add(f"{which}/n_err_height", scored.sum(0))
             err_rgb = np.abs(
                 np.asarray(m["rgb_u8"], np.float64) - np.asarray(truth["rgb_u8"], np.float64)
             ).mean(0) / 255.0
