@@ -118,8 +118,9 @@ def save_zoom(
     return _save(fig, path)
 
 
-def save_range_profile(profile, path: Path, title: str = "") -> Path:
-    """Observed fraction and error against the truth versus forward distance, input vs label."""
+def save_range_profile(profile, path: Path, title: str = "", proximal_m: float = 6.0) -> Path:
+    """Observed fraction and error against the truth versus forward distance, input vs label;
+    a dotted line marks the grid's proximal split."""
     plt = _plt()
     has_err = "input/n_err_height" in profile.sums
     fig, axes = plt.subplots(1, 3 if has_err else 1, figsize=(15 if has_err else 5.5, 4.2), squeeze=False,
@@ -144,7 +145,7 @@ def save_range_profile(profile, path: Path, title: str = "") -> Path:
             ax.set_title(f"{layer} error where observed")
             ax.legend(fontsize=8)
     for a in axes[0]:
-        a.axvline(6.0, color="grey", lw=0.8, ls=":")
+        a.axvline(proximal_m, color="grey", lw=0.8, ls=":")
     if title:
         fig.suptitle(title)
     return _save(fig, path)

@@ -84,7 +84,9 @@ def show_store(
     profile = range_profile(
         (read_sample(store, int(i)) for i in track(pick, description="range profile", transient=True)), grid
     )
-    written.append(figures.save_range_profile(profile, out / "range_profile.png", title=str(store_path)))
+    written.append(figures.save_range_profile(
+        profile, out / "range_profile.png", title=str(store_path), proximal_m=grid.proximal_m
+    ))
     summary = paper_problem_summary(profile, grid)
     atomic_write_text(out / "range_profile.json", json.dumps({"summary": summary, "per_bin": profile.to_dict()}, indent=1))
     written.append(out / "range_profile.json")
