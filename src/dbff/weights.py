@@ -1,0 +1,137 @@
+"""Pretrained weight files: where to find them and how to load them with every key and shape checked.
+
+Nothing is downloaded: the perceptual net (VGG16) and the FID feature extractor (InceptionV3) read
+the published files under their standard names from an explicit path or the torch hub cache, the
+same places ``torch.hub`` would have saved them on a machine with internet access.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from dbff.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def search_dirs() -> list[Path]:
+    """Folders searched for a weight file by name, in order (see :func:`find_weights`)."""
+    dirs = []
+    torch_home = os.environ.get("TORCH_HOME")
+    if torch_home:
+        dirs.append(Path(torch_home).expanduser() / "hub" / "checkpoints")
+    default = Path.home() / ".cache" / "torch" / "hub" / "checkpoints"
+    if default not in dirs:
+        dirs.append(default)
+    return dirs
+
+
+def find_weights(filename: str, explicit: str | os.PathLike | None = None) -> Path | None:
+    """The weight file to load, or ``None`` when it is nowhere to be found.
+
+    ``explicit`` (a file, or a folder holding ``filename``) wins and must exist; otherwise
+    ``$TORCH_HOME/hub/checkpoints/<filename>``, then ``~/.cache/torch/hub/checkpoints/<filename>``.
+    """
+    if explicit is not None:
+        path = Path(explicit).expanduser()
+        if path.is_dir():
+            path = path / filename
+        if not path.is_file():
+            raise InputError(f"weights file {path}: not found (expected the published {filename})")
+        return path
+    for folder in search_dirs():
+        path = folder / filename
+        if path.is_file():
+            return path
+    return None
+
+
+def describe_search(filename: str) -> str:
+    """Where :func:`find_weights` looked for ``filename``, for warnings and errors."""
+    return f"{filename} in " + ", ".join(str(d) for d in search_dirs())
+
+
+KeyMap = Callable[[str], str | None] | Mapping[str, str]
+
+
+def load_checked(
+    module: nn.Module,
+    path: str | os.PathLike,
+    *,
+    prefix: str | None = None,
+    key_map: KeyMap | None = None,
+    strict: bool = True,
+) -> list[str]:
+    """Load ``path`` into ``module`` after checking that every key the module expects is present
+    with the right shape; returns the file keys that were not used (sorted).
+
+    ``prefix`` keeps only the file keys starting with it (e.g. ``"features."``, so a VGG16 file's
+    ``classifier.*`` are left out); ``key_map`` renames file keys to module keys (a mapping, or a
+    function returning ``None`` to drop a key). With ``strict``, file keys left after the filter and
+    renaming that the module does not know are an error too. Loaded with
+    ``torch.load(weights_only=True)``: a pickle with code in it is refused.
+    """
+    path = Path(path)
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise InputError(f"weights file {path}: not found") from exc
+    except Exception as exc:  # unpickling errors come in many types; all mean "not a weight file"
+        raise InputError(f"weights file {path}: cannot be read as a torch state_dict ({exc})") from exc
+    if isinstance(raw, Mapping) and "state_dict" in raw and isinstance(raw["state_dict"], Mapping):
+        raw = raw["state_dict"]  # checkpoints that wrap their weights (Lightning, some releases)
+    if not isinstance(raw, Mapping) or not all(isinstance(v, torch.Tensor) for v in raw.values()):
+        raise InputError(f"weights file {path}: expected a mapping of names to tensors, got {type(raw).__name__}")
+
+    unused: list[str] = []
+    state: dict[str, torch.Tensor] = {}
+    for file_key, tensor in raw.items():
+        if prefix is not None and not file_key.startswith(prefix):
+            unused.append(file_key)
+            continue
+        key = _rename(file_key, key_map)
+        if key is None:
+            unused.append(file_key)
+            continue
+        state[key] = tensor
+
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state]
+    if missing:
+        shown = ", ".join(f"{k!r} {tuple(expected[k].shape)}" for k in missing[:5])
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise InputError(
+            f"weights file {path}: missing key {shown}{more} expected by {type(module).__name__} "
+            f"(the file has {len(raw)} keys, e.g. {', '.join(list(raw)[:3])})"
+        )
+    for key, want in expected.items():
+        got = state[key]
+        if tuple(got.shape) != tuple(want.shape):
+            raise InputError(
+                f"weights file {path}: key {key!r} has shape {tuple(got.shape)} in the file, "
+                f"but {type(module).__name__} expects {tuple(want.shape)}"
+            )
+    extra = sorted(k for k in state if k not in expected)
+    if extra and strict:
+        raise InputError(
+            f"weights file {path}: unexpected key {extra[0]!r} {tuple(state[extra[0]].shape)} "
+            f"({len(extra)} in all) not in {type(module).__name__}"
+        )
+    module.load_state_dict({k: state[k] for k in expected}, strict=True)
+    unused = sorted(unused + extra)
+    log.info("loaded %s into %s (%d tensors, %d file keys unused)", path, type(module).__name__, len(expected), len(unused))
+    return unused
+
+
+def _rename(key: str, key_map: KeyMap | None) -> str | None:
+    if key_map is None:
+        return key
+    if callable(key_map):
+        return key_map(key)
+    return key_map.get(key, key)
