@@ -1,0 +1,177 @@
+"""Building blocks shared by the generators: conv blocks, the 5-stage encoder, the UNet decoder,
+stride padding and the registry's base class.
+
+Conventions (see :mod:`dbff.tensors`): input ``(B, 6, H, W)``, output ``(B, 4, H, W)``, maps are
+``(rows, cols)`` = ``(lateral, forward)``. Every generator has five encoder stages; stage ``k``
+(1-based) works at ``1 / 2**(k - 1)`` of the input resolution, so the network stride is
+:data:`STRIDE` = 16 and inputs are zero-padded on the bottom and right to a multiple of it (zero
+is "not observed" in model units, mask channels 0) and the output is cropped back.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+N_STAGES = 5
+"""Encoder stages; stage 1 at full resolution, stage 5 at 1/16."""
+STRIDE = 2 ** (N_STAGES - 1)
+"""Network stride (px): padded inputs are a multiple of it."""
+
+
+def stage_widths(base_channels: int) -> list[int]:
+    """Channels per stage, doubling from ``base_channels``: 16 -> [16, 32, 64, 128, 256]."""
+    if base_channels < 1:
+        raise ValueError(f"base_channels must be >= 1, got {base_channels}")
+    return [base_channels * 2**k for k in range(N_STAGES)]
+
+
+def group_norm(channels: int) -> nn.GroupNorm:
+    """GroupNorm with up to 8 groups (CPU batches are 1-4 maps, too few for BatchNorm statistics)."""
+    groups = math.gcd(channels, 8)
+    return nn.GroupNorm(groups, channels)
+
+
+class ConvBlock(nn.Sequential):
+    """Two (3x3 conv -> GroupNorm -> ReLU) layers, ``(B, c_in, H, W) -> (B, c_out, H, W)``."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__(
+            nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
+            group_norm(c_out),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+            group_norm(c_out),
+            nn.ReLU(inplace=True),
+        )
+
+
+class Encoder(nn.Module):
+    """Five-stage CNN encoder: stage 1 a :class:`ConvBlock` at full resolution, stages 2-5 a 2x2
+    max-pool then a :class:`ConvBlock`. ``forward(x (B, c_in, H, W))`` with ``H, W`` multiples of
+    :data:`STRIDE` returns the five stage features, stage ``k`` of shape
+    ``(B, widths[k-1], H / 2**(k-1), W / 2**(k-1))``."""
+
+    def __init__(self, c_in: int, widths: Sequence[int]) -> None:
+        super().__init__()
+        if len(widths) != N_STAGES:
+            raise ValueError(f"Encoder needs {N_STAGES} widths, got {list(widths)}")
+        self.widths = list(widths)
+        chans = [c_in, *self.widths]
+        self.stages = nn.ModuleList(ConvBlock(chans[k], chans[k + 1]) for k in range(N_STAGES))
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        feats = []
+        for k, stage in enumerate(self.stages):
+            if k > 0:
+                x = F.max_pool2d(x, 2)
+            x = stage(x)
+            feats.append(x)
+        return feats
+
+
+class Decoder(nn.Module):
+    """UNet decoder: from the stage-5 feature up to full resolution. At each level ``k = 4..1`` a
+    2x2 transposed conv upsamples to ``widths[k-1]`` channels, the stage-``k`` skip is concatenated
+    and a :class:`ConvBlock` mixes them; a 1x1 conv gives the 4 output channels (linear: RGB in
+    [-1, 1] and height in units of ``HEIGHT_SCALE_M`` are regression targets, clamped only when
+    converted to images).
+
+    ``skip_channels``: channels of the five encoder features (the stage-5 one is the decoder's
+    input); ``widths``: the decoder's own channels per level (the UNet widths for every model)."""
+
+    def __init__(self, skip_channels: Sequence[int], widths: Sequence[int], c_out: int = 4) -> None:
+        super().__init__()
+        if len(skip_channels) != N_STAGES or len(widths) != N_STAGES:
+            raise ValueError(f"Decoder needs {N_STAGES} skip channels and widths")
+        self.ups = nn.ModuleList()
+        self.blocks = nn.ModuleList()
+        c_prev = skip_channels[-1]
+        for k in reversed(range(N_STAGES - 1)):
+            self.ups.append(nn.ConvTranspose2d(c_prev, widths[k], 2, stride=2))
+            self.blocks.append(ConvBlock(widths[k] + skip_channels[k], widths[k]))
+            c_prev = widths[k]
+        self.head = nn.Conv2d(c_prev, c_out, 1)
+
+    def forward(self, feats: Sequence[torch.Tensor]) -> torch.Tensor:
+        x = feats[-1]
+        for i, (up, block) in enumerate(zip(self.ups, self.blocks)):
+            skip = feats[N_STAGES - 2 - i]
+            x = block(torch.cat([up(x), skip], dim=1))
+        return self.head(x)
+
+
+def pad_to_stride(x: torch.Tensor, stride: int = STRIDE) -> torch.Tensor:
+    """Zero-pad ``(B, C, H, W)`` on the bottom and right to multiples of ``stride`` (zero = not
+    observed in model units, so padding looks like unobserved terrain beyond the map)."""
+    h, w = x.shape[-2:]
+    ph, pw = (-h) % stride, (-w) % stride
+    if ph == 0 and pw == 0:
+        return x
+    return F.pad(x, (0, pw, 0, ph))
+
+
+def crop_stage_features(feats: Sequence[torch.Tensor], h: int, w: int) -> list[torch.Tensor]:
+    """Crop padded stage features to the input's size: stage ``k`` to
+    ``(ceil(h / 2**(k-1)), ceil(w / 2**(k-1)))``."""
+    out = []
+    for k, f in enumerate(feats):
+        s = 2**k
+        out.append(f[..., : -(-h // s), : -(-w // s)])
+    return out
+
+
+class BevModel(nn.Module):
+    """Base class of every registered generator.
+
+    Attributes: ``name`` (registry name), ``config`` (keyword arguments such that
+    ``create_model(name, **config)`` rebuilds the same architecture), ``stage_channels`` (channels
+    of the five :meth:`encode` features). Subclasses implement :meth:`_forward_padded` and
+    :meth:`_encode_padded` on inputs already padded to :data:`STRIDE`.
+    """
+
+    name: str = ""
+    in_channels: int = 6
+    out_channels: int = 4
+
+    def __init__(self, config: dict[str, Any], stage_channels: Sequence[int]) -> None:
+        super().__init__()
+        self.config = dict(config)
+        self.stage_channels = list(stage_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 6, H, W)`` model input -> ``(B, 4, H, W)`` prediction, for any ``H, W``."""
+        self._check_input(x)
+        h, w = x.shape[-2:]
+        return self._forward_padded(pad_to_stride(x))[..., :h, :w]
+
+    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The five encoder stage features of ``x`` (B, 6, H, W): stage ``k`` is
+        ``(B, stage_channels[k-1], ceil(H / 2**(k-1)), ceil(W / 2**(k-1)))``."""
+        self._check_input(x)
+        h, w = x.shape[-2:]
+        return crop_stage_features(self._encode_padded(pad_to_stride(x)), h, w)
+
+    def parameter_count(self) -> int:
+        """Number of trainable parameters."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def _check_input(self, x: torch.Tensor) -> None:
+        if x.dim() != 4 or x.shape[1] != self.in_channels:
+            raise ValueError(
+                f"{self.name}: expected input (B, {self.in_channels}, H, W) "
+                f"(see dbff.tensors.model_input), got {tuple(x.shape)}"
+            )
+
+    def _forward_padded(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _encode_padded(self, x: torch.Tensor) -> list[torch.Tensor]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def extra_repr(self) -> str:
+        return f"name={self.name!r}, config={self.config}"
