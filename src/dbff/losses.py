@@ -1,0 +1,293 @@
+"""The generator's and the discriminator's losses: masked L1, UNet-discriminator adversarial terms
+and a perceptual term, with an L1-only warm-up.
+
+All terms count only label-observed cells (:mod:`dbff.tensors`: ``batch.mask``). The prediction is
+multiplied by the label mask before the discriminator and the perceptual net, exactly as the label
+is (its holes are already 0), so both sides show the same holes and "has holes" says nothing about
+real or fake.
+
+Terms (``u`` = union of the label's stereo and LiDAR masks, per cell):
+
+- reconstruction: ``L_rec = (L1_rgb + L1_h) / 2``, each the mean absolute error over its observed
+  entries (RGB over the 3 channels where the stereo label observed, height where the LiDAR label
+  did), so height weighs as much as colour although it is one channel of four;
+- adversarial (Schonfeld et al.): ``D = (BCE_img(real, 1) + BCE_img(fake, 0) + BCE_pix(real, 1) +
+  BCE_pix(fake, 0)) / 2`` and ``L_adv = (BCE_img(fake, 1) + BCE_pix(fake, 1)) / 2`` where the pixel
+  terms average over cells with ``u = 1``;
+- perceptual: VGG16 LPIPS-style distance (:class:`dbff.perceptual.VGGPerceptual`) on RGB plus the
+  same on height mapped to [0, 1] (:func:`dbff.tensors.height_unit`) replicated to 3 channels; or
+  discriminator feature matching (:func:`dbff.perceptual.feature_matching`);
+- ``G = l_rec L_rec + l_adv L_adv + l_perp L_perp``; before ``warmup_steps`` only ``l_rec L_rec``
+  (the perceptual term too waits: feature matching needs a trained discriminator, and one rule for
+  every perceptual choice keeps runs comparable).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dbff.errors import InputError
+from dbff.models.discriminator import UNetDiscriminator
+from dbff.perceptual import DEFAULT_LAYERS, VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
+from dbff.tensors import OUT_CHANNELS, ModelBatch, image_units
+from dbff.weights import describe_search, find_weights
+
+log = logging.getLogger(__name__)
+
+Perceptual = Literal["auto", "vgg16", "feature-matching", "none"]
+
+
+@dataclass
+class LossConfig:
+    """Loss weights and choices (config section ``loss``).
+
+    Defaults: L1 leads (``l_rec = 1``) because MAE is the headline metric and the adversarial term
+    alone would trade it for texture; ``l_adv = 0.01`` is pix2pix's L1:GAN ratio (100:1), enough to
+    sharpen texture without the BCE (about 0.7 per head) swamping an L1 of about 0.1 in model
+    units; ``l_perp = 0.1`` puts the LPIPS-style distance (about 0.1-0.5 before training) at a
+    fraction of L1 as in perceptual-loss inpainting setups. ``warmup_steps`` of L1 only gives the
+    discriminator a plausible generator to start from.
+    """
+
+    l_rec: float = 1.0
+    l_adv: float = 0.01
+    l_perp: float = 0.1
+    warmup_steps: int = 500
+    perceptual: Perceptual = "auto"
+    """``auto``: VGG16 when its weights are found, else feature matching with a warning."""
+    perceptual_weights: str | None = None
+    """VGG16 weight file (or a folder holding ``vgg16-397923af.pth``); None: the torch hub cache."""
+    perceptual_layers: tuple[str, ...] = DEFAULT_LAYERS
+    d_base_channels: int = 16
+    d_sees_mask: bool = True
+    """Give the discriminator the label's two mask channels after the masked map, so it need not
+    infer where the holes are (they are the same for real and fake)."""
+    cutmix: bool = False
+    """CutMix consistency regularisation of the discriminator (Schonfeld et al.)."""
+    cutmix_prob: float = 0.5
+    """Share of discriminator steps that add the CutMix terms."""
+
+    def __post_init__(self) -> None:
+        for name in ("l_rec", "l_adv", "l_perp"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.d_base_channels < 1:
+            raise ValueError(f"d_base_channels must be >= 1, got {self.d_base_channels}")
+        if not 0.0 <= self.cutmix_prob <= 1.0:
+            raise ValueError(f"cutmix_prob must be in [0, 1], got {self.cutmix_prob}")
+
+
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean ``|pred - target|`` over entries with ``mask = 1`` (0 when none is observed)."""
+    m = mask.to(pred.dtype)
+    return ((pred - target).abs() * m).sum() / m.sum().clamp_min(1.0)
+
+
+def bce_logits(logit: torch.Tensor, target: float | torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Binary cross-entropy of ``logit`` towards ``target``, averaged (with ``weight`` as weights)."""
+    if not isinstance(target, torch.Tensor):
+        target = torch.full_like(logit, float(target))
+    per = F.binary_cross_entropy_with_logits(logit.float(), target.float(), reduction="none")
+    if weight is None:
+        return per.mean()
+    w = weight.to(per.dtype).expand_as(per)
+    return (per * w).sum() / w.sum().clamp_min(1.0)
+
+
+class GanLoss(nn.Module):
+    """Owns the discriminator, the perceptual net and the warm-up; returns ``(loss, logs)``.
+
+    The training loop calls :meth:`generator_loss` then :meth:`discriminator_loss` (with the
+    prediction detached) and steps the generator's and ``self.discriminator``'s optimisers. The
+    generator step leaves no gradient on the discriminator's weights.
+
+    The VGG16 net is kept outside the module tree (moved along by ``.to()``, but not in
+    ``state_dict``/``parameters``): the published weights are not training state, so checkpoints
+    stay small and load whether or not the file exists where they are loaded.
+    """
+
+    def __init__(self, cfg: LossConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or LossConfig()
+        self.discriminator = UNetDiscriminator(
+            in_channels=OUT_CHANNELS + (2 if cfg.d_sees_mask else 0), base_channels=cfg.d_base_channels
+        )
+        self._vgg: VGGPerceptual | None = None
+        self.perceptual_kind, self._perceptual_desc = self._choose_perceptual(cfg)
+
+    def _choose_perceptual(self, cfg: LossConfig) -> tuple[str, str]:
+        if cfg.perceptual == "none":
+            return "none", "none"
+        if cfg.perceptual == "feature-matching":
+            return "feature-matching", "discriminator feature matching (chosen)"
+        where = "loss.perceptual_weights"
+        try:
+            path = find_weights(VGG16_FILE, cfg.perceptual_weights)
+        except InputError as exc:
+            raise InputError(f"config {where}: {exc}") from exc
+        if path is None:
+            searched = describe_search(VGG16_FILE)
+            if cfg.perceptual == "vgg16":
+                raise InputError(
+                    f"config loss.perceptual=vgg16: VGG16 weights not found (looked for {searched}); "
+                    f"set {where}=PATH or choose loss.perceptual=feature-matching"
+                )
+            log.warning(
+                "!!! PERCEPTUAL NET: no VGG16 weights found (looked for %s); the perceptual term falls back "
+                "to discriminator feature matching. Put the published file there or set %s=PATH to use VGG16.",
+                searched, where,
+            )
+            return "feature-matching", f"discriminator feature matching (no VGG16 weights found: {searched})"
+        object.__setattr__(self, "_vgg", VGGPerceptual(load_vgg16(path, tuple(cfg.perceptual_layers))))
+        return "vgg16", f"vgg16 ({path}; {', '.join(cfg.perceptual_layers)}, LPIPS-style L2 of unit-normalised features)"
+
+    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001 - torch's private signature
+        # The VGG net is deliberately not a submodule (see the class doc) but must follow .to()/.half().
+        super()._apply(fn, recurse)
+        if self._vgg is not None:
+            self._vgg._apply(fn)
+        return self
+
+    def adversarial_active(self, step: int) -> bool:
+        """Whether ``step`` (the generator's optimiser step, from 0) is past the L1-only warm-up."""
+        return step >= self.cfg.warmup_steps
+
+    def describe(self) -> dict[str, object]:
+        """What this loss uses, for configs and tables (names the perceptual net actually used)."""
+        cfg = self.cfg
+        sees = "label-masked r, g, b, h" + (" + the label's stereo and LiDAR masks" if cfg.d_sees_mask else "")
+        d = self.discriminator
+        return {
+            "perceptual": self._perceptual_desc,
+            "discriminator": f"UNet discriminator (Schonfeld et al.), widths {d.widths}, spectral norm; sees {sees}",
+            "l_rec": cfg.l_rec,
+            "l_adv": cfg.l_adv,
+            "l_perp": cfg.l_perp,
+            "warmup_steps": cfg.warmup_steps,
+            "cutmix": cfg.cutmix,
+        }
+
+    def d_input(self, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """What the discriminator sees: ``y`` (B, 4, H, W) masked by ``mask`` (B, 4, H, W), then the
+        stereo and LiDAR mask channels when ``d_sees_mask``."""
+        parts = [y * mask.to(y.dtype)]
+        if self.cfg.d_sees_mask:
+            parts += [mask[:, 0:1].to(y.dtype), mask[:, 3:4].to(y.dtype)]
+        return torch.cat(parts, dim=1)
+
+    def generator_loss(self, pred: torch.Tensor, batch: ModelBatch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        """Generator loss for ``pred`` (B, 4, H, W) in model units and its logs (floats)."""
+        cfg, y, mask = self.cfg, batch.y, batch.mask
+        rec_rgb = masked_l1(pred[:, :3], y[:, :3], mask[:, :3])
+        rec_h = masked_l1(pred[:, 3:], y[:, 3:], mask[:, 3:])
+        rec = 0.5 * (rec_rgb + rec_h)
+        loss = cfg.l_rec * rec
+        logs = {"g/rec": rec, "g/rec_rgb": rec_rgb, "g/rec_h": rec_h}
+        if self.adversarial_active(step):
+            need_d = cfg.l_adv > 0 or (self.perceptual_kind == "feature-matching" and cfg.l_perp > 0)
+            if need_d:
+                union = _union(mask)
+                with _frozen(self.discriminator):
+                    fake = self.discriminator.forward_features(self.d_input(pred, mask))
+                    if cfg.l_adv > 0:
+                        adv = 0.5 * (bce_logits(fake.image_logit, 1.0) + bce_logits(fake.pixel_logit, 1.0, union))
+                        loss = loss + cfg.l_adv * adv
+                        logs["g/adv"] = adv
+                    if self.perceptual_kind == "feature-matching" and cfg.l_perp > 0:
+                        with torch.no_grad():
+                            real = self.discriminator.forward_features(self.d_input(y, mask))
+                        perp = feature_matching(fake.features, real.features, union)
+                        loss = loss + cfg.l_perp * perp
+                        logs["g/perp"] = perp
+            if self._vgg is not None and cfg.l_perp > 0:
+                rgb_p, h_p = image_units(pred * mask.to(pred.dtype))
+                rgb_t, h_t = image_units(y * mask.to(y.dtype))
+                perp_rgb = self._vgg(rgb_p, rgb_t, mask[:, 0:1])
+                perp_h = self._vgg(h_p, h_t, mask[:, 3:4])
+                perp = perp_rgb + perp_h
+                loss = loss + cfg.l_perp * perp
+                logs.update({"g/perp": perp, "g/perp_rgb": perp_rgb, "g/perp_h": perp_h})
+        logs["g/loss"] = loss
+        return loss, _floats(logs)
+
+    def discriminator_loss(
+        self, pred: torch.Tensor, batch: ModelBatch, step: int
+    ) -> tuple[torch.Tensor | None, dict[str, float]]:
+        """Discriminator loss (``None`` during the warm-up) for the detached ``pred`` and its logs."""
+        if not self.adversarial_active(step):
+            return None, {}
+        y, mask = batch.y, batch.mask
+        pred = pred.detach()
+        union = _union(mask)
+        real_in, fake_in = self.d_input(y, mask), self.d_input(pred, mask)
+        img, pix = self.discriminator(torch.cat([real_in, fake_in], dim=0))  # one spectral-norm update
+        img_r, img_f = img.chunk(2)
+        pix_r, pix_f = pix.chunk(2)
+        loss = 0.5 * (
+            bce_logits(img_r, 1.0) + bce_logits(img_f, 0.0) + bce_logits(pix_r, 1.0, union) + bce_logits(pix_f, 0.0, union)
+        )
+        logs = {
+            "d/img_real": img_r.mean(), "d/img_fake": img_f.mean(),
+            "d/pix_real": masked_mean(pix_r, union), "d/pix_fake": masked_mean(pix_f, union),
+        }
+        if self.cfg.cutmix:
+            gen = torch.Generator().manual_seed(0x5EED + int(step))  # same box on resume and on every rank
+            if torch.rand((), generator=gen).item() < self.cfg.cutmix_prob:
+                box = cutmix_box(y.shape[0], y.shape[-2:], gen).to(device=y.device, dtype=real_in.dtype)
+                mix = box * real_in + (1.0 - box) * fake_in
+                img_m, pix_m = self.discriminator(mix)
+                mixed_logits = box * pix_r + (1.0 - box) * pix_f
+                cons = masked_mean((pix_m - mixed_logits).pow(2), union)
+                mix_loss = 0.5 * (bce_logits(img_m, 0.0) + bce_logits(pix_m, box, union)) + cons
+                loss = loss + mix_loss
+                logs["d/cutmix"] = mix_loss
+                logs["d/cutmix_cons"] = cons
+        logs["d/loss"] = loss
+        return loss, _floats(logs)
+
+
+def cutmix_box(batch: int, size: tuple[int, int] | torch.Size, gen: torch.Generator) -> torch.Tensor:
+    """``(B, 1, H, W)`` CutMix masks: 0 inside one random box per sample (the fake part), 1 outside;
+    the box's area share is uniform in [0, 1] (Yun et al.)."""
+    H, W = int(size[0]), int(size[1])
+    out = torch.ones(batch, 1, H, W)
+    for b in range(batch):
+        lam, cy, cx = torch.rand(3, generator=gen).tolist()
+        side = (1.0 - lam) ** 0.5
+        bh, bw = round(side * H), round(side * W)
+        y0, x0 = int(cy * H) - bh // 2, int(cx * W) - bw // 2
+        out[b, :, max(y0, 0) : max(y0 + bh, 0), max(x0, 0) : max(x0 + bw, 0)] = 0.0
+    return out
+
+
+def _union(mask: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)``: 1 where the label observed RGB or height."""
+    return torch.maximum(mask[:, 0:1], mask[:, 3:4])
+
+
+@contextlib.contextmanager
+def _frozen(module: nn.Module) -> Iterator[None]:
+    """Record no gradient for ``module``'s parameters (inputs still get theirs)."""
+    flags = [p.requires_grad for p in module.parameters()]
+    module.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in zip(module.parameters(), flags, strict=True):
+            p.requires_grad_(flag)
+
+
+def _floats(logs: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Tensors -> floats with one device sync."""
+    values = torch.stack([v.detach().float().reshape(()) for v in logs.values()]).tolist()
+    return dict(zip(logs, values, strict=True))
