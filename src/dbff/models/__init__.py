@@ -14,12 +14,14 @@ import inspect
 from typing import Any, Callable
 
 from dbff.errors import InputError
+from dbff.models.bayes import BayesUNetE2, proximal_px_for
 from dbff.models.blocks import N_STAGES, STRIDE, BevModel
 from dbff.models.unet import UNet, UNetE2
 
 _REGISTRY: dict[str, Callable[..., BevModel]] = {
     UNet.name: UNet,
     UNetE2.name: UNetE2,
+    BayesUNetE2.name: BayesUNetE2,
 }
 
 
@@ -45,4 +47,15 @@ def create_model(name: str, **kwargs: Any) -> BevModel:
         )
     return cls(**kwargs)
 
-__all__ = ["BevModel", "N_STAGES", "STRIDE", "UNet", "UNetE2", "create_model", "model_names"]
+
+__all__ = [
+    "N_STAGES",
+    "STRIDE",
+    "BayesUNetE2",
+    "BevModel",
+    "UNet",
+    "UNetE2",
+    "create_model",
+    "model_names",
+    "proximal_px_for",
+]
