@@ -123,7 +123,8 @@ class LocalCrossAttention(nn.Module):
         self.dim = dim
         self.window_rows = window_rows
         self.q_proj = nn.Linear(dim, dim)
-        self.k_proj = nn.Linear(dim, dim)
+        # No key bias: it would add q . b to every score of a query, which the softmax cancels.
+        self.k_proj = nn.Linear(dim, dim, bias=False)
         self.lateral = nn.Parameter(torch.randn(window_rows, dim) * 0.02)
 
     def forward(self, psi: torch.Tensor, theta: torch.Tensor, q_col0: int, k_col0: int) -> torch.Tensor:
@@ -137,8 +138,8 @@ class LocalCrossAttention(nn.Module):
         q = self.q_proj(psi.permute(0, 2, 3, 1) + pe_q.to(psi.dtype))  # (B, Hl, Lq, d)
         th = theta.permute(0, 2, 3, 1)  # (B, Hl, Lk, d)
         k_base = self.k_proj(th + pe_k.to(th.dtype))  # (B, Hl, Lk, d)
-        # Wk is affine: Wk(theta + PE_col + PE_lat) = Wk(theta + PE_col) + W PE_lat (bias once).
-        k_lat = F.linear(self.lateral, self.k_proj.weight)  # (w, d)
+        # Wk is linear: Wk(theta + PE_col + PE_lat) = Wk(theta + PE_col) + Wk PE_lat.
+        k_lat = self.k_proj(self.lateral)  # (w, d)
         # Windows of rows i-r..i+r for every row i: pad r rows each side, unfold along rows.
         k_win = F.pad(k_base, (0, 0, 0, 0, r, r)).unfold(1, w, 1)  # (B, Hl, Lk, d, w)
         v_win = F.pad(th, (0, 0, 0, 0, r, r)).unfold(1, w, 1)

@@ -1,0 +1,170 @@
+"""Generators: registry, shapes on odd sizes, gradients, parameter-count bars, late fusion, and the
+Bayes-UNet/e2 pieces against slow obvious references (attention formula, locality, causality of
+the prediction step, strip / full-map equivalence)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dbff.errors import InputError
+from dbff.models import create_model, model_names, proximal_px_for
+from dbff.models.bayes import LocalCrossAttention, column_encoding
+from dbff.models.unet import HEIGHT_CHANNELS, RGB_CHANNELS
+
+torch.set_num_threads(2)
+
+SMALL_KW = {"bayes-unet-e2": {"proximal_px": 64}}
+"""Per-model arguments for the small test inputs (the default split, 304 px, needs wider maps)."""
+
+
+def _small(name: str, **kw) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return create_model(name, base_channels=4, **{**SMALL_KW.get(name, {}), **kw})
+
+
+def test_registry_names_and_errors():
+    assert model_names() == ["unet", "unet-e2", "bayes-unet-e2"]
+    with pytest.raises(InputError, match="unet, unet-e2, bayes-unet-e2"):
+        create_model("resnet")
+    with pytest.raises(InputError, match="base_channels"):
+        create_model("unet", widht=3)
+
+
+@pytest.mark.parametrize("name", model_names())
+def test_model_shapes_and_gradients(name):
+    """Odd sizes: output matches the input's H, W; encode's stages match stage_channels and
+    ceil(H / 2^k); a loss reaches every parameter; config rebuilds the same architecture."""
+    model = _small(name)
+    x = torch.randn(1, 6, 66, 250)  # neither a multiple of the stride
+    y = model(x)
+    assert y.shape == (1, 4, 66, 250)
+    feats = model.encode(x)
+    assert len(feats) == 5 == len(model.stage_channels)
+    for k, (f, c) in enumerate(zip(feats, model.stage_channels)):
+        assert f.shape == (1, c, math.ceil(66 / 2**k), math.ceil(250 / 2**k)), k
+    y.square().mean().backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+    rebuilt = create_model(model.name, **model.config)
+    rebuilt.load_state_dict(model.state_dict())  # same keys and shapes
+    assert rebuilt.parameter_count() == model.parameter_count()
+
+
+@pytest.mark.parametrize("name", model_names())
+def test_bf16_autocast_runs(name):
+    model = _small(name).eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        y = model(torch.randn(1, 6, 40, 150))
+    assert y.shape == (1, 4, 40, 150) and torch.isfinite(y.float()).all()
+
+
+def test_parameter_count_bars():
+    """Defaults (base 16): UNet/e2 within 15 % of UNet, Bayes-UNet/e2 within 15 % of UNet/e2."""
+    n = {name: create_model(name).parameter_count() for name in model_names()}
+    assert abs(n["unet-e2"] / n["unet"] - 1) <= 0.15, n
+    assert abs(n["bayes-unet-e2"] / n["unet-e2"] - 1) <= 0.15, n
+
+
+def test_e2_halves_are_late_fusion():
+    """The RGB half never sees height and vice versa (their features stay apart until the decoder)."""
+    model = _small("unet-e2").eval()
+    half = model.stage_channels[0] // 2
+    x = torch.randn(1, 6, 32, 48)
+    x2 = x.clone()
+    x2[:, list(HEIGHT_CHANNELS)] += 1.0
+    with torch.no_grad():
+        a, b = model.encode(x), model.encode(x2)
+    for fa, fb in zip(a, b):
+        c = fa.shape[1] // 2
+        torch.testing.assert_close(fa[:, :c], fb[:, :c])  # RGB half unchanged
+        assert not torch.allclose(fa[:, c:], fb[:, c:])
+    assert half * 2 == model.stage_channels[0]
+    assert set(RGB_CHANNELS) | set(HEIGHT_CHANNELS) == set(range(6))
+
+
+def test_proximal_split_snaps_to_stride():
+    assert proximal_px_for(300) == 304 and proximal_px_for(60) == 64 and proximal_px_for(64) == 64
+    assert create_model("bayes-unet-e2", proximal_px=300).config["proximal_px"] == 304
+    assert create_model("bayes-unet-e2").config["proximal_px"] == 304
+    model = _small("bayes-unet-e2")
+    with pytest.raises(InputError, match="proximal_px=64"):
+        model(torch.zeros(1, 6, 32, 64))
+
+
+def test_column_encoding_formula():
+    enc = column_encoding(torch.tensor([0, 3, 17]), 8)
+    for i, c in enumerate([0, 3, 17]):
+        for m in range(4):
+            f = 10000.0 ** (-m / 4)
+            assert enc[i, m].item() == pytest.approx(math.sin(c * f), abs=1e-6)
+            assert enc[i, 4 + m].item() == pytest.approx(math.cos(c * f), abs=1e-6)
+
+
+def _reference_attention(att: LocalCrossAttention, psi, theta, q_col0, k_col0):
+    """Explicit loops over queries: softmax(q . k / sqrt(d)) theta over the lateral window."""
+    b, d, hl, lq = psi.shape
+    lk = theta.shape[-1]
+    r = att.window_rows // 2
+    wq, bq, wk = att.q_proj.weight, att.q_proj.bias, att.k_proj.weight
+    out = torch.zeros_like(psi)
+    for bi in range(b):
+        for i in range(hl):
+            for c in range(lq):
+                q = wq @ (psi[bi, :, i, c] + column_encoding(torch.tensor([q_col0 + c]), d)[0]) + bq
+                scores, values = [], []
+                for j in range(max(0, i - r), min(hl, i + r + 1)):
+                    for c2 in range(lk):
+                        pe = column_encoding(torch.tensor([k_col0 + c2]), d)[0] + att.lateral[j - i + r]
+                        k = wk @ (theta[bi, :, j, c2] + pe)
+                        scores.append(torch.dot(q, k) / math.sqrt(d))
+                        values.append(theta[bi, :, j, c2])
+                w = torch.softmax(torch.stack(scores), dim=0)
+                out[bi, :, i, c] = (w[:, None] * torch.stack(values)).sum(0)
+    return out
+
+
+def test_local_attention_matches_reference_and_is_local():
+    torch.manual_seed(1)
+    att = LocalCrossAttention(8, window_rows=3)
+    psi, theta = torch.randn(2, 8, 6, 4), torch.randn(2, 8, 6, 5)
+    with torch.no_grad():
+        got = att(psi, theta, 2, 2)
+        want = _reference_attention(att, psi, theta, 2, 2)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        # Keys outside a query's window (rows |j - i| > 1) do not affect it.
+        theta2 = theta.clone()
+        theta2[:, :, 4:] += 5.0
+        got2 = att(psi, theta2, 2, 2)
+    torch.testing.assert_close(got2[:, :, :3], got[:, :, :3])
+    assert not torch.allclose(got2[:, :, 3], got[:, :, 3])
+
+
+def test_attention_span_same_on_strip_and_full_map():
+    """Interior rows of a strip (window inside the strip) see exactly the full map's keys."""
+    torch.manual_seed(2)
+    att = LocalCrossAttention(16, window_rows=5)
+    psi, theta = torch.randn(1, 16, 24, 7), torch.randn(1, 16, 24, 9)
+    with torch.no_grad():
+        full = att(psi, theta, 3, 3)
+        strip = att(psi[:, :, 6:16], theta[:, :, 6:16], 3, 3)  # rows 6..15
+    torch.testing.assert_close(strip[:, :, 2:8], full[:, :, 8:14], rtol=1e-5, atol=1e-6)
+
+
+def test_prediction_depends_only_on_proximal_columns():
+    model = _small("bayes-unet-e2").eval()
+    x = torch.randn(1, 6, 40, 200)
+    x2 = x.clone()
+    x2[..., 64:] = torch.randn_like(x2[..., 64:])
+    with torch.no_grad():
+        a, b = model.latents(x), model.latents(x2)
+    assert a.col0 == 4 and a.psi.shape[-1] == math.ceil(200 / 16) - 4
+    torch.testing.assert_close(a.psi, b.psi)
+    assert not torch.allclose(a.theta, b.theta)
+    # ... and the proximal input does drive it.
+    x3 = x.clone()
+    x3[..., :64] += 1.0
+    with torch.no_grad():
+        assert not torch.allclose(model.latents(x3).psi, a.psi)
