@@ -119,11 +119,11 @@ class GanLoss(nn.Module):
     def __init__(self, cfg: LossConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg = cfg or LossConfig()
+        self._vgg: VGGPerceptual | None = None
+        self.perceptual_kind, self._perceptual_desc = self._choose_perceptual(cfg)  # first: fails fast
         self.discriminator = UNetDiscriminator(
             in_channels=OUT_CHANNELS + (2 if cfg.d_sees_mask else 0), base_channels=cfg.d_base_channels
         )
-        self._vgg: VGGPerceptual | None = None
-        self.perceptual_kind, self._perceptual_desc = self._choose_perceptual(cfg)
 
     def _choose_perceptual(self, cfg: LossConfig) -> tuple[str, str]:
         if cfg.perceptual == "none":
@@ -197,18 +197,23 @@ class GanLoss(nn.Module):
             need_d = cfg.l_adv > 0 or (self.perceptual_kind == "feature-matching" and cfg.l_perp > 0)
             if need_d:
                 union = _union(mask)
+                matching = self.perceptual_kind == "feature-matching" and cfg.l_perp > 0
+                d_in = self.d_input(pred, mask)
+                if matching:  # one forward for both: spectral norm's power step must not differ between them
+                    d_in = torch.cat([d_in, self.d_input(y, mask)], dim=0)
                 with _frozen(self.discriminator):
-                    fake = self.discriminator.forward_features(self.d_input(pred, mask))
-                    if cfg.l_adv > 0:
-                        adv = 0.5 * (bce_logits(fake.image_logit, 1.0) + bce_logits(fake.pixel_logit, 1.0, union))
-                        loss = loss + cfg.l_adv * adv
-                        logs["g/adv"] = adv
-                    if self.perceptual_kind == "feature-matching" and cfg.l_perp > 0:
-                        with torch.no_grad():
-                            real = self.discriminator.forward_features(self.d_input(y, mask))
-                        perp = feature_matching(fake.features, real.features, union)
-                        loss = loss + cfg.l_perp * perp
-                        logs["g/perp"] = perp
+                    out = self.discriminator.forward_features(d_in)
+                B = pred.shape[0]
+                if cfg.l_adv > 0:
+                    adv = 0.5 * (bce_logits(out.image_logit[:B], 1.0) + bce_logits(out.pixel_logit[:B], 1.0, union))
+                    loss = loss + cfg.l_adv * adv
+                    logs["g/adv"] = adv
+                if matching:
+                    fake = [f[:B] for f in out.features]
+                    real = [f[B:] for f in out.features]
+                    perp = feature_matching(fake, real, union)
+                    loss = loss + cfg.l_perp * perp
+                    logs["g/perp"] = perp
             if self._vgg is not None and cfg.l_perp > 0:
                 rgb_p, h_p = image_units(pred * mask.to(pred.dtype))
                 rgb_t, h_t = image_units(y * mask.to(y.dtype))
