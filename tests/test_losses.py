@@ -269,6 +269,32 @@ def test_cutmix_box_and_determinism():
     assert "d/cutmix" not in logs
 
 
+def test_cutmix_terms_match_formula():
+    batch = _batch(B=2, H=6, W=7, seed=2)
+    union = torch.maximum(batch.mask[:, 0:1], batch.mask[:, 3:4])
+    gen = torch.Generator().manual_seed(8)
+    img, pix = torch.randn(6, generator=gen), torch.randn(6, 1, 6, 7, generator=gen)
+    loss_fn = GanLoss(LossConfig(perceptual="none", warmup_steps=0, cutmix=True, cutmix_prob=1.0, d_base_channels=4))
+    spy = loss_fn.discriminator = FixedD(img, pix)  # real, fake, mix in one batch
+    pred = torch.rand_like(batch.y)
+    loss, logs = loss_fn.discriminator_loss(pred, batch, step=11)
+    draw = torch.Generator().manual_seed(0x5EED + 11)
+    torch.rand((), generator=draw)  # the draw that decided to mix
+    box = cutmix_box(2, (6, 7), draw)
+    real_in, fake_in, mix_in = spy.seen[0].chunk(3)
+    assert torch.equal(mix_in, box * real_in + (1 - box) * fake_in)
+
+    def wmean(v):
+        return (v * union).sum() / union.sum()
+
+    base = 0.5 * (_bce1(img[:2]).mean() + _bce0(img[2:4]).mean() + wmean(_bce1(pix[:2])) + wmean(_bce0(pix[2:4])))
+    pix_target = box * _bce1(pix[4:]) + (1 - box) * _bce0(pix[4:])
+    cons = wmean((pix[4:] - (box * pix[:2] + (1 - box) * pix[2:4])) ** 2)
+    expect = base + 0.5 * (_bce0(img[4:]).mean() + wmean(pix_target)) + cons
+    assert loss.item() == pytest.approx(expect.item(), rel=1e-5)
+    assert logs["d/cutmix_cons"] == pytest.approx(cons.item(), rel=1e-5)
+
+
 def test_loss_config_from_dict_checks_values():
     cfg = from_dict(LossConfig, {"perceptual": "feature-matching", "l_adv": 0.05}, "loss")
     assert cfg.perceptual == "feature-matching" and cfg.l_adv == 0.05

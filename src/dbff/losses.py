@@ -89,8 +89,8 @@ class LossConfig:
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean ``|pred - target|`` over entries with ``mask = 1`` (0 when none is observed)."""
-    m = mask.to(pred.dtype)
-    return ((pred - target).abs() * m).sum() / m.sum().clamp_min(1.0)
+    m = mask.float()  # float32 sums: a bf16 count of a million cells is off by a few per mille
+    return ((pred.float() - target.float()).abs() * m).sum() / m.sum().clamp_min(1.0)
 
 
 def bce_logits(logit: torch.Tensor, target: float | torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -232,12 +232,19 @@ class GanLoss(nn.Module):
         if not self.adversarial_active(step):
             return None, {}
         y, mask = batch.y, batch.mask
-        pred = pred.detach()
+        B = y.shape[0]
         union = _union(mask)
-        real_in, fake_in = self.d_input(y, mask), self.d_input(pred, mask)
-        img, pix = self.discriminator(torch.cat([real_in, fake_in], dim=0))  # one spectral-norm update
-        img_r, img_f = img.chunk(2)
-        pix_r, pix_f = pix.chunk(2)
+        real_in, fake_in = self.d_input(y, mask), self.d_input(pred.detach(), mask)
+        shown = [real_in, fake_in]
+        box = None
+        if self.cfg.cutmix:
+            gen = torch.Generator().manual_seed(0x5EED + int(step))  # same draw on resume and on every rank
+            if torch.rand((), generator=gen).item() < self.cfg.cutmix_prob:
+                box = cutmix_box(B, y.shape[-2:], gen).to(device=y.device, dtype=real_in.dtype)
+                shown.append(box * real_in + (1.0 - box) * fake_in)
+        # One forward for everything: every part sees the same spectral-norm power step.
+        img, pix = self.discriminator(torch.cat(shown, dim=0))
+        img_r, img_f, pix_r, pix_f = img[:B], img[B : 2 * B], pix[:B], pix[B : 2 * B]
         loss = 0.5 * (
             bce_logits(img_r, 1.0) + bce_logits(img_f, 0.0) + bce_logits(pix_r, 1.0, union) + bce_logits(pix_f, 0.0, union)
         )
@@ -245,18 +252,15 @@ class GanLoss(nn.Module):
             "d/img_real": img_r.mean(), "d/img_fake": img_f.mean(),
             "d/pix_real": masked_mean(pix_r, union), "d/pix_fake": masked_mean(pix_f, union),
         }
-        if self.cfg.cutmix:
-            gen = torch.Generator().manual_seed(0x5EED + int(step))  # same box on resume and on every rank
-            if torch.rand((), generator=gen).item() < self.cfg.cutmix_prob:
-                box = cutmix_box(y.shape[0], y.shape[-2:], gen).to(device=y.device, dtype=real_in.dtype)
-                mix = box * real_in + (1.0 - box) * fake_in
-                img_m, pix_m = self.discriminator(mix)
-                mixed_logits = box * pix_r + (1.0 - box) * pix_f
-                cons = masked_mean((pix_m - mixed_logits).pow(2), union)
-                mix_loss = 0.5 * (bce_logits(img_m, 0.0) + bce_logits(pix_m, box, union)) + cons
-                loss = loss + mix_loss
-                logs["d/cutmix"] = mix_loss
-                logs["d/cutmix_cons"] = cons
+        if box is not None:
+            # Schonfeld et al.: the mix is fake for the image head, the box is the pixel head's target,
+            # and the pixel logits of the mix should be the mix of the pixel logits.
+            img_m, pix_m = img[2 * B :], pix[2 * B :]
+            cons = masked_mean((pix_m - (box * pix_r + (1.0 - box) * pix_f)).pow(2), union)
+            mix_loss = 0.5 * (bce_logits(img_m, 0.0) + bce_logits(pix_m, box, union)) + cons
+            loss = loss + mix_loss
+            logs["d/cutmix"] = mix_loss
+            logs["d/cutmix_cons"] = cons
         logs["d/loss"] = loss
         return loss, _floats(logs)
 

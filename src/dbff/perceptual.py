@@ -130,10 +130,10 @@ def feature_matching(fake: list[torch.Tensor], real: list[torch.Tensor], mask: t
 def masked_mean(d: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of ``d`` (B, 1, h, w) weighted by ``mask`` (B, 1, H, W) area-resampled to (h, w); 0 when
     nothing is observed."""
-    m = mask.to(d.dtype)
+    m = mask.float()  # float32 sums even under bf16 autocast
     if m.shape[-2:] != d.shape[-2:]:
         m = F.interpolate(m, size=d.shape[-2:], mode="area")
-    return (d * m).sum() / m.sum().clamp_min(1e-6)
+    return (d.float() * m).sum() / m.sum().clamp_min(1e-6)
 
 
 def _unit_channels(f: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
