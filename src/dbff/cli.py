@@ -228,6 +228,83 @@ def show(
         log.info("wrote %s", p)
 
 
+@command()
+def predict(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train` (e.g. runs/train/bayes/last.ckpt).")],
+    data: Annotated[Path, typer.Option("--data", "-d", help="zarr store whose input maps to complete.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the completed maps and panels.")] = Path("pred"),
+    max_samples: Annotated[Optional[int], typer.Option(help="Complete at most this many samples (default all).")] = None,
+    panels: Annotated[int, typer.Option(help="Draw input / prediction / label panels for this many samples.")] = 4,
+    device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
+    bf16: Annotated[bool, typer.Option(help="Run under bf16 autocast (faster on AMX CPUs and recent GPUs).")] = False,
+) -> None:
+    """Complete the input maps of a store with a trained model: maps/<slot>.npz plus PNG panels."""
+    from dbff.predict import predict_store
+
+    written = predict_store(checkpoint, data, out, max_samples=max_samples, panels=panels, device=device,
+                            precision="bf16" if bf16 else "32")
+    log.info("wrote %d files under %s", len(written), out)
+
+
+@command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
+    preset: Annotated[str, typer.Option("--preset", "-p", help="Preset name or YAML file (default: demo).")] = "demo",
+    set_: SetOpt = None,
+) -> None:
+    """The whole pipeline on the built-in world: simulate, generate, train the three models
+    briefly, evaluate (Table I) and draw panels, with a table of time per stage (resumable)."""
+    from dbff.config import apply_overrides, load_yaml
+    from dbff.demo import print_timings, run_demo
+
+    stages = run_demo(apply_overrides(load_yaml(preset), set_), out)
+    print_timings(stages)
+    log.info("demo output in [bold]%s[/bold] (Table I: %s)", out, out / "eval" / "table1.md", extra={"markup": True})
+
+
+@command()
+def train(
+    stores: Annotated[
+        Optional[list[Path]],
+        typer.Argument(help="More dataset stores (so that `--data data/*.zarr` works after shell expansion).", show_default=False),
+    ] = None,
+    data: Annotated[
+        Optional[list[Path]], typer.Option("--data", "-d", help="Dataset store(s) written by `dbff generate` (repeatable).")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: config.yaml, last.ckpt, step-N.ckpt, tb/ logs.")] = Path("runs/train"),
+    model: Annotated[
+        Optional[str], typer.Option("--model", "-m", help="Generator: unet, unet-e2 or bayes-unet-e2 (default: the preset's model.name).")
+    ] = None,
+    preset: Annotated[
+        Optional[str], typer.Option("--preset", "-p", help="Preset name (paper, small, ...) or a YAML file with sections model/loss/train.")
+    ] = None,
+    set_: Annotated[
+        Optional[list[str]], typer.Option("--set", "-s", help="Override a config value, e.g. --set train.max_steps=200 (repeatable).")
+    ] = None,
+    devices: Annotated[int, typer.Option(help="Devices (GPUs, or CPU processes) per node; more than one runs DDP.")] = 1,
+    num_nodes: Annotated[int, typer.Option("--num-nodes", help="Machines for DDP (launch the command on each).")] = 1,
+    accelerator: Annotated[str, typer.Option(help="cpu, gpu or auto (a GPU when one is visible).")] = "auto",
+    resume: Annotated[bool, typer.Option(help="Continue from OUT/last.ckpt (exactly where it stopped) if it exists.")] = False,
+) -> None:
+    """Train a generator with its GAN loss (Lightning): checkpoints, TensorBoard logs, exact resume.
+
+    `train.batch_size` is the global batch (split over devices); `train.crop` the window
+    ([strip, rows] keeps the full 30 m forward extent). Logs: `tensorboard --logdir OUT/tb`.
+    """
+    from dbff.errors import InputError
+    from dbff.training import TrainConfig, train as run_train
+
+    paths = [*(data or []), *(stores or [])]
+    if not paths:
+        raise InputError("train: give at least one dataset store with --data")
+    model_section = _section(preset, set_, "model")
+    if model is not None:
+        model_section["name"] = model
+    cfg = TrainConfig.from_sections(model_section, _section(preset, set_, "loss"), _section(preset, set_, "train"))
+    last = run_train(cfg, paths, out, devices=devices, num_nodes=num_nodes, accelerator=accelerator, resume=resume)
+    log.info("wrote [bold]%s[/bold]", last, extra={"markup": True})
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

@@ -54,14 +54,16 @@ def save_panels(
     grid: BevGrid,
     path: Path,
     title: str = "",
+    columns: tuple[str, ...] = ("input", "label", "truth", "prediction"),
 ) -> Path:
-    """Input / label / truth (whichever are present) as columns, RGB and height as rows.
+    """Input / label / truth / prediction (whichever are present, in the order of ``columns``) as
+    columns, RGB and height as rows.
 
     Each entry of ``maps`` has ``rgb_u8`` ``(3, H, W)``, ``height_m`` ``(H, W)`` and optionally
-    ``mask_stereo`` / ``mask_lidar`` (truth has none: it is dense).
+    ``mask_stereo`` / ``mask_lidar`` (truth and predictions have none: they are dense).
     """
     plt = _plt()
-    names = [k for k in ("input", "label", "truth", "prediction") if k in maps] or list(maps)
+    names = [k for k in columns if k in maps] or list(maps)
     fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 8.6), squeeze=False, constrained_layout=True)
     cmap = plt.get_cmap("viridis").copy()
     cmap.set_bad(HOLE_RGB)

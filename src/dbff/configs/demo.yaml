@@ -1,0 +1,35 @@
+# `dbff demo`: the whole pipeline on the built-in world in minutes on 2 CPU cores. It keeps the
+# paper's 2 cm cells and 30 m forward range (so its pictures show the real claim: dense near,
+# sparse far) on a narrower 8 m lateral band, one 60 m training drive and one held-out drive of
+# another seed, and trains each model briefly. Quality claims live in benchmarks/quality.py.
+grid:
+  length_m: 30.0
+  width_m: 8.0
+  res_m: 0.02
+  proximal_m: 6.0
+sim:
+  length_m: 60.0
+fusion:
+  sample_every_frames: 2
+demo:
+  train_seed: 0
+  test_seed: 1
+  train_length_m: 60.0
+  test_length_m: 45.0
+  models: [unet, unet-e2, bayes-unet-e2]
+model:
+  base_channels: 16
+loss:
+  warmup_steps: 40
+train:
+  max_steps: 80
+  batch_size: 2
+  crop: [strip, 128]
+  precision: bf16-mixed
+  val_every_steps: 0
+  val_max_batches: 2
+  num_workers: 0
+  ckpt_every_steps: 1000
+  log_every_steps: 10
+evaluate:
+  fid_max_tiles_per_map: 4

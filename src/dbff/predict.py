@@ -1,0 +1,167 @@
+"""Inference: :class:`Completer` (streaming-friendly, one map in, one completed map out) and
+``dbff predict`` (a store in, completed maps and the paper's Fig. 1 panels out).
+
+A completed map is dense: every cell has an RGB value and a height, the model's estimate where
+the input had holes, its denoised estimate where it had points.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from dbff.config import atomic_temp, atomic_write_text, write_config
+from dbff.data import BevLayers
+from dbff.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CompletedMap:
+    """A dense predicted map: ``rgb_u8`` ``(3, H, W)`` uint8 and ``height_m`` ``(H, W)`` float32
+    (m, relative to the ego z); a leading batch dimension when the input was batched."""
+
+    rgb_u8: torch.Tensor
+    height_m: torch.Tensor
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        """Layers as numpy arrays on the CPU."""
+        return {"rgb_u8": self.rgb_u8.cpu().numpy(), "height_m": self.height_m.cpu().numpy()}
+
+
+class Completer:
+    """Complete sparse BEV maps with a trained model.
+
+    ``Completer.from_checkpoint("runs/train/bayes/last.ckpt")(bev_map)`` takes a
+    :class:`dbff.mapping.BevMap` (what :class:`dbff.mapping.LocalMapper` returns on the robot) or
+    :class:`dbff.data.BevLayers` (one map or a batch) on the model's grid and returns a
+    :class:`CompletedMap` on the same device as the model. ``precision="bf16"`` runs under bf16
+    autocast (faster on CPUs with AMX and on recent GPUs). The model sees exactly what training
+    fed it (:mod:`dbff.tensors`).
+    """
+
+    def __init__(
+        self, model: torch.nn.Module, device: str | torch.device = "cpu", precision: str = "32", name: str | None = None
+    ) -> None:
+        if precision not in ("32", "bf16"):
+            raise InputError(f"precision: expected '32' or 'bf16', got {precision!r}")
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.precision = precision
+        self.name = name or getattr(model, "name", "model")
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "32") -> "Completer":
+        """Load the generator of a ``dbff train`` checkpoint."""
+        from dbff.training import load_checkpoint
+
+        loaded = load_checkpoint(path, map_location="cpu")
+        return cls(loaded.model, device=device, precision=precision, name=loaded.name)
+
+    @torch.no_grad()
+    def __call__(self, input_map) -> CompletedMap:
+        from dbff.tensors import model_input, to_height_m, to_rgb
+
+        layers = _as_layers(input_map)
+        batched = layers.rgb.dim() == 4
+        x = model_input(_to(layers, self.device))
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            y = self.model(x)
+        y = y.float()
+        rgb_u8 = (to_rgb(y) * 255.0).round().to(torch.uint8)
+        height = to_height_m(y).float()
+        if not batched:
+            rgb_u8, height = rgb_u8[0], height[0]
+        return CompletedMap(rgb_u8=rgb_u8, height_m=height)
+
+
+def _as_layers(m) -> BevLayers:
+    if isinstance(m, BevLayers):
+        return m
+    if hasattr(m, "rgb_u8") and hasattr(m, "mask_lidar"):  # dbff.mapping.BevMap
+        return BevLayers(
+            rgb=m.rgb_u8.float() / 255.0, height_m=m.height_m.float(), mask_stereo=m.mask_stereo, mask_lidar=m.mask_lidar
+        )
+    raise InputError(f"Completer: expected a BevMap or BevLayers, got {type(m).__name__}")
+
+
+def _to(layers: BevLayers, device: torch.device) -> BevLayers:
+    return BevLayers(*(t.to(device) for t in (layers.rgb, layers.height_m, layers.mask_stereo, layers.mask_lidar)))
+
+
+def predict_store(
+    ckpt: Path,
+    store_path: Path,
+    out: Path,
+    indices: Sequence[int] | None = None,
+    max_samples: int | None = None,
+    panels: int = 4,
+    device: str = "cpu",
+    precision: str = "32",
+    progress: bool = True,
+) -> list[Path]:
+    """Complete the maps of a store: ``out/maps/<slot>.npz`` (``rgb_u8``, ``height_m``) per sample
+    and ``out/panels_<slot>.png`` (input / prediction / label, RGB and height) for the first
+    ``panels`` of them. Resumable: samples whose ``.npz`` exists are skipped."""
+    from rich.progress import track
+
+    from dbff import figures
+    from dbff.data import BevPairDataset
+    from dbff.show import read_sample
+    from dbff.store import DatasetStore
+
+    completer = Completer.from_checkpoint(ckpt, device=device, precision=precision)
+    store = DatasetStore.open(store_path)
+    ds = BevPairDataset(store_path, indices=indices)
+    order = list(range(len(ds)))[: max_samples if max_samples else None]
+    if not order:
+        raise InputError(f"{store_path}: no complete samples to predict")
+    out = Path(out)
+    (out / "maps").mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for k in track(order, description=f"predict {completer.name}", disable=not progress):
+        slot = int(ds.slots[k])
+        path = out / "maps" / f"{slot:06d}.npz"
+        if path.exists() and k >= panels:
+            written.append(path)
+            continue
+        pair = ds[k]
+        pred = completer(pair.input).numpy()
+        if not path.exists():
+            _save_npz(path, pred)
+        written.append(path)
+        if k < panels:
+            maps = read_sample(store, slot)
+            maps = {"input": maps["input"], "prediction": {"rgb_u8": pred["rgb_u8"], "height_m": pred["height_m"]},
+                    "label": maps["label"]}
+            written.append(figures.save_panels(
+                maps, store.grid, out / f"panels_{slot}.png", title=f"{completer.name} on {Path(store_path).name}, sample {slot}",
+                columns=("input", "prediction", "label"),
+            ))
+    write_config(
+        {"checkpoint": str(ckpt), "store": str(store_path), "samples": [int(ds.slots[k]) for k in order],
+         "device": device, "precision": precision, "model": completer.name},
+        out / "config.yaml",
+        extra={"command": "dbff predict"},
+    )
+    atomic_write_text(out / "index.json", json.dumps({"maps": [str(p.relative_to(out)) for p in written if p.suffix == ".npz"]}, indent=1))
+    return written
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    import os
+
+    fd, tmp = atomic_temp(path, suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
