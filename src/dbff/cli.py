@@ -264,6 +264,7 @@ def demo(
 
 @command()
 def train(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: config.yaml, last.ckpt, step-N.ckpt, tb/ logs.")],
     stores: Annotated[
         Optional[list[Path]],
         typer.Argument(help="More dataset stores (so that `--data data/*.zarr` works after shell expansion).", show_default=False),
@@ -271,7 +272,6 @@ def train(
     data: Annotated[
         Optional[list[Path]], typer.Option("--data", "-d", help="Dataset store(s) written by `dbff generate` (repeatable).")
     ] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: config.yaml, last.ckpt, step-N.ckpt, tb/ logs.")] = Path("runs/train"),
     model: Annotated[
         Optional[str], typer.Option("--model", "-m", help="Generator: unet, unet-e2 or bayes-unet-e2 (default: the preset's model.name).")
     ] = None,
