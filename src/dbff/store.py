@@ -26,6 +26,21 @@ so a strip (all 30 m forward, a few metres lateral) reads only a few chunks. Com
 ``complete`` flag, never chunk existence (empty chunks are not written). Chunk files are written
 atomically by zarr (temporary file + rename), so a killed writer leaves no torn chunk; a sample
 without its flag is rewritten in full on the next run.
+
+Paths: a local folder, a ``file://`` URL (taken as the local folder), or any other fsspec URL
+(``s3://bucket/data.zarr``, ``gs://...``, ``memory://...``) when fsspec and the backend for that
+protocol (s3fs, gcsfs, ...) are installed; credentials come from the backend's usual environment
+and config files. Object stores write each chunk as one PUT, so a killed writer leaves no torn
+chunk there either.
+
+Several writers: each sample's arrays (maps, metadata, flag) live in chunks of their own, so
+processes writing distinct slots never touch the same file. zarr's local store writes each chunk to
+``<chunk>.<uuid4>.partial`` and renames it, so temporary names never collide either; a killed
+writer leaves its ``*.partial`` files behind, and :meth:`DatasetStore.remove_partials` deletes
+them. It must only run while no writer is active (it cannot tell a live writer's temporary file
+from a dead one's): :meth:`DatasetStore.open_or_create` calls it before generation starts, and the
+Ray driver (:mod:`dbff.distributed`) calls it again after every worker has stopped; workers open
+the store with :meth:`DatasetStore.open`, which never deletes anything.
 """
 
 from __future__ import annotations
@@ -35,16 +50,20 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
+import urllib.parse
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Sequence
 
 import numpy as np
+import yaml
 
 import dbff
-from dbff.config import to_dict, write_config
-from dbff.errors import InputError
+from dbff.config import atomic_write_text, to_dict
+from dbff.errors import InputError, MissingDependencyError
 from dbff.grid import BevGrid
 
 if TYPE_CHECKING:
@@ -153,11 +172,131 @@ def _jsonable(x: Any) -> Any:
     return json.loads(json.dumps(to_dict(x)))
 
 
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def is_url(path: str | Path) -> bool:
+    """True for ``scheme://...`` strings (a :class:`~pathlib.Path` is always local)."""
+    return isinstance(path, str) and bool(_URL.match(path))
+
+
+def store_path(path: str | Path) -> Path | str:
+    """A store path as the store uses it: a local :class:`~pathlib.Path`, or an fsspec URL string.
+
+    ``file://`` URLs become local paths, so they get zarr's local store (atomic chunk writes) and
+    need no fsspec; any other ``scheme://`` string stays a URL. Trailing slashes are dropped.
+    """
+    if not is_url(path):
+        return Path(path)
+    url = str(path).rstrip("/")
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme.lower() == "file":
+        if parts.netloc not in ("", "localhost"):
+            raise InputError(f"{url}: a file:// URL must name a local path (file:///abs/path), got host {parts.netloc!r}")
+        return Path(urllib.request.url2pathname(parts.path))
+    return url
+
+
+class _LocalDir:
+    """File operations on a local store folder."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def exists(self) -> bool:
+        return self.path.exists()
+
+    def is_file(self) -> bool:
+        return self.path.exists() and not self.path.is_dir()
+
+    def is_empty(self) -> bool:
+        return self.path.is_dir() and not any(self.path.iterdir())
+
+    def has(self, name: str) -> bool:
+        return (self.path / name).exists()
+
+    def read_text(self, name: str) -> str:
+        return (self.path / name).read_text()
+
+    def write_text(self, name: str, text: str) -> None:
+        atomic_write_text(self.path / name, text)
+
+    def remove(self) -> None:
+        # Move it aside first (atomic), so a kill during the deletion never leaves a
+        # half-deleted store at ``path`` that looks initialised.
+        trash = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
+        os.replace(self.path, trash)
+        shutil.rmtree(trash)
+
+    def remove_partials(self) -> int:
+        n = 0
+        for p in self.path.rglob("*.partial"):
+            p.unlink(missing_ok=True)
+            n += 1
+        return n
+
+
+class _RemoteDir:
+    """File operations on a store behind an fsspec URL (object storage, memory://, ...)."""
+
+    def __init__(self, url: str) -> None:
+        try:
+            import fsspec
+        except ImportError as exc:
+            raise MissingDependencyError(
+                f"{url}: a store URL needs fsspec and the backend for its protocol "
+                "(pip install fsspec s3fs for s3://, gcsfs for gs://, adlfs for az://)"
+            ) from exc
+        self.url = url
+        try:
+            self.fs, self.root = fsspec.core.url_to_fs(url)
+        except (ImportError, ValueError) as exc:  # fsspec names the missing backend package
+            raise MissingDependencyError(f"{url}: {exc}") from exc
+
+    def _key(self, name: str) -> str:
+        return f"{self.root}/{name}"
+
+    def exists(self) -> bool:
+        return bool(self.fs.exists(self.root))
+
+    def is_file(self) -> bool:
+        return bool(self.fs.isfile(self.root))
+
+    def is_empty(self) -> bool:
+        return self.fs.isdir(self.root) and not self.fs.ls(self.root, detail=False)
+
+    def has(self, name: str) -> bool:
+        return bool(self.fs.exists(self._key(name)))
+
+    def read_text(self, name: str) -> str:
+        return self.fs.cat_file(self._key(name)).decode()
+
+    def write_text(self, name: str, text: str) -> None:
+        self.fs.pipe_file(self._key(name), text.encode())  # one PUT: atomic on object stores
+
+    def remove(self) -> None:
+        # No atomic rename on object stores: first mark the store unfinished (so a kill during
+        # the deletion leaves a store that the next run recreates), then delete everything.
+        if self.has("zarr.json"):
+            meta = json.loads(self.read_text("zarr.json"))
+            meta.get("attributes", {}).pop("initialized", None)
+            self.write_text("zarr.json", json.dumps(meta))
+        self.fs.rm(self.root, recursive=True)
+
+    def remove_partials(self) -> int:
+        return 0  # fsspec writes each object whole: no temporary files
+
+
+def _where(path: Path | str) -> _LocalDir | _RemoteDir:
+    return _RemoteDir(path) if isinstance(path, str) else _LocalDir(path)
+
+
 class DatasetStore:
     """A zarr v3 group of (input, label) pairs; see the module docstring for the layout."""
 
-    def __init__(self, path: Path, group: "zarr.Group") -> None:
-        self.path = Path(path)
+    def __init__(self, path: Path | str, group: "zarr.Group") -> None:
+        self.path = store_path(path)
+        """Local folder, or fsspec URL (see :func:`store_path`)."""
         self.group = group
         attrs = dict(group.attrs)
         self.attrs = attrs
@@ -192,25 +331,22 @@ class DatasetStore:
     ) -> "DatasetStore":
         """Create an empty store with the sample axis preallocated for ``plan``.
 
-        An existing dbff store is replaced only with ``overwrite``; any other existing,
-        non-empty path is refused.
+        ``path``: a local folder or an fsspec URL (module docstring). An existing dbff store is
+        replaced only with ``overwrite``; any other existing, non-empty path is refused.
         """
         import zarr
 
-        path = Path(path)
-        if path.exists():
-            if not path.is_dir():
+        path = store_path(path)
+        where = _where(path)
+        if where.exists():
+            if where.is_file():
                 raise InputError(f"{path}: exists and is a file, not a dataset store")
-            if any(path.iterdir()):
-                if not (path / "zarr.json").exists():
+            if not where.is_empty():
+                if not where.has("zarr.json"):
                     raise InputError(f"{path}: exists and is not a zarr store; refusing to replace it")
                 if not (overwrite or _is_unfinished(path)):
                     raise InputError(f"{path}: already exists; pass overwrite=True (--overwrite) to replace it")
-            # Move it aside first (atomic), so a kill during the deletion never leaves a
-            # half-deleted store at ``path`` that looks initialised.
-            trash = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, trash)
-            shutil.rmtree(trash)
+            where.remove()
         n = len(plan)
         H, W = grid.shape
         rows = min(store_cfg.rows_per_chunk, H)
@@ -250,7 +386,8 @@ class DatasetStore:
         root.attrs.update(attrs)
         # Only the config sections, so the file doubles as a preset (``--preset <store>/config.yaml``);
         # versions and run names are in the root attributes.
-        write_config({"grid": grid, "mapper": mapper_cfg, "fusion": fusion_cfg, "store": store_cfg}, path / "config.yaml")
+        sections = {"grid": grid, "mapper": mapper_cfg, "fusion": fusion_cfg, "store": store_cfg}
+        where.write_text("config.yaml", yaml.safe_dump(to_dict(sections), sort_keys=False))
         # Set last: a store killed while being created is recognisably unfinished and recreated.
         root.attrs["initialized"] = True
         log.info("%s: created for %d samples of %d x %d", path, n, H, W)
@@ -261,8 +398,8 @@ class DatasetStore:
         """Open an existing store (read-only by default)."""
         import zarr
 
-        path = Path(path)
-        if not (path / "zarr.json").exists():
+        path = store_path(path)
+        if not _where(path).has("zarr.json"):
             raise InputError(f"{path}: not a dataset store (no zarr.json)")
         try:
             group = zarr.open_group(str(path), mode=mode)
@@ -295,10 +432,10 @@ class DatasetStore:
         A store with a different grid, config or plan is refused (naming what differs) unless
         ``overwrite``, which replaces it.
         """
-        path = Path(path)
+        path = store_path(path)
         kwargs = dict(plan=plan, run_names=run_names, grid=grid, mapper_cfg=mapper_cfg,
                       fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=with_truth)
-        if overwrite or not path.exists() or _is_unfinished(path):
+        if overwrite or not _where(path).exists() or _is_unfinished(path):
             return cls.create(path, overwrite=True, **kwargs)
         store = cls.open(path, mode="r+")
         want = {
@@ -321,8 +458,17 @@ class DatasetStore:
                 f"{path}: existing store was made with a different {', '.join(_what(diff))} ({detail}); "
                 "pass overwrite=True (--overwrite) to replace it, or write to another path"
             )
-        _remove_partials(path)
+        store.remove_partials()
         return store
+
+    def remove_partials(self) -> int:
+        """Delete the temporary chunk files (``*.partial``) that killed writers left behind;
+        returns how many. Only while no writer is active: a live writer's temporary file would be
+        deleted under it (its rename then fails). See the module docstring."""
+        n = _where(self.path).remove_partials()
+        if n:
+            log.info("%s: removed %d temporary files left by an interrupted writer", self.path, n)
+        return n
 
     # ------------------------------------------------------------------------------- read / write
 
@@ -415,23 +561,16 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _is_unfinished(path: Path) -> bool:
+def _is_unfinished(path: Path | str) -> bool:
     """A store whose creation was interrupted (no ``initialized`` attribute) or an empty folder."""
-    if path.is_dir() and not any(path.iterdir()):
+    where = _where(path)
+    if where.is_empty():
         return True
-    meta = path / "zarr.json"
-    if not meta.exists():
+    if not where.has("zarr.json"):
         return False
     try:
-        attrs = json.loads(meta.read_text()).get("attributes", {})
+        attrs = json.loads(where.read_text("zarr.json")).get("attributes", {})
     except (OSError, ValueError):
         return False
     return attrs.get("format_version") == FORMAT_VERSION and not attrs.get("initialized")
-
-
-def _remove_partials(path: Path) -> None:
-    """Delete temporary chunk files a killed writer left behind (zarr writes ``*.partial`` then
-    renames). Only for a single writer: a concurrent writer's temporary file would be removed."""
-    for p in path.rglob("*.partial"):
-        p.unlink(missing_ok=True)
 
