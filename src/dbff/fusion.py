@@ -27,9 +27,12 @@ frame handed to the mapper is shifted by the same origin, so the maps are unchan
 
 Sample identity is ``(run name, clock index)`` and each sample's slot in the store comes from the
 plan, so samples can be generated in any order or by separate workers: :func:`plan_runs` fixes the
-sample axis, :meth:`DatasetStore.open_or_create <dbff.store.DatasetStore.open_or_create>`
-preallocates it, and a worker builds its slots with :class:`PairBuilder` and writes them with
-:func:`sample_record` + ``DatasetStore.write_sample`` (what :func:`generate` does in one process).
+sample axis (:func:`plan_run` per run, wherever it is opened, then :func:`join_plans` in run
+order), :meth:`DatasetStore.open_or_create <dbff.store.DatasetStore.open_or_create>` preallocates
+it, and a worker builds its slots with :class:`PairBuilder` and writes them with
+:func:`sample_record` + ``DatasetStore.write_sample``. A sample's maps depend only on its run and
+plan entry (not on the frame cache's state), so :func:`generate` (one process) and
+:func:`dbff.distributed.generate_distributed` (Ray workers) write byte-identical stores.
 """
 
 from __future__ import annotations
@@ -261,12 +264,20 @@ def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> Plan:
     return Plan(samples, int((~has_past).sum()), int((has_past & ~has_future).sum()))
 
 
-def plan_runs(runs: Sequence[Run], cfg: FusionConfig, grid: BevGrid) -> Plan:
-    """Plan several runs into one sample axis (slots in run order, then time order).
+def plan_run(run: Run, cfg: FusionConfig) -> Plan:
+    """Plan one run on its own (slots from 0, run index 0); :func:`join_plans` puts several on one
+    sample axis. Depends on nothing but the run and ``cfg``, so a worker can plan its run."""
+    return _plan_one(run, 0, cfg, 0)
+
+
+def join_plans(run_names: Sequence[str], plans: Sequence[Plan], cfg: FusionConfig, grid: BevGrid) -> Plan:
+    """One sample axis from per-run plans (:func:`plan_run`), given in run order: slots run after
+    run, then in time order, and each sample's run index is its run's position. The result depends
+    only on the runs' order, not on where or in which order they were planned.
 
     Run names must be unique: with the clock index they are the sample ids.
     """
-    names = [r.name for r in runs]
+    names = list(run_names)
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise InputError(f"run names must be unique within a store; repeated: {', '.join(dupes)}")
@@ -276,12 +287,17 @@ def plan_runs(runs: Sequence[Run], cfg: FusionConfig, grid: BevGrid) -> Plan:
             "not have been driven through", cfg.future_m, grid.length_m,
         )
     plan = Plan([])
-    for k, run in enumerate(runs):
-        one = _plan_one(run, k, cfg, len(plan.samples))
-        plan.samples.extend(one.samples)
+    for k, one in enumerate(plans):
+        base = len(plan.samples)
+        plan.samples.extend(dataclasses.replace(p, slot=base + n, run_index=k) for n, p in enumerate(one.samples))
         plan.skipped_no_past += one.skipped_no_past
         plan.skipped_no_future += one.skipped_no_future
     return plan
+
+
+def plan_runs(runs: Sequence[Run], cfg: FusionConfig, grid: BevGrid) -> Plan:
+    """Plan several runs into one sample axis (slots in run order, then time order)."""
+    return join_plans([r.name for r in runs], [plan_run(r, cfg) for r in runs], cfg, grid)
 
 
 def plan_samples(run: Run, fusion_cfg: FusionConfig, grid: BevGrid) -> list[SamplePlan]:
@@ -409,9 +425,15 @@ class FrameCache:
         self._bytes = 0
         self.skipped: set[tuple[int, int]] = set()
         self.seen: set[tuple[int, int]] = set()
-        self.points_nonfinite = 0
+        self.nonfinite: dict[tuple[int, int], int] = {}
+        """NaN/inf points per registered frame that has any (workers' counts merge by key)."""
         self.reloads = 0
         """Frames registered again after eviction (the budget is smaller than one sample's window)."""
+
+    @property
+    def points_nonfinite(self) -> int:
+        """NaN/inf points in the frames registered so far (each frame counted once)."""
+        return sum(self.nonfinite.values())
 
     def get(self, s: int, i: int) -> RegisteredFrame | None:
         """The registered frame, or None if it cannot be registered."""
@@ -431,7 +453,8 @@ class FrameCache:
             self.reloads += 1
         else:
             self.seen.add(key)
-            self.points_nonfinite += reg.n_nonfinite
+            if reg.n_nonfinite:
+                self.nonfinite[key] = reg.n_nonfinite
         self._lru[key] = reg
         self._bytes += reg.nbytes
         while self._bytes > self.budget and len(self._lru) > 1:
@@ -607,6 +630,8 @@ def generate(
 ) -> GenerateSummary:
     """Write the (input, label) pairs of one or several runs to a zarr store; resumable.
 
+    ``store_path``: a local folder or an fsspec URL (``s3://...``; see :mod:`dbff.store`). For
+    many runs in parallel, see :func:`dbff.distributed.generate_distributed`.
     Samples already marked complete in an existing store with the same plan and configs are
     skipped; any other sample is rewritten in full before its complete flag is set. A store with a
     different grid, configs or plan is refused unless ``overwrite``. The effective config is
