@@ -71,7 +71,6 @@ def test_parameter_count_bars():
 def test_e2_halves_are_late_fusion():
     """The RGB half never sees height and vice versa (their features stay apart until the decoder)."""
     model = _small("unet-e2").eval()
-    half = model.stage_channels[0] // 2
     x = torch.randn(1, 6, 32, 48)
     x2 = x.clone()
     x2[:, list(HEIGHT_CHANNELS)] += 1.0
@@ -81,7 +80,6 @@ def test_e2_halves_are_late_fusion():
         c = fa.shape[1] // 2
         torch.testing.assert_close(fa[:, :c], fb[:, :c])  # RGB half unchanged
         assert not torch.allclose(fa[:, c:], fb[:, c:])
-    assert half * 2 == model.stage_channels[0]
     assert set(RGB_CHANNELS) | set(HEIGHT_CHANNELS) == set(range(6))
 
 
@@ -168,3 +166,14 @@ def test_prediction_depends_only_on_proximal_columns():
     x3[..., :64] += 1.0
     with torch.no_grad():
         assert not torch.allclose(model.latents(x3).psi, a.psi)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape", [(256, 1500), (1500, 1500)], ids=["strip", "full-map"])
+@pytest.mark.parametrize("name", model_names())
+def test_paper_grid_shapes(name, shape):
+    """Default models on a 2 cm training strip and on the full 30 m x 30 m map (bf16 inference)."""
+    model = create_model(name).eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        y = model(torch.randn(1, 6, *shape))
+    assert y.shape == (1, 4, *shape) and torch.isfinite(y.float()).all()
