@@ -66,7 +66,11 @@ class LossConfig:
     perceptual_weights: str | None = None
     """VGG16 weight file (or a folder holding ``vgg16-397923af.pth``); None: the torch hub cache."""
     perceptual_layers: tuple[str, ...] = DEFAULT_LAYERS
-    d_base_channels: int = 16
+    d_base_channels: int = 8
+    """Discriminator widths 8, 16, 32, 64, 64 (0.33 M parameters): its forward costs about a third
+    of UNet's (base 16) on the same map (3.0 vs 9.0 GFLOP on 128 x 752), and a step runs it on 2-3
+    maps plus the generator pass, so D stays below G's cost on CPU; 16 costs 1.3x UNet per map.
+    Raise it on a GPU."""
     d_sees_mask: bool = True
     """Give the discriminator the label's two mask channels after the masked map, so it need not
     infer where the holes are (they are the same for real and fake)."""

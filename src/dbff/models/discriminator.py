@@ -38,7 +38,11 @@ def _conv(cin: int, cout: int, k: int) -> nn.Conv2d:
 
 
 class _Down(nn.Module):
-    """Residual block that halves the resolution (BigGAN-style D block, average pooling)."""
+    """Residual block that halves the resolution (BigGAN-style D block, average pooling).
+
+    The pooling sits between the two convs (BigGAN pools after both): the second conv then runs on
+    a quarter of the cells, which halves the block's cost at 2 cm; the 1x1 shortcut commutes with
+    the pooling, so it runs after it."""
 
     def __init__(self, cin: int, cout: int) -> None:
         super().__init__()
@@ -47,8 +51,8 @@ class _Down(nn.Module):
         self.skip = _conv(cin, cout, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.conv2(F.leaky_relu(self.conv1(F.leaky_relu(x, _SLOPE)), _SLOPE))
-        return F.avg_pool2d(h, 2) + F.avg_pool2d(self.skip(x), 2)
+        h = F.avg_pool2d(self.conv1(F.leaky_relu(x, _SLOPE)), 2)
+        return self.conv2(F.leaky_relu(h, _SLOPE)) + self.skip(F.avg_pool2d(x, 2))
 
 
 class _Up(nn.Module):
@@ -73,7 +77,7 @@ class UNetDiscriminator(nn.Module):
     Widths: ``base_channels * (1, 2, 4, 8, 8, ...)`` per stage; ``depth`` downsamplings.
     """
 
-    def __init__(self, in_channels: int = 4, base_channels: int = 16, depth: int = 4) -> None:
+    def __init__(self, in_channels: int = 4, base_channels: int = 8, depth: int = 4) -> None:
         super().__init__()
         if depth < 1 or base_channels < 1 or in_channels < 1:
             raise ValueError(f"UNetDiscriminator: in_channels, base_channels and depth must be >= 1, got {in_channels}, {base_channels}, {depth}")
