@@ -68,9 +68,9 @@ class LossConfig:
     perceptual_layers: tuple[str, ...] = DEFAULT_LAYERS
     d_base_channels: int = 8
     """Discriminator widths 8, 16, 32, 64, 64 (0.33 M parameters): its forward costs about a third
-    of UNet's (base 16) on the same map (3.0 vs 9.0 GFLOP on 128 x 752), and a step runs it on 2-3
-    maps plus the generator pass, so D stays below G's cost on CPU; 16 costs 1.3x UNet per map.
-    Raise it on a GPU."""
+    of UNet's (base 16) on the same map (3.0 vs 9.0 GFLOP on 128 x 752); a step runs D forward and
+    backward on 2-3 maps and once more in the generator's pass, so at 8 D's share of a step is about
+    the generator's, at 16 (1.3x UNet per map) about four times it. Raise it on a GPU."""
     d_sees_mask: bool = True
     """Give the discriminator the label's two mask channels after the masked map, so it need not
     infer where the holes are (they are the same for real and fake)."""
