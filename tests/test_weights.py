@@ -59,6 +59,7 @@ def torch_home(tmp_path, monkeypatch) -> Path:
     """An empty TORCH_HOME and HOME, so no real cache on this machine is seen."""
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
     return tmp_path / "torch_home"
 
 
@@ -136,12 +137,17 @@ def test_load_checked_refuses_what_is_not_a_state_dict(tmp_path):
         load_checked(_tiny(), path)
 
 
-def test_find_weights_order_and_explicit_paths(torch_home, tmp_path):
+def test_find_weights_order_and_explicit_paths(torch_home, tmp_path, monkeypatch):
     assert find_weights(VGG16_FILE) is None
     home_file = tmp_path / "home" / ".cache" / "torch" / "hub" / "checkpoints" / VGG16_FILE
     home_file.parent.mkdir(parents=True)
     home_file.write_bytes(b"x")
     assert find_weights(VGG16_FILE) == home_file
+    xdg_file = tmp_path / "xdg" / "torch" / "hub" / "checkpoints" / VGG16_FILE
+    xdg_file.parent.mkdir(parents=True)
+    xdg_file.write_bytes(b"x")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert find_weights(VGG16_FILE) == xdg_file
     hub_file = torch_home / "hub" / "checkpoints" / VGG16_FILE
     hub_file.parent.mkdir(parents=True)
     hub_file.write_bytes(b"x")

@@ -22,13 +22,16 @@ log = logging.getLogger(__name__)
 
 def search_dirs() -> list[Path]:
     """Folders searched for a weight file by name, in order (see :func:`find_weights`)."""
-    dirs = []
-    torch_home = os.environ.get("TORCH_HOME")
-    if torch_home:
-        dirs.append(Path(torch_home).expanduser() / "hub" / "checkpoints")
-    default = Path.home() / ".cache" / "torch" / "hub" / "checkpoints"
-    if default not in dirs:
-        dirs.append(default)
+    homes = []
+    if os.environ.get("TORCH_HOME"):
+        homes.append(Path(os.environ["TORCH_HOME"]).expanduser())
+    if os.environ.get("XDG_CACHE_HOME"):  # torch.hub's own default when TORCH_HOME is unset
+        homes.append(Path(os.environ["XDG_CACHE_HOME"]).expanduser() / "torch")
+    homes.append(Path.home() / ".cache" / "torch")
+    dirs: list[Path] = []
+    for home in homes:
+        if home / "hub" / "checkpoints" not in dirs:
+            dirs.append(home / "hub" / "checkpoints")
     return dirs
 
 
@@ -36,7 +39,8 @@ def find_weights(filename: str, explicit: str | os.PathLike | None = None) -> Pa
     """The weight file to load, or ``None`` when it is nowhere to be found.
 
     ``explicit`` (a file, or a folder holding ``filename``) wins and must exist; otherwise
-    ``$TORCH_HOME/hub/checkpoints/<filename>``, then ``~/.cache/torch/hub/checkpoints/<filename>``.
+    ``$TORCH_HOME/hub/checkpoints/<filename>``, then ``$XDG_CACHE_HOME/torch/hub/checkpoints/``,
+    then ``~/.cache/torch/hub/checkpoints/<filename>``.
     """
     if explicit is not None:
         path = Path(explicit).expanduser()
