@@ -520,13 +520,15 @@ def train(
     num_nodes: int = 1,
     accelerator: str = "auto",
     resume: bool = False,
+    callbacks: Sequence[Callback] = (),
 ) -> Path:
     """Train ``cfg.model`` on ``stores``; returns the path of ``out_dir/last.ckpt``.
 
     ``resume``: continue from ``out_dir/last.ckpt`` when it exists (else start afresh); without it
     an existing ``last.ckpt`` is an error rather than being overwritten. ``devices`` per node,
     ``accelerator``: ``cpu``, ``gpu``, ``auto``. DDP (gloo on CPUs, NCCL on GPUs) whenever the
-    world (``devices * num_nodes``) has more than one process.
+    world (``devices * num_nodes``) has more than one process. ``callbacks``: extra Lightning
+    callbacks (they see the :class:`DbffModule`).
     """
     from lightning.pytorch.loggers import TensorBoardLogger
     from lightning.pytorch.strategies import DDPStrategy
@@ -572,7 +574,7 @@ def train(
         enable_checkpointing=False,
         enable_progress_bar=False,
         enable_model_summary=False,
-        callbacks=[StepCheckpoint(out_dir, cfg.ckpt_every_steps, cfg.max_steps)],
+        callbacks=[StepCheckpoint(out_dir, cfg.ckpt_every_steps, cfg.max_steps), *callbacks],
         default_root_dir=str(out_dir),
     )
     if trainer.is_global_zero:

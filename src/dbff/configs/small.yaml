@@ -6,3 +6,15 @@ sim:
   length_m: 60.0
 fusion:
   sample_every_frames: 2
+# Training for a quick look (`dbff train --preset small`): a short schedule on 256-row strips.
+model:
+  name: bayes-unet-e2
+  base_channels: 16
+loss:
+  warmup_steps: 50
+train:
+  batch_size: 2
+  crop: [strip, 256]
+  max_steps: 200
+  val_every_steps: 100
+  ckpt_every_steps: 100
