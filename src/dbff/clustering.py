@@ -1,0 +1,581 @@
+"""Stage-wise feature clustering (the paper's Fig. of k-means clusters per encoder stage), in numbers.
+
+``dbff cluster CKPT --data STORE --out DIR``: for a few samples of a store, three *rows* of maps go
+through the trained generator's encoder (:meth:`dbff.models.BevModel.encode`, five stages, stage
+``s`` at ``1 / 2**(s-1)`` of the map's resolution):
+
+* ``input``: the sparse, noisy input map;
+* ``label``: the future-fusion label map (with its own holes), through the same input convention;
+* ``reconstruction``: the model's dense prediction from the input, fed back through the encoder
+  (observation masks all 1).
+
+Per stage one k-means (k = 10 by default) is fitted on the *union* of the three rows, so a cluster
+id means the same thing in every row, and every cell of every row is assigned to its nearest
+centre; cluster maps are upsampled to the grid (each feature cell covers ``2**(s-1)`` grid cells
+a side, nearest-neighbour, cropped to the grid). Two of the paper's qualitative claims become
+numbers:
+
+* *noisy clusters*: per stage, the share of input-row cells (grid cells) that fall in clusters
+  holding under 5 % of the label-row cells (clusters the input needs and the label hardly uses),
+  next to the same share for the reconstruction row;
+* *terrain agreement* (simulated stores, which carry the true class of every cell): the adjusted
+  Rand index (ARI) between stage-1 clusters and the true terrain classes, next to the same for
+  k-means on the raw input channels (the six model-input channels) and on a randomly initialised
+  encoder of the same architecture. Cells outside the simulated corridor (unknown class) are not
+  scored.
+
+How the k-means is fitted: scikit-learn's ``KMeans`` (Lloyd, ``n_init`` restarts, seeded) on a
+random subsample of cells, the same number from each row (``fit_cells`` per row per stage, split
+evenly over the samples), so the label and reconstruction rows weigh as much as the input. Every
+channel is standardised (zero mean, unit variance over that subsample) first: encoder channels
+differ in scale by orders of magnitude (Bayes-UNet/e2 concatenates two encoders; raw channels mix
+colours, heights and 0/1 masks), and unscaled Euclidean k-means would cluster on the loudest few.
+The assignment of all cells runs in torch, in chunks, on the features' device.
+
+Writes ``clusters.png`` (one row per kind, a map column and one column per stage),
+``clusters.json``, ``clusters.md`` and ``config.yaml`` into the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+import torch
+
+from dbff.config import atomic_write_text, to_dict, write_config
+from dbff.errors import InputError
+
+log = logging.getLogger(__name__)
+
+ROWS: tuple[str, ...] = ("input", "label", "reconstruction")
+"""The three kinds of map whose features are clustered, in the figure's order."""
+OUTSIDE_CLS = 255
+"""Truth class of cells outside the simulated corridor (see :mod:`dbff.sources.sim.reader`)."""
+ASSIGN_CHUNK = 1 << 18
+"""Cells per chunk of the nearest-centre assignment (bounds the (chunk, k) distance matrix)."""
+
+
+@dataclass
+class ClusterConfig:
+    """Options of :func:`cluster_store` / ``dbff cluster``."""
+
+    k: int = 10
+    """Clusters per stage (the paper: 10)."""
+    max_samples: int = 2
+    """Store samples used, evenly spread over the complete ones (the figure draws the first)."""
+    index: int | None = None
+    """Store slot drawn in the figure (it is added to the samples used); default: the first used."""
+    fit_cells: int = 20000
+    """Cells per row per stage drawn at random for fitting (all of them when fewer exist)."""
+    n_init: int = 3
+    """k-means restarts (the best inertia wins)."""
+    noisy_threshold: float = 0.05
+    """A cluster is *noisy* when it holds under this fraction of the label row's cells."""
+    baselines: bool = True
+    """Also cluster the raw input channels and a randomly initialised encoder (stage 1; needs truth)."""
+    seed: int = 0
+    """Seeds the fitting subsample, k-means and the random encoder's weights."""
+    fit_threads: int | None = 1
+    """OpenMP threads of the k-means fit; the subsampled fits are small, and OpenMP's spin-waiting
+    makes them many times slower on busy shared cores (0.13 s with 1 thread vs 3-6 s with 2 on
+    this project's 2-core machine); null: scikit-learn's default (all cores)."""
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.k < 2:
+            raise InputError(f"config cluster.k: must be >= 2, got {self.k}")
+        if self.max_samples < 1:
+            raise InputError(f"config cluster.max_samples: must be >= 1, got {self.max_samples}")
+        if self.fit_cells < self.k:
+            raise InputError(f"config cluster.fit_cells: must be >= k={self.k}, got {self.fit_cells}")
+        if self.n_init < 1:
+            raise InputError(f"config cluster.n_init: must be >= 1, got {self.n_init}")
+        if not 0.0 < self.noisy_threshold < 1.0:
+            raise InputError(f"config cluster.noisy_threshold: must lie in (0, 1), got {self.noisy_threshold}")
+
+
+# ------------------------------------------------------------------------------ building blocks
+
+
+@dataclass
+class KMeansModel:
+    """Fitted centres in standardised units: ``centres`` (k, C); features are first mapped
+    through ``(f - mean) / std`` (both (C,))."""
+
+    centres: torch.Tensor
+    mean: torch.Tensor
+    std: torch.Tensor
+    inertia: float = 0.0
+    """Sum of squared distances of the fitting cells to their centres (standardised units)."""
+
+    @property
+    def k(self) -> int:
+        return int(self.centres.shape[0])
+
+    def assign(self, cells: torch.Tensor) -> torch.Tensor:
+        """Nearest centre of every row of ``cells`` (N, C) -> (N,) int64, on ``cells``' device."""
+        dev = cells.device
+        c = self.centres.to(dev)
+        mean, std = self.mean.to(dev), self.std.to(dev)
+        c_sq = (c * c).sum(1)
+        out = torch.empty(cells.shape[0], dtype=torch.int64, device=dev)
+        for i in range(0, cells.shape[0], ASSIGN_CHUNK):
+            z = (cells[i:i + ASSIGN_CHUNK].float() - mean) / std
+            # |z - c|^2 = |z|^2 - 2 z.c + |c|^2; |z|^2 is the same for every centre.
+            out[i:i + ASSIGN_CHUNK] = (c_sq - 2.0 * z @ c.T).argmin(1)
+        return out
+
+    def assign_map(self, feat: torch.Tensor) -> torch.Tensor:
+        """Cluster map ``(h, w)`` int64 of one feature map ``(C, h, w)``."""
+        return self.assign(cells_of(feat)).reshape(feat.shape[-2:])
+
+
+def cells_of(feat: torch.Tensor) -> torch.Tensor:
+    """``(C, h, w)`` feature map -> ``(h * w, C)`` cells (row-major over the map)."""
+    return feat.reshape(feat.shape[0], -1).T
+
+
+def fit_kmeans(cells: np.ndarray | torch.Tensor, k: int, seed: int = 0, n_init: int = 3,
+               standardise: bool = True, threads: int | None = 1) -> KMeansModel:
+    """k-means (scikit-learn ``KMeans``, Lloyd) on ``cells`` (N, C), after a per-channel z-score
+    over these cells when ``standardise`` (constant channels keep unit scale); ``threads``: OpenMP
+    threads (None: scikit-learn's default)."""
+    from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
+    x = torch.as_tensor(cells).detach().to("cpu", torch.float64)
+    if x.dim() != 2 or x.shape[0] < k:
+        raise InputError(f"k-means: need at least k={k} cells of shape (N, C), got {tuple(x.shape)}")
+    if standardise:
+        mean, std = x.mean(0), x.std(0)
+        std = torch.where(std > 1e-8, std, torch.ones_like(std))
+    else:
+        mean, std = torch.zeros(x.shape[1], dtype=x.dtype), torch.ones(x.shape[1], dtype=x.dtype)
+    z = ((x - mean) / std).numpy()
+    with threadpool_limits(limits=threads):
+        km = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(z)
+    return KMeansModel(centres=torch.from_numpy(km.cluster_centers_).float(), mean=mean.float(), std=std.float(),
+                       inertia=float(km.inertia_))
+
+
+def upsample_labels(labels: torch.Tensor, factor: int, shape: tuple[int, int]) -> torch.Tensor:
+    """Cluster map ``(h, w)`` at ``1 / factor`` of the grid -> ``shape`` ``(H, W)``: each feature
+    cell covers ``factor x factor`` grid cells (nearest), cropped to the grid (the encoder's
+    stage ``s`` map is ``ceil(H / factor)`` cells tall, ``factor = 2**(s-1)``)."""
+    H, W = shape
+    h, w = labels.shape[-2:]
+    if h * factor < H or w * factor < W:
+        raise ValueError(f"labels {tuple(labels.shape)} x {factor} do not cover the grid {shape}")
+    up = labels.repeat_interleave(factor, dim=-2).repeat_interleave(factor, dim=-1)
+    return up[..., :H, :W]
+
+
+def cluster_fractions(labels: torch.Tensor, k: int) -> torch.Tensor:
+    """Fraction of cells in each of ``k`` clusters, ``(k,)`` float64."""
+    counts = torch.bincount(labels.reshape(-1), minlength=k).double()
+    return counts / counts.sum().clamp_min(1.0)
+
+
+def noisy_share(input_labels: torch.Tensor, label_labels: torch.Tensor, k: int,
+                threshold: float = 0.05) -> tuple[float, list[int]]:
+    """``(share, noisy)``: the clusters holding under ``threshold`` of the label row's cells
+    (``noisy``, sorted ids) and the fraction of the input row's cells that fall in them."""
+    frac_label = cluster_fractions(label_labels, k)
+    noisy = torch.nonzero(frac_label < threshold).reshape(-1)
+    share = float(cluster_fractions(input_labels, k)[noisy].sum())
+    return share, [int(c) for c in noisy]
+
+
+def adjusted_rand_index(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Adjusted Rand index of two labelings of the same cells (any integer ids, any shape), from
+    their contingency table (Hubert and Arabie 1985); 1.0 when both put every cell in one group."""
+    a = a.reshape(-1)
+    b = b.reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"labelings differ in size: {a.numel()} vs {b.numel()}")
+    n = a.numel()
+    if n < 2:
+        return 1.0
+    _, ia = torch.unique(a, return_inverse=True)
+    _, ib = torch.unique(b, return_inverse=True)
+    nb = int(ib.max()) + 1
+    table = torch.bincount(ia * nb + ib, minlength=(int(ia.max()) + 1) * nb).double()
+
+    def pairs(x: torch.Tensor) -> float:
+        return float((x * (x - 1.0) / 2.0).sum())
+
+    index = pairs(table)
+    sum_a = pairs(table.reshape(-1, nb).sum(1))
+    sum_b = pairs(table.reshape(-1, nb).sum(0))
+    expected = sum_a * sum_b / (n * (n - 1) / 2.0)
+    maximum = (sum_a + sum_b) / 2.0
+    if maximum == expected:  # both labelings trivial (one group, or every cell alone)
+        return 1.0
+    return (index - expected) / (maximum - expected)
+
+
+# ------------------------------------------------------------------------------------ pipeline
+
+
+@dataclass
+class Sample:
+    """One store sample in model units: ``x`` per row (1, 6, H, W) and the truth classes (H, W)
+    (None without truth); ``slot`` is its index in the store."""
+
+    slot: int
+    x: dict[str, torch.Tensor]
+    cls: torch.Tensor | None = None
+
+
+FeatureFn = Callable[[torch.Tensor], list[torch.Tensor]]
+"""Model input (1, 6, H, W) -> per-stage feature maps (1, C, h, w)."""
+
+
+@dataclass
+class Method:
+    """Something whose features are clustered: the trained encoder, a random one, raw channels."""
+
+    name: str
+    features: FeatureFn
+    stages: int
+
+
+@dataclass
+class StageResult:
+    """Numbers of one encoder stage of the trained model."""
+
+    stage: int
+    channels: int
+    factor: int
+    """Grid cells per feature cell, a side (``2**(stage-1)``)."""
+    noisy_share_input: float
+    noisy_share_reconstruction: float
+    noisy_clusters: list[int]
+    fractions: dict[str, list[float]]
+    """Per row, the fraction of its grid cells in each cluster."""
+    ari: dict[str, float] | None = None
+    """Per row, ARI with the true classes (simulated stores)."""
+    fit_s: float = 0.0
+    assign_s: float = 0.0
+
+
+@dataclass
+class ClusterResult:
+    """What :func:`cluster_samples` measured; ``labels[method][row][i][s]`` is sample ``i``'s
+    cluster map at stage ``s + 1`` (feature resolution, int64 on the CPU)."""
+
+    model: str
+    k: int
+    slots: list[int]
+    stages: list[StageResult]
+    ari_stage1: dict[str, dict[str, float]] = field(default_factory=dict)
+    """Method (``trained``, ``random-init``, ``raw-channels``) -> row -> stage-1 ARI with the true classes."""
+    labels: dict[str, dict[str, list[list[torch.Tensor]]]] = field(default_factory=dict, repr=False)
+    grid_shape: tuple[int, int] = (0, 0)
+    seconds: float = 0.0
+    paths: list[Path] = field(default_factory=list)
+
+    def upsampled(self, method: str, row: str, i: int, stage: int) -> torch.Tensor:
+        """Sample ``i``'s cluster map of ``stage`` (1-based) at grid resolution (H, W)."""
+        return upsample_labels(self.labels[method][row][i][stage - 1], 2 ** (stage - 1), self.grid_shape)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data for ``clusters.json`` (the label maps are left out)."""
+        return {
+            "model": self.model, "k": self.k, "samples": self.slots, "grid_shape": list(self.grid_shape),
+            "stages": [to_dict(s) for s in self.stages], "ari_stage1": self.ari_stage1,
+            "seconds": round(self.seconds, 2),
+        }
+
+
+@torch.no_grad()
+def reconstruction_input(model: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The model's prediction of ``x`` (B, 6, H, W) as a dense model input (masks all 1), so it
+    goes back through the encoder exactly like a fully observed map would."""
+    from dbff.data import BevLayers
+    from dbff.tensors import model_input, to_height_m, to_rgb
+
+    y = model(x).float()
+    ones = torch.ones(y.shape[0], *y.shape[-2:], dtype=torch.bool, device=y.device)
+    return model_input(BevLayers(rgb=to_rgb(y), height_m=to_height_m(y), mask_stereo=ones, mask_lidar=ones))
+
+
+def _fit_subsample(feat: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """``n`` random cells (without replacement; all when fewer) of ``feat`` (C, h, w) -> (n, C) CPU."""
+    cells = cells_of(feat)
+    if cells.shape[0] > n:
+        idx = torch.randperm(cells.shape[0], generator=gen)[:n].to(cells.device)
+        cells = cells[idx]
+    return cells.float().cpu()
+
+
+@torch.no_grad()
+def cluster_samples(
+    model: torch.nn.Module,
+    samples: Sequence[Sample],
+    cfg: ClusterConfig,
+    baselines: Sequence[Method] = (),
+    progress: bool = False,
+) -> ClusterResult:
+    """Fit and assign the per-stage k-means of ``model``'s encoder (and stage 1 of each baseline)
+    over ``samples``; see the module doc. ``samples`` is iterated twice (fit, then assign), so a
+    lazy sequence (``__len__`` and ``__iter__`` reading from disk) keeps one map in memory at a time."""
+    from rich.progress import track
+
+    t_start = time.perf_counter()
+    methods = [Method("trained", lambda x: model.encode(x), len(model.stage_channels)), *baselines]
+    recon: list[torch.Tensor] = []
+
+    def rows_of(s: Sample, i: int) -> dict[str, torch.Tensor]:
+        if i == len(recon):
+            recon.append(reconstruction_input(model, s.x["input"]).cpu())
+        return {**s.x, "reconstruction": recon[i].to(s.x["input"].device)}
+
+    # Pass 1: a seeded subsample of every row's features per method and stage.
+    n_samples = len(samples)
+    if n_samples == 0:
+        raise InputError("cluster: no samples to cluster")
+    per_sample = max(cfg.fit_cells // n_samples, 1)
+    fit: dict[str, list[list[torch.Tensor]]] = {m.name: [[] for _ in range(m.stages)] for m in methods}
+    slots: list[int] = []
+    grid_shape = (0, 0)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    for i, s in enumerate(track(samples, total=n_samples, description="cluster: features", disable=not progress)):
+        slots.append(s.slot)
+        grid_shape = tuple(s.x["input"].shape[-2:])
+        for row, x in rows_of(s, i).items():
+            for m in methods:
+                for st, f in enumerate(m.features(x)[: m.stages]):
+                    fit[m.name][st].append(_fit_subsample(f[0], per_sample, gen))
+
+    k_models: dict[str, list[KMeansModel]] = {}
+    fit_s: list[float] = []
+    for m in methods:
+        k_models[m.name] = []
+        for st in range(m.stages):
+            t0 = time.perf_counter()
+            k_models[m.name].append(fit_kmeans(torch.cat(fit[m.name][st]), cfg.k, seed=cfg.seed, n_init=cfg.n_init,
+                                                 threads=cfg.fit_threads))
+            if m.name == "trained":
+                fit_s.append(time.perf_counter() - t0)
+
+    # Pass 2: every cell of every row to its nearest centre.
+    labels: dict[str, dict[str, list[list[torch.Tensor]]]] = {m.name: {r: [] for r in ROWS} for m in methods}
+    truth: list[torch.Tensor | None] = []
+    assign_s = [0.0] * len(model.stage_channels)
+    for i, s in enumerate(track(samples, total=n_samples, description="cluster: assign", disable=not progress)):
+        truth.append(None if s.cls is None else s.cls.cpu())
+        for row, x in rows_of(s, i).items():
+            for m in methods:
+                maps = []
+                for st, f in enumerate(m.features(x)[: m.stages]):
+                    t0 = time.perf_counter()
+                    maps.append(k_models[m.name][st].assign_map(f[0]).cpu())
+                    if m.name == "trained":
+                        assign_s[st] += time.perf_counter() - t0
+                labels[m.name][row].append(maps)
+
+    result = ClusterResult(model=getattr(model, "name", "model"), k=cfg.k, slots=slots, stages=[],
+                           labels=labels, grid_shape=grid_shape)
+    has_truth = all(t is not None for t in truth)
+    for st, ch in enumerate(model.stage_channels):
+        stage = st + 1
+        up = {r: torch.cat([result.upsampled("trained", r, i, stage).reshape(-1) for i in range(n_samples)])
+              for r in ROWS}
+        share_in, noisy = noisy_share(up["input"], up["label"], cfg.k, cfg.noisy_threshold)
+        share_rec, _ = noisy_share(up["reconstruction"], up["label"], cfg.k, cfg.noisy_threshold)
+        result.stages.append(StageResult(
+            stage=stage, channels=int(ch), factor=2 ** st, noisy_share_input=share_in,
+            noisy_share_reconstruction=share_rec, noisy_clusters=noisy,
+            fractions={r: [round(float(v), 5) for v in cluster_fractions(up[r], cfg.k)] for r in ROWS},
+            ari=_ari_rows(up, truth) if has_truth else None, fit_s=fit_s[st], assign_s=assign_s[st],
+        ))
+    if has_truth:
+        result.ari_stage1 = {m.name: _ari_rows({r: torch.cat([result.upsampled(m.name, r, i, 1).reshape(-1)
+                                                              for i in range(n_samples)]) for r in ROWS}, truth)
+                             for m in methods}
+    result.seconds = time.perf_counter() - t_start
+    return result
+
+
+def _ari_rows(up: dict[str, torch.Tensor], truth: list[torch.Tensor]) -> dict[str, float]:
+    """Per row, ARI of the (flattened, concatenated) grid-resolution clusters with the truth,
+    over cells of known class."""
+    cls = torch.cat([t.reshape(-1) for t in truth])
+    known = cls != OUTSIDE_CLS
+    return {r: round(adjusted_rand_index(v[known], cls[known]), 4) + 0.0 for r, v in up.items()}  # + 0.0: no "-0.0"
+
+
+def baseline_methods(model, seed: int) -> list[Method]:
+    """k-means inputs to compare with: the raw six model-input channels, and stage 1 of a randomly
+    initialised encoder of the same architecture (weights seeded by ``seed``)."""
+    from dbff.models import create_model
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        fresh = create_model(model.name, **model.config)
+    param = next(model.parameters(), None)
+    fresh = fresh.to(param.device if param is not None else "cpu").eval()
+    return [Method("random-init", lambda x: fresh.encode(x)[:1], 1), Method("raw-channels", lambda x: [x], 1)]
+
+
+# ------------------------------------------------------------------------------------ store level
+
+
+def cluster_store(
+    ckpt: str | Path,
+    store_path: str | Path,
+    out: str | Path,
+    cfg: ClusterConfig | None = None,
+    progress: bool = True,
+) -> ClusterResult:
+    """Cluster a ``dbff train`` checkpoint's encoder stages on samples of a store; writes
+    ``clusters.png``, ``clusters.json``, ``clusters.md`` and ``config.yaml`` into ``out``."""
+    from dbff.config import to_dict as _plain
+    from dbff.data import BevPairDataset
+    from dbff.store import DatasetStore
+    from dbff.tensors import model_input
+    from dbff.training import load_checkpoint
+
+    cfg = cfg or ClusterConfig()
+    device = torch.device(cfg.device)
+    loaded = load_checkpoint(ckpt, map_location=device)
+    store = DatasetStore.open(store_path)
+    if loaded.grid and loaded.grid != _plain(store.grid):
+        log.warning("%s was trained on grid %s, %s has %s", ckpt, loaded.grid, store_path, _plain(store.grid))
+    ds = BevPairDataset(store_path, with_truth=store.with_truth)
+    if len(ds) == 0:
+        raise InputError(f"{store_path}: no complete samples to cluster")
+    pick = sorted(set(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int).tolist()))
+    if cfg.index is not None:
+        where = np.nonzero(ds.slots == cfg.index)[0]
+        if not where.size:
+            raise InputError(f"{store_path}: sample {cfg.index} is not a complete sample of the store")
+        pick = [int(where[0]), *(p for p in pick if p != int(where[0]))]
+
+    baselines = baseline_methods(loaded.model, cfg.seed) if cfg.baselines and store.with_truth else []
+    result = cluster_samples(loaded.model, _StoreSamples(ds, pick, device), cfg, baselines=baselines, progress=progress)
+    result.model = loaded.name
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    first = ds[pick[0]]
+    recon = reconstruction_input(loaded.model, model_input(first.input).to(device))[0].cpu()
+    result.paths.append(save_cluster_figure(
+        result, _row_pictures(first, recon), store.grid, out / "clusters.png",
+        title=f"{loaded.name} (step {loaded.step}) on {Path(store_path).name}, sample {result.slots[0]}: "
+              f"k-means (k={cfg.k}) per encoder stage",
+    ))
+    data = {**result.to_json(), "checkpoint": str(ckpt), "store": str(store_path), "step": loaded.step,
+            "config": to_dict(cfg)}
+    atomic_write_text(out / "clusters.json", json.dumps(data, indent=1))
+    atomic_write_text(out / "clusters.md", render_markdown(result))
+    write_config({"cluster": to_dict(cfg), "checkpoint": str(ckpt), "store": str(store_path)}, out / "config.yaml",
+                 extra={"command": "dbff cluster"})
+    result.paths += [out / "clusters.json", out / "clusters.md", out / "config.yaml"]
+    log.info("clustered %d samples in %.1f s; wrote %s", len(result.slots), result.seconds, out)
+    return result
+
+
+class _StoreSamples:
+    """Samples ``pick`` of a dataset, read afresh on every iteration (one map in memory at a time)."""
+
+    def __init__(self, ds, pick: Sequence[int], device: torch.device) -> None:
+        self.ds, self.pick, self.device = ds, list(pick), device
+
+    def __len__(self) -> int:
+        return len(self.pick)
+
+    def __iter__(self) -> Iterator[Sample]:
+        from dbff.tensors import model_input
+
+        for k in self.pick:
+            pair = self.ds[k]
+            x = {"input": model_input(pair.input).to(self.device), "label": model_input(pair.label).to(self.device)}
+            yield Sample(slot=int(self.ds.slots[k]), x=x, cls=pair.truth.cls if pair.truth is not None else None)
+
+
+def _row_pictures(pair, recon_x: torch.Tensor) -> dict[str, np.ndarray]:
+    """``(H, W, 3)`` RGB picture per row (holes grey) for the figure's first column."""
+    from dbff.figures import rgb_image
+    from dbff.tensors import to_rgb
+
+    def pic(layers) -> np.ndarray:
+        rgb_u8 = (layers.rgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+        return rgb_image(rgb_u8, layers.mask_stereo.numpy())
+
+    rec = (to_rgb(recon_x[None, :4])[0] * 255).round().to(torch.uint8).numpy()
+    return {"input": pic(pair.input), "label": pic(pair.label), "reconstruction": rgb_image(rec, None)}
+
+
+def save_cluster_figure(result: ClusterResult, pictures: dict[str, np.ndarray], grid, path: Path,
+                        title: str = "") -> Path:
+    """The paper's figure for the first sample: one row per kind (input, label, reconstruction),
+    the RGB map, then one column per encoder stage with its cluster map upsampled to the grid
+    (one colour per cluster id, the same in every row)."""
+    from dbff.figures import _extent, _plt, _save
+
+    plt = _plt()
+    n_st = len(result.stages)
+    cmap = plt.get_cmap("tab10" if result.k <= 10 else "tab20", result.k)
+    fig, axes = plt.subplots(len(ROWS), n_st + 1, figsize=(2.9 * (n_st + 1), 1.0 + 2.6 * len(ROWS) * max(
+        grid.width_m / grid.length_m, 0.35)), squeeze=False, constrained_layout=True)
+    for i, row in enumerate(ROWS):
+        ax = axes[i, 0]
+        ax.imshow(pictures[row], extent=_extent(grid), interpolation="nearest", aspect="auto")
+        ax.set_title(f"{row} (RGB)", fontsize=9)
+        ax.set_ylabel("lateral (m)", fontsize=8)
+        for j, st in enumerate(result.stages):
+            ax = axes[i, j + 1]
+            lab = result.upsampled("trained", row, 0, st.stage).numpy()
+            ax.imshow(lab, extent=_extent(grid), cmap=cmap, vmin=-0.5, vmax=result.k - 0.5, interpolation="nearest",
+                      aspect="auto")
+            note = ""
+            if row == "input":
+                note = f"\nnoisy clusters: {st.noisy_share_input:.0%} of cells"
+            elif row == "reconstruction":
+                note = f"\nin noisy clusters: {st.noisy_share_reconstruction:.0%}"
+            ax.set_title(f"stage {st.stage} ({st.channels} ch, 1/{st.factor}){note}", fontsize=8)
+        for ax in axes[i]:
+            ax.tick_params(labelsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("forward (m)", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def render_markdown(result: ClusterResult) -> str:
+    """``clusters.md``: the noisy-cluster shares per stage and the stage-1 ARI comparison."""
+    lines = [
+        f"# Stage-wise clustering: {result.model}, k = {result.k}, samples {result.slots}",
+        "",
+        "Noisy clusters: clusters holding under 5 % of the label row's cells; the share of each row's "
+        "cells in them (grid cells, clusters upsampled to the grid).",
+        "",
+        "| stage | channels | resolution | noisy clusters | input cells in them | reconstruction cells in them |"
+        + (" ARI input | ARI label | ARI reconstruction |" if result.stages and result.stages[0].ari else ""),
+        "|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if result.stages and result.stages[0].ari else ""),
+    ]
+    for s in result.stages:
+        line = (f"| {s.stage} | {s.channels} | 1/{s.factor} | {len(s.noisy_clusters)} | {s.noisy_share_input:.1%} "
+                f"| {s.noisy_share_reconstruction:.1%} |")
+        if s.ari:
+            line += "".join(f" {s.ari[r]:.3f} |" for r in ROWS)
+        lines.append(line)
+    if result.ari_stage1:
+        lines += [
+            "",
+            "Stage-1 clusters against the true terrain classes (adjusted Rand index; 0 = chance, 1 = the same "
+            "partition; cells of unknown class not scored):",
+            "",
+            "| features clustered | " + " | ".join(ROWS) + " |",
+            "|---|" + "---:|" * len(ROWS),
+            *(f"| {m} | " + " | ".join(f"{v[r]:.3f}" for r in ROWS) + " |" for m, v in result.ari_stage1.items()),
+        ]
+    return "\n".join(lines) + "\n"
