@@ -350,6 +350,46 @@ def train(
     log.info("wrote [bold]%s[/bold]", last, extra={"markup": True})
 
 
+@command()
+def cluster(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train` (e.g. demo/train/bayes-unet-e2/last.ckpt).")],
+    data: Annotated[Path, typer.Option("--data", "-d", help="zarr store whose samples to cluster (truth layers add the ARI).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for clusters.png / .json / .md and config.yaml.")] = Path("cluster"),
+    k: Annotated[int, typer.Option("--k", "-k", help="Clusters per encoder stage.")] = 10,
+    samples: Annotated[int, typer.Option(help="Store samples used (evenly spread; the figure draws the first).")] = 2,
+    index: Annotated[Optional[int], typer.Option("--index", "-i", help="Store sample drawn in the figure.")] = None,
+    fit_cells: Annotated[int, typer.Option(help="Cells per row per stage drawn at random to fit each k-means.")] = 20000,
+    baselines: Annotated[bool, typer.Option(help="Also cluster raw input channels and a random encoder (ARI).")] = True,
+    seed: Annotated[int, typer.Option(help="Seed of the fitting subsample, k-means and the random encoder.")] = 0,
+    device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
+) -> None:
+    """k-means per encoder stage on input, label and reconstruction features: the paper's
+    cluster figure, noisy-cluster shares and (simulated stores) ARI with the true terrain."""
+    from dbff.clustering import ClusterConfig, cluster_store
+
+    cfg = ClusterConfig(k=k, max_samples=samples, index=index, fit_cells=fit_cells, baselines=baselines, seed=seed,
+                        device=device)
+    from rich.console import Console
+    from rich.markdown import Markdown
+
+    result = cluster_store(checkpoint, data, out, cfg=cfg)
+    Console().print(Markdown((out / "clusters.md").read_text()))
+    log.info("wrote %s", ", ".join(str(p) for p in result.paths))
+
+
+@command()
+def report(
+    run_dir: Annotated[Path, typer.Argument(help="Output folder of `dbff demo` (or of the pipeline's commands).")],
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report).")] = None,
+) -> None:
+    """One static page (HTML + Markdown, opens offline) with the tables, pictures, configs,
+    timings and versions of a run folder; parts that were not run are named as such."""
+    from dbff.report import write_report
+
+    page = write_report(run_dir, out)
+    log.info("wrote [bold]%s[/bold] and %s", page, page.with_name("report.md"), extra={"markup": True})
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

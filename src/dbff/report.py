@@ -1,0 +1,392 @@
+"""``dbff report RUN_DIR``: everything a pipeline run produced, on one static page a person can read.
+
+Reads the folder layout of ``dbff demo`` (see :mod:`dbff.demo`) and of the commands it runs:
+
+* ``timings.json`` / ``timings.md``: seconds per stage;
+* ``eval/table1.md``: Table I (map completion);
+* ``pred/<model>/panels_*.png``: input / prediction / label panels per model;
+* ``costmap/table2.md``: Table II (downstream costmap), when the costmap stage ran;
+* ``cluster/clusters.{json,md,png}`` or ``cluster/<model>/clusters.*``: stage-wise clustering
+  (:mod:`dbff.clustering`);
+* ``show/``: the data pictures of ``dbff show`` (panels with the truth, native-resolution zooms,
+  the density-vs-range profile and its summary, the attribution comparison);
+* ``config.yaml`` and ``train/<model>/config.yaml``: the effective configs;
+
+and writes ``RUN_DIR/report/index.html`` and ``RUN_DIR/report/report.md``, with every picture
+copied under ``RUN_DIR/report/img/`` (same relative path as in the run folder), so the report
+folder opens offline on its own: no CDN, no JavaScript, styles inline. A part the run did not
+produce becomes a short section saying so and which file was expected, never an error.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import logging
+import os
+import platform
+import re
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+from dbff.config import atomic_temp, atomic_write_text
+from dbff.errors import InputError
+
+log = logging.getLogger(__name__)
+
+REPORT_DIR = "report"
+IMG_DIR = "img"
+
+
+@dataclass
+class Block:
+    """One piece of a section: ``kind`` is ``md`` (Markdown text: headings, lists, pipe tables),
+    ``img`` (``text`` = path relative to the report folder, ``caption``), ``pre`` (verbatim text,
+    e.g. a YAML file, shown folded under ``caption``) or ``missing`` (what was not run)."""
+
+    kind: str
+    text: str
+    caption: str = ""
+
+
+@dataclass
+class Section:
+    title: str
+    blocks: list[Block] = field(default_factory=list)
+    anchor: str = ""
+
+
+# ------------------------------------------------------------------------------ gathering
+
+
+class _Gather:
+    """Builds the sections of one run folder; copies pictures into the report folder."""
+
+    def __init__(self, run_dir: Path, out: Path) -> None:
+        self.run, self.out = run_dir, out
+        self.images: list[Path] = []
+
+    def image(self, src: Path, caption: str) -> Block:
+        rel = src.relative_to(self.run)
+        dst = self.out / IMG_DIR / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = atomic_temp(dst, suffix=src.suffix)
+        os.close(fd)
+        try:
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dst)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+        self.images.append(dst)
+        return Block("img", f"{IMG_DIR}/{rel.as_posix()}", caption)
+
+    def md_file(self, path: Path) -> Block:
+        """A Markdown file, its headings demoted below the section's own."""
+        return Block("md", re.sub(r"^(#+)", r"\1##", path.read_text(), flags=re.M))
+
+    def missing(self, what: str, expected: str, how: str) -> Block:
+        return Block("missing", f"{what} was not run: no `{expected}` in this folder ({how}).")
+
+    def timings(self) -> Section:
+        s = Section("Time per stage", anchor="timings")
+        md, js = self.run / "timings.md", self.run / "timings.json"
+        if md.is_file():
+            s.blocks.append(self.md_file(md))
+        elif js.is_file():
+            data = json.loads(js.read_text())
+            rows = [f"| {k} | {v} |" for k, v in data.get("stages_s", {}).items()]
+            s.blocks.append(Block("md", "\n".join(["| stage | seconds |", "|---|---:|", *rows,
+                                                   f"| **total** | **{data.get('total_s', '')}** |"])))
+        else:
+            s.blocks.append(self.missing("Timing", "timings.json", "written by `dbff demo`"))
+        return s
+
+    def table1(self) -> Section:
+        s = Section("Table I: map completion", anchor="table1")
+        path = self.run / "eval" / "table1.md"
+        s.blocks.append(self.md_file(path) if path.is_file()
+                        else self.missing("Evaluation", "eval/table1.md", "`dbff evaluate CKPT... --data STORE --out eval`"))
+        return s
+
+    def panels(self) -> Section:
+        s = Section("Predictions: input / prediction / label", anchor="panels")
+        found = sorted((self.run / "pred").glob("*/panels_*.png")) if (self.run / "pred").is_dir() else []
+        for p in found:
+            s.blocks.append(self.image(p, f"{p.parent.name}: {p.stem.replace('_', ' ')}"))
+        if not found:
+            s.blocks.append(self.missing("Prediction", "pred/<model>/panels_*.png",
+                                         "`dbff predict CKPT --data STORE --out pred/<model>`"))
+        return s
+
+    def table2(self) -> Section:
+        s = Section("Table II: downstream costmap", anchor="table2")
+        path = self.run / "costmap" / "table2.md"
+        s.blocks.append(self.md_file(path) if path.is_file()
+                        else self.missing("The costmap stage", "costmap/table2.md", "`dbff costmap train` then `dbff costmap evaluate`"))
+        return s
+
+    def clustering(self) -> Section:
+        s = Section("Stage-wise feature clustering", anchor="clustering")
+        base = self.run / "cluster"
+        found = sorted({*base.glob("clusters.json"), *base.glob("*/clusters.json")}) if base.is_dir() else []
+        for js in found:
+            folder = js.parent
+            data = json.loads(js.read_text())
+            verdict = _ari_verdict(data)
+            if verdict:
+                s.blocks.append(Block("md", verdict))
+            if (folder / "clusters.md").is_file():
+                s.blocks.append(self.md_file(folder / "clusters.md"))
+            if (folder / "clusters.png").is_file():
+                s.blocks.append(self.image(folder / "clusters.png", f"{data.get('model', folder.name)}: k-means clusters "
+                                           "per encoder stage (rows: input, label, reconstruction)"))
+        if not found:
+            s.blocks.append(self.missing("Clustering", "cluster/clusters.json", "`dbff cluster CKPT --data STORE --out cluster`"))
+        return s
+
+    def data(self) -> Section:
+        s = Section("The data: density versus range, attribution", anchor="data")
+        show = self.run / "show"
+        if not show.is_dir():
+            s.blocks.append(self.missing("`dbff show`", "show/", "`dbff show STORE --out show`"))
+            return s
+        prof = show / "range_profile.json"
+        if prof.is_file():
+            summary = json.loads(prof.read_text()).get("summary", {})
+            if summary:
+                rows = [f"| {k} | {_fmt(v)} |" for k, v in summary.items()]
+                s.blocks.append(Block("md", "\n".join(["| range profile summary | value |", "|---|---:|", *rows])))
+        captions = {"range_profile": "observed fraction and error against the truth versus forward distance",
+                    "attribution": "the same stereo points rasterised with Avg, IDW-Avg and Closest",
+                    "panels": "input / label / truth", "zoom": "native-resolution crops near and far"}
+        pictures = sorted(show.glob("*.png"), key=lambda p: (list(captions).index(_kind(p)) if _kind(p) in captions
+                                                             else len(captions), p.name))
+        for p in pictures:
+            s.blocks.append(self.image(p, f"{p.stem.replace('_', ' ')}: {captions.get(_kind(p), '')}".rstrip(": ")))
+        if not pictures and not prof.is_file():
+            s.blocks.append(self.missing("`dbff show`", "show/*.png", "`dbff show STORE --out show`"))
+        return s
+
+    def configs(self) -> Section:
+        s = Section("Configurations", anchor="configs")
+        paths = [self.run / "config.yaml", *sorted(self.run.glob("train/*/config.yaml")),
+                 *sorted(self.run.glob("cluster/**/config.yaml")), *sorted(self.run.glob("costmap/**/config.yaml"))]
+        for p in paths:
+            if p.is_file():
+                s.blocks.append(Block("pre", p.read_text(), p.relative_to(self.run).as_posix()))
+        if not s.blocks:
+            s.blocks.append(self.missing("No stage", "config.yaml", "every dbff command writes its config next to its outputs"))
+        return s
+
+
+def _kind(p: Path) -> str:
+    return p.stem.rsplit("_", 1)[0] if p.stem.rsplit("_", 1)[-1].isdigit() else p.stem
+
+
+def _fmt(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else html.escape(str(v))
+
+
+def _ari_verdict(data: dict) -> str:
+    """One sentence on the issue's bar: stage-1 clusters of the trained encoder agree with the true
+    classes better than raw channels and a random encoder (input row)."""
+    ari = data.get("ari_stage1") or {}
+    if not {"trained", "raw-channels", "random-init"} <= set(ari):
+        return ""
+    t, raw, rnd = (ari[m]["input"] for m in ("trained", "raw-channels", "random-init"))
+    met = t > raw and t > rnd
+    return (f"Stage-1 clusters of the input row against the true terrain classes (ARI): trained encoder **{t:.3f}**, "
+            f"raw input channels {raw:.3f}, randomly initialised encoder {rnd:.3f}: the trained encoder "
+            + ("agrees better than both." if met else "does **not** agree better than both here."))
+
+
+def versions() -> dict[str, str]:
+    """Python, platform and the versions of dbff and its main libraries (from package metadata,
+    so nothing heavy is imported)."""
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for pkg in ("dbff", "torch", "lightning", "torchmetrics", "numpy", "scikit-learn", "zarr", "matplotlib"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+# ------------------------------------------------------------------------------ writing
+
+
+def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
+    """Gather ``run_dir`` into ``out`` (default ``run_dir/report``): ``index.html`` (returned) and
+    ``report.md``, pictures copied under ``out/img``; see the module doc."""
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise InputError(f"{run}: not a folder (give the output folder of `dbff demo` or of the pipeline's commands)")
+    out = Path(out) if out is not None else run / REPORT_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    g = _Gather(run.resolve(), out.resolve())
+    sections = [g.timings(), g.table1(), g.panels(), g.table2(), g.clustering(), g.data(), g.configs()]
+    ver = versions()
+    sections.append(Section("Versions", [Block("md", "\n".join(["| | version |", "|---|---|",
+                                                                *(f"| {k} | {v} |" for k, v in ver.items())]))],
+                            anchor="versions"))
+    title = f"dbff report: {run.resolve().name}"
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    atomic_write_text(out / "index.html", render_html(title, stamp, run, sections))
+    atomic_write_text(out / "report.md", render_md(title, stamp, run, sections))
+    log.info("wrote %s (%d pictures)", out / "index.html", len(g.images))
+    return out / "index.html"
+
+
+def render_md(title: str, stamp: str, run: Path, sections: list[Section]) -> str:
+    """The report as Markdown (pictures linked relative to the report folder)."""
+    parts = [f"# {title}", "", f"Run folder `{run}`, written {stamp}.", ""]
+    for s in sections:
+        parts += [f"## {s.title}", ""]
+        for b in s.blocks:
+            if b.kind == "img":
+                parts += [f"![{b.caption}]({b.text})", "", f"*{b.caption}*", ""]
+            elif b.kind == "pre":
+                parts += [f"`{b.caption}`:", "", "```yaml", b.text.rstrip(), "```", ""]
+            elif b.kind == "missing":
+                parts += [f"> {b.text}", ""]
+            else:
+                parts += [b.text.rstrip(), ""]
+    return "\n".join(parts)
+
+
+_CSS = """
+body { font-family: system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif; margin: 0 auto; max-width: 1200px;
+       padding: 1.5em; color: #222; line-height: 1.45; }
+h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; padding-bottom: .2em; margin-top: 2em; }
+h3, h4, h5 { margin-bottom: .3em; }
+nav a { margin-right: 1em; }
+table { border-collapse: collapse; margin: .8em 0; font-size: .9em; }
+th, td { border: 1px solid #bbb; padding: .25em .6em; }
+th { background: #f0f0f0; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+figure { margin: 1em 0; } figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
+figcaption { font-size: .85em; color: #555; }
+pre { background: #f6f6f6; padding: .8em; overflow-x: auto; font-size: .8em; }
+code { background: #f3f3f3; padding: 0 .2em; }
+p.missing { background: #fff6e0; border-left: 4px solid #e0a000; padding: .5em .8em; }
+"""
+
+
+def render_html(title: str, stamp: str, run: Path, sections: list[Section]) -> str:
+    """The report as one static HTML page (inline styles, relative image paths, no scripts)."""
+    e = html.escape
+    nav = " ".join(f'<a href="#{s.anchor}">{e(s.title)}</a>' for s in sections)
+    body = [f"<h1>{e(title)}</h1>", f"<p>Run folder <code>{e(str(run))}</code>, written {e(stamp)}.</p>",
+            f"<nav>{nav}</nav>"]
+    for s in sections:
+        body.append(f'<section id="{e(s.anchor)}"><h2>{e(s.title)}</h2>')
+        for b in s.blocks:
+            if b.kind == "img":
+                body.append(f'<figure><img src="{e(b.text)}" alt="{e(b.caption)}" loading="eager">'
+                            f"<figcaption>{e(b.caption)}</figcaption></figure>")
+            elif b.kind == "pre":
+                body.append(f"<details><summary><code>{e(b.caption)}</code></summary><pre>{e(b.text)}</pre></details>")
+            elif b.kind == "missing":
+                body.append(f'<p class="missing">{_inline(b.text)}</p>')
+            else:
+                body.append(markdown_to_html(b.text))
+        body.append("</section>")
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>{e(title)}</title>\n"
+            f"<style>{_CSS}</style>\n</head>\n<body>\n" + "\n".join(body) + "\n</body>\n</html>\n")
+
+
+# ------------------------------------------------------------------------------ Markdown subset
+
+_BULLET = re.compile(r"^\s*[-*]\s+")
+_NUM = re.compile(r"^[-+]?[\d.,]+(\s*(%|s|m|M|ms))?$|^-$")
+
+
+def _inline(text: str) -> str:
+    """Escape, then the inline Markdown the pipeline writes: `code`, **bold**, *italic*."""
+    parts = re.split(r"(`[^`]*`)", text)
+    out = []
+    for p in parts:
+        if p.startswith("`") and p.endswith("`") and len(p) >= 2:
+            out.append(f"<code>{html.escape(p[1:-1])}</code>")
+            continue
+        p = html.escape(p, quote=False)
+        p = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", p)
+        p = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", p)
+        out.append(p)
+    return "".join(out)
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def markdown_to_html(text: str) -> str:
+    """The Markdown subset the pipeline's ``.md`` files use: ``#`` headings, paragraphs, ``-`` / ``*``
+    lists, fenced code and pipe tables (the second line ``|---|---:|`` sets right-aligned columns)."""
+    lines = text.splitlines()
+    out: list[str] = []
+    para: list[str] = []
+    i = 0
+
+    def flush() -> None:
+        if para:
+            out.append(f"<p>{_inline(' '.join(para))}</p>")
+            para.clear()
+
+    while i < len(lines):
+        line = lines[i]
+        stripped = line.strip()
+        if stripped.startswith("```"):
+            flush()
+            j = i + 1
+            while j < len(lines) and not lines[j].strip().startswith("```"):
+                j += 1
+            out.append(f"<pre>{html.escape(chr(10).join(lines[i + 1:j]))}</pre>")
+            i = j + 1
+            continue
+        if stripped.startswith("|") and i + 1 < len(lines) and re.fullmatch(r"\|?\s*:?-{3,}:?\s*(\|\s*:?-{3,}:?\s*)*\|?",
+                                                                              lines[i + 1].strip()):
+            flush()
+            header = _cells(line)
+            right = [c.endswith(":") for c in _cells(lines[i + 1])]
+            rows = []
+            j = i + 2
+            while j < len(lines) and lines[j].strip().startswith("|"):
+                rows.append(_cells(lines[j]))
+                j += 1
+            head = "".join(f"<th>{_inline(c)}</th>" for c in header)
+            body = "".join(
+                "<tr>" + "".join(
+                    f'<td class="num">{_inline(c)}</td>' if (k < len(right) and right[k]) or (k > 0 and _NUM.match(c))
+                    else f"<td>{_inline(c)}</td>" for k, c in enumerate(r)) + "</tr>"
+                for r in rows)
+            out.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
+            i = j
+            continue
+        m = re.match(r"^(#{1,6})\s+(.*)$", stripped)
+        if m:
+            flush()
+            level = min(len(m.group(1)), 6)
+            out.append(f"<h{level}>{_inline(m.group(2))}</h{level}>")
+        elif _BULLET.match(stripped):
+            flush()
+            items = []
+            while i < len(lines) and _BULLET.match(lines[i]):
+                items.append(f"<li>{_inline(_BULLET.sub('', lines[i]))}</li>")
+                i += 1
+            out.append("<ul>" + "".join(items) + "</ul>")
+            continue
+        elif not stripped:
+            flush()
+        elif stripped.startswith(">"):
+            flush()
+            out.append(f"<blockquote>{_inline(stripped.lstrip('> '))}</blockquote>")
+        else:
+            para.append(stripped)
+        i += 1
+    flush()
+    return "\n".join(out)

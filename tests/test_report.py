@@ -1,0 +1,172 @@
+"""`dbff report`: a fake run folder (one part missing) becomes a page with every table and picture,
+and headless Chromium renders it with every image loaded."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from dbff.report import markdown_to_html, write_report
+
+from conftest import run_dbff
+
+TABLE1 = """# Table I: map completion
+
+Stores: `test.zarr` (3 samples); 3 samples, full maps. Lower MAE / FID and higher SSIM are better.
+
+- FID feature extractor: ours.
+- Scored cells: label-observed.
+
+## Scored against the future-fusion label (3 samples; FID tiles: 12 rgb)
+
+| method | params | RGB MAE | RGB FID | RGB SSIM | height MAE (m) | height FID | height SSIM |
+|---|---|---|---|---|---|---|---|
+| input | - | 0.1430 | 9.1001 | 0.3551 | 0.8987 | 9.4244 | 0.5540 |
+| bayes-unet-e2 | 2.10 M | 0.1082 | 1.4990 | 0.3910 | 0.4039 | 1.2323 | 0.7502 |
+"""
+
+CLUSTERS_MD = """# Stage-wise clustering: bayes-unet-e2, k = 10, samples [0]
+
+| stage | channels | noisy clusters |
+|---:|---:|---:|
+| 1 | 24 | 2 |
+"""
+
+
+def _png(path: Path, size: tuple[int, int], colour: tuple[int, int, int]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.new("RGB", size, colour).save(path)
+
+
+def fake_run(root: Path) -> Path:
+    """A run folder in the demo's layout, without the costmap stage (Table II)."""
+    (root / "eval").mkdir(parents=True)
+    (root / "eval" / "table1.md").write_text(TABLE1)
+    (root / "eval" / "table1.json").write_text("{}")
+    for i, model in enumerate(("unet", "bayes-unet-e2")):
+        _png(root / "pred" / model / "panels_3.png", (64 + i, 40), (200, 30 * i, 0))
+        (root / "train" / model).mkdir(parents=True)
+        (root / "train" / model / "config.yaml").write_text(f"model:\n  name: {model}\n")
+    (root / "timings.json").write_text(json.dumps({"stages_s": {"simulate": 10.0, "train unet": 60.5}, "total_s": 70.5}))
+    (root / "config.yaml").write_text("command: dbff demo\ngrid: {res_m: 0.02}\n")
+    cl = root / "cluster" / "bayes-unet-e2"
+    _png(cl / "clusters.png", (90, 30), (0, 90, 200))
+    (cl / "clusters.md").write_text(CLUSTERS_MD)
+    (cl / "clusters.json").write_text(json.dumps({"model": "bayes-unet-e2", "ari_stage1": {
+        "trained": {"input": 0.31, "label": 0.4, "reconstruction": 0.35},
+        "raw-channels": {"input": 0.2, "label": 0.3, "reconstruction": 0.25},
+        "random-init": {"input": 0.1, "label": 0.2, "reconstruction": 0.15}}}))
+    show = root / "show"
+    for name in ("range_profile.png", "attribution_0.png", "panels_0.png", "zoom_0.png"):
+        _png(show / name, (50, 20), (10, 200, 10))
+    (show / "range_profile.json").write_text(json.dumps({"summary": {"input_observed_far": 0.123456}, "per_bin": {}}))
+    return root
+
+
+def test_report_gathers_every_part_and_names_the_missing_one(tmp_path):
+    run = fake_run(tmp_path / "demo")
+    page = write_report(run)
+    assert page == run / "report" / "index.html"
+    text = page.read_text()
+    # Tables: timings, Table I, the cluster table, the range-profile summary, versions.
+    assert text.count("<table>") == 5
+    assert "bayes-unet-e2</td>" in text and "1.4990" in text
+    assert "Table II" in text and "costmap/table2.md" in text and "was not run" in text
+    assert "agrees better than both" in text
+    assert "0.1235" in text  # range-profile summary, 4 significant digits
+    assert "<script" not in text and "http" not in text.replace("http-equiv", "")
+    # Every picture is copied under report/img and referenced relative to the page.
+    srcs = re.findall(r'<img src="([^"]+)"', text)
+    assert len(srcs) == 2 + 1 + 4
+    for src in srcs:
+        assert not src.startswith("/") and (page.parent / src).is_file(), src
+    # Range profile first among the data pictures.
+    show_srcs = [s for s in srcs if s.startswith("img/show/")]
+    assert show_srcs[0].endswith("range_profile.png")
+    md = (page.parent / "report.md").read_text()
+    for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
+        assert (page.parent / link).is_file(), link
+    assert "| bayes-unet-e2 | 2.10 M |" in md and "was not run" in md
+    # Versions are recorded.
+    assert "torch</td>" in text and "python</td>" in text
+
+
+def test_report_of_an_empty_folder_says_what_is_missing(tmp_path):
+    page = write_report(tmp_path)
+    text = page.read_text()
+    assert text.count('class="missing"') == 7
+    assert "eval/table1.md" in text and "cluster/clusters.json" in text
+
+
+def test_report_command_errors_on_a_missing_folder(tmp_path):
+    res = run_dbff("report", tmp_path / "nope")
+    assert res.returncode == 2 and "not a folder" in res.stderr
+
+
+def test_markdown_subset():
+    out = markdown_to_html("# T\n\nsome `a<b` **bold**\ntext\n\n- one\n- two\n\n| x | y |\n|---|---:|\n| a | 1.5 |\n")
+    assert "<h1>T</h1>" in out
+    assert "<p>some <code>a&lt;b</code> <strong>bold</strong> text</p>" in out
+    assert "<ul><li>one</li><li>two</li></ul>" in out
+    assert '<th>x</th><th>y</th>' in out and '<td>a</td><td class="num">1.5</td>' in out
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+# Appended to a copy of the page for the test only (the report itself has no scripts): after the
+# load event, one line per <img> with its natural size (0 x 0 when it failed to load).
+_CHECK = """<script>
+window.addEventListener('load', function () {
+  var lines = [];
+  for (var i = 0; i < document.images.length; i++) {
+    var im = document.images[i];
+    lines.push(im.getAttribute('src') + ' ' + (im.complete ? im.naturalWidth + 'x' + im.naturalHeight : 'pending'));
+  }
+  var pre = document.createElement('pre');
+  pre.id = 'img-check';
+  pre.textContent = lines.join('\\n');
+  document.body.appendChild(pre);
+});
+</script>
+"""
+
+
+def test_report_renders_in_headless_chromium(tmp_path):
+    binary = _chromium()
+    if binary is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI: chromium is not installed (.ci/run installs Debian's chromium package)")
+        pytest.skip("chromium not installed (apt-get install chromium)")
+    page = write_report(fake_run(tmp_path / "demo"))
+    probe = page.with_name("_render_check.html")
+    probe.write_text(page.read_text().replace("</body>", _CHECK + "</body>"))
+    res = subprocess.run(
+        [binary, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
+         "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
+        capture_output=True, text=True, timeout=120,
+    )
+    dom = res.stdout
+    assert res.returncode == 0 and "<h1>" in dom, res.stderr[-2000:]
+    check = re.search(r'<pre id="img-check">(.*?)</pre>', dom, flags=re.S)
+    assert check, "the load event never fired"
+    lines = check.group(1).strip().splitlines()
+    assert len(lines) == 7
+    sizes = dict(line.rsplit(" ", 1) for line in lines)
+    # Every image loaded, at the size it was written with.
+    assert sizes["img/pred/unet/panels_3.png"] == "64x40"
+    assert sizes["img/pred/bayes-unet-e2/panels_3.png"] == "65x40"
+    assert sizes["img/cluster/bayes-unet-e2/clusters.png"] == "90x30"
+    assert all(v != "pending" and not v.startswith("0x") for v in sizes.values()), sizes
+    assert dom.count("<table>") == 5 and "Table I: map completion" in dom
