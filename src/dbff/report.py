@@ -2,7 +2,6 @@
 
 Reads the folder layout of ``dbff demo`` (see :mod:`dbff.demo`) and of the commands it runs:
 
-* ``timings.json`` / ``timings.md``: seconds per stage;
 * ``eval/table1.md``: Table I (map completion);
 * ``pred/<model>/panels_*.png``: input / prediction / label panels per model;
 * ``costmap/table2.md``: Table II (downstream costmap), when the costmap stage ran;
@@ -10,7 +9,9 @@ Reads the folder layout of ``dbff demo`` (see :mod:`dbff.demo`) and of the comma
   (:mod:`dbff.clustering`);
 * ``show/``: the data pictures of ``dbff show`` (panels with the truth, native-resolution zooms,
   the density-vs-range profile and its summary, the attribution comparison);
-* ``config.yaml`` and ``train/<model>/config.yaml``: the effective configs;
+* ``timings.json`` / ``timings.md``: seconds per stage;
+* ``config.yaml``, ``train/<model>/config.yaml`` (and those of the cluster and costmap stages):
+  the effective configs; and the versions of Python, the platform, dbff and its main libraries;
 
 and writes ``RUN_DIR/report/index.html`` and ``RUN_DIR/report/report.md``, with every picture
 copied under ``RUN_DIR/report/img/`` (same relative path as in the run folder), so the report
@@ -32,6 +33,7 @@ import time
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
+from urllib.parse import quote
 
 from dbff.config import atomic_temp, atomic_write_text
 from dbff.errors import InputError
@@ -82,7 +84,7 @@ class _Gather:
         finally:
             Path(tmp).unlink(missing_ok=True)
         self.images.append(dst)
-        return Block("img", f"{IMG_DIR}/{rel.as_posix()}", caption)
+        return Block("img", f"{IMG_DIR}/{quote(rel.as_posix())}", caption)
 
     def md_file(self, path: Path) -> Block:
         """A Markdown file, its headings demoted below the section's own."""
@@ -228,7 +230,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     out = Path(out) if out is not None else run / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
     g = _Gather(run.resolve(), out.resolve())
-    sections = [g.timings(), g.table1(), g.panels(), g.table2(), g.clustering(), g.data(), g.configs()]
+    sections = [g.table1(), g.panels(), g.table2(), g.clustering(), g.data(), g.timings(), g.configs()]
     ver = versions()
     sections.append(Section("Versions", [Block("md", "\n".join(["| | version |", "|---|---|",
                                                                 *(f"| {k} | {v} |" for k, v in ver.items())]))],
