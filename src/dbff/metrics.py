@@ -1,0 +1,259 @@
+"""Masked map metrics: MAE (with splits), SSIM and FID, for predictions in model units.
+
+All inputs follow :mod:`dbff.tensors`: predictions and targets ``y`` are ``(B, 4, H, W)`` =
+``[r, g, b, h]`` in normalised units, masks are per-cell booleans ``(B, H, W)``. Only cells the
+target observed are scored (the label's stereo mask for RGB, its LiDAR mask for height; for the
+true terrain of simulated runs, cells with a finite true height).
+
+- MAE: RGB in [0, 1] units (prediction clamped to [0, 1]), the mean absolute error over the three
+  channels and the scored cells; height in metres (not clamped). Dataset values pool all scored
+  cells of all maps (a cell-weighted mean, so a map with few observed cells counts little). Splits:
+  cells the *input* observed (its own mask for the same modality) vs not, and forward distance
+  bins by the column's centre distance from the ego vehicle (0-6, 6-20, 20-30 m by default).
+- SSIM: torchmetrics' full SSIM map (gaussian window, sigma 1.5, 11 x 11, data range 1, K1 0.01,
+  K2 0.03) on images in [0, 1]; height through :func:`dbff.tensors.height_unit` (the fixed
+  :data:`dbff.tensors.HEIGHT_RANGE_M`). Before filtering, cells the target did not observe are set
+  to :data:`FILL` (0.5, i.e. 0 in model units: mid-grey, ego ground level) in BOTH images, so they
+  enter every local window with the same value on both sides. The map is averaged over channels,
+  then over scored cells at least :data:`SSIM_BORDER` cells from the map edge (as scikit-image
+  crops its mean, so an unmasked map gives exactly skimage's number), pooled over the dataset.
+- FID: torchmetrics' ``FrechetInceptionDistance`` with :class:`dbff.inception.FidInceptionV3` on
+  square tiles (:func:`tile_origins`: the fewest ``tile`` x ``tile`` windows covering the map,
+  evenly spaced) whose target-observed fraction is at least ``min_observed``; the same tiles are
+  cut from the target (real) and the prediction (fake), both with the target's unobserved cells
+  set to :data:`FILL`; height tiles are replicated to three channels. The real tiles go through
+  the network once for every predictor (:class:`FidSet`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from dbff.tensors import HEIGHT_SCALE_M, height_unit, to_rgb
+
+log = logging.getLogger(__name__)
+
+FILL = 0.5
+"""Image value ([0, 1] units) of target-unobserved cells in both images for SSIM and FID."""
+SSIM_SIGMA = 1.5
+SSIM_KERNEL = 11
+"""Gaussian window side: ``2 * int(3.5 * sigma + 0.5) + 1``, scikit-image's truncation."""
+SSIM_BORDER = (SSIM_KERNEL - 1) // 2
+"""Cells this close to the map edge are not scored for SSIM (their window leaves the map)."""
+DISTANCE_BINS_M: tuple[tuple[float, float], ...] = ((0.0, 6.0), (6.0, 20.0), (20.0, 30.0))
+"""Forward distance bins (m) of the MAE split; the last bin includes its upper edge."""
+MODALITIES = ("rgb", "height")
+
+
+def bin_name(lo: float, hi: float) -> str:
+    """``"0-6m"`` for a distance bin."""
+    return f"{lo:g}-{hi:g}m"
+
+
+@dataclass
+class Scored:
+    """Masks for one batch: what the target observed and what the input observed, per modality.
+
+    All ``(B, H, W)`` bool; ``dist_m`` is ``(W,)`` (or ``(B, W)``) forward distance of each column
+    centre in metres.
+    """
+
+    target_rgb: torch.Tensor
+    target_height: torch.Tensor
+    input_rgb: torch.Tensor
+    input_height: torch.Tensor
+    dist_m: torch.Tensor
+
+    def target(self, modality: str) -> torch.Tensor:
+        return self.target_rgb if modality == "rgb" else self.target_height
+
+    def input(self, modality: str) -> torch.Tensor:
+        return self.input_rgb if modality == "rgb" else self.input_height
+
+
+def abs_errors(pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-cell absolute errors ``(B, H, W)``: ``rgb`` in [0, 1] units averaged over channels
+    (both clamped to [0, 1]), ``height`` in metres."""
+    rgb = (to_rgb(pred) - to_rgb(target)).abs().mean(dim=1)
+    height = ((pred[:, 3] - target[:, 3]) * HEIGHT_SCALE_M).abs()
+    return {"rgb": rgb, "height": height}
+
+
+def split_masks(scored: Scored, modality: str, bins: Sequence[tuple[float, float]] = DISTANCE_BINS_M) -> dict[str, torch.Tensor]:
+    """Scored cells of one modality and their splits, each ``(B, H, W)`` bool: ``all``,
+    ``input_observed``, ``input_unobserved`` and one per distance bin (:func:`bin_name`)."""
+    valid = scored.target(modality)
+    seen = scored.input(modality)
+    dist = scored.dist_m.to(valid.device)
+    dist = dist.view(1, 1, -1) if dist.dim() == 1 else dist.unsqueeze(1)
+    out = {"all": valid, "input_observed": valid & seen, "input_unobserved": valid & ~seen}
+    last = len(bins) - 1
+    for k, (lo, hi) in enumerate(bins):
+        in_bin = (dist >= lo) & ((dist <= hi) if k == last else (dist < hi))
+        out[bin_name(lo, hi)] = valid & in_bin
+    return out
+
+
+@dataclass
+class MeanAccumulator:
+    """Cell-weighted means of named groups over a dataset: float64 sums and counts."""
+
+    sums: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, name: str, values: torch.Tensor, mask: torch.Tensor) -> None:
+        """Add ``values`` at ``mask`` (same shape) to group ``name``."""
+        self.sums[name] = self.sums.get(name, 0.0) + float(values[mask].double().sum())
+        self.counts[name] = self.counts.get(name, 0) + int(mask.sum())
+
+    def means(self) -> dict[str, float]:
+        """Mean per group; NaN for a group that never had a cell."""
+        return {k: (self.sums[k] / self.counts[k] if self.counts[k] else math.nan) for k in self.sums}
+
+
+def update_mae(acc: dict[str, MeanAccumulator], pred: torch.Tensor, target: torch.Tensor, scored: Scored,
+               bins: Sequence[tuple[float, float]] = DISTANCE_BINS_M) -> None:
+    """Accumulate MAE (all cells and every split) per modality into ``acc[modality]``."""
+    errs = abs_errors(pred, target)
+    for m in MODALITIES:
+        for name, mask in split_masks(scored, m, bins).items():
+            acc.setdefault(m, MeanAccumulator()).add(name, errs[m], mask)
+
+
+def image01(y: torch.Tensor, modality: str) -> torch.Tensor:
+    """``(B, C, H, W)`` image in [0, 1] of one modality from model units: RGB (C = 3) or height
+    through :data:`dbff.tensors.HEIGHT_RANGE_M` (C = 1)."""
+    if modality == "rgb":
+        return to_rgb(y)
+    return height_unit(y[:, 3:4] * HEIGHT_SCALE_M)
+
+
+def fill_unobserved(img: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """``img`` (B, C, H, W) with cells where ``observed`` (B, H, W) is False set to :data:`FILL`."""
+    return torch.where(observed.unsqueeze(1), img, torch.full_like(img, FILL))
+
+
+def ssim_map(pred01: torch.Tensor, target01: torch.Tensor) -> torch.Tensor:
+    """torchmetrics' SSIM map ``(B, H, W)`` (averaged over channels) of images in [0, 1]."""
+    from torchmetrics.functional.image import structural_similarity_index_measure
+
+    _, full = structural_similarity_index_measure(
+        pred01, target01, gaussian_kernel=True, sigma=SSIM_SIGMA, kernel_size=SSIM_KERNEL, data_range=1.0,
+        k1=0.01, k2=0.03, return_full_image=True, reduction="none",
+    )
+    return full.mean(dim=1)
+
+
+def ssim_scored(observed: torch.Tensor) -> torch.Tensor:
+    """Cells scored for SSIM: ``observed`` (B, H, W) and at least :data:`SSIM_BORDER` from the edge."""
+    keep = torch.zeros_like(observed)
+    b = SSIM_BORDER
+    keep[:, b:observed.shape[1] - b, b:observed.shape[2] - b] = True
+    return observed & keep
+
+
+def update_ssim(acc: MeanAccumulator, pred: torch.Tensor, target: torch.Tensor, scored: Scored) -> None:
+    """Accumulate masked SSIM per modality (group names ``rgb``, ``height``) into ``acc``."""
+    for m in MODALITIES:
+        observed = scored.target(m)
+        a = fill_unobserved(image01(pred, m), observed)
+        b = fill_unobserved(image01(target, m), observed)
+        acc.add(m, ssim_map(a, b), ssim_scored(observed))
+
+
+def tile_origins(size: int, tile: int) -> list[int]:
+    """Start offsets of the fewest ``tile``-long windows covering ``size`` cells, evenly spaced
+    (neighbours overlap by a few cells when ``size`` is not a multiple of ``tile``)."""
+    if tile >= size:
+        return [0]
+    n = math.ceil(size / tile)
+    return [round(k * (size - tile) / (n - 1)) for k in range(n)]
+
+
+@dataclass(frozen=True)
+class TileSpec:
+    """FID tiles: side ``tile`` cells (clipped to the map), kept when at least ``min_observed`` of
+    their cells were observed by the target."""
+
+    tile: int = 256
+    min_observed: float = 0.5
+
+    def select(self, observed: torch.Tensor) -> list[tuple[int, int, int, int]]:
+        """``(b, row0, col0, side)`` of the kept tiles of ``observed`` (B, H, W)."""
+        B, H, W = observed.shape
+        side = min(self.tile, H, W)
+        out = []
+        for b in range(B):
+            for r in tile_origins(H, side):
+                for c in tile_origins(W, side):
+                    if float(observed[b, r:r + side, c:c + side].float().mean()) >= self.min_observed:
+                        out.append((b, r, c, side))
+        return out
+
+
+def cut_tiles(img01: torch.Tensor, observed: torch.Tensor, tiles: list[tuple[int, int, int, int]]) -> torch.Tensor:
+    """``(N, 3, side, side)`` tiles of ``img01`` (B, C, H, W) with unobserved cells at :data:`FILL`;
+    one-channel images are replicated to three."""
+    filled = fill_unobserved(img01, observed)
+    if filled.shape[1] == 1:
+        filled = filled.expand(-1, 3, -1, -1)
+    if not tiles:
+        return filled.new_zeros((0, 3, 1, 1))
+    return torch.stack([filled[b, :, r:r + s, c:c + s] for b, r, c, s in tiles])
+
+
+class FidSet(nn.Module):
+    """FIDs of several predictors against one real set, with torchmetrics underneath.
+
+    Each predictor has its own ``FrechetInceptionDistance``; the real tiles are fed once to a
+    reference metric whose real-feature sums are given to every predictor's metric at
+    :meth:`compute` (they would all see the same real tiles anyway). ``extractor`` is shared.
+    """
+
+    _REAL_STATES = ("real_features_sum", "real_features_cov_sum", "real_features_num_samples")
+
+    def __init__(self, extractor: nn.Module, names: Sequence[str], batch: int = 8) -> None:
+        super().__init__()
+        from torchmetrics.image.fid import FrechetInceptionDistance
+
+        self.batch = int(batch)
+        self.reference = FrechetInceptionDistance(feature=extractor, reset_real_features=False)
+        self.fakes = nn.ModuleDict({n: FrechetInceptionDistance(feature=extractor) for n in names})
+
+    def _feed(self, metric, tiles: torch.Tensor, real: bool) -> None:
+        for i in range(0, tiles.shape[0], self.batch):
+            metric.update(tiles[i:i + self.batch], real=real)
+
+    def update_real(self, tiles: torch.Tensor) -> None:
+        """Real (target) tiles ``(N, 3, s, s)`` in [0, 1]."""
+        if tiles.shape[0]:
+            self._feed(self.reference, tiles, real=True)
+
+    def update_fake(self, name: str, tiles: torch.Tensor) -> None:
+        """Predicted tiles of predictor ``name``, cut at the same places as the real ones."""
+        if tiles.shape[0]:
+            self._feed(self.fakes[name], tiles, real=False)
+
+    @property
+    def n_real(self) -> int:
+        return int(self.reference.real_features_num_samples)
+
+    def compute(self) -> dict[str, float]:
+        """FID per predictor; NaN (with a warning) where fewer than two tiles were kept."""
+        out = {}
+        for name, metric in self.fakes.items():
+            if self.n_real < 2 or int(metric.fake_features_num_samples) < 2:
+                log.warning("FID %s: %d real / %d predicted tiles; at least 2 of each are needed, reporting NaN",
+                            name, self.n_real, int(metric.fake_features_num_samples))
+                out[name] = math.nan
+                continue
+            for state in self._REAL_STATES:
+                setattr(metric, state, getattr(self.reference, state).clone())
+            out[name] = float(metric.compute())
+        return out
