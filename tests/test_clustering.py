@@ -3,6 +3,7 @@ the pipeline on maps whose answer is known, and `dbff cluster` end to end (slow)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -145,13 +146,14 @@ def test_pipeline_noisy_share_and_ari_on_a_known_case():
     assert res.ari_stage1["raw-channels"]["label"] == pytest.approx(1.0)
 
 
-def test_pipeline_is_seeded():
+def test_pipeline_is_seeded_and_the_feature_cache_changes_nothing():
     samples = [_two_class_sample(0)]
     cfg = ClusterConfig(k=3, fit_cells=500, n_init=1, seed=5)
     a = cluster_samples(PoolEncoder(), samples, cfg)
-    b = cluster_samples(PoolEncoder(), samples, cfg)
-    for st in range(5):
-        assert torch.equal(a.labels["trained"]["input"][0][st], b.labels["trained"]["input"][0][st])
+    b = cluster_samples(PoolEncoder(), samples, dataclasses.replace(cfg, cache_mb=0))  # encoded twice
+    for row in ROWS:
+        for st in range(5):
+            assert torch.equal(a.labels["trained"][row][0][st], b.labels["trained"][row][0][st])
 
 
 @pytest.mark.slow

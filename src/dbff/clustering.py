@@ -85,6 +85,10 @@ class ClusterConfig:
     """OpenMP threads of the k-means fit; the subsampled fits are small, and OpenMP's spin-waiting
     makes them many times slower on busy shared cores (0.13 s with 1 thread vs 3-6 s with 2 on
     this project's 2-core machine); null: scikit-learn's default (all cores)."""
+    cache_mb: int = 2048
+    """Keep encoder features between the fitting and the assignment pass up to this size (MiB);
+    beyond it they are computed again (Bayes-UNet/e2 at base 16 on a full 1500 x 1500 map: about
+    0.4 GiB per row, 1.2 GiB per sample, plus 0.2 GiB per row for the random encoder's stage 1)."""
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -346,13 +350,21 @@ def cluster_samples(
     slots: list[int] = []
     grid_shape = (0, 0)
     gen = torch.Generator().manual_seed(cfg.seed)
+    # Features kept from pass 1 for pass 2 while they fit in cfg.cache_mb (else encoded again).
+    cache: dict[tuple[int, str, str], list[torch.Tensor]] = {}
+    cached_bytes = 0
     for i, s in enumerate(track(samples, total=n_samples, description="cluster: features", disable=not progress)):
         slots.append(s.slot)
         grid_shape = tuple(s.x["input"].shape[-2:])
         for row, x in rows_of(s, i).items():
             for m in methods:
-                for st, f in enumerate(m.features(x)[: m.stages]):
+                feats = m.features(x)[: m.stages]
+                for st, f in enumerate(feats):
                     fit[m.name][st].append(_fit_subsample(f[0], per_sample, gen))
+                size = sum(f.numel() * f.element_size() for f in feats)
+                if cached_bytes + size <= cfg.cache_mb * 2**20:
+                    cache[(i, row, m.name)] = feats
+                    cached_bytes += size
 
     k_models: dict[str, list[KMeansModel]] = {}
     fit_s: list[float] = []
@@ -374,7 +386,8 @@ def cluster_samples(
         for row, x in rows_of(s, i).items():
             for m in methods:
                 maps = []
-                for st, f in enumerate(m.features(x)[: m.stages]):
+                feats = cache.pop((i, row, m.name), None)
+                for st, f in enumerate(feats if feats is not None else m.features(x)[: m.stages]):
                     t0 = time.perf_counter()
                     maps.append(k_models[m.name][st].assign_map(f[0]).cpu())
                     if m.name == "trained":
