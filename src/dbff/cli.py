@@ -363,8 +363,8 @@ def cluster(
     seed: Annotated[int, typer.Option(help="Seed of the fitting subsample, k-means and the random encoder.")] = 0,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
 ) -> None:
-    """k-means per encoder stage on input, label and reconstruction features: the paper's
-    cluster figure, noisy-cluster shares and (simulated stores) ARI with the true terrain."""
+    """Cluster each encoder stage's features (k-means) of input, label and reconstruction: the
+    paper's cluster figure, noisy-cluster shares and (simulated stores) ARI with the true terrain."""
     from dbff.clustering import ClusterConfig, cluster_store
 
     cfg = ClusterConfig(k=k, max_samples=samples, index=index, fit_cells=fit_cells, baselines=baselines, seed=seed,
