@@ -15,7 +15,7 @@ Reported: ``pairs_per_s``, ``points_per_s`` (points handed to the mapper, input 
 ``s_per_pair``, ``peak_rss`` (the process's peak RSS, getrusage) and ``rss_growth`` (peak RSS
 growth during the call, psutil thread every 1 ms), plus ``store_bytes_per_pair`` (compressed size
 on disk). Ray (skipped with a ``skipped`` line when ray is not installed): one local session with
-2 CPUs started untimed (``ray_start_s``) and its worker processes warmed up (torch and dbff
+2 CPUs started untimed (``ray_start_s``) and its worker processes warmed up (torch, zarr and dbff
 imported); then ``generate_distributed(workers=1)`` and ``(workers=2)`` into fresh stores, each
 timed end to end (planning tasks, generation tasks, the driver's bookkeeping): ``pairs_per_s``,
 ``points_per_s``, ``s_per_pair`` and ``speedup_vs_serial`` (serial wall / Ray wall, same run).
@@ -124,15 +124,17 @@ def _start_ray(impl: str):
     warm = ray.remote(num_cpus=1)(_warm_up)
     ray.get([warm.remote() for _ in range(2)])
     emit(BENCH, f"{impl} ray", "ray_start_s", time.perf_counter() - t0, "s",
-         "ray.init(num_cpus=2) + 2 worker processes importing torch and dbff (untimed elsewhere)", 2)
+         "ray.init(num_cpus=2) + 2 worker processes importing torch, zarr and dbff (untimed elsewhere)", 2)
     return ray
 
 
 def _warm_up() -> int:
     import torch
+    import zarr  # noqa: F401  (dbff.store imports it lazily)
 
     import dbff.fusion  # noqa: F401
     import dbff.mapping  # noqa: F401
+    import dbff.sources.folder  # noqa: F401
     import dbff.store  # noqa: F401
 
     return torch.get_num_threads()
@@ -145,11 +147,12 @@ def _arrays(path: Path) -> dict[str, bytes]:
     return {name: bytes(store.group[name][:].tobytes()) for name in store.array_names()}
 
 
-def _emit_rates(impl: str, region: str, walls: list[float], summary) -> float:
-    """pairs/s, s/pair and points/s from the median wall time; returns that median."""
+def _emit_rates(impl: str, region: str, walls: list[float], loads: list[float], summary) -> float:
+    """pairs/s, s/pair and points/s from the median wall time; returns that median. ``loads``: the
+    1-minute load average right after each timed call."""
     wall, n = statistics.median(walls), summary.written
-    rounded = [round(w, 3) for w in walls]
-    emit(BENCH, impl, "pairs_per_s", n / wall, "pairs/s", region, n, walls_s=rounded, load_average=load_average())
+    emit(BENCH, impl, "pairs_per_s", n / wall, "pairs/s", region, n, walls_s=[round(w, 3) for w in walls],
+         load_average=[round(x, 2) for x in loads])
     emit(BENCH, impl, "s_per_pair", wall / max(n, 1), "s", region, n)
     emit(BENCH, impl, "points_per_s", summary.points_mapped / wall, "points/s", region, summary.points_mapped)
     return wall
@@ -193,6 +196,8 @@ def main() -> None:
         threads = list(dict.fromkeys([args.threads, 1]))
         serial_walls: dict[int, list[float]] = {t: [] for t in threads}
         serial_walls[args.threads].append(wall)
+        loads: dict[str, list[float]] = {f"t{t}": [] for t in threads}
+        loads[f"t{args.threads}"].append(load_average())
         ray = None if args.no_ray or args.device != "cpu" else _start_ray(impl)
         reference = _arrays(ref)
         ray_walls: dict[int, list[float]] = {1: [], 2: []} if ray is not None else {}
@@ -205,6 +210,7 @@ def main() -> None:
                     torch.set_num_threads(t)
                     store = tmp / f"serial-t{t}.zarr"
                     serial_walls[t].append(_serial(paths, grid, fusion, store, args.device)[0])
+                    loads[f"t{t}"].append(load_average())
                     shutil.rmtree(store)
                 torch.set_num_threads(args.threads)
                 for workers in ray_walls:
@@ -214,6 +220,7 @@ def main() -> None:
                         raise SystemExit(f"ray workers={workers}: store differs from the serial one "
                                          f"({ray_summary[workers].failures})")
                     ray_walls[workers].append(wall)
+                    loads.setdefault(f"w{workers}", []).append(load_average())
                     shutil.rmtree(store)
         finally:
             if ray is not None:
@@ -225,7 +232,7 @@ def main() -> None:
             name = impl if t == args.threads else f"{impl} threads={t}"
             region = (f"generate() end to end into a fresh store, {len(paths)} runs, grid {grid.n_rows}x{grid.n_cols}, "
                       f"device {args.device}, {t} torch threads")
-            serial_wall[t] = _emit_rates(name, region, serial_walls[t], summary)
+            serial_wall[t] = _emit_rates(name, region, serial_walls[t], loads[f"t{t}"], summary)
         region = f"generate() end to end, {args.threads} torch threads"
         # ru_maxrss is the process's peak since start (KiB on Linux), simulation included.
         emit(BENCH, impl, "peak_rss", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "bytes",
@@ -237,7 +244,7 @@ def main() -> None:
             name = f"{impl} ray workers={workers}"
             region = (f"generate_distributed(workers={workers}) end to end into a fresh store, {len(paths)} runs, "
                       f"{s.tasks} tasks, 1 torch thread per worker; store identical to the serial one")
-            wall = _emit_rates(name, region, ray_walls[workers], s)
+            wall = _emit_rates(name, region, ray_walls[workers], loads[f"w{workers}"], s)
             for t in threads:
                 emit(BENCH, name, "speedup_vs_serial" if t == args.threads else f"speedup_vs_serial_threads{t}",
                      serial_wall[t] / wall, "x", f"median serial ({t} torch threads) wall / median wall; {region}",

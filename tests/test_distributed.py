@@ -109,6 +109,10 @@ def test_serial_generation_through_an_fsspec_url_matches_a_local_store(tmp_path)
     run = _synthetic(0)
     local = tmp_path / "local.zarr"
     generate(run, local, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
+    store = DatasetStore.open(local)
+    # Separate writers never share a chunk: every array, metadata and flags included, has one
+    # sample per chunk along the sample axis.
+    assert all(store.group[name].chunks[0] == 1 for name in store.array_names())
     url = "memory://dbff-test/url.zarr"
     first = generate(run, url, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     assert _arrays(url) == _arrays(local)
@@ -230,10 +234,13 @@ def test_failed_runs_are_reported_the_rest_complete_and_a_rerun_resumes(ray_sess
     assert (store.read_meta()["run_index"][done] == ref_runs[done]).all()
 
     cloud.write_bytes(good_bytes)
+    # A killed writer's temporary chunk file: the driver removes it before any worker starts.
+    leftover = out / "label" / "height" / "c.0.0.0.0123456789abcdef.partial"
+    leftover.write_bytes(b"torn")
     second = generate_distributed(runs, out, SMALL_GRID, MAPPER, FUSION, STORE, progress=False, workers=2)
     assert [f.stage for f in second.failures] == ["open"]
     assert second.written == first.samples_missing and second.skipped_existing == first.written
-    assert second.samples_missing == 0
+    assert second.samples_missing == 0 and not leftover.exists()
     assert _arrays(out) == _arrays(ref)
 
 

@@ -232,12 +232,15 @@ def ray_session(workers: int | None = None, address: str | None = None) -> Itera
     if ray.is_initialized():
         yield ray
         return
-    kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.WARNING)
     if address:
-        ray.init(address=address, **kwargs)
+        try:
+            ray.init(address=address, logging_level=logging.WARNING)
+        except (ConnectionError, ValueError, RuntimeError) as exc:
+            raise InputError(f"ray address {address!r}: cannot join the cluster ({_error(exc)})") from exc
     else:
         # "local": always a fresh cluster, never whatever RAY_ADDRESS points at.
-        ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, **kwargs)
+        ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False,
+                 logging_level=logging.WARNING)
     try:
         yield ray
     finally:
@@ -245,7 +248,8 @@ def ray_session(workers: int | None = None, address: str | None = None) -> Itera
 
 
 def _as_source(run: RunLike) -> Run | RunSpec:
-    return RunSpec(str(run)) if isinstance(run, (str, Path)) else run
+    # Absolute, so a worker finds the run whatever its working directory.
+    return RunSpec(os.path.abspath(run)) if isinstance(run, (str, Path)) else run
 
 
 def _label(source: Run | RunSpec) -> str:
