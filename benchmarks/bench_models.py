@@ -13,6 +13,11 @@ random model-unit maps (values do not change the cost of these dense networks).
 
     python benchmarks/bench_models.py                 # 1500 x 1500, 3 rounds, CPU (or --device cuda)
     python benchmarks/bench_models.py --smoke         # 48 x 400, 1 round, a few seconds
+    python benchmarks/bench_models.py --threads 1 --dtypes bf16 --formats channels_last
+
+On a CPU shared with other jobs, 2 threads inflate the cost of models with more, smaller ops
+(each op's threads wait for the slowest one, which another job may have preempted); 1 thread
+gives steadier ratios there.
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed rounds after one warm-up round")
     p.add_argument("--threads", type=int, default=2, help="torch threads on the CPU")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--dtypes", default="fp32,bf16", help="comma list of fp32, bf16 (autocast)")
+    p.add_argument("--formats", default="contiguous,channels_last", help="comma list of contiguous, channels_last")
     args = p.parse_args()
     if args.smoke:
         args.rows, args.cols, args.repeats = 48, 400, 1
@@ -58,8 +65,10 @@ def main() -> None:
         "shape": [1, 6, args.rows, args.cols],
         "torch": torch.__version__,
     }
-    for dtype in ("fp32", "bf16"):
-        for fmt in ("contiguous", "channels_last"):
+    for dtype in args.dtypes.split(","):
+        for fmt in args.formats.split(","):
+            if dtype not in ("fp32", "bf16") or fmt not in ("contiguous", "channels_last"):
+                p.error(f"unknown dtype {dtype!r} or memory format {fmt!r}")
             mf = torch.channels_last if fmt == "channels_last" else torch.contiguous_format
             for m in models.values():
                 m.to(memory_format=mf)

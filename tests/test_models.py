@@ -38,13 +38,13 @@ def test_model_shapes_and_gradients(name):
     """Odd sizes: output matches the input's H, W; encode's stages match stage_channels and
     ceil(H / 2^k); a loss reaches every parameter; config rebuilds the same architecture."""
     model = _small(name)
-    x = torch.randn(1, 6, 66, 250)  # neither a multiple of the stride
+    x = torch.randn(1, 6, 50, 180)  # neither a multiple of the stride
     y = model(x)
-    assert y.shape == (1, 4, 66, 250)
+    assert y.shape == (1, 4, 50, 180)
     feats = model.encode(x)
     assert len(feats) == 5 == len(model.stage_channels)
     for k, (f, c) in enumerate(zip(feats, model.stage_channels)):
-        assert f.shape == (1, c, math.ceil(66 / 2**k), math.ceil(250 / 2**k)), k
+        assert f.shape == (1, c, math.ceil(50 / 2**k), math.ceil(180 / 2**k)), k
     y.square().mean().backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert missing == []
