@@ -35,9 +35,9 @@ store: {rows_per_chunk: 64}
 """
 
 
-def _synthetic(k: int):
+def _synthetic(k: int, duration_s: float = 7.5):
     """Run ``k`` of the three: different seeds, straight or curved, so a slot mix-up shows."""
-    return make_run(name=f"run{k}", duration_s=7.5, seed=k, curve_radius=(None, 12.0, -9.0)[k],
+    return make_run(name=f"run{k}", duration_s=duration_s, seed=k, curve_radius=(None, 12.0, -9.0)[k],
                     n_stereo=300, n_lidar=300)
 
 
@@ -106,7 +106,7 @@ def test_serial_generation_through_an_fsspec_url_matches_a_local_store(tmp_path)
     """memory:// goes through fsspec (zarr's FsspecStore and the store's remote file operations:
     create, resume, refuse, overwrite), as s3:// would; file:// is the local folder."""
     fsspec = pytest.importorskip("fsspec")
-    run = _synthetic(0)
+    run = _synthetic(0, duration_s=6.0)  # 3 samples
     local = tmp_path / "local.zarr"
     generate(run, local, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
     store = DatasetStore.open(local)
