@@ -14,7 +14,16 @@ from dbff.models import create_model, model_names, proximal_px_for
 from dbff.models.bayes import LocalCrossAttention, column_encoding
 from dbff.models.unet import HEIGHT_CHANNELS, RGB_CHANNELS
 
-torch.set_num_threads(2)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: a second thread only adds waiting on a shared machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 
 SMALL_KW = {"bayes-unet-e2": {"proximal_px": 64}}
 """Per-model arguments for the small test inputs (the default split, 304 px, needs wider maps)."""
