@@ -15,7 +15,6 @@ from dbff.models.bayes import LocalCrossAttention, column_encoding
 from dbff.models.unet import HEIGHT_CHANNELS, RGB_CHANNELS
 
 
-
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     """Tiny tensors: a second thread only adds waiting on a shared machine."""
