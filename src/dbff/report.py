@@ -190,7 +190,7 @@ def _kind(p: Path) -> str:
 
 
 def _fmt(v) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else html.escape(str(v))
+    return f"{v:.4g}" if isinstance(v, float) else str(v)  # escaped with the rest of the Markdown
 
 
 def _ari_verdict(data: dict) -> str:
