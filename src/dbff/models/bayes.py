@@ -56,6 +56,10 @@ Design choices (the paper leaves these open; REFERENCE.md section 8):
   features unchanged (they are the state; there is no measurement there).
 - Skips: the UNet skips (stages 1-4) BYPASS the fusion: they are the encoders' features, proximal
   and distal concatenated along the forward axis, straight into the decoder.
+- Cost: the two encoder passes cover the same padded area as UNet/e2's single pass; the
+  recurrence, the attention and the fusion run at 1/16 resolution (1-3 % of a full-map
+  forward on the CPU), so full-map inference costs about 1.0-1.1x UNet/e2
+  (``benchmarks/bench_models.py``; the issue's bar is 1.3x).
 - ``encode`` returns the encoders' features (proximal | distal along the forward axis), stage 5
   included, before fusion, so the clustering tool compares like with like across models.
 """
