@@ -390,6 +390,97 @@ def report(
     log.info("wrote [bold]%s[/bold] and %s", page, page.with_name("report.md"), extra={"markup": True})
 
 
+costmap_app = typer.Typer(
+    name="costmap", help="Downstream costmap (the paper's Table II): cost labels, the cost MLP, evaluation.",
+    no_args_is_help=True,
+)
+app.add_typer(costmap_app)
+
+
+def _costmap_sections(preset: str | None, overrides: list[str] | None) -> tuple[dict, dict]:
+    """The ``costs:`` (label recipe) and ``costmap:`` (MLP training) sections of a preset."""
+    from dbff.config import apply_overrides, load_yaml
+
+    data = apply_overrides(load_yaml(preset), overrides)
+    return dict(data.get("costs") or {}), dict(data.get("costmap") or {})
+
+
+@costmap_app.command("label")
+@_user_errors
+def costmap_label(
+    stores: Annotated[list[Path], typer.Argument(help="Dataset store(s) written by `dbff generate` to add cost labels to.")],
+    stats_from: Annotated[
+        Optional[Path], typer.Option(help="Copy the normalisation statistics of this labelled (training) store.")
+    ] = None,
+    run: Annotated[
+        Optional[list[Path]], typer.Option(help="Source run folder(s) in the store's run order (default: the paths it recorded).")
+    ] = None,
+    hdif: Annotated[bool, typer.Option(help="Normalise with HDIF's published statistics instead of fitting them.")] = False,
+    preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="Preset or YAML file with a costs: section.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override, e.g. --set costs.shock_weight=0.5.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace labels made with another recipe or statistics.")] = False,
+) -> None:
+    """HDIF-style cost labels (IMU bandpower under the tyres) as a costs/ group of each store.
+
+    The first store's runs fit the normalisation unless --stats-from or --hdif is given; the
+    other stores reuse the first store's statistics (label the training store first)."""
+    from dbff.config import from_dict
+    from dbff.costs import CostConfig, label_store
+
+    costs, _ = _costmap_sections(preset, set_)
+    if hdif:
+        costs["normalisation"] = "hdif"
+    cfg = from_dict(CostConfig, costs, "costs")
+    for i, store in enumerate(stores):
+        stats = stats_from if stats_from is not None else (stores[0] if i > 0 else None)
+        summary = label_store(store, cfg, stats=stats, runs=run if len(stores) == 1 else None, overwrite=overwrite)
+        log.info("%s: %d samples labelled (%d already), %d cells; stats %s", store, summary.written,
+                 summary.skipped_existing, summary.labelled_cells, summary.stats["source"])
+
+
+@costmap_app.command("train")
+@_user_errors
+def costmap_train(
+    encoder: Annotated[Path, typer.Argument(help="Checkpoint whose frozen encoder supplies the features (the paper: Bayes-UNet/e2's).")],
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Labelled training store(s) (repeatable).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for costmap.pt, config.yaml, train_summary.json.")],
+    device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
+    preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="Preset or YAML file with a costmap: section.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override, e.g. --set costmap.steps=500.")] = None,
+) -> None:
+    """Train the pixel-wise cost MLP on sparse IMU labels, from label-map features of the frozen encoder."""
+    import json
+
+    from dbff.config import from_dict
+    from dbff.costmap import CostmapConfig, train_costmap
+
+    _, section = _costmap_sections(preset, set_)
+    path = train_costmap(encoder, data, out, from_dict(CostmapConfig, section, "costmap"), device=device)
+    summary = json.loads((path.parent / "train_summary.json").read_text())
+    log.info("wrote [bold]%s[/bold]: held-out MAE %s vs constant mean %s", path, summary.get("held_out_mae_mlp"),
+             summary.get("held_out_mae_constant_mean"), extra={"markup": True})
+
+
+@costmap_app.command("evaluate")
+@_user_errors
+def costmap_evaluate(
+    costmap: Annotated[Path, typer.Argument(help="costmap.pt (or its folder) written by `dbff costmap train`.")],
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Held-out store(s), labelled with the training statistics.")],
+    model: Annotated[
+        Optional[list[Path]], typer.Option("--model", "-m", help="Generator checkpoint(s): one Table II row each (repeatable).")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for table2.md, table2.json, config.yaml.")] = Path("costmap_eval"),
+    max_samples: Annotated[Optional[int], typer.Option(help="At most N samples per store, evenly spread.")] = None,
+    device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
+) -> None:
+    """Table II: costmap MAE by speed (0-4, 4-8, > 8 m/s) for Raw and each model, plus its checks."""
+    from dbff.costmap import evaluate_costmap, print_tables
+
+    result = evaluate_costmap(costmap, model or [], data, out, max_samples=max_samples, device=device)
+    print_tables(result)
+    log.info("wrote %s", out / "table2.md")
+
+
 def main() -> None:
     """Console-script entry point."""
     app()
