@@ -60,13 +60,15 @@ class _Repeat(Dataset):
 
 
 class _StepTimer(Callback):
+    """Wall and process CPU time (all threads) at the end of every step."""
+
     def __init__(self) -> None:
-        self.ends: list[float] = []
+        self.ends: list[tuple[float, float]] = []
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if trainer.strategy.root_device.type == "cuda":
             torch.cuda.synchronize()
-        self.ends.append(time.perf_counter())
+        self.ends.append((time.perf_counter(), time.process_time()))
 
 
 def synthetic_batch(batch: int, rows: int, cols: int, seed: int = 0) -> ModelBatch:
@@ -80,7 +82,8 @@ def synthetic_batch(batch: int, rows: int, cols: int, seed: int = 0) -> ModelBat
 
 
 def run_one(name: str, precision: str, grid: BevGrid, batch: ModelBatch, base: int, warmup: int, steps: int,
-            accelerator: str) -> tuple[list[float], int]:
+            accelerator: str) -> tuple[list[float], list[float], int]:
+    """Per timed step: wall seconds, process CPU seconds; and the generator's parameter count."""
     cfg = TrainConfig.from_sections(
         {"name": name, "base_channels": base},
         {"warmup_steps": 0, "perceptual": "feature-matching", "d_base_channels": base},
@@ -99,7 +102,8 @@ def run_one(name: str, precision: str, grid: BevGrid, batch: ModelBatch, base: i
     ends = timer.ends
     if len(ends) != warmup + steps:
         raise RuntimeError(f"{name} {precision}: {len(ends)} steps ran, expected {warmup + steps}")
-    return [b - a for a, b in zip(ends[warmup - 1:], ends[warmup:])], module.model.parameter_count()
+    pairs = list(zip(ends[warmup - 1:], ends[warmup:]))
+    return [b[0] - a[0] for a, b in pairs], [b[1] - a[1] for a, b in pairs], module.model.parameter_count()
 
 
 def main() -> None:
@@ -130,13 +134,16 @@ def main() -> None:
     for name in args.models:
         for precision in args.precisions:
             load0 = load_average()
-            times, params = run_one(name, precision, grid, batch, args.base, args.warmup, args.steps, accelerator)
+            times, cpu, params = run_one(name, precision, grid, batch, args.base, args.warmup, args.steps, accelerator)
             med = statistics.median(times)
             common = dict(device=args.device, precision=precision, batch=args.batch, rows=args.rows,
                           cols=grid.shape[1], base_channels=args.base, parameters=params, threads=args.threads,
                           load_average=[round(load0, 2), round(load_average(), 2)])
             emit(BENCH, name, "seconds_per_step", round(med, 4), "s", region, len(times),
                  times=[round(t, 4) for t in times], **common)
+            # On shared cores the CPU time shows how much of the wall time the process actually ran.
+            emit(BENCH, name, "cpu_seconds_per_step", round(statistics.median(cpu), 4), "s", region, len(cpu),
+                 times=[round(t, 4) for t in cpu], **common)
             emit(BENCH, name, "samples_per_s", round(args.batch / med, 4), "samples/s", region, len(times), **common)
 
 

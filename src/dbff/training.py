@@ -287,7 +287,7 @@ class DbffDataModule(L.LightningDataModule):
         w = self.cfg.num_workers
         return DataLoader(
             dataset, batch_size=batch, sampler=sampler, num_workers=w, collate_fn=collate_batch,
-            persistent_workers=w > 0, pin_memory=torch.cuda.is_available(),
+            persistent_workers=w > 0,
             # Worker seeds come from this generator, not the global RNG (whose state a resume restores).
             generator=torch.Generator().manual_seed(self.cfg.seed),
         )
@@ -355,7 +355,7 @@ class DbffModule(L.LightningModule):
             "dbff_version": dbff.__version__,
         })
         self._val_sums: dict[str, list[torch.Tensor]] = {}
-        self._t_last = time.perf_counter()
+        self._t_last, self._step_last = time.perf_counter(), self.step
 
     def configure_optimizers(self):
         opt_g = torch.optim.Adam(self.model.parameters(), lr=self.cfg.lr_g, betas=self.cfg.betas)
@@ -396,9 +396,9 @@ class DbffModule(L.LightningModule):
 
     def _console_line(self, logs: dict[str, float], per_device_batch: int) -> None:
         now = time.perf_counter()
-        n = self.cfg.log_every_steps
+        n = self.step - self._step_last
         rate = n * per_device_batch * self.trainer.world_size / max(now - self._t_last, 1e-9)
-        self._t_last = now
+        self._t_last, self._step_last = now, self.step
         if self.trainer.is_global_zero:
             shown = [k for k in ("g/loss", "g/rec", "g/adv", "g/perp", "d/loss") if f"train/{k}" in logs]
             parts = "  ".join(f"{k} {logs[f'train/{k}']:.4g}" for k in shown)
@@ -459,7 +459,7 @@ class DbffModule(L.LightningModule):
         if self._rng_to_restore is not None:
             _set_rng_state(self._rng_to_restore)
             self._rng_to_restore = None
-        self._t_last = time.perf_counter()
+        self._t_last, self._step_last = time.perf_counter(), self.step
 
 
 def _rng_state() -> dict[str, Any]:
@@ -566,7 +566,7 @@ def train(
         # In steps (an endless stream has no epochs to count in); 0: only at the end.
         val_check_interval=cfg.val_every_steps or cfg.max_steps + 1,
         check_val_every_n_epoch=None,
-        limit_val_batches=cfg.val_max_batches if cfg.val_max_batches is not None else 1.0,
+        limit_val_batches=0 if data.val_set is None else cfg.val_max_batches if cfg.val_max_batches is not None else 1.0,
         num_sanity_val_steps=0,
         use_distributed_sampler=False,  # StreamSampler shards by rank itself
         deterministic=cfg.deterministic,
