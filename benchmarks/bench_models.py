@@ -12,7 +12,7 @@ Bayes-UNet/e2 / UNet/e2 cost ratio from the same rounds (the issue's bar: at mos
 random model-unit maps (values do not change the cost of these dense networks).
 
     python benchmarks/bench_models.py                 # 1500 x 1500, 3 rounds, CPU (or --device cuda)
-    python benchmarks/bench_models.py --smoke         # 48 x 400, 1 round, a few seconds
+    python benchmarks/bench_models.py --smoke         # 32 x 320, 1 round, 1 thread, seconds
     python benchmarks/bench_models.py --threads 1 --dtypes bf16 --formats channels_last
 
 On a CPU shared with other jobs, 2 threads inflate the cost of models with more, smaller ops
@@ -48,7 +48,8 @@ def main() -> None:
     p.add_argument("--formats", default="contiguous,channels_last", help="comma list of contiguous, channels_last")
     args = p.parse_args()
     if args.smoke:
-        args.rows, args.cols, args.repeats = 48, 400, 1
+        # The narrowest map with a distal region at the default split (304 px); one thread.
+        args.rows, args.cols, args.repeats, args.threads = 32, 320, 1, 1
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     torch.manual_seed(0)
