@@ -1,0 +1,520 @@
+"""Table I: MAE, FID and SSIM of RGB and height, for two baselines and every trained model.
+
+Rows: the input map itself (:func:`input_baseline`: holes are 0 in normalised units, i.e. mid-grey
+RGB and height 0 m = ego ground level), a non-learned fill (:func:`nn_fill`: every hole takes the
+value of the nearest cell the input observed, per layer) and each checkpoint. Metrics and their
+mask handling are those of :mod:`dbff.metrics`; the target is the future-fusion label and, for
+stores with truth (simulated runs), also the true terrain (scored where the true height is
+finite: truth is NaN outside the simulated corridor).
+
+The core, :func:`score_methods`, takes any predictors ``x (B, 6, H, W) -> y (B, 4, H, W)`` in model
+units (:mod:`dbff.tensors`); :func:`evaluate` loads checkpoints, scores them and writes
+``table1.md``, ``table1.json`` and ``config.yaml``. Maps go through one at a time (batch 1,
+no gradients), full maps by default; ``strip_rows`` scores lateral strips (all columns) and
+``max_samples`` an evenly spread subset of each store, for speed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from dbff.config import atomic_write_text, to_dict, write_config
+from dbff.data import BevPair, BevPairDataset, collate_pairs
+from dbff.errors import InputError
+from dbff.metrics import (
+    DISTANCE_BINS_M, FILL, MODALITIES, SSIM_BORDER, SSIM_KERNEL, SSIM_SIGMA, FidSet, MeanAccumulator, Scored,
+    TileSpec, cut_tiles, image01, update_mae, update_ssim,
+)
+from dbff.store import DatasetStore
+from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, model_input, model_target
+
+if TYPE_CHECKING:
+    from dbff.inception import FidExtractor
+
+log = logging.getLogger(__name__)
+
+Predictor = Callable[[torch.Tensor], torch.Tensor]
+"""``x (B, 6, H, W) -> y (B, 4, H, W)``, model units (:mod:`dbff.tensors`)."""
+
+INPUT_ROW = "Baseline (input)"
+FILL_ROW = "Baseline (NN fill)"
+DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
+"""Row names of the registered models, as the paper writes them."""
+
+
+@dataclass
+class EvalConfig:
+    """The ``evaluate:`` section of a preset."""
+
+    max_samples: int | None = None
+    """At most this many samples of each store, evenly spread over it (None: all)."""
+    strip_rows: int | None = None
+    """Score lateral strips of this many rows (all columns; random rows from ``seed``) instead of full maps."""
+    fid: bool = True
+    """Compute FID (on a CPU the Inception network is by far the slowest part)."""
+    fid_weights: str | None = None
+    """Published Inception weights (file or folder), ``"random"`` for the seeded fallback, or None
+    to look in the torch hub cache (falls back with a warning)."""
+    fid_tile: int = 256
+    """FID tile side (cells)."""
+    fid_min_observed: float = 0.5
+    """Keep a tile when at least this fraction of its cells was observed by the target."""
+    fid_max_tiles_per_map: int | None = None
+    """Use at most this many of a map's kept tiles, evenly spread over them (None: all), for speed."""
+    fid_resize: int | None = 299
+    """Side tiles are resized to before the Inception network (299 as published; None: native)."""
+    distance_bins_m: list[list[float]] = field(default_factory=lambda: [list(b) for b in DISTANCE_BINS_M])
+    """Forward distance bins (m) for the MAE split; the last includes its upper edge."""
+    truth: bool = True
+    """Also score against the true terrain where a store has it."""
+    device: str = "cpu"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.max_samples is not None and self.max_samples < 1:
+            raise InputError(f"evaluate.max_samples: expected a positive integer or null, got {self.max_samples}")
+        if self.strip_rows is not None and self.strip_rows < 2 * SSIM_BORDER + 1:
+            raise InputError(f"evaluate.strip_rows: at least {2 * SSIM_BORDER + 1} rows (the SSIM window), got {self.strip_rows}")
+        if self.fid_tile < 16:
+            raise InputError(f"evaluate.fid_tile: expected at least 16 cells, got {self.fid_tile}")
+        if not 0.0 <= self.fid_min_observed <= 1.0:
+            raise InputError(f"evaluate.fid_min_observed: expected a fraction in [0, 1], got {self.fid_min_observed}")
+        if self.fid_max_tiles_per_map is not None and self.fid_max_tiles_per_map < 1:
+            raise InputError(f"evaluate.fid_max_tiles_per_map: expected a positive integer or null, got {self.fid_max_tiles_per_map}")
+        for b in self.distance_bins_m:
+            if len(b) != 2 or not b[0] < b[1]:
+                raise InputError(f"evaluate.distance_bins_m: each bin is [lo, hi] with lo < hi (m), got {b}")
+
+    @property
+    def bins(self) -> tuple[tuple[float, float], ...]:
+        return tuple((float(lo), float(hi)) for lo, hi in self.distance_bins_m)
+
+
+@dataclass
+class Method:
+    """One row of the table: a predictor and what it is."""
+
+    name: str
+    predict: Predictor
+    parameters: int | None = None
+    """Parameter count (None for the non-learned baselines)."""
+    source: str = ""
+    """Checkpoint path, or what the baseline does."""
+
+
+def input_baseline(x: torch.Tensor) -> torch.Tensor:
+    """The input map as the prediction: ``x[:, :4]`` (holes stay 0 in normalised units)."""
+    return x[:, :4].clone()
+
+
+def nearest_fill(values: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """``values`` (C, H, W) with each cell where ``observed`` (H, W) is False set to the value of the
+    nearest observed cell (Euclidean distance in cells; scipy's ``distance_transform_edt`` picks
+    among equally near ones). Unchanged when no cell, or every cell, was observed."""
+    from scipy.ndimage import distance_transform_edt
+
+    obs = observed.detach().cpu().numpy().astype(bool)
+    if obs.all() or not obs.any():
+        return values.clone()
+    rows, cols = distance_transform_edt(~obs, return_distances=False, return_indices=True)
+    r = torch.from_numpy(rows).to(values.device)
+    c = torch.from_numpy(cols).to(values.device)
+    return values[:, r, c]
+
+
+def nn_fill(x: torch.Tensor) -> torch.Tensor:
+    """Nearest-neighbour fill of the input's holes, per layer: RGB from the cells the stereo mask
+    (channel 4) observed, height from the cells the LiDAR mask (channel 5) observed."""
+    out = []
+    for b in range(x.shape[0]):
+        rgb = nearest_fill(x[b, :3], x[b, 4] > 0.5)
+        h = nearest_fill(x[b, 3:4], x[b, 5] > 0.5)
+        out.append(torch.cat([rgb, h], dim=0))
+    return torch.stack(out)
+
+
+def baselines() -> list[Method]:
+    """The two non-learned rows."""
+    return [
+        Method(INPUT_ROW, input_baseline, None, "the input map; holes 0 in normalised units (mid-grey, 0 m)"),
+        Method(FILL_ROW, nn_fill, None, "nearest input-observed cell per layer (scipy distance_transform_edt)"),
+    ]
+
+
+@dataclass
+class TableRows:
+    """Scores of every method against one target (``label`` or ``truth``)."""
+
+    target: str
+    samples: int = 0
+    tiles: dict[str, int] = field(default_factory=dict)
+    """FID tiles kept per modality."""
+    rows: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Method name -> ``rgb_mae``, ``rgb_fid``, ``rgb_ssim``, ``height_mae_m``, ``height_fid``,
+    ``height_ssim``, ``parameters``, ``mae_splits`` {modality: {split: value}}, ``cells``."""
+
+
+@dataclass
+class EvalResult:
+    """What :func:`score_methods` measured."""
+
+    tables: dict[str, TableRows]
+    """``label`` and, when any store had truth, ``truth``."""
+    fid_extractor: str
+    stores: list[str]
+    samples_per_store: dict[str, int]
+    methods: dict[str, str]
+    """Method name -> its source (checkpoint or baseline description)."""
+    window: str
+    """``full maps`` or the strip size."""
+    seconds: float = 0.0
+
+
+class _Target:
+    """Running sums of one target (label or truth) for every method."""
+
+    def __init__(self, name: str, methods: Sequence[Method], extractor: torch.nn.Module | None, cfg: EvalConfig,
+                 device: torch.device) -> None:
+        self.name = name
+        self.cfg = cfg
+        self.mae: dict[str, dict[str, MeanAccumulator]] = {m.name: {} for m in methods}
+        self.ssim: dict[str, MeanAccumulator] = {m.name: MeanAccumulator() for m in methods}
+        self.fid = ({mod: FidSet(extractor, [m.name for m in methods]).to(device) for mod in MODALITIES}
+                    if extractor is not None else None)
+        self.spec = TileSpec(cfg.fid_tile, cfg.fid_min_observed)
+        self.tiles: dict[str, list] = {}
+        self.samples = 0
+
+    def begin(self, target: torch.Tensor, scored: Scored) -> None:
+        """A new map: pick its FID tiles and feed the real ones."""
+        self.target, self.scored = target, scored
+        self.samples += 1
+        if self.fid is None:
+            return
+        for mod in MODALITIES:
+            tiles = self.spec.select(scored.target(mod))
+            self.tiles[mod] = _spread(tiles, self.cfg.fid_max_tiles_per_map)
+            self.fid[mod].update_real(cut_tiles(image01(target, mod), scored.target(mod), self.tiles[mod]))
+
+    def add(self, name: str, pred: torch.Tensor) -> None:
+        update_mae(self.mae[name], pred, self.target, self.scored, self.cfg.bins)
+        update_ssim(self.ssim[name], pred, self.target, self.scored)
+        if self.fid is not None:
+            for mod in MODALITIES:
+                self.fid[mod].update_fake(name, cut_tiles(image01(pred, mod), self.scored.target(mod), self.tiles[mod]))
+
+    def result(self, methods: Sequence[Method]) -> TableRows:
+        fids = {mod: self.fid[mod].compute() for mod in MODALITIES} if self.fid is not None else None
+        table = TableRows(self.name, self.samples, {mod: self.fid[mod].n_real for mod in MODALITIES} if self.fid else {})
+        for m in methods:
+            mae = {mod: self.mae[m.name][mod].means() if mod in self.mae[m.name] else {} for mod in MODALITIES}
+            ssim = self.ssim[m.name].means()
+            table.rows[m.name] = {
+                "parameters": m.parameters,
+                "rgb_mae": mae["rgb"].get("all", math.nan),
+                "rgb_fid": fids["rgb"][m.name] if fids else math.nan,
+                "rgb_ssim": ssim.get("rgb", math.nan),
+                "height_mae_m": mae["height"].get("all", math.nan),
+                "height_fid": fids["height"][m.name] if fids else math.nan,
+                "height_ssim": ssim.get("height", math.nan),
+                "mae_splits": {mod: {k: v for k, v in mae[mod].items() if k != "all"} for mod in MODALITIES},
+                "cells": {mod: self.mae[m.name][mod].counts.get("all", 0) if mod in self.mae[m.name] else 0
+                          for mod in MODALITIES},
+            }
+        return table
+
+
+def _spread(items: list, k: int | None) -> list:
+    """At most ``k`` of ``items``, evenly spread (all when ``k`` is None)."""
+    if k is None or len(items) <= k:
+        return items
+    idx = np.unique(np.round(np.linspace(0, len(items) - 1, k)).astype(int))
+    return [items[i] for i in idx]
+
+
+def sample_indices(n: int, max_samples: int | None) -> list[int]:
+    """Dataset positions used: all, or ``max_samples`` evenly spread over ``n`` (first and last included)."""
+    if max_samples is None or n <= max_samples:
+        return list(range(n))
+    return np.unique(np.round(np.linspace(0, n - 1, max_samples)).astype(int)).tolist()
+
+
+def truth_target(pair: BevPair) -> tuple[torch.Tensor, torch.Tensor]:
+    """True terrain in model units ``(B, 4, H, W)`` and where it is known ``(B, H, W)`` (finite height)."""
+    t = pair.truth
+    rgb, h = t.rgb.float(), t.height_m.float()
+    if rgb.dim() == 3:
+        rgb, h = rgb.unsqueeze(0), h.unsqueeze(0)
+    known = torch.isfinite(h)
+    y = torch.cat([rgb * 2.0 - 1.0, (torch.nan_to_num(h, nan=0.0) / HEIGHT_SCALE_M).unsqueeze(1)], dim=1)
+    return y * known.unsqueeze(1), known
+
+
+def score_methods(methods: Sequence[Method], stores: Sequence[str | Path], cfg: EvalConfig | None = None,
+                  progress: bool = True, extractor: "FidExtractor | None" = None) -> EvalResult:
+    """Score every method on every store's samples (pooled); see the module doc.
+
+    ``extractor`` replaces the FID network that ``cfg.fid_weights`` would select (any module with
+    ``num_features`` mapping (N, 3, s, s) tiles in [0, 1] to features, and its name)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    cfg = cfg or EvalConfig()
+    names = [m.name for m in methods]
+    if len(set(names)) != len(names):
+        raise InputError(f"evaluate: two methods share a row name: {names}")
+    if not stores:
+        raise InputError("evaluate: no store given (--data)")
+    device = torch.device(cfg.device)
+    net, extractor_name = None, "none (FID not computed)"
+    if cfg.fid:
+        if extractor is None:
+            from dbff.inception import fid_extractor
+
+            extractor = fid_extractor(cfg.fid_weights, seed=cfg.seed, resize_to=cfg.fid_resize)
+        net, extractor_name = extractor.net.to(device), extractor.name
+
+    datasets: list[tuple[str, BevPairDataset, list[int], Any]] = []
+    any_truth = False
+    for s in stores:
+        store = DatasetStore.open(s)
+        with_truth = cfg.truth and store.with_truth
+        any_truth |= with_truth
+        crop = ("strip", cfg.strip_rows) if cfg.strip_rows else None
+        if crop is not None and cfg.strip_rows > store.grid.n_rows:
+            raise InputError(f"evaluate.strip_rows={cfg.strip_rows}: more than the {store.grid.n_rows} rows of {s}")
+        ds = BevPairDataset(s, crop=crop, with_truth=with_truth, seed=cfg.seed)
+        if len(ds) == 0:
+            raise InputError(f"{s}: no complete samples to evaluate")
+        datasets.append((str(s), ds, sample_indices(len(ds), cfg.max_samples), store.grid))
+
+    targets = {"label": _Target("label", methods, net, cfg, device)}
+    if any_truth:
+        targets["truth"] = _Target("truth", methods, net, cfg, device)
+    total = sum(len(idx) for _, _, idx, _ in datasets)
+    t0 = time.perf_counter()
+    columns = (TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, disable=not progress) as bar, torch.inference_mode():
+        task = bar.add_task("evaluate", total=total)
+        for path, ds, idx, grid in datasets:
+            dist_all = torch.from_numpy(grid.col_distance_m())
+            for i in idx:
+                pair = collate_pairs([ds[i]])
+                x = model_input(pair.input).to(device)
+                y, mask = model_target(pair.label)
+                col0 = int(pair.meta.col0[0])
+                dist = dist_all[col0:col0 + x.shape[-1]].to(device)
+                inp_rgb, inp_h = x[:, 4] > 0.5, x[:, 5] > 0.5
+                targets["label"].begin(y.to(device), Scored(mask[:, 0].bool().to(device), mask[:, 3].bool().to(device),
+                                                            inp_rgb, inp_h, dist))
+                with_truth = pair.truth is not None
+                if with_truth:
+                    ty, known = truth_target(pair)
+                    known = known.to(device)
+                    targets["truth"].begin(ty.to(device), Scored(known, known, inp_rgb, inp_h, dist))
+                for m in methods:
+                    pred = m.predict(x).float()
+                    if pred.shape != y.shape:
+                        raise InputError(f"evaluate: {m.name} returned {tuple(pred.shape)} for input {tuple(x.shape)}, "
+                                         f"expected {tuple(y.shape)}")
+                    targets["label"].add(m.name, pred)
+                    if with_truth:
+                        targets["truth"].add(m.name, pred)
+                bar.advance(task)
+    window = f"lateral strips of {cfg.strip_rows} rows (all columns)" if cfg.strip_rows else "full maps"
+    return EvalResult(
+        tables={k: t.result(methods) for k, t in targets.items()},
+        fid_extractor=extractor_name,
+        stores=[p for p, *_ in datasets],
+        samples_per_store={p: len(idx) for p, _, idx, _ in datasets},
+        methods={m.name: m.source for m in methods},
+        window=window,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: Sequence[dict] = ()) -> list[Method]:
+    """One row per checkpoint (``dbff train`` output), named as the paper names the model; a grid
+    different from the stores' is worth a warning (the model still runs on any grid)."""
+    from dbff.training import load_checkpoint
+
+    methods: list[Method] = []
+    for ck in ckpts:
+        loaded = load_checkpoint(ck, map_location=device)
+        name = DISPLAY_NAMES.get(loaded.name, loaded.name)
+        if any(m.name == name for m in methods):
+            name = f"{name} ({Path(ck).stem})"
+        for g in grids:
+            if loaded.grid and any(loaded.grid.get(k) != v for k, v in g.items() if k in loaded.grid):
+                log.warning("%s was trained on grid %s, evaluated on %s", ck, loaded.grid, g)
+        methods.append(Method(name, loaded.model, loaded.parameter_count, f"{ck} (step {loaded.step})"))
+    return methods
+
+
+def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir: str | Path,
+             cfg: EvalConfig | None = None, progress: bool = True, methods: Sequence[Method] | None = None,
+             print_table: bool = True, extractor: "FidExtractor | None" = None) -> EvalResult:
+    """Table I for ``ckpts`` (plus the baselines and any extra ``methods``) on ``stores``; writes
+    ``out_dir/table1.md``, ``table1.json`` and ``config.yaml`` and prints the tables.
+    ``extractor``: see :func:`score_methods`."""
+    cfg = cfg or EvalConfig()
+    out = Path(out_dir)
+    grids = [DatasetStore.open(s).grid.to_dict() for s in stores]
+    rows = [*baselines(), *checkpoint_methods(ckpts, cfg.device, grids), *(methods or [])]
+    result = score_methods(rows, stores, cfg, progress=progress, extractor=extractor)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "table1.md", render_markdown(result))
+    atomic_write_text(out / "table1.json", json.dumps(_jsonable(to_json(result)), indent=1, allow_nan=False))
+    write_config({"evaluate": to_dict(cfg), "checkpoints": [str(c) for c in ckpts], "stores": [str(s) for s in stores],
+                  "fid_extractor": result.fid_extractor}, out / "config.yaml", extra={"command": "dbff evaluate"})
+    if print_table:
+        print_tables(result)
+    log.info("wrote %s and %s (%.0f s)", out / "table1.md", out / "table1.json", result.seconds)
+    return result
+
+
+def conventions(result: EvalResult) -> dict[str, str]:
+    """How every number was computed, for the table header and the JSON."""
+    lo, hi = HEIGHT_RANGE_M
+    return {
+        "scored_cells": "cells the target observed: the label's stereo mask for RGB and its LiDAR mask for height; "
+                        "against the true terrain, cells with a finite true height",
+        "mae": "RGB in [0, 1] units, mean over the 3 channels; height in metres; cell-weighted over the dataset",
+        "mae_splits": "input_observed / input_unobserved: whether the input observed the cell (same modality); "
+                      "distance bins: forward distance of the column centre from the ego vehicle",
+        "ssim": f"torchmetrics SSIM map (gaussian sigma {SSIM_SIGMA}, {SSIM_KERNEL}x{SSIM_KERNEL}, data range 1); "
+                f"target-unobserved cells set to {FILL} in both images before filtering (so they enter every local "
+                f"window identically); averaged over channels, then over scored cells at least {SSIM_BORDER} cells "
+                "from the map edge (scikit-image's crop), cell-weighted over the dataset",
+        "height_units": f"height for SSIM and FID: metres relative to the ego z mapped to [0, 1] over [{lo:g}, {hi:g}] m "
+                        "(clipped)",
+        "fid": f"feature extractor: {result.fid_extractor}; square tiles evenly covering the map, kept with at "
+               f"least the configured fraction of target-observed cells; target-unobserved cells set to {FILL} in "
+               "real and predicted tiles alike; height replicated to 3 channels",
+        "input_baseline": "the input map itself, holes as 0 in normalised units (mid-grey RGB, height 0 m)",
+        "fill_baseline": "each input hole takes the value of the nearest input-observed cell, per layer",
+        "window": result.window,
+    }
+
+
+def to_json(result: EvalResult) -> dict[str, Any]:
+    """Plain data for ``table1.json``."""
+    return {
+        "fid_extractor": result.fid_extractor,
+        "stores": result.stores,
+        "samples_per_store": result.samples_per_store,
+        "methods": result.methods,
+        "conventions": conventions(result),
+        "seconds": round(result.seconds, 1),
+        "tables": {k: {"target": t.target, "samples": t.samples, "fid_tiles": t.tiles, "rows": t.rows}
+                   for k, t in result.tables.items()},
+    }
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _num(v: Any, digits: int = 4) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.{digits}f}"
+
+
+def _params(n: int | None) -> str:
+    return "-" if n is None else f"{n / 1e6:.2f} M"
+
+
+MAIN_COLUMNS = ("method", "params", "RGB MAE", "RGB FID", "RGB SSIM", "height MAE (m)", "height FID", "height SSIM")
+
+
+def main_rows(table: TableRows) -> list[list[str]]:
+    """Table I cells, one list per method."""
+    return [[name, _params(r["parameters"]), _num(r["rgb_mae"]), _num(r["rgb_fid"]), _num(r["rgb_ssim"]),
+             _num(r["height_mae_m"]), _num(r["height_fid"]), _num(r["height_ssim"])] for name, r in table.rows.items()]
+
+
+def split_columns(table: TableRows) -> list[str]:
+    first = next(iter(table.rows.values()))
+    keys = list(first["mae_splits"]["rgb"])
+    label = {"input_observed": "input-observed", "input_unobserved": "input-unobserved"}
+    return ["method", *[f"RGB {label.get(k, k)}" for k in keys], *[f"height {label.get(k, k)} (m)" for k in keys]]
+
+
+def split_rows(table: TableRows) -> list[list[str]]:
+    """MAE split cells, one list per method."""
+    out = []
+    for name, r in table.rows.items():
+        s = r["mae_splits"]
+        out.append([name, *[_num(v) for v in s["rgb"].values()], *[_num(v) for v in s["height"].values()]])
+    return out
+
+
+def _md_table(header: Sequence[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+_TARGET_TITLE = {"label": "against the future-fusion label", "truth": "against the true terrain (simulated runs)"}
+
+
+def render_markdown(result: EvalResult) -> str:
+    """``table1.md``: header with every convention, then Table I and the MAE splits per target."""
+    conv = conventions(result)
+    n = sum(result.samples_per_store.values())
+    parts = [
+        "# Table I: map completion",
+        "",
+        f"Stores: {', '.join(f'`{s}` ({k} samples)' for s, k in result.samples_per_store.items())}; {n} samples, "
+        f"{result.window}. Lower MAE / FID and higher SSIM are better.",
+        "",
+        f"- FID feature extractor: {result.fid_extractor}.",
+        f"- FID tiles: {conv['fid']}.",
+        f"- SSIM: {conv['ssim']}.",
+        f"- Height range: {conv['height_units']}.",
+        f"- Scored cells: {conv['scored_cells']}.",
+        f"- MAE: {conv['mae']}. Splits: {conv['mae_splits']}.",
+        f"- Input baseline: {conv['input_baseline']}. NN-fill baseline: {conv['fill_baseline']}.",
+        "- Methods: " + "; ".join(f"{k}: {v}" for k, v in result.methods.items()) + ".",
+    ]
+    for key, table in result.tables.items():
+        tiles = ", ".join(f"{v} {k}" for k, v in table.tiles.items()) or "none"
+        parts += ["", f"## Scored {_TARGET_TITLE[key]} ({table.samples} samples; FID tiles: {tiles})", "",
+                  _md_table(MAIN_COLUMNS, main_rows(table)), "", "MAE splits (RGB in [0, 1] units, height in m):", "",
+                  _md_table(split_columns(table), split_rows(table))]
+    return "\n".join(parts) + "\n"
+
+
+def print_tables(result: EvalResult, console=None) -> None:
+    """The tables on the terminal (rich)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console(stderr=True)
+    console.print(f"FID feature extractor: {result.fid_extractor}")
+    for key, table in result.tables.items():
+        for title, header, rows in (
+            (f"Table I, {_TARGET_TITLE[key]}", MAIN_COLUMNS, main_rows(table)),
+            (f"MAE splits, {_TARGET_TITLE[key]}", split_columns(table), split_rows(table)),
+        ):
+            t = Table(title=title)
+            for i, h in enumerate(header):
+                t.add_column(h, justify="left" if i == 0 else "right")
+            for r in rows:
+                t.add_row(*r)
+            console.print(t)
