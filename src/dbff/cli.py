@@ -390,6 +390,32 @@ def report(
     log.info("wrote [bold]%s[/bold] and %s", page, page.with_name("report.md"), extra={"markup": True})
 
 
+@command()
+def evaluate(
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Test store(s) written by `dbff generate` (repeatable).")],
+    ckpts: Annotated[Optional[list[Path]], typer.Argument(help="Checkpoint(s) written by `dbff train` (none: baselines only).")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for table1.md, table1.json and config.yaml.")] = Path("eval"),
+    max_samples: Annotated[Optional[int], typer.Option(help="At most N samples per store, evenly spread.")] = None,
+    fid_weights: Annotated[
+        Optional[str], typer.Option(help="Published FID Inception weights (file or folder), or 'random' for the seeded fallback.")
+    ] = None,
+    strip_rows: Annotated[Optional[int], typer.Option(help="Score lateral strips of N rows (all columns) instead of full maps.")] = None,
+    device: Annotated[Optional[str], typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
+    preset: PresetOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Table I: MAE, FID and SSIM of RGB and height for the baselines and each checkpoint."""
+    from dbff.config import from_dict
+    from dbff.evaluate import EvalConfig, evaluate as run_evaluate
+
+    data_cfg = _section(preset, set_, "evaluate")
+    for key, value in (("max_samples", max_samples), ("fid_weights", fid_weights), ("strip_rows", strip_rows), ("device", device)):
+        if value is not None:
+            data_cfg[key] = value
+    cfg = from_dict(EvalConfig, data_cfg, "evaluate")
+    run_evaluate(ckpts or [], data, out, cfg, progress=True)
+
+
 costmap_app = typer.Typer(
     name="costmap", help="Downstream costmap (the paper's Table II): cost labels, the cost MLP, evaluation.",
     no_args_is_help=True,
