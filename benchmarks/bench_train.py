@@ -119,7 +119,8 @@ def main() -> None:
     p.add_argument("--precisions", nargs="*", default=["32", "bf16-mixed"])
     args = p.parse_args()
     if args.smoke:
-        args.rows, args.base, args.steps, args.warmup, args.batch = 32, 4, 1, 1, 1
+        # One thread: on shared cores a second one mostly waits (and smoke numbers mean nothing anyway).
+        args.rows, args.base, args.steps, args.warmup, args.batch, args.threads = 32, 4, 1, 1, 1, 1
         grid = BevGrid(length_m=12.0, width_m=12.0, res_m=0.04, proximal_m=2.4)  # 300 columns
     else:
         grid = BevGrid(length_m=30.0, width_m=30.0, res_m=0.02, proximal_m=6.0)  # the paper's 1500 columns
