@@ -23,6 +23,7 @@ from torch.utils.data import Dataset
 
 from dbff.errors import InputError
 from dbff.store import DatasetStore
+from dbff.store import store_path as store_path_of
 
 Crop = Union[None, tuple[str, int], tuple[str, int, int]]
 """``None`` (full map), ``("strip", width_rows)`` or ``("crop", h, w)``."""
@@ -111,7 +112,7 @@ class BevPairDataset(Dataset):
         with_truth: bool = False,
         seed: int = 0,
     ) -> None:
-        self.store_path = Path(store_path)
+        self.store_path = store_path_of(store_path)  # a local Path or an fsspec URL
         store = DatasetStore.open(self.store_path)
         H, W = store.grid.shape
         self.full_shape = (H, W)
