@@ -1,0 +1,743 @@
+"""Downstream costmap (the paper's Table II): dense traversal cost from frozen stage-1 features.
+
+Protocol (following the paper; cost labels from :mod:`dbff.costs`):
+
+* **Encoder.** One trained generator (the paper uses Bayes-UNet/e2's) is frozen; its
+  :meth:`~dbff.models.BevModel.encode` stage-1 features (full resolution, ``C`` channels) describe
+  every cell. Features are always computed on the same window (full maps, or a central band of
+  ``rows`` lateral rows with every forward column), because the encoder's GroupNorm makes them
+  depend on the whole window, not only the cell's neighbourhood.
+* **Cost MLP** (:class:`CostMLP`): per cell, ``[features (C), speed features (5)] -> Linear ->
+  BatchNorm -> ReLU -> Linear -> BatchNorm -> ReLU -> Linear -> sigmoid``: three linear layers,
+  the last squashed so the cost stays in [0, 1] like the labels. Speed enters HDIF's way:
+  ``s = clamp(|v| / 20 m/s, 0, 1)`` and its Fourier features ``sin / cos(2^k pi s)``, ``k = 0, 1``
+  (periods of 40 and 20 m/s: smooth over the speeds driven, so the MLP cannot key on speed alone).
+* **Training** (:func:`train_costmap`), once, on the sparse IMU labels: features of the *label*
+  maps at the labelled cells (cells the label observed in both RGB and height, so the MLP sees
+  real features), each at the speed at which that cell was driven over; mean squared error, Adam.
+  Held out: in each run, the cells driven over in the middle ``val_fraction`` of its labelled
+  drive time (cells driven within one IMU window of it are dropped from training), so held-out
+  costs come from IMU windows training never saw, at speeds between those trained on; or whole
+  runs (``val_runs``).
+* **Evaluation** (:func:`evaluate_costmap`): dense evaluation labels = the MLP on the label map's
+  features at the sample's speed, on the cells the label observed (RGB and height). Rows: Raw (the
+  input map's features), and every model's predicted map (dense: masks 1, RGB clamped to [-1, 1])
+  fed back through the frozen encoder. MAE per sample-speed stratum 0-4, 4-8, > 8 m/s, pooled
+  over cells. Two checks that the protocol is not degenerate (the dense labels come from the same
+  MLP as the rows): every row and the label at the *held-out sparse IMU labels* (at each cell's
+  driven speed) next to a constant predictor (the training labels' mean); and on simulated stores
+  every row against the MLP on the *true terrain* maps (truth known, label observed).
+
+Outputs: ``train_costmap`` writes ``costmap.pt`` (MLP, the frozen generator's weights, the cost
+recipe, the summary), ``config.yaml`` and ``train_summary.json``; ``evaluate_costmap`` writes
+``table2.md``, ``table2.json`` and ``config.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from dbff.config import atomic_temp, atomic_write_text, to_dict, write_config
+from dbff.costs import SPEED_BINS_MPS, labelled_slots, read_costs, require_costs, speed_bin, speed_bin_names
+from dbff.errors import InputError
+from dbff.tensors import HEIGHT_SCALE_M, model_input
+
+log = logging.getLogger(__name__)
+
+SPEED_SCALE_MPS = 20.0
+"""HDIF's speed normalisation: ``s = clamp(|v| / 20, 0, 1)``."""
+N_FOURIER = 2
+SPEED_FEATURES = 1 + 2 * N_FOURIER
+COSTMAP_FILE = "costmap.pt"
+DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
+RAW_ROW = "Raw (input)"
+LABEL_ROW = "Label (future fusion)"
+PAPER_TABLE2 = {
+    "Raw (input)": (0.1238, 0.1537, 0.1674),
+    "UNet/e2": (0.0974, 0.1236, 0.1227),
+    "Bayes-UNet/e2": (0.0864, 0.0943, 0.0986),
+}
+"""The paper's Table II (MAE by speed 0-4, 4-8, > 8 m/s; ``shared/REFERENCE.md`` section 1)."""
+
+
+def speed_features(speed_mps: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` speeds (m/s) -> ``(N, 5)``: ``s = clamp(|v| / 20, 0, 1)`` and ``sin / cos(2^k pi s)``, k = 0, 1."""
+    s = (speed_mps.abs() / SPEED_SCALE_MPS).clamp(0.0, 1.0).unsqueeze(-1)
+    k = (2.0 ** torch.arange(N_FOURIER, device=s.device, dtype=s.dtype)) * math.pi
+    return torch.cat([s, torch.sin(s * k), torch.cos(s * k)], dim=-1)
+
+
+class CostMLP(nn.Module):
+    """Pixel-wise cost regressor: ``forward(features (N, C), speed (N,) m/s) -> cost (N,)`` in [0, 1]."""
+
+    def __init__(self, in_channels: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.in_channels = in_channels
+        self.hidden = hidden
+        self.net = nn.Sequential(
+            nn.Linear(in_channels + SPEED_FEATURES, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, feats: torch.Tensor, speed_mps: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([feats, speed_features(speed_mps.to(feats.dtype))], dim=-1)
+        return torch.sigmoid(self.net(x).squeeze(-1))
+
+    @torch.no_grad()
+    def cells(self, fmap: torch.Tensor, mask: torch.Tensor, speed_mps: torch.Tensor | float, chunk: int = 1 << 18) -> torch.Tensor:
+        """Cost at the cells ``mask`` ``(H, W)`` of one feature map ``fmap`` ``(C, H, W)``, at one
+        speed (float) or per-cell speeds ``(n,)``; returns ``(n,)`` in row-major cell order."""
+        f = fmap[:, mask].T
+        v = speed_mps if torch.is_tensor(speed_mps) else torch.full((f.shape[0],), float(speed_mps), device=f.device)
+        out = [self(f[i:i + chunk], v[i:i + chunk].to(f.device)) for i in range(0, f.shape[0], chunk)]
+        return torch.cat(out) if out else torch.zeros(0, device=f.device)
+
+
+class FrozenEncoder:
+    """Stage-1 features of a trained generator, frozen (eval mode, no gradients)."""
+
+    def __init__(self, model: nn.Module, rows: int | None = None) -> None:
+        self.model = model.eval().requires_grad_(False)
+        self.rows = rows
+        self.channels = int(model.stage_channels[0])
+
+    def band(self, H: int) -> slice:
+        """The lateral rows features are computed on: all, or ``rows`` centred on the ego row."""
+        if self.rows is None or self.rows >= H:
+            return slice(0, H)
+        r0 = (H - self.rows) // 2
+        return slice(r0, r0 + self.rows)
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 6, H, W)`` model input (already cut to :meth:`band`) -> ``(B, C, H, W)``:
+        exactly ``model.encode(x)[0]``, computed without the deeper stages (see :func:`_stage_one_only`)."""
+        with _stage_one_only(self.model):
+            return self.model.encode(x)[0]
+
+
+@contextmanager
+def _stage_one_only(model: nn.Module):
+    """Run every :class:`~dbff.models.blocks.Encoder` inside ``model`` with its first stage only.
+
+    ``encode`` then returns the stage-1 features alone, unchanged (stage 1 sees the same padded
+    input, and the deeper stages never feed back into it), for a fifth of the cost: on a 400 x 1500
+    map at base 16 the full ``encode`` of Bayes-UNet/e2 took 7.6 s here, most of it in stages 2-5."""
+    from dbff.models.blocks import Encoder
+
+    encoders = [m for m in model.modules() if isinstance(m, Encoder)]
+    saved = [e.stages for e in encoders]
+    try:
+        for e in encoders:
+            e.stages = nn.ModuleList(list(e.stages)[:1])
+        yield
+    finally:
+        for e, stages in zip(encoders, saved):
+            e.stages = stages
+
+
+def prediction_input(y: torch.Tensor) -> torch.Tensor:
+    """A dense predicted map ``(B, 4, H, W)`` (model units) as encoder input ``(B, 6, H, W)``:
+    every cell observed (masks 1), RGB clamped to its [-1, 1] range."""
+    ones = torch.ones_like(y[:, :1])
+    return torch.cat([y[:, :3].clamp(-1.0, 1.0), y[:, 3:4], ones, ones], dim=1)
+
+
+def truth_input(rgb01: torch.Tensor, height_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """True terrain (``rgb01`` (B, 3, H, W) in [0, 1], ``height_m`` (B, H, W), NaN outside the
+    corridor) as encoder input ``(B, 6, H, W)`` and where it is known ``(B, H, W)``."""
+    known = torch.isfinite(height_m)
+    k = known.unsqueeze(1).to(rgb01.dtype)
+    h = torch.nan_to_num(height_m, nan=0.0).unsqueeze(1) / HEIGHT_SCALE_M
+    return torch.cat([(rgb01 * 2.0 - 1.0) * k, h * k, k, k], dim=1), known
+
+
+def observed(layers) -> torch.Tensor:
+    """``(H, W)`` bool: the map observed the cell in both RGB and height."""
+    return layers.mask_stereo.bool() & layers.mask_lidar.bool()
+
+
+@dataclass
+class CostmapConfig:
+    """Training of the cost MLP."""
+
+    hidden: int = 64
+    """Width of the two hidden layers."""
+    steps: int = 1500
+    """Adam steps."""
+    batch_cells: int = 4096
+    lr: float = 1e-3
+    cells_per_sample: int = 4096
+    """Labelled cells drawn per sample (each ground cell appears in several samples' maps)."""
+    val_fraction: float = 0.2
+    """Fraction of each run's labelled drive time held out (the middle of it)."""
+    val_runs: list[str] | None = None
+    """Hold out these runs instead."""
+    rows: int | None = None
+    """Lateral rows (centred on the ego row) features are computed on; None: full maps."""
+    max_samples: int | None = None
+    """Use at most this many samples per store (evenly spread); None: all."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "steps", "batch_cells", "cells_per_sample"):
+            if getattr(self, name) < 1:
+                raise InputError(f"config costmap.{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise InputError(f"config costmap.val_fraction: must lie in [0, 1), got {self.val_fraction}")
+        if self.rows is not None and self.rows < 1:
+            raise InputError(f"config costmap.rows: must be >= 1 or null, got {self.rows}")
+
+
+def _spread(slots: np.ndarray, k: int | None) -> np.ndarray:
+    if k is None or len(slots) <= k:
+        return slots
+    return slots[np.unique(np.round(np.linspace(0, len(slots) - 1, k)).astype(int))]
+
+
+@dataclass
+class _Cells:
+    """Sparse labelled cells gathered for the MLP."""
+
+    feats: list[torch.Tensor] = field(default_factory=list)
+    speed: list[np.ndarray] = field(default_factory=list)
+    cost: list[np.ndarray] = field(default_factory=list)
+    t_abs: list[np.ndarray] = field(default_factory=list)
+    run_key: list[np.ndarray] = field(default_factory=list)
+
+    def cat(self) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if not self.feats:
+            raise InputError("costmap: no labelled cells that the label map observed; label the stores first")
+        return (torch.cat(self.feats), np.concatenate(self.speed), np.concatenate(self.cost),
+                np.concatenate(self.t_abs), np.concatenate(self.run_key))
+
+
+def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapConfig, device: torch.device,
+                  progress: bool) -> tuple[_Cells, list[str], dict[str, Any]]:
+    """Label-map features at (up to ``cells_per_sample``) labelled, label-observed cells of each sample."""
+    from rich.progress import track
+
+    from dbff.data import BevPairDataset
+    from dbff.store import DatasetStore
+
+    cells = _Cells()
+    run_names: list[str] = []
+    recipes = []
+    rng = np.random.default_rng(cfg.seed)
+    n_labelled = n_observed = 0
+    for si, path in enumerate(stores):
+        store = DatasetStore.open(path)
+        attrs = require_costs(store)
+        recipes.append({"recipe": attrs["recipe"], "stats": attrs["stats"]})
+        if _norm(attrs["stats"]) != _norm(recipes[0]["stats"]) or attrs["recipe"] != recipes[0]["recipe"]:
+            raise InputError(f"{path}: its cost labels use another recipe or statistics than {stores[0]}; "
+                             f"label it with `dbff costmap label {path} --stats-from {stores[0]}`")
+        slots = _spread(labelled_slots(store), cfg.max_samples)
+        ds = BevPairDataset(path, indices=slots)
+        meta = store.read_meta()
+        for k in track(range(len(ds)), description=f"costmap features {Path(path).name}", disable=not progress):
+            pair = ds[k]
+            slot = int(ds.slots[k])
+            band = encoder.band(pair.label.rgb.shape[-2])
+            c = read_costs(store, slot, rows=band)
+            lab = _cut(pair.label, band)
+            keep = np.isfinite(c.cost) & observed(lab).numpy()
+            n_labelled += int(np.isfinite(c.cost).sum())
+            n_observed += int(keep.sum())
+            idx = np.flatnonzero(keep)
+            if idx.size == 0:
+                continue
+            if idx.size > cfg.cells_per_sample:
+                idx = np.sort(rng.choice(idx, cfg.cells_per_sample, replace=False))
+            f = encoder(model_input(lab).to(device))[0]
+            f = f.reshape(f.shape[0], -1)[:, torch.as_tensor(idx, device=device)].T.float().cpu()
+            cells.feats.append(f)
+            cells.speed.append(c.speed.reshape(-1)[idx].astype(np.float32))
+            cells.cost.append(c.cost.reshape(-1)[idx].astype(np.float32))
+            cells.t_abs.append(float(meta["time"][slot]) + c.dt.reshape(-1)[idx].astype(np.float64))
+            r = int(meta["run_index"][slot])
+            cells.run_key.append(np.full(idx.size, len(run_names) + r, np.int64))
+        run_names += [f"{Path(path).name}:{n}" for n in store.run_names]
+    info = {"labelled_cells": n_labelled, "labelled_observed_cells": n_observed, **(recipes[0] if recipes else {})}
+    return cells, run_names, info
+
+
+def _norm(stats: dict[str, Any]) -> tuple:
+    """The part of stored statistics that sets the costs (not where they came from)."""
+    return stats.get("imu"), stats.get("shock")
+
+
+def _cut(layers, band: slice):
+    from dbff.data import BevLayers
+
+    return BevLayers(layers.rgb[:, band], layers.height_m[band], layers.mask_stereo[band], layers.mask_lidar[band])
+
+
+def _split(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], cfg: CostmapConfig, margin_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean ``(train, held_out)`` over the gathered cells (see :class:`CostmapConfig`)."""
+    if cfg.val_runs is not None:
+        names = np.array([n.split(":", 1)[1] for n in run_names])
+        unknown = sorted(set(cfg.val_runs) - set(names))
+        if unknown:
+            raise InputError(f"config costmap.val_runs: run(s) {unknown} are in none of the stores")
+        is_val = np.isin(names[run_key], cfg.val_runs)
+        return ~is_val, is_val
+    train = np.zeros(t_abs.shape, bool)
+    held = np.zeros(t_abs.shape, bool)
+    for r in np.unique(run_key):
+        m = run_key == r
+        if cfg.val_fraction == 0:
+            train |= m
+            continue
+        # The middle of each run's labelled drive time: its speeds lie between the training
+        # speeds (a held-out tail of a drive that accelerates would be faster than anything
+        # trained on); cells within one IMU window of it are dropped from training.
+        t0, t1 = t_abs[m].min(), t_abs[m].max()
+        mid, half = (t0 + t1) / 2, cfg.val_fraction * (t1 - t0) / 2
+        d = np.abs(t_abs - mid)
+        held |= m & (d <= half)
+        train |= m & (d > half + margin_s)
+    return train, held
+
+
+def _mae(pred: np.ndarray, y: np.ndarray) -> float | None:
+    return float(np.abs(pred - y).mean()) if y.size else None
+
+
+def _fit(mlp: CostMLP, opt: torch.optim.Optimizer, X: torch.Tensor, V: torch.Tensor, Y: torch.Tensor,
+         cfg: CostmapConfig, gen: torch.Generator, loss_log: list) -> None:
+    """Adam on the mean squared error over random batches of cells."""
+    n = X.shape[0]
+    for step in range(cfg.steps):
+        idx = torch.randint(0, n, (min(cfg.batch_cells, n),), generator=gen).to(X.device)
+        loss = torch.mean((mlp(X[idx], V[idx]) - Y[idx]) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 100 == 0 or step == cfg.steps - 1:
+            loss_log.append((step, float(loss.detach())))
+
+
+def train_costmap(
+    encoder_ckpt: "str | Path | nn.Module",
+    stores: Sequence[str | Path],
+    out: str | Path,
+    cfg: CostmapConfig | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> Path:
+    """Train the cost MLP on the frozen stage-1 features of ``encoder_ckpt``'s generator (a
+    ``dbff train`` checkpoint, or a :class:`~dbff.models.BevModel`) over the labelled training
+    ``stores``; returns ``out/costmap.pt`` (see the module docstring)."""
+    cfg = cfg or CostmapConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stores = [Path(p) for p in stores]
+    if not stores:
+        raise InputError("costmap train: give at least one labelled dataset store")
+    dev = torch.device(device)
+    t_start = time.perf_counter()
+    loaded = _generator(encoder_ckpt, dev)
+    encoder = FrozenEncoder(loaded.model, cfg.rows)
+    cells, run_names, info = _gather_cells(encoder, stores, cfg, dev, progress)
+    X, V, Y, T, R = cells.cat()
+    window_s = float(info["recipe"]["window_s"])
+    train, held = _split(T, R, run_names, cfg, margin_s=window_s)
+    if train.sum() < cfg.batch_cells // 4:
+        raise InputError(f"costmap: only {int(train.sum())} training cells; label more samples or lower costmap.val_fraction")
+    t_feat = time.perf_counter() - t_start
+
+    torch.manual_seed(cfg.seed)
+    mlp = CostMLP(encoder.channels, cfg.hidden).to(dev)
+    opt = torch.optim.Adam(mlp.parameters(), lr=cfg.lr)
+    Xt, Vt, Yt = X[train].to(dev), torch.from_numpy(V[train]).to(dev), torch.from_numpy(Y[train]).to(dev)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    mlp.train()
+    t0 = time.perf_counter()
+    loss_log = []
+    threads = torch.get_num_threads()
+    if dev.type == "cpu":
+        # Matmuls this small gain nothing from threads; on shared cores two threads ran 15x slower
+        # than one (1.4 vs 21.6 steps/s, measured).
+        torch.set_num_threads(1)
+    try:
+        _fit(mlp, opt, Xt, Vt, Yt, cfg, gen, loss_log)
+    finally:
+        torch.set_num_threads(threads)
+    t_train = time.perf_counter() - t0
+    mlp.eval()
+    mean_cost = float(Y[train].mean())
+    summary: dict[str, Any] = {
+        "encoder_checkpoint": loaded.source, "encoder_model": loaded.name, "encoder_step": loaded.step,
+        "feature_channels": encoder.channels, "stores": [str(p) for p in stores], "runs": run_names,
+        "cells_train": int(train.sum()), "cells_held_out": int(held.sum()), "train_mean_cost": mean_cost,
+        "labelled_cells": info["labelled_cells"], "labelled_observed_cells": info["labelled_observed_cells"],
+        "final_train_mse": loss_log[-1][1], "loss_log": loss_log,
+        "seconds_features": t_feat, "seconds_train": t_train, "steps_per_s": cfg.steps / max(t_train, 1e-9),
+    }
+    with torch.no_grad():
+        for name, m in (("train", train), ("held_out", held)):
+            if m.any():
+                pred = torch.cat([mlp(X[m][i:i + 65536].to(dev), torch.from_numpy(V[m][i:i + 65536]).to(dev)).cpu()
+                                  for i in range(0, int(m.sum()), 65536)]).numpy()
+                summary[f"{name}_mae_mlp"] = _mae(pred, Y[m])
+                summary[f"{name}_mae_constant_mean"] = _mae(np.full(Y[m].shape, mean_cost), Y[m])
+    ckpt = {
+        "format": "dbff-costmap", "version": 1,
+        "mlp": {"state_dict": mlp.state_dict(), "in_channels": encoder.channels, "hidden": cfg.hidden},
+        "encoder": {"name": loaded.name, "config": loaded.model.config, "state_dict": loaded.model.state_dict(),
+                    "rows": cfg.rows, "source": loaded.source, "grid": loaded.grid},
+        "cost_recipe": info["recipe"], "cost_stats": info["stats"], "config": to_dict(cfg), "summary": summary,
+    }
+    path = out / COSTMAP_FILE
+    fd, tmp = atomic_temp(path, suffix=".pt")
+    try:
+        with open(fd, "wb") as f:
+            torch.save(ckpt, f)
+        Path(tmp).replace(path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    write_config({"costmap": to_dict(cfg)}, out / "config.yaml", extra={
+        "command": "dbff costmap train", "encoder": loaded.source, "stores": [str(p) for p in stores],
+        "device": device, "dbff_version": __import__("dbff").__version__})
+    atomic_write_text(out / "train_summary.json", json.dumps(_plain(summary), indent=1))
+    log.info("costmap: %d training cells, held-out MAE %s (constant mean %s), %.1f s features + %.1f s training",
+             summary["cells_train"], _fmt(summary.get("held_out_mae_mlp")),
+             _fmt(summary.get("held_out_mae_constant_mean")), t_feat, t_train)
+    return path
+
+
+@dataclass
+class _Generator:
+    model: nn.Module
+    name: str
+    step: int
+    source: str
+    grid: dict[str, Any]
+
+
+def _generator(src: "str | Path | nn.Module", device: torch.device) -> _Generator:
+    """A generator from a ``dbff train`` checkpoint, or a model given directly (tests, notebooks)."""
+    if isinstance(src, nn.Module):
+        return _Generator(src.to(device).eval(), getattr(src, "name", type(src).__name__), 0,
+                          f"<{getattr(src, 'name', 'model')} given in memory>", {})
+    from dbff.training import load_checkpoint
+
+    lm = load_checkpoint(src, map_location=device)
+    return _Generator(lm.model, lm.name, lm.step, str(src), lm.grid)
+
+
+@dataclass
+class Costmap:
+    """A trained costmap: frozen encoder, MLP and where they came from."""
+
+    encoder: FrozenEncoder
+    mlp: CostMLP
+    info: dict[str, Any]
+    """The checkpoint without weights (recipe, stats, config, summary)."""
+
+
+def load_costmap(path: str | Path, device: str | torch.device = "cpu") -> Costmap:
+    """Load ``costmap.pt`` (written by :func:`train_costmap`) onto ``device``."""
+    from dbff.models import create_model
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / COSTMAP_FILE
+    if not path.is_file():
+        raise InputError(f"{path}: costmap checkpoint not found (written by `dbff costmap train`)")
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # torch raises several types for damaged files
+        raise InputError(f"{path}: not a readable torch file ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(ck, dict) or ck.get("format") != "dbff-costmap":
+        raise InputError(f"{path}: not a dbff costmap checkpoint (written by `dbff costmap train`)")
+    enc = ck["encoder"]
+    model = create_model(enc["name"], **enc["config"])
+    model.load_state_dict(enc["state_dict"])
+    model.to(device)
+    mlp = CostMLP(ck["mlp"]["in_channels"], ck["mlp"]["hidden"])
+    mlp.load_state_dict(ck["mlp"]["state_dict"])
+    mlp.to(device).eval()
+    info = {k: v for k, v in ck.items() if k not in ("mlp",)}
+    info["encoder"] = {k: v for k, v in enc.items() if k != "state_dict"}
+    return Costmap(FrozenEncoder(model, enc.get("rows")), mlp, info)
+
+
+# ------------------------------------------------------------------------------------- evaluation
+
+
+class _Acc:
+    """Sums of absolute errors per (table, row, speed stratum): pooled MAE over cells."""
+
+    def __init__(self) -> None:
+        self.sum: dict[tuple[str, str, int], float] = {}
+        self.cells: dict[tuple[str, str, int], int] = {}
+        self.samples: dict[tuple[str, str, int], set] = {}
+
+    def add(self, table: str, row: str, bins: np.ndarray | int, err: np.ndarray, sample: Any) -> None:
+        bins = np.broadcast_to(np.asarray(bins), err.shape)
+        for b in np.unique(bins[bins >= 0]):
+            e = err[bins == b]
+            key = (table, row, int(b))
+            self.sum[key] = self.sum.get(key, 0.0) + float(e.sum(dtype=np.float64))
+            self.cells[key] = self.cells.get(key, 0) + int(e.size)
+            self.samples.setdefault(key, set()).add(sample)
+
+    def table(self, table: str, rows: Sequence[str]) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for row in rows:
+            entry = {}
+            for b, name in enumerate(speed_bin_names()):
+                key = (table, row, b)
+                n = self.cells.get(key, 0)
+                entry[name] = {"mae": self.sum[key] / n if n else None, "cells": n, "samples": len(self.samples.get(key, ()))}
+            tot = sum(self.cells.get((table, row, b), 0) for b in range(len(SPEED_BINS_MPS)))
+            s = sum(self.sum.get((table, row, b), 0.0) for b in range(len(SPEED_BINS_MPS)))
+            entry["all"] = {"mae": s / tot if tot else None, "cells": tot}
+            if any(v["cells"] for v in entry.values()):
+                out[row] = entry
+        return out
+
+
+@dataclass
+class CostmapResult:
+    """Table II and its checks (each ``{row: {stratum: {"mae", "cells", "samples"}}}``)."""
+
+    table2: dict[str, dict[str, Any]]
+    """Against the dense evaluation labels (MLP on label-map features), by sample speed."""
+    vs_truth: dict[str, dict[str, Any]]
+    """Against the MLP on the true terrain maps (simulated stores), by sample speed."""
+    sparse: dict[str, dict[str, Any]]
+    """Against the sparse IMU cost labels, by driven speed; includes the constant-mean predictor."""
+    info: dict[str, Any]
+
+
+def evaluate_costmap(
+    costmap_ckpt: str | Path,
+    model_ckpts: Sequence["str | Path | nn.Module"],
+    stores: Sequence[str | Path],
+    out: str | Path,
+    max_samples: int | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> CostmapResult:
+    """Table II on held-out ``stores`` for the Raw row and each of ``model_ckpts``; writes
+    ``out/table2.md``, ``out/table2.json`` and ``out/config.yaml`` (see the module docstring).
+    ``max_samples``: at most this many samples per store, evenly spread."""
+    from rich.progress import track
+
+    from dbff.data import BevPairDataset
+    from dbff.store import DatasetStore
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = torch.device(device)
+    cm = load_costmap(costmap_ckpt, dev)
+    enc, mlp = cm.encoder, cm.mlp
+    models: list[tuple[str, nn.Module, str]] = []
+    for ck in model_ckpts:
+        lm = _generator(ck, dev)
+        name = DISPLAY_NAMES.get(lm.name, lm.name)
+        if any(n == name for n, _, _ in models):
+            name = f"{name} ({Path(str(ck)).parent.name})"
+        models.append((name, lm.model.eval(), f"{lm.source} (step {lm.step})"))
+    rows = [RAW_ROW, *[n for n, _, _ in models]]
+    acc = _Acc()
+    mean_cost = float(cm.info["summary"]["train_mean_cost"])
+    trained_runs = set(cm.info["summary"]["runs"])
+    t0 = time.perf_counter()
+    n_samples = 0
+    for path in [Path(p) for p in stores]:
+        store = DatasetStore.open(path)
+        has_costs = _has_costs(store)
+        if has_costs:
+            attrs = require_costs(store)
+            if attrs["recipe"] != cm.info["cost_recipe"] or _norm(attrs["stats"]) != _norm(cm.info["cost_stats"]):
+                raise InputError(f"{path}: its cost labels use another recipe or statistics than {costmap_ckpt}; "
+                                 f"label it with `dbff costmap label {path} --stats-from <training store>`")
+            overlap = trained_runs & {f"{path.name}:{n}" for n in store.run_names}
+            if overlap:
+                log.warning("%s: runs %s were used to train the costmap: its sparse MAE is not held out", path, sorted(overlap))
+            slots = labelled_slots(store)
+        else:
+            log.warning("%s: no cost labels; the sparse-label check is skipped for it", path)
+            slots = store.complete_indices()
+        slots = _spread(slots, max_samples)
+        ds = BevPairDataset(path, indices=slots, with_truth=store.with_truth)
+        for k in track(range(len(ds)), description=f"costmap eval {path.name}", disable=not progress):
+            pair = ds[k]
+            slot = int(ds.slots[k])
+            sample = (str(path), slot)
+            band = enc.band(pair.label.rgb.shape[-2])
+            lab, inp = _cut(pair.label, band), _cut(pair.input, band)
+            speed = float(pair.meta.speed)
+            b = int(speed_bin(np.array([speed]))[0])
+            E = observed(lab).to(dev)
+            if not E.any():
+                continue
+            n_samples += 1
+            x_in = model_input(inp).to(dev)
+            feats = {LABEL_ROW: enc(model_input(lab).to(dev))[0], RAW_ROW: enc(x_in)[0]}
+            with torch.no_grad():
+                for name, model, _ in models:
+                    # On the same window as the features (a band is a strip, what the models train on).
+                    feats[name] = enc(prediction_input(model(x_in)))[0]
+            dense = {r: mlp.cells(f, E, speed).cpu().numpy() for r, f in feats.items()}
+            for r in rows:
+                acc.add("table2", r, b, np.abs(dense[r] - dense[LABEL_ROW]), sample)
+            if pair.truth is not None:
+                xt, known = truth_input(pair.truth.rgb[:, band].unsqueeze(0), pair.truth.height_m[band].unsqueeze(0))
+                Et = E & known[0].to(dev)
+                if Et.any():
+                    ct = mlp.cells(enc(xt.to(dev))[0], Et, speed).cpu().numpy()
+                    for r in [LABEL_ROW, *rows]:
+                        acc.add("vs_truth", r, b, np.abs(mlp.cells(feats[r], Et, speed).cpu().numpy() - ct), sample)
+            if has_costs:
+                c = read_costs(store, slot, rows=band)
+                P = torch.from_numpy(np.isfinite(c.cost)).to(dev) & E
+                if P.any():
+                    pm = P.cpu().numpy()
+                    y, v = c.cost[pm].astype(np.float64), c.speed[pm]
+                    vb = speed_bin(v)
+                    vt = torch.from_numpy(v).to(dev)
+                    for r in [LABEL_ROW, *rows]:
+                        acc.add("sparse", r, vb, np.abs(mlp.cells(feats[r], P, vt).cpu().numpy() - y), sample)
+                    acc.add("sparse", "constant mean", vb, np.abs(mean_cost - y), sample)
+    if n_samples == 0:
+        raise InputError(f"costmap evaluate: no sample with label-observed cells in {[str(p) for p in stores]}")
+    seconds = time.perf_counter() - t0
+    info = {
+        "costmap": str(costmap_ckpt), "encoder": cm.info["encoder"]["source"], "encoder_model": cm.info["encoder"]["name"],
+        "models": {n: src for n, _, src in models}, "stores": [str(p) for p in stores], "samples": n_samples,
+        "rows_window": enc.rows, "speed_bins_mps": [list(b) for b in SPEED_BINS_MPS], "seconds": seconds,
+        "seconds_per_sample": seconds / n_samples, "train_summary": {k: v for k, v in cm.info["summary"].items() if k != "loss_log"},
+        "paper_table2": PAPER_TABLE2, "cost_recipe": cm.info["cost_recipe"],
+    }
+    result = CostmapResult(
+        table2=acc.table("table2", rows),
+        vs_truth=acc.table("vs_truth", [LABEL_ROW, *rows]),
+        sparse=acc.table("sparse", [LABEL_ROW, *rows, "constant mean"]),
+        info=info,
+    )
+    atomic_write_text(out / "table2.json", json.dumps(_plain(to_json(result)), indent=1))
+    atomic_write_text(out / "table2.md", render_markdown(result))
+    write_config({"costmap": str(costmap_ckpt), "models": [src for _, _, src in models], "stores": [str(p) for p in stores],
+                  "max_samples": max_samples, "device": device}, out / "config.yaml",
+                 extra={"command": "dbff costmap evaluate", "dbff_version": __import__("dbff").__version__})
+    return result
+
+
+def _has_costs(store) -> bool:
+    from dbff.costs import cost_attrs
+
+    return cost_attrs(store) is not None
+
+
+def to_json(result: CostmapResult) -> dict[str, Any]:
+    """The result as plain JSON data."""
+    return {"table2": result.table2, "vs_truth": result.vs_truth, "sparse": result.sparse, "info": result.info}
+
+
+def _fmt(v: float | None, digits: int = 4) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _md(header: Sequence[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _cells(entry: dict[str, Any], bins: Sequence[str]) -> list[str]:
+    return [f"{_fmt(entry[b]['mae'])} ({entry[b]['samples']})" if entry[b]["mae"] is not None else "–" for b in bins]
+
+
+def render_markdown(result: CostmapResult) -> str:
+    """Table II and its two checks as Markdown."""
+    bins = speed_bin_names()
+    info = result.info
+    parts = [
+        "# Table II: downstream costmap MAE by speed",
+        "",
+        f"Frozen stage-1 features of {info['encoder_model']} ({info['encoder']}); cost MLP {info['costmap']}. "
+        f"{info['samples']} samples of {', '.join(Path(s).name for s in info['stores'])}; cells the label observed "
+        "(RGB and height); MAE pooled over cells, (n) = samples per stratum of the sample's speed (m/s). "
+        "Dense evaluation labels: the MLP on the label map's features at the sample's speed.",
+        "",
+        _md(["input features", *[f"{b} m/s" for b in bins], *[f"paper {b}" for b in bins]],
+            [[r, *_cells(e, bins), *[_fmt(v) for v in PAPER_TABLE2.get(r, (None,) * 3)]] for r, e in result.table2.items()]),
+    ]
+    if result.vs_truth:
+        parts += ["", "## Against the true terrain (simulated runs)", "",
+                  "The same MLP on the true terrain maps at the sample's speed, where the truth is known and the label observed.", "",
+                  _md(["features", *[f"{b} m/s" for b in bins], "all"],
+                      [[r, *_cells(e, bins), _fmt(e["all"]["mae"])] for r, e in result.vs_truth.items()])]
+    if result.sparse:
+        ts = info["train_summary"]
+        parts += ["", "## Against the sparse IMU cost labels", "",
+                  "Each row's MLP cost at the labelled cells (at the speed each was driven over) vs the IMU cost; "
+                  f"constant mean = the training labels' mean ({ts['train_mean_cost']:.4f}). Strata by driven speed; "
+                  "(n) = samples.", "",
+                  _md(["features", *[f"{b} m/s" for b in bins], "all (cells)"],
+                      [[r, *_cells(e, bins), f"{_fmt(e['all']['mae'])} ({e['all']['cells']})"] for r, e in result.sparse.items()])]
+    ts = info["train_summary"]
+    if ts.get("held_out_mae_mlp") is not None:
+        parts += ["", f"Training split (held-out cells of the training runs): MLP MAE {_fmt(ts['held_out_mae_mlp'])}, "
+                      f"constant mean {_fmt(ts['held_out_mae_constant_mean'])} over {ts['cells_held_out']} cells."]
+    return "\n".join(parts) + "\n"
+
+
+def print_tables(result: CostmapResult, console=None) -> None:
+    """Table II (and its checks) on the console."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    bins = speed_bin_names()
+    for title, table, paper in (("Table II (vs dense labels)", result.table2, True), ("vs true terrain", result.vs_truth, False),
+                                ("vs sparse IMU labels", result.sparse, False)):
+        if not table:
+            continue
+        t = Table(title=title)
+        t.add_column("features")
+        for b in bins:
+            t.add_column(f"{b} m/s", justify="right")
+        if paper:
+            for b in bins:
+                t.add_column(f"paper {b}", justify="right")
+        for r, e in table.items():
+            extra = [_fmt(v) for v in PAPER_TABLE2.get(r, (None,) * 3)] if paper else []
+            t.add_row(r, *_cells(e, bins), *extra)
+        console.print(t)
+
+
+__all__ = [
+    "CostMLP", "Costmap", "CostmapConfig", "CostmapResult", "FrozenEncoder", "evaluate_costmap",
+    "load_costmap", "prediction_input", "print_tables", "render_markdown", "speed_features", "train_costmap",
+    "truth_input",
+]
