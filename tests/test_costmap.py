@@ -147,6 +147,7 @@ def _fake_checkpoint(path: Path, model: torch.nn.Module, grid) -> Path:
     return path
 
 
+@pytest.mark.slow  # subprocesses: about 40 s on the loaded 2 cores
 def test_cli_train_and_evaluate_on_the_tiny_store(labelled, tmp_path):
     grid = DatasetStore.open(labelled).grid
     ckpt = _fake_checkpoint(tmp_path / "bayes.ckpt", _bayes(grid.proximal_cols), grid)

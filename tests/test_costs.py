@@ -254,6 +254,7 @@ def test_labelling_resumes_refuses_other_recipes_and_copies_stats(labelled, tmp_
     assert DatasetStore.open(other).complete_mask().all()
 
 
+@pytest.mark.slow  # subprocesses: about 40 s on the loaded 2 cores
 def test_cli_label_on_the_tiny_store(tmp_path, tiny_store):
     path = tmp_path / "cli.zarr"
     shutil.copytree(tiny_store, path)
