@@ -98,6 +98,15 @@ def test_report_gathers_every_part_and_names_the_missing_one(tmp_path):
     assert "torch</td>" in text and "python</td>" in text
 
 
+def test_report_shows_table2_when_the_costmap_stage_ran(tmp_path):
+    run = fake_run(tmp_path / "demo")
+    (run / "costmap" / "eval").mkdir(parents=True)
+    (run / "costmap" / "eval" / "table2.md").write_text(
+        "# Table II\n\n| input features | 0-4 m/s |\n|---|---:|\n| Raw | 0.1238 |\n")
+    text = write_report(run).read_text()
+    assert text.count("<table>") == 6 and "<td>Raw</td>" in text and "costmap/table2.md" not in text
+
+
 def test_report_of_an_empty_folder_says_what_is_missing(tmp_path):
     page = write_report(tmp_path)
     text = page.read_text()

@@ -4,7 +4,8 @@ Reads the folder layout of ``dbff demo`` (see :mod:`dbff.demo`) and of the comma
 
 * ``eval/table1.md``: Table I (map completion);
 * ``pred/<model>/panels_*.png``: input / prediction / label panels per model;
-* ``costmap/table2.md``: Table II (downstream costmap), when the costmap stage ran;
+* ``costmap/table2.md`` or ``costmap/<folder>/table2.md``: Table II (downstream costmap), when
+  the costmap stage ran;
 * ``cluster/clusters.{json,md,png}`` or ``cluster/<model>/clusters.*``: stage-wise clustering
   (:mod:`dbff.clustering`);
 * ``show/``: the data pictures of ``dbff show`` (panels with the truth, native-resolution zooms,
@@ -126,9 +127,10 @@ class _Gather:
 
     def table2(self) -> Section:
         s = Section("Table II: downstream costmap", anchor="table2")
-        path = self.run / "costmap" / "table2.md"
-        s.blocks.append(self.md_file(path) if path.is_file()
-                        else self.missing("The costmap stage", "costmap/table2.md", "`dbff costmap train` then `dbff costmap evaluate`"))
+        base = self.run / "costmap"
+        found = sorted({*base.glob("table2.md"), *base.glob("*/table2.md")}) if base.is_dir() else []
+        s.blocks += [self.md_file(p) for p in found] or [
+            self.missing("The costmap stage", "costmap/table2.md", "`dbff costmap train` then `dbff costmap evaluate --out costmap`")]
         return s
 
     def clustering(self) -> Section:
