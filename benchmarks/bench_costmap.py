@@ -9,10 +9,10 @@ same class), and a controlled speed comparison: the same world driven again with
 capped at ``--slow-mps`` (same ground, same normalisation statistics), mean cost per class.
 
 Timings (``timing``), on random-weight generators at ``base_channels`` 16 and random maps of the
-demo grid (400 x 1500) and the paper grid (1500 x 1500): stage-1 features through
-``BevModel.encode`` (Bayes-UNet/e2), a model forward, the MLP on every cell, MLP training steps
+demo grid (400 x 1500) and the paper grid (1500 x 1500): stage-1 features
+(:class:`dbff.costmap.FrozenEncoder`, Bayes-UNet/e2), a model forward, the MLP on every cell, MLP training steps
 per second, and the labelling time per sample. One evaluation sample costs about
-``(2 + n_models) x encode + n_models x forward`` plus the MLP; training costs one encode per
+``(3 + n_models) x stage-1 features + n_models x forward`` plus the MLP; training costs one encode per
 sample plus the steps. With ``--store`` (labelled) and ``--encoder`` (a checkpoint) the real
 ``train_costmap`` / ``evaluate_costmap`` are timed too.
 
@@ -132,7 +132,7 @@ def timing(smoke: bool) -> None:
         mlp = CostMLP(f.shape[0]).eval()
         mask = torch.ones(H, W, dtype=torch.bool)
         t_mlp, _, _ = median_time(lambda: mlp.cells(f, mask, 6.0), repeats=2, warmup=0)
-        emit(BENCH, "bayes-unet-e2", "encode_s", round(t_enc, 3), "s", "BevModel.encode (stage-1 used)", 1, shape=[H, W], base_channels=base)
+        emit(BENCH, "bayes-unet-e2", "encode_s", round(t_enc, 3), "s", "FrozenEncoder: encode with stage 1 only", 1, shape=[H, W], base_channels=base)
         emit(BENCH, "bayes-unet-e2", "forward_s", round(t_fwd, 3), "s", "BevModel forward (no grad)", 1, shape=[H, W], base_channels=base)
         emit(BENCH, "mlp", "dense_cells_s", round(t_mlp, 3), "s", "CostMLP on every cell of one map", 1, shape=[H, W])
     mlp = CostMLP(24)
