@@ -178,7 +178,8 @@ class _Gather:
     def configs(self) -> Section:
         s = Section("Configurations", anchor="configs")
         paths = [self.run / "config.yaml", *sorted(self.run.glob("train/*/config.yaml")),
-                 *sorted(self.run.glob("cluster/**/config.yaml")), *sorted(self.run.glob("costmap/**/config.yaml"))]
+                 *sorted(self.run.glob("cluster/**/config.yaml")), *sorted(self.run.glob("costmap/**/config.yaml")),
+                 self.run / "show" / "config.yaml"]
         for p in paths:
             if p.is_file():
                 s.blocks.append(Block("pre", p.read_text(), p.relative_to(self.run).as_posix()))
@@ -226,18 +227,18 @@ def versions() -> dict[str, str]:
 def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     """Gather ``run_dir`` into ``out`` (default ``run_dir/report``): ``index.html`` (returned) and
     ``report.md``, pictures copied under ``out/img``; see the module doc."""
-    run = Path(run_dir)
+    run = Path(run_dir).resolve()
     if not run.is_dir():
         raise InputError(f"{run}: not a folder (give the output folder of `dbff demo` or of the pipeline's commands)")
     out = Path(out) if out is not None else run / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    g = _Gather(run.resolve(), out.resolve())
+    g = _Gather(run, out.resolve())
     sections = [g.table1(), g.panels(), g.table2(), g.clustering(), g.data(), g.timings(), g.configs()]
     ver = versions()
     sections.append(Section("Versions", [Block("md", "\n".join(["| | version |", "|---|---|",
                                                                 *(f"| {k} | {v} |" for k, v in ver.items())]))],
                             anchor="versions"))
-    title = f"dbff report: {run.resolve().name}"
+    title = f"dbff report: {run.name}"
     stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     atomic_write_text(out / "index.html", render_html(title, stamp, run, sections))
     atomic_write_text(out / "report.md", render_md(title, stamp, run, sections))
