@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -185,3 +187,61 @@ def test_paper_grid_shapes(name, shape):
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         y = model(torch.randn(1, 6, *shape))
     assert y.shape == (1, 4, *shape) and torch.isfinite(y.float()).all()
+
+
+def _slow_fill(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Per-cell reference of the pull-push prior: the mean of the observed cells of the smallest
+    aligned 2^k block holding the cell that has any."""
+    H, W = m.shape
+    out = np.zeros_like(v)
+    for r in range(H):
+        for c in range(W):
+            if m[r, c]:
+                out[r, c] = v[r, c]
+                continue
+            k = 1
+            while True:
+                s = 2**k
+                r0, c0 = (r // s) * s, (c // s) * s
+                blk = m[r0:r0 + s, c0:c0 + s]
+                if blk.any():
+                    out[r, c] = v[r0:r0 + s, c0:c0 + s][blk].mean()
+                    break
+                if s >= max(H, W):
+                    break
+                k += 1
+    return out
+
+
+def test_pull_push_fill_matches_a_per_cell_reference():
+    from dbff.models.blocks import pull_push_fill
+
+    rng = np.random.default_rng(0)
+    for H, W, p in ((7, 13, 0.1), (16, 16, 0.02), (5, 9, 0.5)):
+        v = rng.normal(size=(H, W))
+        m = rng.random((H, W)) < p
+        m[0, 0] = True
+        got = pull_push_fill(torch.from_numpy(v)[None, None], torch.from_numpy(m)[None, None].float())[0, 0].double()
+        assert np.allclose(got.numpy(), _slow_fill(v, m), atol=1e-6)
+    empty = pull_push_fill(torch.ones(1, 2, 4, 4), torch.zeros(1, 1, 4, 4))
+    assert torch.equal(empty, torch.zeros_like(empty))
+
+
+@pytest.mark.parametrize("name", ["unet", "bayes-unet-e2"])
+def test_fill_prior_is_the_untrained_floor(name):
+    """With the network's contribution zeroed, the model returns exactly the prior: observed cells
+    keep their input values."""
+    kw = {"base_channels": 4} | ({"proximal_px": 32} if name == "bayes-unet-e2" else {})
+    model = create_model(name, **kw)
+    last = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.zeros_(last.bias)
+    x = torch.zeros(1, 6, 20, 80)
+    x[:, 4, ::3, ::5] = 1
+    x[:, :3, ::3, ::5] = 0.5
+    x[:, 5, 1::4, ::7] = 1
+    x[:, 3, 1::4, ::7] = -0.25
+    with torch.no_grad():
+        y = model(x)
+    assert torch.allclose(y[:, :3][x[:, 4:5].expand(-1, 3, -1, -1) > 0], torch.tensor(0.5))
+    assert torch.allclose(y[:, 3][x[:, 5] > 0], torch.tensor(-0.25))

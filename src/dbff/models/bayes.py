@@ -75,7 +75,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.errors import InputError
-from dbff.models.blocks import STRIDE, BevModel, Decoder, pad_to_stride, stage_widths
+from dbff.models.blocks import STRIDE, BevModel, Decoder, stage_widths
 from dbff.models.unet import E2Encoder
 
 log = logging.getLogger(__name__)
@@ -225,6 +225,7 @@ class BayesUNetE2(BevModel):
         attn_window_rows: int = 7,
         latent_dim: int = 64,
         gru_kernel: int = 3,
+        fill_prior: bool = True,
     ) -> None:
         snapped = proximal_px_for(proximal_px)
         if snapped != proximal_px:
@@ -236,6 +237,7 @@ class BayesUNetE2(BevModel):
             "attn_window_rows": attn_window_rows,
             "latent_dim": latent_dim,
             "gru_kernel": gru_kernel,
+            "fill_prior": fill_prior,
         }
         super().__init__(config, encoder.out_channels)
         self.proximal_px = snapped
@@ -250,7 +252,12 @@ class BayesUNetE2(BevModel):
     def latents(self, x: torch.Tensor) -> BayesLatents:
         """The stage-5 prediction, measurement and update of ``x`` (B, 6, H, W), for inspection."""
         self._check_input(x)
-        return self._run(pad_to_stride(x))[2]
+        return self._run(self._prepare(x)[0])[2]
+
+    def _fill_regions(self, width: int) -> list[tuple[int, int]]:
+        # The proximal and distal regions are filled apart, so the prediction step still sees
+        # nothing of the distal measurement.
+        return [(0, self.proximal_px), (self.proximal_px, width)]
 
     def _check_input(self, x: torch.Tensor) -> None:
         super()._check_input(x)

@@ -115,6 +115,41 @@ def pad_to_stride(x: torch.Tensor, stride: int = STRIDE) -> torch.Tensor:
     return F.pad(x, (0, pw, 0, ph))
 
 
+def pull_push_fill(values: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """Fill the unobserved cells of ``values`` (B, C, H, W) from the observed ones (``observed``
+    (B, 1, H, W), 1 where observed): observed cells keep their value, a hole takes the mean of the
+    observed cells in the smallest 2^k x 2^k block around it that has any (a pull-push pyramid:
+    masked means pooled coarse, then pushed back fine). All zeros where nothing is observed.
+    Computed in float32 (outside autocast), no parameters, same device as the input."""
+    with torch.autocast(device_type=values.device.type, enabled=False):
+        w = observed.float()
+        s = values.float() * w
+        pyramid = [(s, w)]
+        while max(s.shape[-2:]) > 1:
+            # The same window and divisor for sums and weights, so their ratio is the masked mean.
+            s, w = F.avg_pool2d(s, 2, ceil_mode=True), F.avg_pool2d(w, 2, ceil_mode=True)
+            pyramid.append((s, w))
+        est = None
+        for s, w in reversed(pyramid):
+            mean = s / w.clamp_min(1e-12)
+            if est is not None:
+                up = est.repeat_interleave(2, dim=-2).repeat_interleave(2, dim=-1)[..., : s.shape[-2], : s.shape[-1]]
+                mean = torch.where(w > 0, mean, up)
+            est = mean
+        return est
+
+
+def fill_prior(x: torch.Tensor, regions: Sequence[tuple[int, int]]) -> torch.Tensor:
+    """``(B, 4, H, W)`` hole-filled RGB + height of the model input ``x`` (B, 6, H, W): RGB from
+    the stereo mask, height from the LiDAR mask, each column range of ``regions`` filled on its own
+    (so a region's prior never uses another region's cells)."""
+    parts = []
+    for c0, c1 in regions:
+        xr = x[..., c0:c1]
+        parts.append(torch.cat([pull_push_fill(xr[:, :3], xr[:, 4:5]), pull_push_fill(xr[:, 3:4], xr[:, 5:6])], dim=1))
+    return torch.cat(parts, dim=-1)
+
+
 def crop_stage_features(feats: Sequence[torch.Tensor], h: int, w: int) -> list[torch.Tensor]:
     """Crop padded stage features to the input's size: stage ``k`` to
     ``(ceil(h / 2**(k-1)), ceil(w / 2**(k-1)))``."""
@@ -132,6 +167,13 @@ class BevModel(nn.Module):
     ``create_model(name, **config)`` rebuilds the same architecture), ``stage_channels`` (channels
     of the five :meth:`encode` features). Subclasses implement :meth:`_forward_padded` and
     :meth:`_encode_padded` on inputs already padded to :data:`STRIDE`.
+
+    ``config["fill_prior"]`` (default True in every registered model): the network works on the
+    residual over a parameter-free hole fill of its input (:func:`fill_prior`): the input's holes
+    take the filled values (the mask channels still say which cells were observed) and the output
+    is ``prior + network(filled input)``. A nearest-neighbour fill is already a strong completion
+    of sparse far-field maps (it is a Table I baseline), so the network need not relearn it and
+    spends its capacity on what the fill gets wrong (noise, texture, structure).
     """
 
     name: str = ""
@@ -147,14 +189,30 @@ class BevModel(nn.Module):
         """``(B, 6, H, W)`` model input -> ``(B, 4, H, W)`` prediction, for any ``H, W``."""
         self._check_input(x)
         h, w = x.shape[-2:]
-        return self._forward_padded(pad_to_stride(x))[..., :h, :w]
+        xin, prior = self._prepare(x)
+        y = self._forward_padded(xin)
+        if prior is not None:
+            y = y + prior.to(y.dtype)
+        return y[..., :h, :w]
 
     def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
         """The five encoder stage features of ``x`` (B, 6, H, W): stage ``k`` is
         ``(B, stage_channels[k-1], ceil(H / 2**(k-1)), ceil(W / 2**(k-1)))``."""
         self._check_input(x)
         h, w = x.shape[-2:]
-        return crop_stage_features(self._encode_padded(pad_to_stride(x)), h, w)
+        return crop_stage_features(self._encode_padded(self._prepare(x)[0]), h, w)
+
+    def _prepare(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The padded network input and the hole-fill prior (None without ``fill_prior``)."""
+        xp = pad_to_stride(x)
+        if not self.config.get("fill_prior", False):
+            return xp, None
+        prior = fill_prior(xp, self._fill_regions(xp.shape[-1]))
+        return torch.cat([prior.to(xp.dtype), xp[:, 4:]], dim=1), prior
+
+    def _fill_regions(self, width: int) -> list[tuple[int, int]]:
+        """Column ranges filled independently by the prior (one: the whole map)."""
+        return [(0, width)]
 
     def parameter_count(self) -> int:
         """Number of trainable parameters."""

@@ -27,9 +27,9 @@ class UNet(BevModel):
 
     name = "unet"
 
-    def __init__(self, base_channels: int = 16) -> None:
+    def __init__(self, base_channels: int = 16, fill_prior: bool = True) -> None:
         widths = stage_widths(base_channels)
-        super().__init__({"base_channels": base_channels}, widths)
+        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior}, widths)
         self.encoder = Encoder(self.in_channels, widths)
         self.decoder = Decoder(widths, widths, self.out_channels)
 
@@ -81,9 +81,9 @@ class UNetE2(BevModel):
 
     name = "unet-e2"
 
-    def __init__(self, base_channels: int = 16) -> None:
+    def __init__(self, base_channels: int = 16, fill_prior: bool = True) -> None:
         encoder = E2Encoder(base_channels)
-        super().__init__({"base_channels": base_channels}, encoder.out_channels)
+        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior}, encoder.out_channels)
         self.encoder = encoder
         self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.out_channels)
 
