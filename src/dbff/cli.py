@@ -86,7 +86,7 @@ def _root(
     )
 
 
-CONFIG_SECTIONS = ("grid", "sim", "mapper", "fusion", "store", "model", "loss", "train", "evaluate", "demo")
+CONFIG_SECTIONS = ("grid", "sim", "mapper", "fusion", "store", "model", "loss", "train", "evaluate", "demo", "costs", "costmap", "cluster")
 """Pipeline sections of a preset; each registered reader may also have a section of its own
 (``tartandrive:``, ``kitti:``, ``folder:``...) with its options. ``sim`` configures the
 simulator, not its reader."""

@@ -512,6 +512,20 @@ class StepCheckpoint(Callback):
 # ------------------------------------------------------------------------------------ train
 
 
+def _quiet_lightning() -> None:
+    """Route Lightning's own log lines through dbff's handlers (once, not twice) and keep its
+    start-up chatter (accelerator summary, tips) for ``--verbose``."""
+    import warnings
+
+    for name in ("lightning.pytorch", "lightning.fabric"):
+        lg = logging.getLogger(name)
+        lg.handlers.clear()
+        lg.propagate = True
+        lg.setLevel(logging.INFO if log.isEnabledFor(logging.DEBUG) else logging.WARNING)
+    # Lightning 2.6's own use of a torch pytree API that torch deprecates; nothing for users to do.
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+
+
 def train(
     cfg: TrainConfig,
     stores: Sequence[str | Path],
@@ -533,6 +547,7 @@ def train(
     from lightning.pytorch.loggers import TensorBoardLogger
     from lightning.pytorch.strategies import DDPStrategy
 
+    _quiet_lightning()
     stores = [Path(p) for p in stores]
     if not stores:
         raise InputError("train: no dataset store given (--data)")
