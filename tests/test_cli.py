@@ -4,8 +4,6 @@ import subprocess
 import sys
 import time
 
-import pytest
-
 
 def dbff(*args, cwd=None, timeout=600):
     return subprocess.run(

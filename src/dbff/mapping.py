@@ -529,9 +529,6 @@ class _Accumulators:
                 if layer == "height":
                     # relative to the ego in float64, then float32
                     v.copy_(torch.index_select(self.z_col, 0, idx, out=m._buf("z", (k,), torch.float64)).sub_(self.z0))
-                    cols = [v]
-                else:
-                    cols = []
                 for ch in range(sums.shape[0]):
                     if layer == "rgb":
                         v.copy_(torch.index_select(self.rgb_cols[ch], 0, idx, out=m._buf("c", (k,), torch.uint8)))

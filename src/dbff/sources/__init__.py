@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from dbff.errors import InputError
 from dbff.sources.base import PointFrame, Run, SensorStream, TimeSeries

@@ -143,7 +143,7 @@ def simulate_drive(cfg: VehicleConfig, trail: TrailPath, terrain: Terrain, lengt
     for k in range(K):
         state[k] = xk
         xk = xk @ AdT + road[k][:, None] * Bd[None, :]
-    ys, vs, yu = state[..., 0], state[..., 1], state[..., 2]
+    ys, yu = state[..., 0], state[..., 2]
     acc_s = state @ A[1]  # sprung acceleration (m/s^2), (K, 4); the input enters only yu''
     heave = ys.mean(1)
     heave_acc = acc_s.mean(1)
