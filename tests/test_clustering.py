@@ -1,5 +1,6 @@
-"""Stage-wise clustering: noisy-cluster share by hand, ARI against scikit-learn, upsampling shapes,
-the pipeline on maps whose answer is known, and `dbff cluster` end to end (slow)."""
+"""Stage-wise clustering: noisy-cluster share by hand, ARI against scikit-learn, the per-channel
+standardisation by hand, upsampling shapes, the lateral band, the random-encoder baselines, the
+pipeline on maps whose answer is known (scored cells included), and `dbff cluster` end to end (slow)."""
 
 from __future__ import annotations
 
@@ -13,16 +14,22 @@ import torch.nn.functional as F
 from sklearn.metrics import adjusted_rand_score
 
 from dbff.clustering import (
+    RANDOM,
     ROWS,
     ClusterConfig,
     Method,
     Sample,
+    _cut_pair,
     adjusted_rand_index,
+    band_rows,
+    baseline_methods,
     cluster_samples,
     fit_kmeans,
     noisy_share,
+    observed_cells,
     upsample_labels,
 )
+from dbff.data import BevLayers, BevPair, TruthLayers
 from dbff.models import create_model
 
 from conftest import run_dbff
@@ -89,6 +96,61 @@ def test_kmeans_assignment_is_nearest_centre():
     assert np.allclose(km.std.numpy(), cells.std(0, ddof=1), rtol=1e-5)
 
 
+def test_standardisation_by_hand_and_why():
+    # Channel 0: loud unimodal noise (sd 100); channel 1: two tight groups at -1 and +1 (sd 0.1).
+    rng = np.random.default_rng(1)
+    group = rng.integers(0, 2, 400)
+    cells = np.stack([rng.normal(0.0, 100.0, 400), (group * 2 - 1) + rng.normal(0.0, 0.1, 400)], 1)
+    km = fit_kmeans(cells, k=2, seed=0, n_init=4)
+    mean = cells.sum(0) / len(cells)
+    sd = np.sqrt(((cells - mean) ** 2).sum(0) / (len(cells) - 1))
+    assert np.allclose(km.mean.numpy(), mean, rtol=1e-5) and np.allclose(km.std.numpy(), sd, rtol=1e-5)
+    # Standardised, the two groups are the clusters; unscaled, k-means splits the loud channel instead.
+    lab = km.assign(torch.from_numpy(cells).float()).numpy()
+    assert adjusted_rand_score(group, lab) == pytest.approx(1.0)
+    raw = fit_kmeans(cells, k=2, seed=0, n_init=4, standardise=False)
+    assert abs(adjusted_rand_score(group, raw.assign(torch.from_numpy(cells).float()).numpy())) < 0.1
+    # A constant channel keeps unit scale (no division by zero).
+    flat = fit_kmeans(np.c_[cells, np.full(400, 3.0)], k=2, seed=0)
+    assert flat.std[2] == 1.0 and flat.mean[2] == pytest.approx(3.0)
+
+
+def test_band_rows_and_cut():
+    assert band_rows(10, None) == slice(0, 10) and band_rows(10, 12) == slice(0, 10)
+    assert band_rows(10, 4) == slice(3, 7) and band_rows(1500, 400) == slice(550, 950)
+    H, W = 10, 6
+    ramp = torch.arange(H, dtype=torch.float32)[:, None].expand(H, W)
+    layers = BevLayers(rgb=ramp.expand(3, H, W).clone(), height_m=ramp.clone(), mask_stereo=ramp > 4,
+                       mask_lidar=ramp > 2)
+    truth = TruthLayers(rgb=ramp.expand(3, H, W).clone(), height_m=ramp.clone(), cls=ramp.long())
+    cut = _cut_pair(BevPair(layers, layers, None, truth), band_rows(H, 4))
+    assert cut.input.rgb.shape == (3, 4, W) and cut.label.mask_lidar.shape == (4, W) and cut.truth.cls.shape == (4, W)
+    assert torch.equal(cut.truth.cls[:, 0], torch.tensor([3, 4, 5, 6])) and torch.equal(cut.input.height_m, ramp[3:7])
+    assert torch.equal(cut.input.mask_stereo[:, 0], torch.tensor([False, False, True, True]))
+
+
+def test_observed_cells_needs_rgb_and_height():
+    x = torch.zeros(1, 6, 2, 2)
+    x[0, 4] = torch.tensor([[1.0, 1.0], [0.0, 0.0]])  # stereo
+    x[0, 5] = torch.tensor([[1.0, 0.0], [1.0, 0.0]])  # LiDAR
+    assert torch.equal(observed_cells(x), torch.tensor([[True, False], [False, False]]))
+
+
+def test_random_encoders_are_seeded_stage_one():
+    model = create_model("unet", base_channels=4).eval()
+    methods = baseline_methods(model, seed=7, n_random=2)
+    assert [m.name for m in methods] == [f"{RANDOM}/7", f"{RANDOM}/8", "raw-channels"]
+    x = torch.randn(1, 6, 16, 40)
+    with torch.no_grad():
+        for m, s in zip(methods, (7, 8)):
+            torch.manual_seed(s)
+            ref = create_model("unet", base_channels=4).eval().encode(x)[0]
+            (f,) = m.features(x)
+            assert torch.allclose(f, ref, atol=1e-6)
+        assert not torch.allclose(methods[0].features(x)[0], methods[1].features(x)[0])
+    assert torch.equal(methods[2].features(x)[0], x)
+
+
 class PoolEncoder(torch.nn.Module):
     """A stand-in generator with a known encoder: stage s averages the six input channels over
     2**(s-1) cells; the 'prediction' is the input's four value channels."""
@@ -131,19 +193,44 @@ def test_pipeline_noisy_share_and_ari_on_a_known_case():
         assert st.noisy_share_input == pytest.approx(0.25), st.stage
         assert st.noisy_share_reconstruction == pytest.approx(0.25), st.stage
         assert len(st.noisy_clusters) == 2
-    # ARI as reported equals scikit-learn's on the same (upsampled, known-class) cells.
+    # ARI as reported equals scikit-learn's on the same (upsampled) cells: of known class and, for
+    # ari_stage1, observed by the row's map (the input's hole block is left out of the input row).
+    truth = torch.cat([s.cls.reshape(-1) for s in samples]).numpy()
+    known = truth != 255
+    hole = np.zeros((32, 64), bool)
+    hole[:16, 16:48] = True
+    seen = {"input": np.tile(~hole.reshape(-1), 2), "label": np.ones(known.size, bool),
+            "reconstruction": np.ones(known.size, bool)}
     for method in ("trained", "raw-channels"):
         for row in ROWS:
             pred = torch.cat([res.upsampled(method, row, i, 1).reshape(-1) for i in range(2)]).numpy()
-            truth = torch.cat([s.cls.reshape(-1) for s in samples]).numpy()
-            known = truth != 255
-            assert res.ari_stage1[method][row] == pytest.approx(adjusted_rand_score(truth[known], pred[known]), abs=1e-4)
+            cells = known & seen[row]
+            assert res.ari_stage1[method][row] == pytest.approx(adjusted_rand_score(truth[cells], pred[cells]), abs=1e-4)
+            assert res.ari_stage1_known[method][row] == pytest.approx(adjusted_rand_score(truth[known], pred[known]),
+                                                                      abs=1e-4)
+            assert res.ari_cells["observed"][row] == cells.sum() and res.ari_cells["known"][row] == known.sum()
     stage3 = res.stages[2]
     pred = torch.cat([res.upsampled("trained", "input", i, 3).reshape(-1) for i in range(2)]).numpy()
-    truth = torch.cat([s.cls.reshape(-1) for s in samples]).numpy()
-    assert stage3.ari["input"] == pytest.approx(adjusted_rand_score(truth[truth != 255], pred[truth != 255]), abs=1e-4)
-    # The label row is two clean classes: k-means recovers them exactly.
+    cells = known & seen["input"]
+    assert stage3.ari["input"] == pytest.approx(adjusted_rand_score(truth[cells], pred[cells]), abs=1e-4)
+    # Two clean classes where observed: k-means recovers them exactly; over every known cell the
+    # input row's hole cluster costs agreement.
     assert res.ari_stage1["raw-channels"]["label"] == pytest.approx(1.0)
+    assert res.ari_stage1["raw-channels"]["input"] == pytest.approx(1.0)
+    assert res.ari_stage1_known["raw-channels"]["input"] < 0.9
+
+
+def test_random_init_row_is_the_mean_over_seeds():
+    samples = [_two_class_sample(0)]
+    noise = [Method(f"{RANDOM}/{s}", lambda x, s=s: [x + torch.randn(x.shape, generator=torch.Generator().manual_seed(s))],
+                    1) for s in range(3)]
+    res = cluster_samples(PoolEncoder(), samples, ClusterConfig(k=3, fit_cells=1000, n_init=1), baselines=noise)
+    assert set(res.ari_stage1) == {"trained", RANDOM} and set(res.ari_stage1_known) == {"trained", RANDOM}
+    for kind, table in (("observed", res.ari_stage1), ("known", res.ari_stage1_known)):
+        per_seed = res.ari_random_seeds[kind]
+        assert len(per_seed) == 3
+        for row in ROWS:
+            assert table[RANDOM][row] == pytest.approx(np.mean([v[row] for v in per_seed]), abs=1e-4)
 
 
 def test_pipeline_is_seeded_and_the_feature_cache_changes_nothing():
@@ -170,8 +257,10 @@ def test_cluster_command_end_to_end(tmp_path, tiny_store):
     assert res.returncode == 0, res.stderr
     data = json.loads((out / "clusters.json").read_text())
     assert [s["stage"] for s in data["stages"]] == [1, 2, 3, 4, 5]
-    assert set(data["ari_stage1"]) == {"trained", "random-init", "raw-channels"}
+    assert set(data["ari_stage1"]) == set(data["ari_stage1_known"]) == {"trained", "random-init", "raw-channels"}
     assert all(-1.0 <= v <= 1.0 for m in data["ari_stage1"].values() for v in m.values())
+    assert len(data["ari_random_seeds"]["observed"]) == data["config"]["random_seeds"] == 3
+    assert 0 < data["ari_cells"]["observed"]["input"] < data["ari_cells"]["known"]["input"]
     for s in data["stages"]:
         assert 0.0 <= s["noisy_share_input"] <= 1.0
         assert sum(s["fractions"]["label"]) == pytest.approx(1.0, abs=1e-3)

@@ -20,9 +20,15 @@ numbers:
   next to the same share for the reconstruction row;
 * *terrain agreement* (simulated stores, which carry the true class of every cell): the adjusted
   Rand index (ARI) between stage-1 clusters and the true terrain classes, next to the same for
-  k-means on the raw input channels (the six model-input channels) and on a randomly initialised
-  encoder of the same architecture. Cells outside the simulated corridor (unknown class) are not
-  scored.
+  k-means on the raw input channels (the six model-input channels) and on randomly initialised
+  encoders of the same architecture (``random_seeds`` of them, seeds ``seed, seed + 1, ...``; their
+  mean is the ``random-init`` row, each seed's value is kept). Scored cells, the same for every
+  method: per row, the cells of known class (inside the simulated corridor) that the row's map
+  *observed* in both RGB and height (the input's observed cells for the input row, the label's for
+  the label row, every known cell for the dense reconstruction). Where a map has no observation
+  the raw channels are a constant hole value and say nothing about the class, while the encoders
+  see a hole-filled input (``fill_prior``), so scoring the holes would compare the fill, not the
+  features. The ARI over *every* known cell is reported beside it (``ari_stage1_known``).
 
 How the k-means is fitted: scikit-learn's ``KMeans`` (Lloyd, ``n_init`` restarts, seeded) on a
 random subsample of cells, the same number from each row (``fit_cells`` per row per stage, split
@@ -32,12 +38,17 @@ differ in scale by orders of magnitude (Bayes-UNet/e2 concatenates two encoders;
 colours, heights and 0/1 masks), and unscaled Euclidean k-means would cluster on the loudest few.
 The assignment of all cells runs in torch, in chunks, on the features' device.
 
+Maps can be cut to a central lateral band of ``rows`` rows (every forward column, as the
+Bayes-UNet/e2's proximal split needs) to bound the cost on full 1500 x 1500 maps; features are
+always computed on that same window (the encoders' GroupNorm makes them depend on the window).
+
 Writes ``clusters.png`` (one row per kind, a map column and one column per stage),
 ``clusters.json``, ``clusters.md`` and ``config.yaml`` into the output folder.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -57,6 +68,8 @@ ROWS: tuple[str, ...] = ("input", "label", "reconstruction")
 """The three kinds of map whose features are clustered, in the figure's order."""
 OUTSIDE_CLS = 255
 """Truth class of cells outside the simulated corridor (see :mod:`dbff.sources.sim.reader`)."""
+RANDOM = "random-init"
+"""Name of the randomly initialised encoders' row (each seed's method is ``random-init/<seed>``)."""
 ASSIGN_CHUNK = 1 << 18
 """Cells per chunk of the nearest-centre assignment (bounds the (chunk, k) distance matrix)."""
 
@@ -78,9 +91,14 @@ class ClusterConfig:
     noisy_threshold: float = 0.05
     """A cluster is *noisy* when it holds under this fraction of the label row's cells."""
     baselines: bool = True
-    """Also cluster the raw input channels and a randomly initialised encoder (stage 1; needs truth)."""
+    """Also cluster the raw input channels and randomly initialised encoders (stage 1; needs truth)."""
+    random_seeds: int = 3
+    """Randomly initialised encoders compared with (weights seeded ``seed, seed + 1, ...``); the
+    ARI of one random encoder varies with its draw, so the ``random-init`` row is their mean."""
+    rows: int | None = None
+    """Lateral rows, centred on the ego row, of every map used (all forward columns); None: full maps."""
     seed: int = 0
-    """Seeds the fitting subsample, k-means and the random encoder's weights."""
+    """Seeds the fitting subsample, k-means and the random encoders' weights."""
     fit_threads: int | None = 1
     """OpenMP threads of the k-means fit; the subsampled fits are small, and OpenMP's spin-waiting
     makes them many times slower on busy shared cores (0.13 s with 1 thread vs 3-6 s with 2 on
@@ -102,6 +120,10 @@ class ClusterConfig:
             raise InputError(f"config cluster.n_init: must be >= 1, got {self.n_init}")
         if not 0.0 < self.noisy_threshold < 1.0:
             raise InputError(f"config cluster.noisy_threshold: must lie in (0, 1), got {self.noisy_threshold}")
+        if self.random_seeds < 1:
+            raise InputError(f"config cluster.random_seeds: must be >= 1, got {self.random_seeds}")
+        if self.rows is not None and self.rows < 1:
+            raise InputError(f"config cluster.rows: must be >= 1 or null, got {self.rows}")
 
 
 # ------------------------------------------------------------------------------ building blocks
@@ -143,6 +165,12 @@ class KMeansModel:
 def cells_of(feat: torch.Tensor) -> torch.Tensor:
     """``(C, h, w)`` feature map -> ``(h * w, C)`` cells (row-major over the map)."""
     return feat.reshape(feat.shape[0], -1).T
+
+
+def observed_cells(x: torch.Tensor) -> torch.Tensor:
+    """``(H, W)`` bool: cells a model input ``x`` (1, 6, H, W) observed in both RGB (stereo mask,
+    channel 4) and height (LiDAR mask, channel 5)."""
+    return (x[0, 4] > 0.5) & (x[0, 5] > 0.5)
 
 
 def fit_kmeans(cells: np.ndarray | torch.Tensor, k: int, seed: int = 0, n_init: int = 3,
@@ -264,7 +292,7 @@ class StageResult:
     fractions: dict[str, list[float]]
     """Per row, the fraction of its grid cells in each cluster."""
     ari: dict[str, float] | None = None
-    """Per row, ARI with the true classes (simulated stores)."""
+    """Per row, ARI with the true classes on the row's observed cells of known class (simulated stores)."""
     fit_s: float = 0.0
     assign_s: float = 0.0
 
@@ -279,7 +307,14 @@ class ClusterResult:
     slots: list[int]
     stages: list[StageResult]
     ari_stage1: dict[str, dict[str, float]] = field(default_factory=dict)
-    """Method (``trained``, ``random-init``, ``raw-channels``) -> row -> stage-1 ARI with the true classes."""
+    """Method (``trained``, ``random-init`` (mean over seeds), ``raw-channels``) -> row -> stage-1
+    ARI with the true classes on the row's observed cells of known class (see the module doc)."""
+    ari_stage1_known: dict[str, dict[str, float]] = field(default_factory=dict)
+    """The same on every cell of known class (holes included)."""
+    ari_random_seeds: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    """``observed`` / ``known`` -> per random encoder (seeds ``seed, seed + 1, ...``) row -> ARI."""
+    ari_cells: dict[str, dict[str, int]] = field(default_factory=dict)
+    """``observed`` / ``known`` -> row -> number of grid cells scored."""
     labels: dict[str, dict[str, list[list[torch.Tensor]]]] = field(default_factory=dict, repr=False)
     grid_shape: tuple[int, int] = (0, 0)
     seconds: float = 0.0
@@ -294,6 +329,8 @@ class ClusterResult:
         return {
             "model": self.model, "k": self.k, "samples": self.slots, "grid_shape": list(self.grid_shape),
             "stages": [to_dict(s) for s in self.stages], "ari_stage1": self.ari_stage1,
+            "ari_stage1_known": self.ari_stage1_known, "ari_random_seeds": self.ari_random_seeds,
+            "ari_cells": self.ari_cells,
             "seconds": round(self.seconds, 2),
         }
 
@@ -380,10 +417,12 @@ def cluster_samples(
     # Pass 2: every cell of every row to its nearest centre.
     labels: dict[str, dict[str, list[list[torch.Tensor]]]] = {m.name: {r: [] for r in ROWS} for m in methods}
     truth: list[torch.Tensor | None] = []
+    seen: dict[str, list[torch.Tensor]] = {r: [] for r in ROWS}  # per row, its observed cells
     assign_s = [0.0] * len(model.stage_channels)
     for i, s in enumerate(track(samples, total=n_samples, description="cluster: assign", disable=not progress)):
         truth.append(None if s.cls is None else s.cls.cpu())
         for row, x in rows_of(s, i).items():
+            seen[row].append(observed_cells(x).reshape(-1).cpu())
             for m in methods:
                 maps = []
                 feats = cache.pop((i, row, m.name), None)
@@ -397,6 +436,11 @@ def cluster_samples(
     result = ClusterResult(model=getattr(model, "name", "model"), k=cfg.k, slots=slots, stages=[],
                            labels=labels, grid_shape=grid_shape)
     has_truth = all(t is not None for t in truth)
+    if has_truth:
+        cls = torch.cat([t.reshape(-1) for t in truth])
+        known = cls != OUTSIDE_CLS
+        scored = {"observed": {r: known & torch.cat(seen[r]) for r in ROWS}, "known": {r: known for r in ROWS}}
+        result.ari_cells = {kind: {r: int(m.sum()) for r, m in masks.items()} for kind, masks in scored.items()}
     for st, ch in enumerate(model.stage_channels):
         stage = st + 1
         up = {r: torch.cat([result.upsampled("trained", r, i, stage).reshape(-1) for i in range(n_samples)])
@@ -407,35 +451,45 @@ def cluster_samples(
             stage=stage, channels=int(ch), factor=2 ** st, noisy_share_input=share_in,
             noisy_share_reconstruction=share_rec, noisy_clusters=noisy,
             fractions={r: [round(float(v), 5) for v in cluster_fractions(up[r], cfg.k)] for r in ROWS},
-            ari=_ari_rows(up, truth) if has_truth else None, fit_s=fit_s[st], assign_s=assign_s[st],
+            ari=_ari_rows(up, cls, scored["observed"]) if has_truth else None, fit_s=fit_s[st], assign_s=assign_s[st],
         ))
     if has_truth:
-        result.ari_stage1 = {m.name: _ari_rows({r: torch.cat([result.upsampled(m.name, r, i, 1).reshape(-1)
-                                                              for i in range(n_samples)]) for r in ROWS}, truth)
-                             for m in methods}
+        per_method = {kind: {m.name: _ari_rows({r: torch.cat([result.upsampled(m.name, r, i, 1).reshape(-1)
+                                                              for i in range(n_samples)]) for r in ROWS}, cls, masks)
+                             for m in methods} for kind, masks in scored.items()}
+        for kind, table in per_method.items():
+            randoms = [v for name, v in table.items() if name.startswith(RANDOM + "/")]
+            if randoms:
+                result.ari_random_seeds[kind] = randoms
+                table = {name: v for name, v in table.items() if not name.startswith(RANDOM + "/")}
+                table[RANDOM] = {r: round(sum(v[r] for v in randoms) / len(randoms), 4) + 0.0 for r in ROWS}
+            setattr(result, "ari_stage1" if kind == "observed" else "ari_stage1_known", table)
     result.seconds = time.perf_counter() - t_start
     return result
 
 
-def _ari_rows(up: dict[str, torch.Tensor], truth: list[torch.Tensor]) -> dict[str, float]:
-    """Per row, ARI of the (flattened, concatenated) grid-resolution clusters with the truth,
-    over cells of known class."""
-    cls = torch.cat([t.reshape(-1) for t in truth])
-    known = cls != OUTSIDE_CLS
-    return {r: round(adjusted_rand_index(v[known], cls[known]), 4) + 0.0 for r, v in up.items()}  # + 0.0: no "-0.0"
+def _ari_rows(up: dict[str, torch.Tensor], cls: torch.Tensor, masks: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Per row, ARI of the (flattened, concatenated) grid-resolution clusters with the true
+    classes ``cls`` over that row's scored cells ``masks[row]`` (bool, same shape)."""
+    return {r: round(adjusted_rand_index(v[masks[r]], cls[masks[r]]), 4) + 0.0 for r, v in up.items()}  # no "-0.0"
 
 
-def baseline_methods(model, seed: int) -> list[Method]:
-    """k-means inputs to compare with: the raw six model-input channels, and stage 1 of a randomly
-    initialised encoder of the same architecture (weights seeded by ``seed``)."""
+def baseline_methods(model, seed: int, n_random: int = 1) -> list[Method]:
+    """k-means inputs to compare with: stage 1 of ``n_random`` randomly initialised encoders of the
+    same architecture (``random-init/<seed>``, weights seeded ``seed, seed + 1, ...``), and the raw
+    six model-input channels (``raw-channels``)."""
+    from dbff.costmap import FrozenEncoder  # stage 1 alone, without the cost of stages 2-5
     from dbff.models import create_model
 
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        fresh = create_model(model.name, **model.config)
     param = next(model.parameters(), None)
-    fresh = fresh.to(param.device if param is not None else "cpu").eval()
-    return [Method("random-init", lambda x: fresh.encode(x)[:1], 1), Method("raw-channels", lambda x: [x], 1)]
+    methods = []
+    for s in range(seed, seed + n_random):
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(s)
+            fresh = create_model(model.name, **model.config)
+        encoder = FrozenEncoder(fresh.to(param.device if param is not None else "cpu"))
+        methods.append(Method(f"{RANDOM}/{s}", lambda x, e=encoder: [e(x)], 1))
+    return [*methods, Method("raw-channels", lambda x: [x], 1)]
 
 
 # ------------------------------------------------------------------------------------ store level
@@ -472,15 +526,19 @@ def cluster_store(
             raise InputError(f"{store_path}: sample {cfg.index} is not a complete sample of the store")
         pick = [int(where[0]), *(p for p in pick if p != int(where[0]))]
 
-    baselines = baseline_methods(loaded.model, cfg.seed) if cfg.baselines and store.with_truth else []
-    result = cluster_samples(loaded.model, _StoreSamples(ds, pick, device), cfg, baselines=baselines, progress=progress)
+    baselines = (baseline_methods(loaded.model, cfg.seed, cfg.random_seeds) if cfg.baselines and store.with_truth
+                 else [])
+    band = band_rows(store.grid.shape[0], cfg.rows)
+    result = cluster_samples(loaded.model, _StoreSamples(ds, pick, device, band), cfg, baselines=baselines,
+                             progress=progress)
     result.model = loaded.name
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    first = ds[pick[0]]
+    first = _cut_pair(ds[pick[0]], band)
     recon = reconstruction_input(loaded.model, model_input(first.input).to(device))[0].cpu()
+    shown = dataclasses.replace(store.grid, width_m=(band.stop - band.start) * store.grid.res_m)  # centred band
     result.paths.append(save_cluster_figure(
-        result, _row_pictures(first, recon), store.grid, out / "clusters.png",
+        result, _row_pictures(first, recon), shown, out / "clusters.png",
         title=f"{loaded.name} (step {loaded.step}) on {Path(store_path).name}, sample {result.slots[0]}: "
               f"k-means (k={cfg.k}) per encoder stage",
     ))
@@ -495,11 +553,33 @@ def cluster_store(
     return result
 
 
-class _StoreSamples:
-    """Samples ``pick`` of a dataset, read afresh on every iteration (one map in memory at a time)."""
+def band_rows(H: int, rows: int | None) -> slice:
+    """The lateral rows used of an ``H``-row map: all, or ``rows`` centred on the ego row."""
+    if rows is None or rows >= H:
+        return slice(0, H)
+    r0 = (H - rows) // 2
+    return slice(r0, r0 + rows)
 
-    def __init__(self, ds, pick: Sequence[int], device: torch.device) -> None:
-        self.ds, self.pick, self.device = ds, list(pick), device
+
+def _cut_pair(pair, band: slice):
+    """``pair`` (a :class:`dbff.data.BevPair`) with its maps cut to the lateral rows ``band``
+    (every map tensor has its rows in dimension -2)."""
+
+    def cut(layers):
+        if layers is None:
+            return None
+        return dataclasses.replace(layers, **{f.name: getattr(layers, f.name)[..., band, :]
+                                              for f in dataclasses.fields(layers)})
+
+    return dataclasses.replace(pair, input=cut(pair.input), label=cut(pair.label), truth=cut(pair.truth))
+
+
+class _StoreSamples:
+    """Samples ``pick`` of a dataset cut to the rows ``band``, read afresh on every iteration (one
+    map in memory at a time)."""
+
+    def __init__(self, ds, pick: Sequence[int], device: torch.device, band: slice = slice(None)) -> None:
+        self.ds, self.pick, self.device, self.band = ds, list(pick), device, band
 
     def __len__(self) -> int:
         return len(self.pick)
@@ -508,7 +588,7 @@ class _StoreSamples:
         from dbff.tensors import model_input
 
         for k in self.pick:
-            pair = self.ds[k]
+            pair = _cut_pair(self.ds[k], self.band)
             x = {"input": model_input(pair.input).to(self.device), "label": model_input(pair.label).to(self.device)}
             yield Sample(slot=int(self.ds.slots[k]), x=x, cls=pair.truth.cls if pair.truth is not None else None)
 
@@ -582,13 +662,26 @@ def render_markdown(result: ClusterResult) -> str:
             line += "".join(f" {s.ari[r]:.3f} |" for r in ROWS)
         lines.append(line)
     if result.ari_stage1:
+        n_rand = len(result.ari_random_seeds.get("observed", []))
         lines += [
             "",
             "Stage-1 clusters against the true terrain classes (adjusted Rand index; 0 = chance, 1 = the same "
-            "partition; cells of unknown class not scored):",
+            "partition). Scored per row: the cells of known class that the row's map observed in RGB and height "
+            "(the dense reconstruction: every known cell), the same cells for every method; beside it, every cell "
+            f"of known class (holes included). {RANDOM}: mean over {n_rand} randomly initialised encoders.",
             "",
-            "| features clustered | " + " | ".join(ROWS) + " |",
-            "|---|" + "---:|" * len(ROWS),
-            *(f"| {m} | " + " | ".join(f"{v[r]:.3f}" for r in ROWS) + " |" for m, v in result.ari_stage1.items()),
+            "| features clustered | " + " | ".join(f"{r} (observed)" for r in ROWS) + " | "
+            + " | ".join(f"{r} (all known)" for r in ROWS) + " |",
+            "|---|" + "---:|" * (2 * len(ROWS)),
+            *(f"| {m} | " + " | ".join(f"{v[r]:.3f}" for r in ROWS) + " | "
+              + " | ".join(f"{result.ari_stage1_known[m][r]:.3f}" for r in ROWS) + " |"
+              for m, v in result.ari_stage1.items()),
         ]
+        if n_rand > 1:
+            lines.append(f"| {RANDOM}, per seed | " + " | ".join(
+                " / ".join(f"{v[r]:.3f}" for v in result.ari_random_seeds[kind]) for kind in ("observed", "known")
+                for r in ROWS) + " |")
+        if result.ari_cells:
+            lines.append("| cells scored | " + " | ".join(f"{result.ari_cells[kind][r]:,}" for kind in ("observed", "known")
+                                                         for r in ROWS) + " |")
     return "\n".join(lines) + "\n"
