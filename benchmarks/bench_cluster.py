@@ -12,11 +12,24 @@ context. Inputs are random model-unit maps with the input's far half unobserved.
 
     python benchmarks/bench_cluster.py            # 1500 x 1500, 3 repeats, CPU (or --device cuda)
     python benchmarks/bench_cluster.py --smoke    # 64 x 320, a few seconds
+
+With ``--ckpt`` (repeatable) and ``--data`` (repeatable, simulated stores with truth layers) it
+also prints the issue's clustering bar: for every checkpoint and store, :func:`dbff.clustering.cluster_store`
+on ``--ari-samples`` samples cut to a central band of ``--ari-rows`` rows, and one line per
+method (``trained``, ``random-init`` (mean over ``--random-seeds`` encoders), ``raw-channels``), row
+and scored-cell set (``observed``: the row's observed cells of known class; ``known``: every
+cell of known class) with the stage-1 ARI against the true classes (mean over ``cluster.kmeans_seeds``
+k-means seeds; each seed's value and each random encoder's alongside), plus ``bar_holds`` per
+checkpoint, store, row and cell set (trained above both baselines):
+
+    python benchmarks/bench_cluster.py --rows 64 --cols 64 --repeats 1 \
+        --ckpt /work/qb/quality/train/bayes-unet-e2/last.ckpt --data /work/qb/quality/data/sim101.zarr
 """
 
 from __future__ import annotations
 
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,7 +38,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, median_time, parser  # noqa: E402
 
-from dbff.clustering import KMeansModel, cells_of, fit_kmeans  # noqa: E402
+from dbff.clustering import ROWS, ClusterConfig, KMeansModel, cells_of, cluster_store, fit_kmeans  # noqa: E402
 from dbff.models import create_model  # noqa: E402
 
 BENCH = "cluster"
@@ -58,6 +71,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads on the CPU")
     p.add_argument("--fit-threads", type=int, default=1, help="OpenMP threads of the k-means fit")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--ckpt", action="append", default=[], help="checkpoint whose stage-1 ARI to measure (repeatable)")
+    p.add_argument("--data", action="append", default=[], help="simulated store with truth for the ARI (repeatable)")
+    p.add_argument("--ari-rows", type=int, default=400, help="central lateral band of the ARI maps (0: full maps)")
+    p.add_argument("--ari-samples", type=int, default=3, help="store samples per ARI measurement")
+    p.add_argument("--random-seeds", type=int, default=3, help="randomly initialised encoders averaged")
     args = p.parse_args()
     if args.smoke:
         args.rows, args.cols, args.repeats, args.fit_cells = 64, 320, 1, 2000
@@ -106,6 +124,36 @@ def main() -> None:
              cells=n_cells, cpu_s=round(sorted(assign_cpu)[len(assign_cpu) // 2], 3), **common)
     emit(BENCH, args.model, "kmeans_total_s", round(total, 3), "s", "fit + assign, all stages", args.repeats, shape=shape,
          device=str(device))
+    for ckpt in args.ckpt:
+        for store in args.data:
+            ari_lines(ckpt, store, args)
+
+
+def ari_lines(ckpt: str, store: str, args) -> None:
+    """The stage-1 ARI comparison of one checkpoint on one store (see the module doc)."""
+    cfg = ClusterConfig(max_samples=args.ari_samples, rows=args.ari_rows or None, random_seeds=args.random_seeds,
+                        fit_cells=args.fit_cells, k=args.k, fit_threads=args.fit_threads, device=args.device)
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        res = cluster_store(ckpt, store, out, cfg, progress=False)
+        wall = time.perf_counter() - t0
+    if not res.ari_stage1:
+        raise SystemExit(f"{store}: no truth layers, no ARI")
+    common = dict(ckpt=ckpt, store=store, samples=res.slots, band_rows=cfg.rows, k=cfg.k)
+    for kind, table in (("observed", res.ari_stage1), ("known", res.ari_stage1_known)):
+        for method, per_row in table.items():
+            for row in ROWS:
+                emit(BENCH, res.model, "ari_stage1", per_row[row], "ARI", "none (quality)", len(res.slots), method=method,
+                     row=row, cells=kind, n_cells=res.ari_cells[kind][row],
+                     per_encoder=[v[row] for v in res.ari_random_seeds.get(kind, [])] if method == "random-init" else None,
+                     per_kmeans_seed=[v[row] for v in res.ari_kmeans_seeds[kind][method]] if method != "random-init"
+                     else None, **common)
+        for row in ROWS:
+            holds = table["trained"][row] > max(table["raw-channels"][row], table["random-init"][row])
+            emit(BENCH, res.model, "bar_holds", holds, "bool", "trained ARI > raw-channels and > random-init", 1,
+                 row=row, cells=kind, **common)
+    emit(BENCH, res.model, "cluster_store_s", round(wall, 1), "s", "cluster_store (read, encode, fit, assign, figure)", 1,
+         **common)
 
 
 if __name__ == "__main__":

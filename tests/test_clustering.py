@@ -185,7 +185,7 @@ def test_pipeline_noisy_share_and_ari_on_a_known_case():
     raw = Method("raw-channels", lambda x: [x], 1)
     # Four kinds of cell over the three rows: class 0, class 1, input holes (masks 0) and the
     # reconstruction's copy of the holes (zeros with masks 1): k = 4 gives one cluster each.
-    cfg = ClusterConfig(k=4, fit_cells=4000, n_init=4)
+    cfg = ClusterConfig(k=4, fit_cells=4000, n_init=4, kmeans_seeds=1)
     res = cluster_samples(PoolEncoder(), samples, cfg, baselines=[raw])
     assert res.grid_shape == (32, 64) and res.slots == [0, 1]
     for st in res.stages:
@@ -220,17 +220,29 @@ def test_pipeline_noisy_share_and_ari_on_a_known_case():
     assert res.ari_stage1_known["raw-channels"]["input"] < 0.9
 
 
-def test_random_init_row_is_the_mean_over_seeds():
+def test_ari_is_the_mean_over_kmeans_seeds_and_random_encoders():
     samples = [_two_class_sample(0)]
     noise = [Method(f"{RANDOM}/{s}", lambda x, s=s: [x + torch.randn(x.shape, generator=torch.Generator().manual_seed(s))],
                     1) for s in range(3)]
-    res = cluster_samples(PoolEncoder(), samples, ClusterConfig(k=3, fit_cells=1000, n_init=1), baselines=noise)
+    res = cluster_samples(PoolEncoder(), samples, ClusterConfig(k=3, fit_cells=1000, n_init=1, kmeans_seeds=2),
+                          baselines=noise)
     assert set(res.ari_stage1) == {"trained", RANDOM} and set(res.ari_stage1_known) == {"trained", RANDOM}
+    truth = samples[0].cls.reshape(-1).numpy()
+    known = truth != 255
     for kind, table in (("observed", res.ari_stage1), ("known", res.ari_stage1_known)):
-        per_seed = res.ari_random_seeds[kind]
-        assert len(per_seed) == 3
+        per_km = res.ari_kmeans_seeds[kind]
+        assert set(per_km) == {"trained", *(m.name for m in noise)} and all(len(v) == 2 for v in per_km.values())
+        per_encoder = res.ari_random_seeds[kind]
+        assert len(per_encoder) == 3
         for row in ROWS:
-            assert table[RANDOM][row] == pytest.approx(np.mean([v[row] for v in per_seed]), abs=1e-4)
+            assert table["trained"][row] == pytest.approx(np.mean([v[row] for v in per_km["trained"]]), abs=1e-4)
+            for enc, m in zip(per_encoder, noise):
+                assert enc[row] == pytest.approx(np.mean([v[row] for v in per_km[m.name]]), abs=1e-4)
+            assert table[RANDOM][row] == pytest.approx(np.mean([v[row] for v in per_encoder]), abs=1e-4)
+    # The first k-means seed is the one behind the cluster maps.
+    pred = res.upsampled("trained", "label", 0, 1).reshape(-1).numpy()
+    assert res.ari_kmeans_seeds["known"]["trained"][0]["label"] == pytest.approx(
+        adjusted_rand_score(truth[known], pred[known]), abs=1e-4)
 
 
 def test_pipeline_is_seeded_and_the_feature_cache_changes_nothing():
@@ -260,6 +272,7 @@ def test_cluster_command_end_to_end(tmp_path, tiny_store):
     assert set(data["ari_stage1"]) == set(data["ari_stage1_known"]) == {"trained", "random-init", "raw-channels"}
     assert all(-1.0 <= v <= 1.0 for m in data["ari_stage1"].values() for v in m.values())
     assert len(data["ari_random_seeds"]["observed"]) == data["config"]["random_seeds"] == 3
+    assert len(data["ari_kmeans_seeds"]["observed"]["trained"]) == data["config"]["kmeans_seeds"] == 3
     assert 0 < data["ari_cells"]["observed"]["input"] < data["ari_cells"]["known"]["input"]
     for s in data["stages"]:
         assert 0.0 <= s["noisy_share_input"] <= 1.0

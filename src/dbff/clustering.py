@@ -95,6 +95,11 @@ class ClusterConfig:
     random_seeds: int = 3
     """Randomly initialised encoders compared with (weights seeded ``seed, seed + 1, ...``); the
     ARI of one random encoder varies with its draw, so the ``random-init`` row is their mean."""
+    kmeans_seeds: int = 3
+    """k-means seeds (``seed, seed + 1, ...``, each with ``n_init`` restarts, on the same fitting
+    cells) whose stage-1 ARIs are averaged, for every method: on stage-1 features k-means lands in
+    different partitions from seed to seed (ARI 0.12 vs 0.03 for one encoder on one store), so one
+    seed's ARI is not a measurement. The figure and the noisy-cluster shares use the first seed."""
     rows: int | None = None
     """Lateral rows, centred on the ego row, of every map used (all forward columns); None: full maps."""
     seed: int = 0
@@ -120,6 +125,8 @@ class ClusterConfig:
             raise InputError(f"config cluster.n_init: must be >= 1, got {self.n_init}")
         if not 0.0 < self.noisy_threshold < 1.0:
             raise InputError(f"config cluster.noisy_threshold: must lie in (0, 1), got {self.noisy_threshold}")
+        if self.kmeans_seeds < 1:
+            raise InputError(f"config cluster.kmeans_seeds: must be >= 1, got {self.kmeans_seeds}")
         if self.random_seeds < 1:
             raise InputError(f"config cluster.random_seeds: must be >= 1, got {self.random_seeds}")
         if self.rows is not None and self.rows < 1:
@@ -312,7 +319,10 @@ class ClusterResult:
     ari_stage1_known: dict[str, dict[str, float]] = field(default_factory=dict)
     """The same on every cell of known class (holes included)."""
     ari_random_seeds: dict[str, list[dict[str, float]]] = field(default_factory=dict)
-    """``observed`` / ``known`` -> per random encoder (seeds ``seed, seed + 1, ...``) row -> ARI."""
+    """``observed`` / ``known`` -> per random encoder (seeds ``seed, seed + 1, ...``) row -> ARI
+    (mean over the k-means seeds)."""
+    ari_kmeans_seeds: dict[str, dict[str, list[dict[str, float]]]] = field(default_factory=dict)
+    """``observed`` / ``known`` -> method (each random encoder apart) -> per k-means seed row -> ARI."""
     ari_cells: dict[str, dict[str, int]] = field(default_factory=dict)
     """``observed`` / ``known`` -> row -> number of grid cells scored."""
     labels: dict[str, dict[str, list[list[torch.Tensor]]]] = field(default_factory=dict, repr=False)
@@ -330,7 +340,7 @@ class ClusterResult:
             "model": self.model, "k": self.k, "samples": self.slots, "grid_shape": list(self.grid_shape),
             "stages": [to_dict(s) for s in self.stages], "ari_stage1": self.ari_stage1,
             "ari_stage1_known": self.ari_stage1_known, "ari_random_seeds": self.ari_random_seeds,
-            "ari_cells": self.ari_cells,
+            "ari_kmeans_seeds": self.ari_kmeans_seeds, "ari_cells": self.ari_cells,
             "seconds": round(self.seconds, 2),
         }
 
@@ -413,9 +423,15 @@ def cluster_samples(
                                                  threads=cfg.fit_threads))
             if m.name == "trained":
                 fit_s.append(time.perf_counter() - t0)
+    # More k-means seeds of stage 1, for the ARI (samples with truth only).
+    with_truth = all(s.cls is not None for s in samples)
+    stage1_more = {m.name: [fit_kmeans(torch.cat(fit[m.name][0]), cfg.k, seed=cfg.seed + j, n_init=cfg.n_init,
+                                       threads=cfg.fit_threads) for j in range(1, cfg.kmeans_seeds if with_truth else 1)]
+                   for m in methods}
 
     # Pass 2: every cell of every row to its nearest centre.
     labels: dict[str, dict[str, list[list[torch.Tensor]]]] = {m.name: {r: [] for r in ROWS} for m in methods}
+    more: dict[str, dict[str, list[list[torch.Tensor]]]] = {m.name: {r: [] for r in ROWS} for m in methods}
     truth: list[torch.Tensor | None] = []
     seen: dict[str, list[torch.Tensor]] = {r: [] for r in ROWS}  # per row, its observed cells
     assign_s = [0.0] * len(model.stage_channels)
@@ -431,6 +447,8 @@ def cluster_samples(
                     maps.append(k_models[m.name][st].assign_map(f[0]).cpu())
                     if m.name == "trained":
                         assign_s[st] += time.perf_counter() - t0
+                    if st == 0:
+                        more[m.name][row].append([km.assign_map(f[0]).cpu() for km in stage1_more[m.name]])
                 labels[m.name][row].append(maps)
 
     result = ClusterResult(model=getattr(model, "name", "model"), k=cfg.k, slots=slots, stages=[],
@@ -454,18 +472,30 @@ def cluster_samples(
             ari=_ari_rows(up, cls, scored["observed"]) if has_truth else None, fit_s=fit_s[st], assign_s=assign_s[st],
         ))
     if has_truth:
-        per_method = {kind: {m.name: _ari_rows({r: torch.cat([result.upsampled(m.name, r, i, 1).reshape(-1)
-                                                              for i in range(n_samples)]) for r in ROWS}, cls, masks)
-                             for m in methods} for kind, masks in scored.items()}
+        def stage1(name: str, row: str, j: int) -> torch.Tensor:
+            """k-means seed ``j``'s stage-1 clusters of every sample of ``row``, flattened."""
+            maps = [result.labels[name][row][i][0] if j == 0 else more[name][row][i][j - 1] for i in range(n_samples)]
+            return torch.cat([upsample_labels(lab, 1, grid_shape).reshape(-1) for lab in maps])
+
+        result.ari_kmeans_seeds = {kind: {m.name: [_ari_rows({r: stage1(m.name, r, j) for r in ROWS}, cls, masks)
+                                                   for j in range(1 + len(stage1_more[m.name]))] for m in methods}
+                                   for kind, masks in scored.items()}
+        per_method = {kind: {name: _mean_rows(per_seed) for name, per_seed in seeds.items()}
+                      for kind, seeds in result.ari_kmeans_seeds.items()}
         for kind, table in per_method.items():
             randoms = [v for name, v in table.items() if name.startswith(RANDOM + "/")]
             if randoms:
                 result.ari_random_seeds[kind] = randoms
                 table = {name: v for name, v in table.items() if not name.startswith(RANDOM + "/")}
-                table[RANDOM] = {r: round(sum(v[r] for v in randoms) / len(randoms), 4) + 0.0 for r in ROWS}
+                table[RANDOM] = _mean_rows(randoms)
             setattr(result, "ari_stage1" if kind == "observed" else "ari_stage1_known", table)
     result.seconds = time.perf_counter() - t_start
     return result
+
+
+def _mean_rows(values: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Per row, the mean of ``values`` (row -> ARI dicts), rounded like the ARIs."""
+    return {r: round(sum(v[r] for v in values) / len(values), 4) + 0.0 for r in values[0]}
 
 
 def _ari_rows(up: dict[str, torch.Tensor], cls: torch.Tensor, masks: dict[str, torch.Tensor]) -> dict[str, float]:
@@ -663,12 +693,14 @@ def render_markdown(result: ClusterResult) -> str:
         lines.append(line)
     if result.ari_stage1:
         n_rand = len(result.ari_random_seeds.get("observed", []))
+        n_km = len(result.ari_kmeans_seeds.get("observed", {}).get("trained", []))
         lines += [
             "",
             "Stage-1 clusters against the true terrain classes (adjusted Rand index; 0 = chance, 1 = the same "
             "partition). Scored per row: the cells of known class that the row's map observed in RGB and height "
             "(the dense reconstruction: every known cell), the same cells for every method; beside it, every cell "
-            f"of known class (holes included). {RANDOM}: mean over {n_rand} randomly initialised encoders.",
+            f"of known class (holes included). Every value is the mean over {n_km} k-means seeds; {RANDOM}: also "
+            f"over {n_rand} randomly initialised encoders.",
             "",
             "| features clustered | " + " | ".join(f"{r} (observed)" for r in ROWS) + " | "
             + " | ".join(f"{r} (all known)" for r in ROWS) + " |",
@@ -677,8 +709,12 @@ def render_markdown(result: ClusterResult) -> str:
               + " | ".join(f"{result.ari_stage1_known[m][r]:.3f}" for r in ROWS) + " |"
               for m, v in result.ari_stage1.items()),
         ]
+        if n_km > 1:
+            lines.append("| trained, per k-means seed | " + " | ".join(
+                " / ".join(f"{v[r]:.3f}" for v in result.ari_kmeans_seeds[kind]["trained"]) for kind in ("observed", "known")
+                for r in ROWS) + " |")
         if n_rand > 1:
-            lines.append(f"| {RANDOM}, per seed | " + " | ".join(
+            lines.append(f"| {RANDOM}, per encoder | " + " | ".join(
                 " / ".join(f"{v[r]:.3f}" for v in result.ari_random_seeds[kind]) for kind in ("observed", "known")
                 for r in ROWS) + " |")
         if result.ari_cells:
