@@ -137,22 +137,50 @@ def stage_train(setup: Setup, work: Path, stores: list[Path]) -> dict[str, Path]
     return ckpts
 
 
+def _finished_run(out: Path, store: Path, ckpts: list[Path], cfg) -> dict | None:
+    """The per-run dict of an evaluation already written to ``out`` with the same checkpoints,
+    store and settings (the stage resumes run by run); ``None`` otherwise."""
+    import dataclasses
+
+    import yaml
+
+    try:
+        done = json.loads((out / "table1.json").read_text())
+        written = yaml.safe_load((out / "config.yaml").read_text())
+    except (OSError, ValueError, yaml.YAMLError):
+        return None
+    same = (written.get("evaluate") == json.loads(json.dumps(dataclasses.asdict(cfg)))
+            and [str(c) for c in written.get("checkpoints", [])] == [str(c) for c in ckpts]
+            and [str(s) for s in written.get("stores", [])] == [str(store)]
+            and all(Path(c).stat().st_mtime < (out / "table1.json").stat().st_mtime for c in ckpts))
+    if not same:
+        return None
+    run = {"run": store.stem, "fid_extractor": done["fid_extractor"], "samples": done["tables"]["label"]["samples"]}
+    run.update({target: t["rows"] for target, t in done["tables"].items()})
+    return run
+
+
 def stage_evaluate(setup: Setup, work: Path, ckpts: dict[str, Path], stores: list[Path]) -> list[dict]:
     """Table I per held-out run; returns one dict per run (target -> method -> scores)."""
     from dbff.evaluate import EvalConfig, evaluate
 
     per_run = []
+    cfg = EvalConfig(max_samples=setup.max_eval_samples, fid_max_tiles_per_map=4)
     for store in stores:
         t0 = time.perf_counter()
-        res = evaluate([ckpts[m] for m in MODELS], [store], work / "eval" / store.stem, print_table=False, progress=False,
-                       cfg=EvalConfig(max_samples=setup.max_eval_samples, fid_max_tiles_per_map=4))
-        run = {"run": store.stem, "fid_extractor": res.fid_extractor, "samples": res.tables["label"].samples}
-        for target, table in res.tables.items():
-            run[target] = table.rows
-            for method, r in table.rows.items():
+        out = work / "eval" / store.stem
+        run = _finished_run(out, store, [ckpts[m] for m in MODELS], cfg)
+        if run is None:
+            res = evaluate([ckpts[m] for m in MODELS], [store], out, print_table=False, progress=False, cfg=cfg)
+            run = {"run": store.stem, "fid_extractor": res.fid_extractor, "samples": res.tables["label"].samples}
+            run.update({target: table.rows for target, table in res.tables.items()})
+        else:
+            log.info("%s: evaluated before (%s), reused", store.stem, out / "table1.json")
+        for target in ("label", "truth"):
+            for method, r in run.get(target, {}).items():
                 emit(BENCH, method, "scores", {k: r[k] for k in ("rgb_mae", "rgb_ssim", "rgb_fid", "height_mae_m",
                                                                  "height_ssim", "height_fid")},
-                     "", f"evaluate vs {target}", table.samples, run=store.stem, mae_splits=r["mae_splits"])
+                     "", f"evaluate vs {target}", run["samples"], run=store.stem, mae_splits=r["mae_splits"])
         emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1, run=store.stem)
         per_run.append(run)
     return per_run

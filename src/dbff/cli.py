@@ -298,13 +298,15 @@ def demo(
     set_: SetOpt = None,
 ) -> None:
     """The whole pipeline on the built-in world: simulate, generate, train the three models
-    briefly, evaluate (Table I) and draw panels, with a table of time per stage (resumable)."""
+    briefly, evaluate (Table I), draw panels, cost labels, costmap (Table II), clustering, and one
+    report (OUT/report/index.html), with a table of time per stage (resumable)."""
     from dbff.config import apply_overrides, load_yaml
     from dbff.demo import print_timings, run_demo
 
     stages = run_demo(apply_overrides(load_yaml(preset), set_), out)
     print_timings(stages)
-    log.info("demo output in [bold]%s[/bold] (Table I: %s)", out, out / "eval" / "table1.md", extra={"markup": True})
+    log.info("demo output in [bold]%s[/bold]; open the report: %s", out, (out / "report" / "index.html").resolve(),
+             extra={"markup": True})
 
 
 @command()

@@ -2,12 +2,18 @@
 
 simulate (a training drive and a held-out drive of another seed, in parallel) -> generate (one
 future-fusion store each) -> train every model briefly -> evaluate (Table I on the held-out
-store) -> predict (input / prediction / label panels per model). The output folder holds:
+store) -> predict (input / prediction / label panels per model) -> show (density versus range,
+attribution) -> the downstream stages: cost labels (IMU bandpower), the cost MLP and Table II,
+stage-wise clustering -> one report. The output folder holds:
 
-* ``runs/``, ``data/``: the simulated runs and their stores;
+* ``runs/``, ``data/``: the simulated runs and their stores (the stores gain ``costs/`` labels);
 * ``train/<model>/``: checkpoints, TensorBoard logs, ``config.yaml``;
 * ``eval/table1.md`` (+ ``.json``): Table I on the held-out drive;
 * ``pred/<model>/panels_<i>.png``: the paper's Fig. 1 for one held-out sample;
+* ``show/``: the held-out store's panels, range profile and attribution comparison;
+* ``costmap/mlp/costmap.pt``: the cost MLP on the frozen encoder; ``costmap/table2.md``: Table II;
+* ``cluster/clusters.png`` (+ ``.md``, ``.json``): k-means per encoder stage;
+* ``report/index.html`` (+ ``report.md``): all of it on one page, viewable offline;
 * ``timings.json`` / ``timings.md``: seconds per stage; ``config.yaml``: the effective preset.
 
 The preset (``demo`` by default, ``dbff/configs/demo.yaml``) keeps the paper's 2 cm cells and
@@ -45,6 +51,14 @@ class DemoConfig:
     models: list[str] = field(default_factory=lambda: ["unet", "unet-e2", "bayes-unet-e2"])
     panels: int = 1
     """Held-out samples drawn as input / prediction / label panels, per model."""
+    show_samples: int = 8
+    """Held-out samples in the density-versus-range profile (``dbff show``)."""
+    downstream: bool = True
+    """Run the downstream stages (cost labels, costmap and Table II, clustering)."""
+    encoder: str = "bayes-unet-e2"
+    """The trained model whose frozen encoder the costmap and the clustering use (the paper's)."""
+    costmap_eval_samples: int | None = 4
+    """Held-out samples in Table II (evenly spread); null: all."""
 
     def __post_init__(self) -> None:
         from dbff.models import model_names
@@ -54,6 +68,8 @@ class DemoConfig:
         unknown = [m for m in self.models if m not in model_names()]
         if unknown:
             raise InputError(f"config demo.models: unknown model(s) {unknown}; known: {', '.join(model_names())}")
+        if self.downstream and self.encoder not in self.models:
+            raise InputError(f"config demo.encoder: {self.encoder!r} is not among demo.models {self.models}")
 
 
 @dataclass
@@ -84,6 +100,14 @@ def _simulate(args: tuple[dict, str]) -> str:
 
     simulate(from_dict(SimConfig, sim, "sim"), Path(out), progress=False, overwrite=True)
     return out
+
+
+def _fresh(outputs: list[Path], inputs: list[Path]) -> bool:
+    """Every output exists and is newer than every input (the stage ran to its end before)."""
+    if not all(p.is_file() for p in outputs):
+        return False
+    oldest = min(p.stat().st_mtime for p in outputs)
+    return all(p.stat().st_mtime <= oldest for p in inputs if p.exists())
 
 
 def run_demo(sections: dict[str, Any], out: Path, progress: bool = True) -> Stages:
@@ -133,15 +157,59 @@ def run_demo(sections: dict[str, Any], out: Path, progress: bool = True) -> Stag
             ckpts.append(train(cfg, [stores["train"]], run, devices=1, accelerator="cpu", resume=True))
 
     with stages("evaluate"):
-        evaluate(ckpts, [stores["test"]], out / "eval", cfg=eval_cfg, progress=progress)
+        if not _fresh([out / "eval" / "table1.json"], ckpts):
+            evaluate(ckpts, [stores["test"]], out / "eval", cfg=eval_cfg, progress=progress)
 
     with stages("predict"):
         for name, ck in zip(demo.models, ckpts):
-            predict_store(ck, stores["test"], out / "pred" / name, max_samples=demo.panels, panels=demo.panels,
-                          progress=progress)
+            if not _fresh([out / "pred" / name / "index.json"], [ck]):
+                predict_store(ck, stores["test"], out / "pred" / name, max_samples=demo.panels, panels=demo.panels,
+                              progress=progress)
+
+    with stages("show"):
+        if not (out / "show" / "range_profile.json").is_file():
+            from dbff.show import show_store
+
+            show_store(stores["test"], out / "show", max_samples=demo.show_samples, run_path=run_dirs["test"])
+
+    if demo.downstream:
+        _downstream(sections, demo, stages, out, stores, run_dirs, dict(zip(demo.models, ckpts)), progress)
 
     write_timings(stages, out)
+    with stages("report"):
+        from dbff.report import write_report
+
+        write_report(out)
+    write_timings(stages, out)
     return stages
+
+
+def _downstream(sections: dict[str, Any], demo: DemoConfig, stages: Stages, out: Path, stores: dict[str, Path],
+                run_dirs: dict[str, Path], ckpts: dict[str, Path], progress: bool) -> None:
+    """Cost labels on both drives -> the cost MLP on the training drive -> Table II and the
+    clustering on the held-out drive, with ``demo.encoder``'s frozen encoder."""
+    from dbff.clustering import ClusterConfig, cluster_store
+    from dbff.costmap import COSTMAP_FILE, CostmapConfig, evaluate_costmap, train_costmap
+    from dbff.costs import CostConfig, label_store
+
+    cost_cfg = from_dict(CostConfig, sections.get("costs") or {}, "costs")
+    costmap_cfg = from_dict(CostmapConfig, sections.get("costmap") or {}, "costmap")
+    cluster_cfg = from_dict(ClusterConfig, sections.get("cluster") or {}, "cluster")
+    encoder = ckpts[demo.encoder]
+    with stages("cost labels"):
+        # The normalisation comes from the training drive; the held-out drive reuses it.
+        label_store(stores["train"], cost_cfg, runs=[run_dirs["train"]], progress=progress)
+        label_store(stores["test"], cost_cfg, stats=stores["train"], runs=[run_dirs["test"]], progress=progress)
+    mlp = out / "costmap" / "mlp" / COSTMAP_FILE
+    with stages("costmap"):
+        if not _fresh([mlp], [encoder]):
+            train_costmap(encoder, [stores["train"]], mlp.parent, costmap_cfg, progress=progress)
+        if not _fresh([out / "costmap" / "table2.json"], [mlp, *ckpts.values()]):
+            evaluate_costmap(mlp, list(ckpts.values()), [stores["test"]], out / "costmap",
+                             max_samples=demo.costmap_eval_samples, progress=progress)
+    with stages("cluster"):
+        if not _fresh([out / "cluster" / "clusters.json"], [encoder]):
+            cluster_store(encoder, stores["test"], out / "cluster", cfg=cluster_cfg, progress=progress)
 
 
 def write_timings(stages: Stages, out: Path) -> None:
