@@ -143,7 +143,7 @@ def timing(smoke: bool) -> None:
         torch.set_num_threads(threads)
         steps = 20 if smoke else 200
         t0 = time.perf_counter()
-        _fit(mlp, opt, X, V, Y, CostmapConfig(steps=steps), torch.Generator().manual_seed(0), [])
+        _fit(mlp, opt, X, V, Y, CostmapConfig(steps=steps), torch.Generator().manual_seed(0))
         emit(BENCH, "mlp", "train_steps_per_s", round(steps / (time.perf_counter() - t0), 1), "steps/s",
              "Adam steps, batch 4096 cells, 24 channels", steps, threads=threads)
     torch.set_num_threads(2)

@@ -13,8 +13,8 @@ import torch
 
 from conftest import run_dbff
 from dbff.costmap import (
-    RAW_ROW, CostMLP, CostmapConfig, FrozenEncoder, _split, evaluate_costmap, load_costmap, prediction_input,
-    speed_features, train_costmap, truth_input,
+    RAW_ROW, CostMLP, CostmapConfig, FrozenEncoder, _fit, _predict, _select_split, _split, evaluate_costmap,
+    load_costmap, prediction_input, speed_features, train_costmap, truth_input,
 )
 from dbff.costs import label_store, labelled_slots, read_costs, speed_bin
 from dbff.data import BevPairDataset
@@ -71,6 +71,78 @@ def test_held_out_middle_leaves_a_window_between_train_and_held_out():
     assert (runs_held == (t > 10)).all() and (runs_train == (t <= 10)).all()
 
 
+def test_selection_slice_comes_from_training_cells_only():
+    t = np.arange(0.0, 20.0, 0.05)
+    cfg = CostmapConfig(val_fraction=0.25)
+    one = np.zeros(t.shape, np.int64)
+    train = (t < 6.0) | (t > 14.5)
+    fit, sel = _select_split(t, one, train, 0.25, margin_s=1.0)
+    assert not (sel & ~train).any() and not (fit & ~train).any() and not (fit & sel).any()
+    # One run: the middle quarter of its longest training stretch (0-5.95 s, not 14.55-19.95 s),
+    # one IMU window clear of the fitted cells.
+    assert t[sel].min() == pytest.approx(2.23, abs=0.06) and t[sel].max() == pytest.approx(3.72, abs=0.06)
+    assert fit.sum() == train.sum() - sel.sum() - 40
+    assert np.abs(t[fit][:, None] - t[sel][None, :]).min() > 1.0
+    # Several runs: whole runs select (the last quarter of them), nothing is dropped.
+    runs = (np.arange(t.size) % 4).astype(np.int64)
+    train4, _ = _split(t, runs, ["s:a", "s:b", "s:c", "s:d"], cfg, margin_s=1.0)
+    fit4, sel4 = _select_split(t, runs, train4, 0.25, margin_s=1.0)
+    assert (sel4 == (train4 & (runs == 3))).all() and (fit4 == (train4 & (runs != 3))).all()
+    f0, s0 = _select_split(t, one, train, 0.0, margin_s=1.0)
+    assert (f0 == train).all() and not s0.any()
+
+
+def test_standardisation_is_the_training_statistics_and_removes_feature_scale():
+    gen = torch.Generator().manual_seed(0)
+    X = torch.randn(2000, 6, generator=gen) * torch.tensor([1e-3, 0.1, 1.0, 3.0, 0.5, 0.0]) + 2.0
+    mlp = CostMLP(6, hidden=8).eval()
+    mlp.standardise_with(X)
+    torch.testing.assert_close(mlp.feat_mean, X.mean(0))
+    std = X.std(0)
+    floor = 0.1 * std.median()
+    torch.testing.assert_close(mlp.feat_std, torch.where(std < floor, floor, std))
+    # The same MLP standardised with shifted and rescaled features predicts the same costs from
+    # them (one scale for all channels: the floor is relative to the median channel).
+    a, b = 10.0, torch.tensor([-1.0, 4.0, 0.0, 2.0, 1.0, 5.0])
+    v = torch.rand(2000, generator=gen) * 12
+    ref = mlp(X, v)
+    mlp.standardise_with(X * a + b)
+    torch.testing.assert_close(mlp(X * a + b, v), ref, rtol=1e-4, atol=1e-5)
+
+
+def test_early_stopping_keeps_the_best_selection_step():
+    gen = torch.Generator().manual_seed(0)
+    X = torch.randn(4096, 4, generator=gen)
+    V = torch.rand(4096, generator=gen) * 12
+    Y = torch.sigmoid(2 * X[:, 0])
+    # The selection cells' costs run the other way: the better the fit, the worse the selection
+    # MAE, so the first evaluation is the best and training stops `patience` evaluations later.
+    Xs, Vs = X[:1024], V[:1024]
+    Ys = 1 - torch.sigmoid(2 * Xs[:, 0])
+    cfg = CostmapConfig(steps=400, batch_cells=256, lr=1e-2, eval_every=10, patience=3)
+    torch.manual_seed(0)
+    mlp = CostMLP(4, hidden=16)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matmuls: threads only contend on shared cores
+    try:
+        fl = _fit(mlp, torch.optim.Adam(mlp.parameters(), lr=cfg.lr), X, V, Y, cfg, torch.Generator().manual_seed(0),
+                  (Xs, Vs, Ys))
+    finally:
+        torch.set_num_threads(threads)
+    steps, maes = zip(*fl.select_mae)
+    assert fl.best_step == steps[int(np.argmin(maes))]
+    assert fl.steps_run < cfg.steps and fl.steps_run == steps[-1]
+    assert len(steps) == list(steps).index(fl.best_step) + 1 + cfg.patience
+    # The weights kept are the best step's: their selection MAE is the logged minimum.
+    got = float((_predict(mlp, Xs, Vs) - Ys).abs().mean())
+    assert got == pytest.approx(min(maes), abs=1e-6) and not mlp.training
+    # Without a selection slice: every step runs and the last one is kept.
+    mlp2 = CostMLP(4, hidden=16)
+    fl2 = _fit(mlp2, torch.optim.Adam(mlp2.parameters()), X, V, Y, CostmapConfig(steps=30, batch_cells=256, eval_every=20),
+               torch.Generator().manual_seed(0))
+    assert fl2.best_step == fl2.steps_run == 30 and fl2.select_mae == [] and [s for s, _ in fl2.loss] == [20, 30]
+
+
 @pytest.fixture(scope="module")
 def labelled(tmp_path_factory, tiny_store) -> Path:
     path = tmp_path_factory.mktemp("costmap") / "tiny.zarr"
@@ -92,7 +164,23 @@ def test_training_writes_a_self_contained_checkpoint(trained, labelled):
     assert summary["cells_train"] > 0 and summary["cells_held_out"] > 0
     assert 0 <= summary["held_out_mae_mlp"] <= 1 and 0 <= summary["held_out_mae_constant_mean"] <= 1
     assert (path.parent / "config.yaml").is_file()
+    # The tiny store is one short drive: a selection slice and its margins would leave almost
+    # nothing to fit, so training falls back to all training cells and the last step.
+    assert summary["cells_fit"] == summary["cells_train"] and summary["cells_select"] == 0
+    assert summary["selected_step"] == summary["steps_run"] == TINY_CFG.steps
     cm = load_costmap(path)
+    # The MLP's feature standardisation travels in the checkpoint (fitted, not the identity).
+    ck = torch.load(path, weights_only=True)
+    torch.testing.assert_close(cm.mlp.feat_std, ck["mlp"]["state_dict"]["feat_std"])
+    assert not torch.equal(cm.mlp.feat_mean, torch.zeros_like(cm.mlp.feat_mean))
+    assert not torch.equal(cm.mlp.feat_std, torch.ones_like(cm.mlp.feat_std))
+    # A version-1 checkpoint (no standardisation) still loads, with the identity.
+    ck["version"] = 1
+    for k in ("feat_mean", "feat_std"):
+        del ck["mlp"]["state_dict"][k]
+    torch.save(ck, path.parent / "v1.pt")
+    v1 = load_costmap(path.parent / "v1.pt")
+    assert torch.equal(v1.mlp.feat_std, torch.ones_like(v1.mlp.feat_std)) and not v1.mlp.feat_mean.any()
     # The frozen encoder is the given model's (weights travel in the checkpoint).
     x = model_input(BevPairDataset(labelled)[0].label)
     torch.testing.assert_close(cm.encoder(x), model.eval().encode(x)[0])

@@ -14,7 +14,12 @@ Protocol (following the paper; cost labels from :mod:`dbff.costs`):
   (periods of 40 and 20 m/s: smooth over the speeds driven, so the MLP cannot key on speed alone).
 * **Training** (:func:`train_costmap`), once, on the sparse IMU labels: features of the *label*
   maps at the labelled cells (cells the label observed in both RGB and height, so the MLP sees
-  real features), each at the speed at which that cell was driven over; mean squared error, Adam.
+  real features), each at the speed at which that cell was driven over; features standardised
+  with the fitted cells' statistics (stored in the MLP); mean squared error, AdamW with a little
+  weight decay; the step is selected (early stopping) on a slice of the *training* cells (whole
+  training runs when there are two or more, else the middle of the run's longest training
+  stretch): with a narrow band of training speeds, BatchNorm stretches the speed direction and
+  the MLP's cost at other speeds runs off towards 0 or 1 within a hundred steps (a one-run store).
   Held out: in each run, the cells driven over in the middle ``val_fraction`` of its labelled
   drive time (cells driven within one IMU window of it are dropped from training), so held-out
   costs come from IMU windows training never saw, at speeds between those trained on; or whole
@@ -60,6 +65,8 @@ SPEED_SCALE_MPS = 20.0
 N_FOURIER = 2
 SPEED_FEATURES = 1 + 2 * N_FOURIER
 COSTMAP_FILE = "costmap.pt"
+CHECKPOINT_VERSION = 2
+"""2: the MLP carries its feature standardisation (version 1 had none: identity)."""
 DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
 RAW_ROW = "Raw (input)"
 LABEL_ROW = "Label (future fusion)"
@@ -79,20 +86,38 @@ def speed_features(speed_mps: torch.Tensor) -> torch.Tensor:
 
 
 class CostMLP(nn.Module):
-    """Pixel-wise cost regressor: ``forward(features (N, C), speed (N,) m/s) -> cost (N,)`` in [0, 1]."""
+    """Pixel-wise cost regressor: ``forward(features (N, C), speed (N,) m/s) -> cost (N,)`` in [0, 1].
+
+    Features are standardised first, ``(f - feat_mean) / feat_std``, with statistics of the
+    training cells (:meth:`standardise_with`; buffers, so they travel in the state dict): stage-1
+    channels differ in scale by orders of magnitude (standard deviations 0.002-0.5 on the quality
+    stores), and a new store's features must be scaled exactly as the training ones were."""
 
     def __init__(self, in_channels: int, hidden: int = 64) -> None:
         super().__init__()
         self.in_channels = in_channels
         self.hidden = hidden
+        self.register_buffer("feat_mean", torch.zeros(in_channels))
+        self.register_buffer("feat_std", torch.ones(in_channels))
         self.net = nn.Sequential(
             nn.Linear(in_channels + SPEED_FEATURES, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True),
             nn.Linear(hidden, 1),
         )
 
+    @torch.no_grad()
+    def standardise_with(self, feats: torch.Tensor) -> None:
+        """Set the standardisation from training features ``(N, C)``. A channel's deviation is
+        floored at a tenth of the median channel's: a (nearly) dead channel would otherwise turn
+        tiny differences on other maps into huge inputs."""
+        std = feats.std(0)
+        floor = 0.1 * float(std.median()) if float(std.median()) > 0 else 1.0
+        self.feat_mean.copy_(feats.mean(0))
+        self.feat_std.copy_(std.clamp_min(floor))
+
     def forward(self, feats: torch.Tensor, speed_mps: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([feats, speed_features(speed_mps.to(feats.dtype))], dim=-1)
+        f = (feats - self.feat_mean) / self.feat_std
+        x = torch.cat([f, speed_features(speed_mps.to(feats.dtype))], dim=-1)
         return torch.sigmoid(self.net(x).squeeze(-1))
 
     @torch.no_grad()
@@ -176,9 +201,19 @@ class CostmapConfig:
     hidden: int = 64
     """Width of the two hidden layers."""
     steps: int = 1500
-    """Adam steps."""
+    """Most Adam steps (training stops earlier when the selection slice stops improving)."""
     batch_cells: int = 4096
     lr: float = 1e-3
+    weight_decay: float = 1e-4
+    """Decoupled weight decay (AdamW): a little, against fitting each training ground cell."""
+    select_fraction: float = 0.25
+    """Share of the training data kept out of fitting to select the training step (early
+    stopping): of the training runs (two or more), else of the run's longest stretch of
+    training drive time (see :func:`_select_split`); 0: no selection, the last step is kept."""
+    eval_every: int = 50
+    """Steps between evaluations on the selection slice."""
+    patience: int = 6
+    """Stop after this many evaluations without a better selection MAE."""
     cells_per_sample: int = 4096
     """Labelled cells drawn per sample (each ground cell appears in several samples' maps)."""
     val_fraction: float = 0.2
@@ -192,11 +227,14 @@ class CostmapConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("hidden", "steps", "batch_cells", "cells_per_sample"):
+        for name in ("hidden", "steps", "batch_cells", "cells_per_sample", "eval_every", "patience"):
             if getattr(self, name) < 1:
                 raise InputError(f"config costmap.{name}: must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise InputError(f"config costmap.val_fraction: must lie in [0, 1), got {self.val_fraction}")
+        for name in ("val_fraction", "select_fraction"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise InputError(f"config costmap.{name}: must lie in [0, 1), got {getattr(self, name)}")
+        if self.weight_decay < 0:
+            raise InputError(f"config costmap.weight_decay: must be >= 0, got {self.weight_decay}")
         if self.rows is not None and self.rows < 1:
             raise InputError(f"config costmap.rows: must be >= 1 or null, got {self.rows}")
 
@@ -312,22 +350,129 @@ def _split(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], cfg: Co
     return train, held
 
 
+def _select_split(t_abs: np.ndarray, run_key: np.ndarray, train: np.ndarray, fraction: float,
+                  margin_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean ``(fit, select)`` over the gathered cells, both inside ``train``: carved from the
+    training cells only, so the held-out cells never choose anything.
+
+    With two or more training runs, whole runs select (the last ``fraction`` of them, at least
+    one): IMU costs are correlated over a window's length of ground (12 m at 12 m/s), so a few
+    seconds of the same drive would be a small, noisy and leaky selection set. With one run, the
+    held-out rule itself: the cells driven in the middle ``fraction`` of its longest stretch of
+    training drive time (stretches are split by gaps longer than ``margin_s``, like the
+    held-out block) select, and cells within ``margin_s`` (one IMU window) of them are dropped."""
+    if fraction == 0:
+        return train.copy(), np.zeros(train.shape, bool)
+    runs = np.unique(run_key[train])
+    if runs.size >= 2:
+        chosen = runs[-max(1, int(round(fraction * runs.size))):]
+        select = train & np.isin(run_key, chosen)
+        return train & ~select, select
+    m = train & (run_key == runs[0])
+    t = np.sort(t_abs[m])
+    cuts = np.flatnonzero(np.diff(t) > margin_s)
+    starts, ends = t[np.r_[0, cuts + 1]], t[np.r_[cuts, t.size - 1]]
+    k = int(np.argmax(ends - starts))
+    mid, half = (starts[k] + ends[k]) / 2, fraction * (ends[k] - starts[k]) / 2
+    d = np.abs(t_abs - mid)
+    return m & (d > half + margin_s), m & (d <= half)
+
+
 def _mae(pred: np.ndarray, y: np.ndarray) -> float | None:
     return float(np.abs(pred - y).mean()) if y.size else None
 
 
+@torch.no_grad()
+def _predict(mlp: CostMLP, X: torch.Tensor, V: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+    """The MLP in eval mode on ``(N, C)`` features at ``(N,)`` speeds, in chunks; ``(N,)`` on X's device."""
+    was = mlp.training
+    mlp.eval()
+    out = [mlp(X[i:i + chunk], V[i:i + chunk]) for i in range(0, X.shape[0], chunk)]
+    mlp.train(was)
+    return torch.cat(out) if out else torch.zeros(0, device=X.device)
+
+
+@dataclass
+class FitLog:
+    """What :func:`_fit` did."""
+
+    loss: list = field(default_factory=list)
+    """``(step, training-batch MSE)`` every ``eval_every`` steps."""
+    select_mae: list = field(default_factory=list)
+    """``(step, MAE on the selection slice)`` (empty without one)."""
+    best_step: int = -1
+    """The step whose weights were kept (the last step without a selection slice)."""
+    steps_run: int = 0
+
+
 def _fit(mlp: CostMLP, opt: torch.optim.Optimizer, X: torch.Tensor, V: torch.Tensor, Y: torch.Tensor,
-         cfg: CostmapConfig, gen: torch.Generator, loss_log: list) -> None:
-    """Adam on the mean squared error over random batches of cells."""
+         cfg: CostmapConfig, gen: torch.Generator,
+         select: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> FitLog:
+    """Adam on the mean squared error over random batches of cells. With a ``select`` slice
+    ``(X, V, Y)``, its MAE (eval mode) is measured every ``cfg.eval_every`` steps, the best
+    step's weights are restored at the end and training stops after ``cfg.patience``
+    evaluations without improvement (early stopping)."""
+    import copy
+
     n = X.shape[0]
-    for step in range(cfg.steps):
+    fl = FitLog()
+    best, best_state, stale = math.inf, None, 0
+    mlp.train()
+    for step in range(1, cfg.steps + 1):
         idx = torch.randint(0, n, (min(cfg.batch_cells, n),), generator=gen).to(X.device)
         loss = torch.mean((mlp(X[idx], V[idx]) - Y[idx]) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if step % 100 == 0 or step == cfg.steps - 1:
-            loss_log.append((step, float(loss.detach())))
+        fl.steps_run = step
+        if step % cfg.eval_every and step != cfg.steps:
+            continue
+        fl.loss.append((step, float(loss.detach())))
+        if select is None:
+            continue
+        mae = float((_predict(mlp, select[0], select[1]) - select[2]).abs().mean())
+        fl.select_mae.append((step, mae))
+        if mae < best:
+            best, best_state, stale, fl.best_step = mae, copy.deepcopy(mlp.state_dict()), 0, step
+        else:
+            stale += 1
+            if stale >= cfg.patience:
+                break
+    if best_state is not None:
+        mlp.load_state_dict(best_state)
+    else:
+        fl.best_step = fl.steps_run
+    mlp.eval()
+    return fl
+
+
+def fit_cost_mlp(X: torch.Tensor, V: np.ndarray, Y: np.ndarray, fit: np.ndarray, select: np.ndarray,
+                 cfg: CostmapConfig, device: torch.device) -> tuple[CostMLP, FitLog, float]:
+    """Train a :class:`CostMLP` on the ``fit`` cells of gathered ``(N, C)`` features, speeds
+    ``V`` (m/s) and costs ``Y``, selecting the step on the ``select`` cells (none: the last
+    step); features standardised with the fit cells' statistics. Returns (MLP in eval mode,
+    log, seconds of training)."""
+    torch.manual_seed(cfg.seed)
+    mlp = CostMLP(X.shape[1], cfg.hidden).to(device)
+    mlp.standardise_with(X[torch.from_numpy(fit)].to(device))
+    opt = torch.optim.AdamW(mlp.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    def part(m: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mt = torch.from_numpy(m)
+        return X[mt].to(device), torch.from_numpy(V[m]).to(device), torch.from_numpy(Y[m]).to(device)
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    threads = torch.get_num_threads()
+    if device.type == "cpu":
+        # Matmuls this small gain nothing from threads; on shared cores two threads ran 15x slower
+        # than one (1.4 vs 21.6 steps/s, measured).
+        torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    try:
+        fl = _fit(mlp, opt, *part(fit), cfg, gen, part(select) if select.any() else None)
+    finally:
+        torch.set_num_threads(threads)
+    return mlp, fl, time.perf_counter() - t0
 
 
 def train_costmap(
@@ -355,47 +500,38 @@ def train_costmap(
     X, V, Y, T, R = cells.cat()
     window_s = float(info["recipe"]["window_s"])
     train, held = _split(T, R, run_names, cfg, margin_s=window_s)
-    if train.sum() < cfg.batch_cells // 4:
-        raise InputError(f"costmap: only {int(train.sum())} training cells; label more samples or lower costmap.val_fraction")
+    fit, select = _select_split(T, R, train, cfg.select_fraction, margin_s=window_s)
+    if select.any() and fit.sum() < cfg.batch_cells // 4:
+        # A short single drive: the slice and its margins would leave almost nothing to fit.
+        log.warning("costmap: only %d cells would remain to fit after carving a selection slice; "
+                    "training without one (the last step is kept)", int(fit.sum()))
+        fit, select = train.copy(), np.zeros(train.shape, bool)
+    if fit.sum() < cfg.batch_cells // 4:
+        raise InputError(f"costmap: only {int(fit.sum())} training cells to fit on; label more samples or lower "
+                         "costmap.val_fraction / costmap.select_fraction")
     t_feat = time.perf_counter() - t_start
 
-    torch.manual_seed(cfg.seed)
-    mlp = CostMLP(encoder.channels, cfg.hidden).to(dev)
-    opt = torch.optim.Adam(mlp.parameters(), lr=cfg.lr)
-    Xt, Vt, Yt = X[train].to(dev), torch.from_numpy(V[train]).to(dev), torch.from_numpy(Y[train]).to(dev)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    mlp.train()
-    t0 = time.perf_counter()
-    loss_log = []
-    threads = torch.get_num_threads()
-    if dev.type == "cpu":
-        # Matmuls this small gain nothing from threads; on shared cores two threads ran 15x slower
-        # than one (1.4 vs 21.6 steps/s, measured).
-        torch.set_num_threads(1)
-    try:
-        _fit(mlp, opt, Xt, Vt, Yt, cfg, gen, loss_log)
-    finally:
-        torch.set_num_threads(threads)
-    t_train = time.perf_counter() - t0
-    mlp.eval()
+    mlp, fl, t_train = fit_cost_mlp(X, V, Y, fit, select, cfg, dev)
     mean_cost = float(Y[train].mean())
     summary: dict[str, Any] = {
         "encoder_checkpoint": loaded.source, "encoder_model": loaded.name, "encoder_step": loaded.step,
         "feature_channels": encoder.channels, "stores": [str(p) for p in stores], "runs": run_names,
-        "cells_train": int(train.sum()), "cells_held_out": int(held.sum()), "train_mean_cost": mean_cost,
+        "cells_train": int(train.sum()), "cells_fit": int(fit.sum()), "cells_select": int(select.sum()),
+        "cells_held_out": int(held.sum()), "train_mean_cost": mean_cost,
         "labelled_cells": info["labelled_cells"], "labelled_observed_cells": info["labelled_observed_cells"],
-        "final_train_mse": loss_log[-1][1], "loss_log": loss_log,
-        "seconds_features": t_feat, "seconds_train": t_train, "steps_per_s": cfg.steps / max(t_train, 1e-9),
+        "selected_step": fl.best_step, "steps_run": fl.steps_run, "select_mae_log": fl.select_mae,
+        "final_train_mse": fl.loss[-1][1], "loss_log": fl.loss,
+        "seconds_features": t_feat, "seconds_train": t_train, "steps_per_s": fl.steps_run / max(t_train, 1e-9),
     }
-    with torch.no_grad():
-        for name, m in (("train", train), ("held_out", held)):
-            if m.any():
-                pred = torch.cat([mlp(X[m][i:i + 65536].to(dev), torch.from_numpy(V[m][i:i + 65536]).to(dev)).cpu()
-                                  for i in range(0, int(m.sum()), 65536)]).numpy()
-                summary[f"{name}_mae_mlp"] = _mae(pred, Y[m])
-                summary[f"{name}_mae_constant_mean"] = _mae(np.full(Y[m].shape, mean_cost), Y[m])
+    for name, m in (("fit", fit), ("select", select), ("held_out", held)):
+        if m.any():
+            mt = torch.from_numpy(m)
+            pred = _predict(mlp, X[mt].to(dev), torch.from_numpy(V[m]).to(dev)).cpu().numpy()
+            summary[f"{name}_mae_mlp"] = _mae(pred, Y[m])
+            # The constant predictor gets every training cell's mean (fit and select).
+            summary[f"{name}_mae_constant_mean"] = _mae(np.full(Y[m].shape, mean_cost), Y[m])
     ckpt = {
-        "format": "dbff-costmap", "version": 1,
+        "format": "dbff-costmap", "version": CHECKPOINT_VERSION,
         "mlp": {"state_dict": mlp.state_dict(), "in_channels": encoder.channels, "hidden": cfg.hidden},
         "encoder": {"name": loaded.name, "config": loaded.model.config, "state_dict": loaded.model.state_dict(),
                     "rows": cfg.rows, "source": loaded.source, "grid": loaded.grid},
@@ -469,7 +605,12 @@ def load_costmap(path: str | Path, device: str | torch.device = "cpu") -> Costma
     model.load_state_dict(enc["state_dict"])
     model.to(device)
     mlp = CostMLP(ck["mlp"]["in_channels"], ck["mlp"]["hidden"])
-    mlp.load_state_dict(ck["mlp"]["state_dict"])
+    state = dict(ck["mlp"]["state_dict"])
+    if ck.get("version", 1) == 1:
+        # Version 1 fed features unscaled: identity standardisation.
+        state.setdefault("feat_mean", mlp.feat_mean)
+        state.setdefault("feat_std", mlp.feat_std)
+    mlp.load_state_dict(state)
     mlp.to(device).eval()
     info = {k: v for k, v in ck.items() if k not in ("mlp",)}
     info["encoder"] = {k: v for k, v in enc.items() if k != "state_dict"}
