@@ -396,12 +396,14 @@ def cluster_samples(
     fit: dict[str, list[list[torch.Tensor]]] = {m.name: [[] for _ in range(m.stages)] for m in methods}
     slots: list[int] = []
     grid_shape = (0, 0)
+    with_truth = True
     gen = torch.Generator().manual_seed(cfg.seed)
     # Features kept from pass 1 for pass 2 while they fit in cfg.cache_mb (else encoded again).
     cache: dict[tuple[int, str, str], list[torch.Tensor]] = {}
     cached_bytes = 0
     for i, s in enumerate(track(samples, total=n_samples, description="cluster: features", disable=not progress)):
         slots.append(s.slot)
+        with_truth = with_truth and s.cls is not None
         grid_shape = tuple(s.x["input"].shape[-2:])
         for row, x in rows_of(s, i).items():
             for m in methods:
@@ -424,7 +426,6 @@ def cluster_samples(
             if m.name == "trained":
                 fit_s.append(time.perf_counter() - t0)
     # More k-means seeds of stage 1, for the ARI (samples with truth only).
-    with_truth = all(s.cls is not None for s in samples)
     stage1_more = {m.name: [fit_kmeans(torch.cat(fit[m.name][0]), cfg.k, seed=cfg.seed + j, n_init=cfg.n_init,
                                        threads=cfg.fit_threads) for j in range(1, cfg.kmeans_seeds if with_truth else 1)]
                    for m in methods}
