@@ -17,7 +17,7 @@ several stores are pooled by summing each class's cost and cell counts. Printed 
 * ``not_measured`` for each bar input with no labelled cells (the simulated vehicle follows the
   trail centreline, so bushes, which the world places off the trail, are never driven over).
 
-    python benchmarks/bench_costs.py                            # builds a small store (~2 min)
+    python benchmarks/bench_costs.py                            # builds a small store (~3 min)
     python benchmarks/bench_costs.py --smoke                    # 40 m drive
     python benchmarks/bench_costs.py --stores data/sim*.zarr    # existing labelled stores
 """
