@@ -263,3 +263,23 @@ def test_cli_label_on_the_tiny_store(tmp_path, tiny_store):
     assert cost_attrs(DatasetStore.open(path))["recipe"]["footprint"] == "body"
     bad = run_dbff("costmap", "label", path, "--set", "costs.footprint=tyres")
     assert bad.returncode == 2 and "overwrite" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_cli_fit_all_fits_on_every_store_and_refuses_mixed_sources(tmp_path, tiny_store):
+    from dbff.costs import run_costs
+    from dbff.show import RUN_PATHS_ATTR
+    from dbff.sources import open_run
+
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    shutil.copytree(tiny_store, a)
+    shutil.copytree(tiny_store, b)
+    res = run_dbff("costmap", "label", a, b, "--fit-all", timeout=600)
+    assert res.returncode == 0, res.stderr
+    runs = [open_run(Path(p)) for s in (a, b) for p in DatasetStore.open(s).attrs[RUN_PATHS_ATTR]]
+    cfg = CostConfig()
+    expect = fit_stats([run_costs(r, cfg) for r in runs], cfg, [r.name for r in runs]).to_dict()
+    for s in (a, b):
+        got = cost_attrs(DatasetStore.open(s))["stats"]
+        assert got["imu"] == expect["imu"] and got["runs"] == expect["runs"] == ["tiny", "tiny"]
+    bad = run_dbff("costmap", "label", a, "--fit-all", "--stats-from", b)
+    assert bad.returncode == 2 and "--fit-all" in bad.stderr and "Traceback" not in bad.stderr

@@ -15,7 +15,7 @@ from conftest import TINY_PRESET, run_dbff
 from test_report import _CHECK, _chromium
 
 TINY_DEMO = TINY_PRESET + """\
-demo: {train_seed: 3, test_seed: 4, train_length_m: 30.0, test_length_m: 30.0, show_samples: 2, costmap_eval_samples: 2}
+demo: {train_seed: 3, test_seed: 4, train_length_m: 24.0, test_length_m: 20.0, show_samples: 2, costmap_eval_samples: 2}
 model: {base_channels: 4}
 loss: {warmup_steps: 1, perceptual: feature-matching}
 train: {max_steps: 2, batch_size: 1, crop: [strip, 32], num_workers: 0, val_every_steps: 0, val_max_batches: 1,

@@ -447,20 +447,40 @@ def costmap_label(
     preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="Preset or YAML file with a costs: section.")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override, e.g. --set costs.shock_weight=0.5.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace labels made with another recipe or statistics.")] = False,
+    fit_all: Annotated[bool, typer.Option(help="Fit the normalisation on the runs of every given store together "
+                                                  "(several training stores) instead of the first store's.")] = False,
 ) -> None:
     """HDIF-style cost labels (IMU bandpower under the tyres) as a costs/ group of each store.
 
-    The first store's runs fit the normalisation unless --stats-from or --hdif is given; the
-    other stores reuse the first store's statistics (label the training store first)."""
+    The first store's runs fit the normalisation unless --stats-from, --hdif or --fit-all is
+    given; the other stores reuse the first store's statistics (label the training store first)."""
     from dbff.config import from_dict
-    from dbff.costs import CostConfig, label_store
+    from dbff.costs import CostConfig, fit_stats, label_store, run_costs
+    from dbff.errors import InputError
 
     costs, _ = _costmap_sections(preset, set_)
     if hdif:
         costs["normalisation"] = "hdif"
     cfg = from_dict(CostConfig, costs, "costs")
+    if fit_all and (stats_from is not None or hdif):
+        raise InputError("--fit-all fits the statistics itself: drop --stats-from / --hdif")
+    if fit_all and run:
+        raise InputError("--fit-all reads the run paths each store recorded: drop --run")
+    fitted = None
+    if fit_all:
+        from dbff.show import RUN_PATHS_ATTR
+        from dbff.sources import open_run
+        from dbff.store import DatasetStore
+
+        opened = []
+        for store in stores:
+            paths = DatasetStore.open(store).attrs.get(RUN_PATHS_ATTR, [])
+            if not paths:
+                raise InputError(f"{store}: records no run paths ({RUN_PATHS_ATTR!r}); label it on its own with --run")
+            opened += [open_run(Path(p)) for p in paths]
+        fitted = fit_stats([run_costs(r, cfg) for r in opened], cfg, [r.name for r in opened])
     for i, store in enumerate(stores):
-        stats = stats_from if stats_from is not None else (stores[0] if i > 0 else None)
+        stats = fitted or (stats_from if stats_from is not None else (stores[0] if i > 0 else None))
         summary = label_store(store, cfg, stats=stats, runs=run if len(stores) == 1 else None, overwrite=overwrite)
         log.info("%s: %d samples labelled (%d already), %d cells; stats %s", store, summary.written,
                  summary.skipped_existing, summary.labelled_cells, summary.stats["source"])

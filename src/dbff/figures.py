@@ -64,7 +64,9 @@ def save_panels(
     """
     plt = _plt()
     names = [k for k in columns if k in maps] or list(maps)
-    fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 8.6), squeeze=False, constrained_layout=True)
+    # Rows as tall as the map's aspect needs (a narrow lateral band gets short rows, not white space).
+    row_h = float(np.clip(0.9 + 3.4 * grid.width_m / grid.length_m, 1.8, 4.3))
+    fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 2 * row_h), squeeze=False, constrained_layout=True)
     cmap = plt.get_cmap("viridis").copy()
     cmap.set_bad(HOLE_RGB)
     im = None
