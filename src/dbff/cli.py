@@ -363,6 +363,9 @@ def cluster(
     fit_cells: Annotated[int, typer.Option(help="Cells per row per stage drawn at random to fit each k-means.")] = 20000,
     baselines: Annotated[bool, typer.Option(help="Also cluster raw input channels and a random encoder (ARI).")] = True,
     seed: Annotated[int, typer.Option(help="Seed of the fitting subsample, k-means and the random encoder.")] = 0,
+    rows: Annotated[Optional[int], typer.Option(help="Central lateral band of this many rows (all forward columns); default full maps.")] = None,
+    random_seeds: Annotated[int, typer.Option(help="Random encoders whose stage-1 ARI is averaged.")] = 3,
+    kmeans_seeds: Annotated[int, typer.Option(help="k-means seeds the stage-1 ARI of every method is averaged over.")] = 3,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
 ) -> None:
     """Cluster each encoder stage's features (k-means) of input, label and reconstruction: the
@@ -370,7 +373,7 @@ def cluster(
     from dbff.clustering import ClusterConfig, cluster_store
 
     cfg = ClusterConfig(k=k, max_samples=samples, index=index, fit_cells=fit_cells, baselines=baselines, seed=seed,
-                        device=device)
+                        rows=rows, random_seeds=random_seeds, kmeans_seeds=kmeans_seeds, device=device)
     from rich.console import Console
     from rich.markdown import Markdown
 

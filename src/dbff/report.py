@@ -197,16 +197,25 @@ def _fmt(v) -> str:
 
 
 def _ari_verdict(data: dict) -> str:
-    """One sentence on the issue's bar: stage-1 clusters of the trained encoder agree with the true
-    classes better than raw channels and a random encoder (input row)."""
+    """One sentence per row on the issue's bar: stage-1 clusters of the trained encoder agree with
+    the true classes better than raw channels and a random encoder. Scores are on each row's
+    observed cells (``dbff.clustering``), averaged over k-means seeds and random encoders."""
     ari = data.get("ari_stage1") or {}
     if not {"trained", "raw-channels", "random-init"} <= set(ari):
         return ""
-    t, raw, rnd = (ari[m]["input"] for m in ("trained", "raw-channels", "random-init"))
-    met = t > raw and t > rnd
-    return (f"Stage-1 clusters of the input row against the true terrain classes (ARI): trained encoder **{t:.3f}**, "
-            f"raw input channels {raw:.3f}, randomly initialised encoder {rnd:.3f}: the trained encoder "
-            + ("agrees better than both." if met else "does **not** agree better than both here."))
+    n_km = len(((data.get("ari_kmeans_seeds") or {}).get("observed") or {}).get("trained") or [None])
+    n_rnd = len((data.get("ari_random_seeds") or {}).get("observed") or [None])
+    lines = [f"Stage-1 clusters against the true terrain classes (ARI on each row's observed cells; mean of "
+             f"{n_km} k-means seed(s), random encoder: mean of {n_rnd}):", ""]
+    for row in ("input", "label", "reconstruction"):
+        if not all(row in ari[m] for m in ("trained", "raw-channels", "random-init")):
+            continue
+        t, raw, rnd = (ari[m][row] for m in ("trained", "raw-channels", "random-init"))
+        met = t > raw and t > rnd
+        lines.append(f"- {row} row: trained encoder **{t:.3f}**, raw input channels {raw:.3f}, randomly initialised "
+                     f"encoder {rnd:.3f}: the trained encoder "
+                     + ("agrees better than both." if met else "does **not** agree better than both."))
+    return "\n".join(lines)
 
 
 def versions() -> dict[str, str]:
