@@ -2,6 +2,9 @@
 # paper's 2 cm cells and 30 m forward range (so its pictures show the real claim: dense near,
 # sparse far) on a narrower 8 m lateral band, one 60 m training drive and one held-out drive of
 # another seed, and trains each model briefly. Quality claims live in benchmarks/quality.py.
+# Budget (15 min on 2 cores, quiet): with 80 steps (40 adversarial) and 5 evaluated samples the
+# demo took 1016 s; an adversarial step costs about 3x an L1-only one (4 s vs 1.25 s here), so the
+# demo keeps 16 of its 64 steps adversarial and evaluates 3 held-out samples.
 grid:
   length_m: 30.0
   width_m: 8.0
@@ -20,9 +23,9 @@ demo:
 model:
   base_channels: 16
 loss:
-  warmup_steps: 40
+  warmup_steps: 48
 train:
-  max_steps: 80
+  max_steps: 64
   batch_size: 2
   crop: [strip, 128]
   precision: bf16-mixed
@@ -32,4 +35,5 @@ train:
   ckpt_every_steps: 1000
   log_every_steps: 10
 evaluate:
+  max_samples: 3
   fid_max_tiles_per_map: 4
