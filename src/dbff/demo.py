@@ -19,7 +19,8 @@ stage-wise clustering -> one report. The output folder holds:
 The preset (``demo`` by default, ``dbff/configs/demo.yaml``) keeps the paper's 2 cm cells and
 30 m forward range on a narrower lateral band, so the pictures show the real problem; a few
 minutes of training show the pipeline, not the models' quality (``benchmarks/quality.py`` does).
-Every stage resumes: run the same command again after an interruption.
+Every stage resumes: run the same command again after an interruption. A finished stage (its
+outputs newer than its inputs) is skipped even when the preset changed: delete its folder to redo it.
 """
 
 from __future__ import annotations
