@@ -4,15 +4,12 @@ nothing, and the report rendered in headless Chromium with every picture loaded.
 from __future__ import annotations
 
 import json
-import os
-import re
-import subprocess
 import time
 
 import pytest
 
 from conftest import TINY_PRESET, run_dbff
-from test_report import _CHECK, _chromium
+from test_report import render_in_chromium
 
 TINY_DEMO = TINY_PRESET + """\
 demo: {train_seed: 3, test_seed: 4, train_length_m: 24.0, test_length_m: 20.0, show_samples: 2, costmap_eval_samples: 2}
@@ -81,29 +78,12 @@ def test_demo_resumes_without_redoing_work(demo_run):
 
 @pytest.mark.slow
 def test_demo_report_renders_offline_with_every_image(demo_run, tmp_path):
-    binary = _chromium()
-    if binary is None:
-        if os.environ.get("CI"):
-            pytest.fail("CI: chromium is not installed (.ci/run installs Debian's chromium package)")
-        pytest.skip("chromium not installed (apt-get install chromium)")
     out, _, _ = demo_run
     page = out / "report" / "index.html"
-    n_img = page.read_text().count("<img ")
-    n_tables = page.read_text().count("<table>")
-    probe = page.with_name("_render_check.html")
-    probe.write_text(page.read_text().replace("</body>", _CHECK + "</body>"))
-    res = subprocess.run(
-        [binary, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
-        capture_output=True, text=True, timeout=120,
-    )
-    probe.unlink()
-    assert res.returncode == 0 and "<h1>" in res.stdout, res.stderr[-2000:]
-    check = re.search(r'<pre id="img-check">(.*?)</pre>', res.stdout, flags=re.S)
-    assert check, "the load event never fired"
-    lines = check.group(1).strip().splitlines()
+    n_img, n_tables = page.read_text().count("<img "), page.read_text().count("<table>")
+    dom, lines = render_in_chromium(page, tmp_path / "profile")
     # Panels for 3 models, the cluster figure and the 4 `dbff show` pictures.
     assert len(lines) == n_img >= 3 + 1 + 4
     sizes = [line.rsplit(" ", 1)[1] for line in lines]
     assert all(s != "pending" and not s.startswith("0x") for s in sizes), lines
-    assert res.stdout.count("<table>") == n_tables >= 6
+    assert dom.count("<table>") == n_tables >= 6

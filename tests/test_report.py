@@ -152,25 +152,34 @@ window.addEventListener('load', function () {
 """
 
 
-def test_report_renders_in_headless_chromium(tmp_path):
+def render_in_chromium(page: Path, profile: Path) -> tuple[str, list[str]]:
+    """Load ``page`` in headless Chromium (offline, file://); returns the rendered DOM and one
+    ``"<src> <width>x<height>"`` line per image as loaded. Skips when Chromium is absent, except
+    in CI (where it fails)."""
     binary = _chromium()
     if binary is None:
         if os.environ.get("CI"):
             pytest.fail("CI: chromium is not installed (.ci/run installs Debian's chromium package)")
         pytest.skip("chromium not installed (apt-get install chromium)")
-    page = write_report(fake_run(tmp_path / "demo"))
     probe = page.with_name("_render_check.html")
     probe.write_text(page.read_text().replace("</body>", _CHECK + "</body>"))
-    res = subprocess.run(
-        [binary, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
-        capture_output=True, text=True, timeout=120,
-    )
+    try:
+        res = subprocess.run(
+            [binary, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={profile}",
+             "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
+            capture_output=True, text=True, timeout=120,
+        )
+    finally:
+        probe.unlink()
     dom = res.stdout
     assert res.returncode == 0 and "<h1>" in dom, res.stderr[-2000:]
     check = re.search(r'<pre id="img-check">(.*?)</pre>', dom, flags=re.S)
     assert check, "the load event never fired"
-    lines = check.group(1).strip().splitlines()
+    return dom, check.group(1).strip().splitlines()
+
+
+def test_report_renders_in_headless_chromium(tmp_path):
+    dom, lines = render_in_chromium(write_report(fake_run(tmp_path / "demo")), tmp_path / "profile")
     assert len(lines) == 7
     sizes = dict(line.rsplit(" ", 1) for line in lines)
     # Every image loaded, at the size it was written with.
