@@ -41,7 +41,8 @@ def test_demo_writes_every_stage_and_the_report(demo_run):
     out, _, res = demo_run
     timings = json.loads((out / "timings.json").read_text())
     assert list(timings["stages_s"]) == STAGES
-    assert timings["total_s"] == pytest.approx(sum(timings["stages_s"].values()), abs=0.2)
+    # Each stage and the total are rounded to 0.1 s on their own.
+    assert timings["total_s"] == pytest.approx(sum(timings["stages_s"].values()), abs=0.05 * (len(STAGES) + 1))
     assert "time per stage" in res.stderr and "report" in res.stderr
     for path in ["eval/table1.md", "eval/table1.json", "costmap/mlp/costmap.pt", "costmap/table2.md",
                  "cluster/clusters.png", "cluster/clusters.json", "show/range_profile.png", "report/index.html",
