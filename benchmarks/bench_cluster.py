@@ -23,7 +23,7 @@ k-means seeds; each seed's value and each random encoder's alongside), plus ``ba
 checkpoint, store, row and cell set (trained above both baselines):
 
     python benchmarks/bench_cluster.py --rows 64 --cols 64 --repeats 1 \
-        --ckpt /work/qb/quality/train/bayes-unet-e2/last.ckpt --data /work/qb/quality/data/sim101.zarr
+        --ckpt bench_out/quality/train/bayes-unet-e2/last.ckpt --data bench_out/quality/data/sim101.zarr
 """
 
 from __future__ import annotations
