@@ -1,7 +1,12 @@
 """Shared helpers for the benchmark scripts: one JSON line per measurement, a ``--smoke`` flag.
 
 Every benchmark accepts ``--smoke`` (tiny sizes, a few seconds, so CI can run it and it cannot
-rot) and prints lines with the fields ``bench, impl, metric, value, unit, timed_region, n``.
+rot) and prints lines with the fields ``bench, impl, metric, value, unit, timed_region, n`` and
+the machine they were measured on: ``cpu`` (model), ``cpu_ext`` (avx2 / avx512f / avx512_bf16 /
+amx_bf16 ...), ``isa_limit`` (``ONEDNN_MAX_CPU_ISA`` / ``ATEN_CPU_CAPABILITY`` when set),
+``torch_threads``, ``torch``, ``device`` and ``precision`` (resolved: ``32`` or ``bf16-mixed``;
+``32`` for work that runs no autocast), so numbers from different machines are never compared
+blindly.
 Benchmarks are measurements, not tests: they assert only that the implementations they compare
 produce the same result.
 """
@@ -39,8 +44,22 @@ def emit(bench: str, impl: str, metric: str, value: Any, unit: str, timed_region
         "n": n,
     }
     rec.update(extra)
+    machine = machine_fields(str(rec.get("device", "cpu")), str(rec.get("precision", "32")))
+    rec.update({k: v for k, v in machine.items() if k not in ("device", "precision")})
+    rec["device"], rec["precision"] = machine["device"], machine["precision"]
     sys.stdout.write(json.dumps(rec) + "\n")
     sys.stdout.flush()
+
+
+def machine_fields(device: str = "cpu", precision: str = "32") -> dict[str, Any]:
+    """CPU model and extensions, ISA limit, torch threads and version, device, resolved precision
+    (``auto`` resolved for ``device``; the common names ``fp32`` / ``bf16`` are accepted)."""
+    from dbff.hardware import machine_info
+
+    try:
+        return machine_info(device, precision)
+    except ValueError:  # not a precision name: a benchmark's own label, kept as given
+        return {**machine_info(device), "precision": precision}
 
 
 def median_time(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[float, list[float], list[float]]:

@@ -78,7 +78,7 @@ def _label_classes(run: Run, terrain, cfg: CostConfig, stats, grid: BevGrid, eve
 
 def labels(seeds: list[int], length_m: float, slow_mps: float) -> None:
     from dbff.sources.sim import SimConfig
-    from dbff.sources.sim.simulate import World
+    from dbff.sources.sim.simulator import World
     from dbff.sources.sim.vehicle import simulate_drive
     from dbff.sources.sim.world import CLASS_NAMES
 

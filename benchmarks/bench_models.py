@@ -87,14 +87,19 @@ def main() -> None:
             for name in models:
                 emit(
                     BENCH, name, "full_map_inference_s", med[name], "s", "model(x) under no_grad", args.repeats,
-                    hz=1.0 / med[name], dtype=dtype, memory_format=fmt, times_s=times[name], cpu_s=cpu[name],
+                    hz=1.0 / med[name], dtype=dtype, precision=PRECISION[dtype], memory_format=fmt, times_s=times[name], cpu_s=cpu[name],
                     load_avg_1m=[load0, load_average()], **common,
                 )
             emit(
                 BENCH, "bayes-unet-e2/unet-e2", "cost_ratio", med["bayes-unet-e2"] / med["unet-e2"], "x",
-                "median model(x) time ratio, same rounds", args.repeats, dtype=dtype, memory_format=fmt,
+                "median model(x) time ratio, same rounds", args.repeats, dtype=dtype, precision=PRECISION[dtype],
+                memory_format=fmt,
                 per_round=[b / e for b, e in zip(times["bayes-unet-e2"], times["unet-e2"])], **common,
             )
+
+
+PRECISION = {"fp32": "32", "bf16": "bf16-mixed"}
+"""``--dtypes`` names as the ``precision`` field of the JSON lines."""
 
 
 def _time_forward(model: torch.nn.Module, x: torch.Tensor, dtype: str, device: torch.device) -> tuple[float, float]:

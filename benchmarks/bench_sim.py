@@ -27,7 +27,7 @@ from _common import emit, parser  # noqa: E402
 
 from dbff.sources.sim import SimConfig, simulate  # noqa: E402
 from dbff.sources.sim.config import LivoxConfig, StereoConfig, VelodyneConfig, WorldConfig  # noqa: E402
-from dbff.sources.sim.simulate import World  # noqa: E402
+from dbff.sources.sim.simulator import World  # noqa: E402
 
 
 def _children_cpu() -> float:

@@ -39,6 +39,7 @@ import lightning as L  # noqa: E402
 from lightning.pytorch.callbacks import Callback  # noqa: E402
 
 from dbff.grid import BevGrid  # noqa: E402
+from dbff.hardware import resolve_precision  # noqa: E402
 from dbff.models import model_names  # noqa: E402
 from dbff.tensors import ModelBatch  # noqa: E402
 from dbff.training import DbffModule, TrainConfig  # noqa: E402
@@ -84,6 +85,7 @@ def synthetic_batch(batch: int, rows: int, cols: int, seed: int = 0) -> ModelBat
 def run_one(name: str, precision: str, grid: BevGrid, batch: ModelBatch, base: int, warmup: int, steps: int,
             accelerator: str) -> tuple[list[float], list[float], int]:
     """Per timed step: wall seconds, process CPU seconds; and the generator's parameter count."""
+    precision = resolve_precision(precision, "cuda" if accelerator == "gpu" else "cpu").value
     cfg = TrainConfig.from_sections(
         {"name": name, "base_channels": base},
         {"warmup_steps": 0, "perceptual": "feature-matching", "d_base_channels": base},
@@ -116,7 +118,8 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=1, help="untimed steps first (at least 1)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--models", nargs="*", default=model_names())
-    p.add_argument("--precisions", nargs="*", default=["32", "bf16-mixed"])
+    p.add_argument("--precisions", nargs="*", default=["32", "bf16-mixed"],
+                   help="32, bf16-mixed and/or auto (what dbff picks on this machine)")
     args = p.parse_args()
     if args.smoke:
         # One thread: on shared cores a second one mostly waits (and smoke numbers mean nothing anyway).
@@ -137,7 +140,7 @@ def main() -> None:
             load0 = load_average()
             times, cpu, params = run_one(name, precision, grid, batch, args.base, args.warmup, args.steps, accelerator)
             med = statistics.median(times)
-            common = dict(device=args.device, precision=precision, batch=args.batch, rows=args.rows,
+            common = dict(device=args.device, precision=precision, requested=precision, batch=args.batch, rows=args.rows,
                           cols=grid.shape[1], base_channels=args.base, parameters=params, threads=args.threads,
                           load_average=[round(load0, 2), round(load_average(), 2)])
             emit(BENCH, name, "seconds_per_step", round(med, 4), "s", region, len(times),

@@ -51,7 +51,7 @@ class Setup:
     steps: int = 300
     batch_size: int = 2
     strip_rows: int = 128
-    precision: str = "bf16-mixed"
+    precision: str = "auto"
     base_channels: int = 16
     max_eval_samples: int | None = 6
     """Held-out samples scored per run (evenly spread; full 1500 x 1500 maps, fp32)."""

@@ -20,7 +20,7 @@ from dbff.sources.sim import reader
 from dbff.sources.sim.config import LivoxConfig, StereoConfig, VelodyneConfig, VehicleConfig, WorldConfig
 from dbff.sources.sim.lidar import lidar_levels, render_rosette, render_sweep, rosette_angles
 from dbff.sources.sim.render import TerrainTensors, sample_terrain
-from dbff.sources.sim.simulate import World, mount_T
+from dbff.sources.sim.simulator import World, mount_T
 from dbff.sources.sim.stereo import render_stereo
 from dbff.sources.sim.vehicle import speed_profile
 from dbff.sources.sim.world import BUSHES, CLASS_NAMES, GRAVEL, ROCKS, TRAIL, Terrain, _CoarseField, make_trail

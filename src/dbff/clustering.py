@@ -61,6 +61,7 @@ import torch
 
 from dbff.config import atomic_write_text, to_dict, write_config
 from dbff.errors import InputError
+from dbff.settings import ClusterConfig  # noqa: F401  (the cluster config section)
 
 log = logging.getLogger(__name__)
 
@@ -72,65 +73,6 @@ RANDOM = "random-init"
 """Name of the randomly initialised encoders' row (each seed's method is ``random-init/<seed>``)."""
 ASSIGN_CHUNK = 1 << 18
 """Cells per chunk of the nearest-centre assignment (bounds the (chunk, k) distance matrix)."""
-
-
-@dataclass
-class ClusterConfig:
-    """Options of :func:`cluster_store` / ``dbff cluster``."""
-
-    k: int = 10
-    """Clusters per stage (the paper: 10)."""
-    max_samples: int = 2
-    """Store samples used, evenly spread over the complete ones (the figure draws the first)."""
-    index: int | None = None
-    """Store slot drawn in the figure (it is added to the samples used); default: the first used."""
-    fit_cells: int = 20000
-    """Cells per row per stage drawn at random for fitting (all of them when fewer exist)."""
-    n_init: int = 3
-    """k-means restarts (the best inertia wins)."""
-    noisy_threshold: float = 0.05
-    """A cluster is *noisy* when it holds under this fraction of the label row's cells."""
-    baselines: bool = True
-    """Also cluster the raw input channels and randomly initialised encoders (stage 1; needs truth)."""
-    random_seeds: int = 3
-    """Randomly initialised encoders compared with (weights seeded ``seed, seed + 1, ...``); the
-    ARI of one random encoder varies with its draw, so the ``random-init`` row is their mean."""
-    kmeans_seeds: int = 3
-    """k-means seeds (``seed, seed + 1, ...``, each with ``n_init`` restarts, on the same fitting
-    cells) whose stage-1 ARIs are averaged, for every method: on stage-1 features k-means lands in
-    different partitions from seed to seed (ARI 0.12 vs 0.03 for one encoder on one store), so one
-    seed's ARI is not a measurement. The figure and the noisy-cluster shares use the first seed."""
-    rows: int | None = None
-    """Lateral rows, centred on the ego row, of every map used (all forward columns); None: full maps."""
-    seed: int = 0
-    """Seeds the fitting subsample, k-means and the random encoders' weights."""
-    fit_threads: int | None = 1
-    """OpenMP threads of the k-means fit; the subsampled fits are small, and OpenMP's spin-waiting
-    makes them many times slower on busy shared cores (0.13 s with 1 thread vs 3-6 s with 2 on
-    this project's 2-core machine); null: scikit-learn's default (all cores)."""
-    cache_mb: int = 2048
-    """Keep encoder features between the fitting and the assignment pass up to this size (MiB);
-    beyond it they are computed again (Bayes-UNet/e2 at base 16 on a full 1500 x 1500 map: about
-    0.4 GiB per row, 1.2 GiB per sample, plus 0.2 GiB per row for the random encoder's stage 1)."""
-    device: str = "cpu"
-
-    def __post_init__(self) -> None:
-        if self.k < 2:
-            raise InputError(f"config cluster.k: must be >= 2, got {self.k}")
-        if self.max_samples < 1:
-            raise InputError(f"config cluster.max_samples: must be >= 1, got {self.max_samples}")
-        if self.fit_cells < self.k:
-            raise InputError(f"config cluster.fit_cells: must be >= k={self.k}, got {self.fit_cells}")
-        if self.n_init < 1:
-            raise InputError(f"config cluster.n_init: must be >= 1, got {self.n_init}")
-        if not 0.0 < self.noisy_threshold < 1.0:
-            raise InputError(f"config cluster.noisy_threshold: must lie in (0, 1), got {self.noisy_threshold}")
-        if self.kmeans_seeds < 1:
-            raise InputError(f"config cluster.kmeans_seeds: must be >= 1, got {self.kmeans_seeds}")
-        if self.random_seeds < 1:
-            raise InputError(f"config cluster.random_seeds: must be >= 1, got {self.random_seeds}")
-        if self.rows is not None and self.rows < 1:
-            raise InputError(f"config cluster.rows: must be >= 1 or null, got {self.rows}")
 
 
 # ------------------------------------------------------------------------------ building blocks
@@ -380,7 +322,8 @@ def cluster_samples(
     from rich.progress import track
 
     t_start = time.perf_counter()
-    methods = [Method("trained", lambda x: model.encode(x), len(model.stage_channels)), *baselines]
+    # fp32 features even under bf16 autocast (k-means runs on them in fp32).
+    methods = [Method("trained", lambda x: [f.float() for f in model.encode(x)], len(model.stage_channels)), *baselines]
     recon: list[torch.Tensor] = []
 
     def rows_of(s: Sample, i: int) -> dict[str, torch.Tensor]:
@@ -539,14 +482,18 @@ def cluster_store(
     from dbff.data import BevPairDataset
     from dbff.store import DatasetStore
     from dbff.tensors import model_input
-    from dbff.training import load_checkpoint
+    from dbff.hardware import resolve_precision
+    from dbff.training import grid_mismatch, load_checkpoint
 
     cfg = cfg or ClusterConfig()
     device = torch.device(cfg.device)
+    precision = resolve_precision(cfg.precision, device)
+    log.info("precision of the encoders: %s", precision.describe())
     loaded = load_checkpoint(ckpt, map_location=device)
     store = DatasetStore.open(store_path)
-    if loaded.grid and loaded.grid != _plain(store.grid):
-        log.warning("%s was trained on grid %s, %s has %s", ckpt, loaded.grid, store_path, _plain(store.grid))
+    mismatch = grid_mismatch(loaded.grid, _plain(store.grid)) if loaded.grid else None
+    if mismatch:
+        log.warning("%s: %s (clustering %s)", ckpt, mismatch, store_path)
     ds = BevPairDataset(store_path, with_truth=store.with_truth)
     if len(ds) == 0:
         raise InputError(f"{store_path}: no complete samples to cluster")
@@ -560,13 +507,15 @@ def cluster_store(
     baselines = (baseline_methods(loaded.model, cfg.seed, cfg.random_seeds) if cfg.baselines and store.with_truth
                  else [])
     band = band_rows(store.grid.shape[0], cfg.rows)
-    result = cluster_samples(loaded.model, _StoreSamples(ds, pick, device, band), cfg, baselines=baselines,
-                             progress=progress)
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision.bf16):
+        result = cluster_samples(loaded.model, _StoreSamples(ds, pick, device, band), cfg, baselines=baselines,
+                                 progress=progress)
+        first = _cut_pair(ds[pick[0]], band)
+        with torch.no_grad():
+            recon = reconstruction_input(loaded.model, model_input(first.input).to(device))[0].cpu()
     result.model = loaded.name
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    first = _cut_pair(ds[pick[0]], band)
-    recon = reconstruction_input(loaded.model, model_input(first.input).to(device))[0].cpu()
     shown = dataclasses.replace(store.grid, width_m=(band.stop - band.start) * store.grid.res_m)  # centred band
     result.paths.append(save_cluster_figure(
         result, _row_pictures(first, recon), shown, out / "clusters.png",
@@ -574,11 +523,12 @@ def cluster_store(
               f"k-means (k={cfg.k}) per encoder stage",
     ))
     data = {**result.to_json(), "checkpoint": str(ckpt), "store": str(store_path), "step": loaded.step,
-            "config": to_dict(cfg)}
+            "config": {**to_dict(cfg), "precision": precision.value}, "precision": precision.describe()}
     atomic_write_text(out / "clusters.json", json.dumps(data, indent=1))
     atomic_write_text(out / "clusters.md", render_markdown(result))
-    write_config({"cluster": to_dict(cfg), "checkpoint": str(ckpt), "store": str(store_path)}, out / "config.yaml",
-                 extra={"command": "dbff cluster"})
+    write_config({"cluster": {**to_dict(cfg), "precision": precision.value}, "checkpoint": str(ckpt),
+                  "store": str(store_path)}, out / "config.yaml",
+                 extra={"command": "dbff cluster", "precision": precision.describe()})
     result.paths += [out / "clusters.json", out / "clusters.md", out / "config.yaml"]
     log.info("clustered %d samples in %.1f s; wrote %s", len(result.slots), result.seconds, out)
     return result

@@ -38,7 +38,10 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
-def _coerce(tp: Any, value: Any, where: str) -> Any:
+def coerce(tp: Any, value: Any, where: str) -> Any:
+    """``value`` as type ``tp`` (dataclasses, unions, Literal, tuples, lists, scalars), or a one-line
+    :class:`InputError` naming ``where``. YAML scalars are read as a user means them: ``32`` for a
+    string or Literal field is ``"32"``; ``1e-3`` (a string to YAML 1.1) for a float field is 0.001."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
@@ -53,13 +56,16 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
             if arg is type(None):
                 continue
             try:
-                return _coerce(arg, value, where)
+                return coerce(arg, value, where)
             except InputError as exc:
                 errors.append(str(exc))
         raise InputError(errors[0] if errors else f"config {where}: bad value {value!r}")
     if origin is typing.Literal:
         allowed = typing.get_args(tp)
         if value not in allowed:
+            text = _scalar_text(value)
+            if text is not None and text in allowed:
+                return text
             raise InputError(f"config {where}: {value!r} is not one of {list(allowed)}")
         return value
     if origin in (tuple, list):
@@ -69,15 +75,20 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise InputError(f"config {where}: expected {len(args)} values, got {len(value)}")
-            return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+            return tuple(coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
         inner = args[0] if args else Any
-        seq = [_coerce(inner, v, f"{where}[{i}]") for i, v in enumerate(value)]
+        seq = [coerce(inner, v, f"{where}[{i}]") for i, v in enumerate(value)]
         return tuple(seq) if origin is tuple else seq
     if origin is dict:
         if not isinstance(value, dict):
             raise InputError(f"config {where}: expected a mapping, got {value!r}")
         return dict(value)
     if tp is float:
+        if isinstance(value, str):
+            try:
+                return float(value)  # YAML 1.1 reads 1e-3 (no dot) as a string
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"config {where}: expected a number, got {value!r}")
         return float(value)
@@ -92,12 +103,20 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
             raise InputError(f"config {where}: expected true or false, got {value!r}")
         return value
     if tp is str:
-        if not isinstance(value, str):
+        text = value if isinstance(value, str) else _scalar_text(value)
+        if text is None:
             raise InputError(f"config {where}: expected a string, got {value!r}")
-        return value
+        return text
     if tp is Path:
         return Path(value)
     return value
+
+
+def _scalar_text(value: Any) -> str | None:
+    """A YAML number as the text the user typed (``32`` -> ``"32"``); None for anything else."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return str(value)
 
 
 def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
@@ -115,7 +134,7 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
     for f in dataclasses.fields(cls):
         if f.name in data:
             sub = f"{where}.{f.name}" if where else f.name
-            kwargs[f.name] = _coerce(hints[f.name], data[f.name], sub)
+            kwargs[f.name] = coerce(hints[f.name], data[f.name], sub)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
@@ -139,7 +158,12 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[s
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise InputError(f"override {item!r}: {p} is not a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise InputError(f"override {item!r}: the value is not valid YAML ({first}); quote strings, "
+                             f"e.g. --set '{key}=\"text\"'") from None
     return out
 
 
@@ -156,21 +180,38 @@ def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 
+def resolve_preset(path_or_preset: str | Path) -> Path:
+    """The YAML file a ``--preset`` names. A shipped preset's name (``paper``, ``demo``...) is that
+    preset, whatever lies in the working directory; anything else is a path, and must be a file
+    (``./demo`` names a local file called ``demo``)."""
+    text = str(path_or_preset)
+    is_name = isinstance(path_or_preset, str) and "/" not in text and os.sep not in text
+    if is_name and text in preset_names():
+        return PRESET_DIR / f"{text}.yaml"
+    p = Path(path_or_preset)
+    if p.is_dir():
+        raise InputError(f"--preset {text}: is a folder, not a YAML file; presets: {', '.join(preset_names())} "
+                         "(or give a file such as STORE/config.yaml)")
+    if p.is_file():
+        return p
+    if is_name and not p.suffix:
+        raise InputError(f"--preset {text}: unknown preset; presets: {', '.join(preset_names())} (or give a YAML file)")
+    raise InputError(f"--preset {text}: config file not found")
+
+
 def load_yaml(path_or_preset: str | Path | None) -> dict[str, Any]:
-    """A preset by name (``paper``, ``demo``, ``small``...) or a YAML file path; None gives {}."""
+    """A preset by name (``paper``, ``demo``, ``small``...) or a YAML file path (see
+    :func:`resolve_preset`); None gives {}."""
     if path_or_preset is None:
         return {}
-    p = Path(path_or_preset)
-    if not p.suffix and not p.exists():
-        p = PRESET_DIR / f"{path_or_preset}.yaml"
-        if not p.exists():
-            raise InputError(f"unknown preset {path_or_preset!r}; presets: {', '.join(preset_names())}")
-    if not p.exists():
-        raise InputError(f"{p}: config file not found")
+    p = resolve_preset(path_or_preset)
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as exc:
-        raise InputError(f"{p}: not valid YAML: {exc}") from exc
+        first = str(exc).strip().splitlines()[0]
+        raise InputError(f"{p}: not valid YAML ({first})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{p}: cannot read it as a YAML file ({exc})") from exc
     if not isinstance(data, dict):
         raise InputError(f"{p}: expected a mapping at the top level")
     return data

@@ -56,6 +56,7 @@ from torch import nn
 from dbff.config import atomic_temp, atomic_write_text, to_dict, write_config
 from dbff.costs import SPEED_BINS_MPS, labelled_slots, read_costs, require_costs, speed_bin, speed_bin_names
 from dbff.errors import InputError
+from dbff.settings import CostmapConfig  # noqa: F401  (the costmap config section)
 from dbff.tensors import HEIGHT_SCALE_M, model_input
 
 log = logging.getLogger(__name__)
@@ -133,9 +134,11 @@ class CostMLP(nn.Module):
 class FrozenEncoder:
     """Stage-1 features of a trained generator, frozen (eval mode, no gradients)."""
 
-    def __init__(self, model: nn.Module, rows: int | None = None) -> None:
+    def __init__(self, model: nn.Module, rows: int | None = None, bf16: bool = False) -> None:
         self.model = model.eval().requires_grad_(False)
         self.rows = rows
+        self.bf16 = bf16
+        """Run the encoder under bf16 autocast (features come back as fp32)."""
         self.channels = int(model.stage_channels[0])
 
     def band(self, H: int) -> slice:
@@ -149,8 +152,12 @@ class FrozenEncoder:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, 6, H, W)`` model input (already cut to :meth:`band`) -> ``(B, C, H, W)``:
         exactly ``model.encode(x)[0]``, computed without the deeper stages (see :func:`_stage_one_only`)."""
-        with _stage_one_only(self.model):
-            return self.model.encode(x)[0]
+        with _stage_one_only(self.model), _autocast(x.device, self.bf16):
+            return self.model.encode(x)[0].float()
+
+
+def _autocast(device: torch.device, bf16: bool):
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16)
 
 
 @contextmanager
@@ -192,51 +199,6 @@ def truth_input(rgb01: torch.Tensor, height_m: torch.Tensor) -> tuple[torch.Tens
 def observed(layers) -> torch.Tensor:
     """``(H, W)`` bool: the map observed the cell in both RGB and height."""
     return layers.mask_stereo.bool() & layers.mask_lidar.bool()
-
-
-@dataclass
-class CostmapConfig:
-    """Training of the cost MLP."""
-
-    hidden: int = 64
-    """Width of the two hidden layers."""
-    steps: int = 1500
-    """Most Adam steps (training stops earlier when the selection slice stops improving)."""
-    batch_cells: int = 4096
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    """Decoupled weight decay (AdamW): a little, against fitting each training ground cell."""
-    select_fraction: float = 0.25
-    """Share of the training data kept out of fitting to select the training step (early
-    stopping): of the training runs (two or more), else of the run's longest stretch of
-    training drive time (see :func:`_select_split`); 0: no selection, the last step is kept."""
-    eval_every: int = 50
-    """Steps between evaluations on the selection slice."""
-    patience: int = 6
-    """Stop after this many evaluations without a better selection MAE."""
-    cells_per_sample: int = 4096
-    """Labelled cells drawn per sample (each ground cell appears in several samples' maps)."""
-    val_fraction: float = 0.2
-    """Fraction of each run's labelled drive time held out (the middle of it)."""
-    val_runs: list[str] | None = None
-    """Hold out these runs instead."""
-    rows: int | None = None
-    """Lateral rows (centred on the ego row) features are computed on; None: full maps."""
-    max_samples: int | None = None
-    """Use at most this many samples per store (evenly spread); None: all."""
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("hidden", "steps", "batch_cells", "cells_per_sample", "eval_every", "patience"):
-            if getattr(self, name) < 1:
-                raise InputError(f"config costmap.{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("val_fraction", "select_fraction"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise InputError(f"config costmap.{name}: must lie in [0, 1), got {getattr(self, name)}")
-        if self.weight_decay < 0:
-            raise InputError(f"config costmap.weight_decay: must be >= 0, got {self.weight_decay}")
-        if self.rows is not None and self.rows < 1:
-            raise InputError(f"config costmap.rows: must be >= 1 or null, got {self.rows}")
 
 
 def _spread(slots: np.ndarray, k: int | None) -> np.ndarray:
@@ -495,7 +457,11 @@ def train_costmap(
     dev = torch.device(device)
     t_start = time.perf_counter()
     loaded = _generator(encoder_ckpt, dev)
-    encoder = FrozenEncoder(loaded.model, cfg.rows)
+    from dbff.hardware import resolve_precision
+
+    precision = resolve_precision(cfg.precision, dev)
+    log.info("precision of the frozen encoder: %s", precision.describe())
+    encoder = FrozenEncoder(loaded.model, cfg.rows, bf16=precision.bf16)
     cells, run_names, info = _gather_cells(encoder, stores, cfg, dev, progress)
     X, V, Y, T, R = cells.cat()
     window_s = float(info["recipe"]["window_s"])
@@ -545,7 +511,8 @@ def train_costmap(
         Path(tmp).replace(path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-    write_config({"costmap": to_dict(cfg)}, out / "config.yaml", extra={
+    write_config({"costmap": {**to_dict(cfg), "precision": precision.value}}, out / "config.yaml", extra={
+        "precision": precision.describe(),
         "command": "dbff costmap train", "encoder": loaded.source, "stores": [str(p) for p in stores],
         "device": device, "dbff_version": __import__("dbff").__version__})
     atomic_write_text(out / "train_summary.json", json.dumps(_plain(summary), indent=1))
@@ -673,21 +640,26 @@ def evaluate_costmap(
     out: str | Path,
     max_samples: int | None = None,
     device: str = "cpu",
+    precision: str = "auto",
     progress: bool = True,
 ) -> CostmapResult:
     """Table II on held-out ``stores`` for the Raw row and each of ``model_ckpts``; writes
     ``out/table2.md``, ``out/table2.json`` and ``out/config.yaml`` (see the module docstring).
-    ``max_samples``: at most this many samples per store, evenly spread."""
+    ``max_samples``: at most this many samples per store, evenly spread. ``precision``: of the
+    encoder and the generators (resolved for ``device``)."""
     from rich.progress import track
 
     from dbff.data import BevPairDataset
+    from dbff.hardware import resolve_precision
     from dbff.store import DatasetStore
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     dev = torch.device(device)
+    resolved = resolve_precision(precision, dev)
     cm = load_costmap(costmap_ckpt, dev)
+    out.mkdir(parents=True, exist_ok=True)
     enc, mlp = cm.encoder, cm.mlp
+    enc.bf16 = resolved.bf16
     models: list[tuple[str, nn.Module, str]] = []
     for ck in model_ckpts:
         lm = _generator(ck, dev)
@@ -735,7 +707,9 @@ def evaluate_costmap(
             with torch.no_grad():
                 for name, model, _ in models:
                     # On the same window as the features (a band is a strip, what the models train on).
-                    feats[name] = enc(prediction_input(model(x_in)))[0]
+                    with _autocast(dev, resolved.bf16):
+                        pred = model(x_in).float()
+                    feats[name] = enc(prediction_input(pred))[0]
             dense = {r: mlp.cells(f, E, speed).cpu().numpy() for r, f in feats.items()}
             for r in rows:
                 acc.add("table2", r, b, np.abs(dense[r] - dense[LABEL_ROW]), sample)
@@ -776,7 +750,7 @@ def evaluate_costmap(
     atomic_write_text(out / "table2.json", json.dumps(_plain(to_json(result)), indent=1))
     atomic_write_text(out / "table2.md", render_markdown(result))
     write_config({"costmap": str(costmap_ckpt), "models": [src for _, _, src in models], "stores": [str(p) for p in stores],
-                  "max_samples": max_samples, "device": device}, out / "config.yaml",
+                  "max_samples": max_samples, "device": device, "precision": resolved.describe()}, out / "config.yaml",
                  extra={"command": "dbff costmap evaluate", "dbff_version": __import__("dbff").__version__})
     return result
 

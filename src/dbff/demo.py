@@ -25,6 +25,7 @@ outputs newer than its inputs) is skipped even when the preset changed: delete i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -33,44 +34,12 @@ from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Iterator
 
-from dbff.config import atomic_write_text, from_dict, write_config
-from dbff.errors import InputError
+from dbff.config import atomic_write_text, from_dict, to_dict, write_config
+from dbff.settings import DbffConfig, DemoConfig, check_model_args  # noqa: F401  (DemoConfig: the demo section)
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class DemoConfig:
-    """The ``demo:`` section: which drives to simulate and which models to train."""
-
-    train_seed: int = 0
-    test_seed: int = 1
-    train_length_m: float = 60.0
-    test_length_m: float = 45.0
-    models: list[str] = field(default_factory=lambda: ["unet", "unet-e2", "bayes-unet-e2"])
-    panels: int = 1
-    """Held-out samples drawn as input / prediction / label panels, per model."""
-    show_samples: int = 8
-    """Held-out samples in the density-versus-range profile (``dbff show``)."""
-    downstream: bool = True
-    """Run the downstream stages (cost labels, costmap and Table II, clustering)."""
-    encoder: str = "bayes-unet-e2"
-    """The trained model whose frozen encoder the costmap and the clustering use (the paper's)."""
-    costmap_eval_samples: int | None = 4
-    """Held-out samples in Table II (evenly spread); null: all."""
-
-    def __post_init__(self) -> None:
-        from dbff.models import model_names
-
-        if self.train_seed == self.test_seed:
-            raise InputError("config demo: train_seed and test_seed must differ (the held-out drive is another world)")
-        unknown = [m for m in self.models if m not in model_names()]
-        if unknown:
-            raise InputError(f"config demo.models: unknown model(s) {unknown}; known: {', '.join(model_names())}")
-        if self.downstream and self.encoder not in self.models:
-            raise InputError(f"config demo.encoder: {self.encoder!r} is not among demo.models {self.models}")
 
 
 @dataclass
@@ -111,32 +80,30 @@ def _fresh(outputs: list[Path], inputs: list[Path]) -> bool:
     return all(p.stat().st_mtime <= oldest for p in inputs if p.exists())
 
 
-def run_demo(sections: dict[str, Any], out: Path, progress: bool = True) -> Stages:
-    """Run every stage into ``out``; ``sections`` is the loaded preset (with overrides applied)."""
-    from dbff.evaluate import EvalConfig, evaluate
-    from dbff.fusion import FusionConfig, generate
-    from dbff.grid import BevGrid
-    from dbff.mapping import MapperConfig
+def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
+    """Run every stage into ``out``; ``cfg`` is the loaded preset (with overrides applied), checked
+    whole before anything runs."""
+    from dbff.evaluate import evaluate
+    from dbff.fusion import generate
+    from dbff.hardware import resolve_precision
     from dbff.predict import predict_store
     from dbff.sources import open_run
-    from dbff.store import StoreConfig
-    from dbff.training import TrainConfig, train
+    from dbff.training import train
 
-    demo = from_dict(DemoConfig, sections.get("demo") or {}, "demo")
-    grid = from_dict(BevGrid, sections.get("grid") or {}, "grid")
-    mapper_cfg = from_dict(MapperConfig, sections.get("mapper") or {}, "mapper")
-    fusion_cfg = from_dict(FusionConfig, sections.get("fusion") or {}, "fusion")
-    store_cfg = from_dict(StoreConfig, sections.get("store") or {}, "store")
-    eval_cfg = from_dict(EvalConfig, sections.get("evaluate") or {}, "evaluate")
-    sim = dict(sections.get("sim") or {})
+    demo = cfg.demo
+    for name in demo.models:  # every model must take the model: section's arguments
+        check_model_args(name, cfg.train.model_kwargs)
+    precision = resolve_precision(cfg.train.precision, "cpu")
+    log.info("precision: %s", precision.describe())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_config(sections, out / "config.yaml", extra={"command": "dbff demo"})
+    write_config(cfg.sections(), out / "config.yaml", extra={"command": "dbff demo", "precision": precision.describe()})
     stages = Stages()
 
     drives = {"train": (demo.train_seed, demo.train_length_m), "test": (demo.test_seed, demo.test_length_m)}
     run_dirs = {k: out / "runs" / f"sim{seed}" for k, (seed, _) in drives.items()}
     with stages("simulate"):
+        sim = to_dict(cfg.sim)
         todo = [({**sim, "seed": seed, "length_m": length, "name": f"sim{seed}"}, str(run_dirs[k]))
                 for k, (seed, length) in drives.items() if not (run_dirs[k] / "config.yaml").exists()]
         if todo:
@@ -146,26 +113,25 @@ def run_demo(sections: dict[str, Any], out: Path, progress: bool = True) -> Stag
     stores = {k: out / "data" / f"{k}.zarr" for k in drives}
     with stages("generate"):
         for k in drives:
-            generate(open_run(run_dirs[k]), stores[k], grid=grid, mapper_cfg=mapper_cfg, fusion_cfg=fusion_cfg,
-                     store_cfg=store_cfg, progress=progress)
+            generate(open_run(run_dirs[k]), stores[k], grid=cfg.grid, mapper_cfg=cfg.mapper, fusion_cfg=cfg.fusion,
+                     store_cfg=cfg.store, progress=progress)
 
     ckpts = []
     for name in demo.models:
-        cfg = TrainConfig.from_sections({**(sections.get("model") or {}), "name": name}, sections.get("loss"),
-                                        sections.get("train"))
         run = out / "train" / name
         with stages(f"train {name}"):
-            ckpts.append(train(cfg, [stores["train"]], run, devices=1, accelerator="cpu", resume=True))
+            ckpts.append(train(dataclasses.replace(cfg.train, model=name), [stores["train"]], run, devices=1,
+                               accelerator="cpu", resume=True))
 
     with stages("evaluate"):
         if not _fresh([out / "eval" / "table1.json"], ckpts):
-            evaluate(ckpts, [stores["test"]], out / "eval", cfg=eval_cfg, progress=progress)
+            evaluate(ckpts, [stores["test"]], out / "eval", cfg=cfg.evaluate, progress=progress)
 
     with stages("predict"):
         for name, ck in zip(demo.models, ckpts):
             if not _fresh([out / "pred" / name / "index.json"], [ck]):
                 predict_store(ck, stores["test"], out / "pred" / name, max_samples=demo.panels, panels=demo.panels,
-                              progress=progress)
+                              precision=cfg.evaluate.precision, progress=progress)
 
     with stages("show"):
         if not (out / "show" / "range_profile.json").is_file():
@@ -174,7 +140,7 @@ def run_demo(sections: dict[str, Any], out: Path, progress: bool = True) -> Stag
             show_store(stores["test"], out / "show", max_samples=demo.show_samples, run_path=run_dirs["test"])
 
     if demo.downstream:
-        _downstream(sections, demo, stages, out, stores, run_dirs, dict(zip(demo.models, ckpts)), progress)
+        _downstream(cfg, stages, out, stores, run_dirs, dict(zip(demo.models, ckpts)), progress)
 
     write_timings(stages, out)
     with stages("report"):
@@ -185,32 +151,31 @@ def run_demo(sections: dict[str, Any], out: Path, progress: bool = True) -> Stag
     return stages
 
 
-def _downstream(sections: dict[str, Any], demo: DemoConfig, stages: Stages, out: Path, stores: dict[str, Path],
-                run_dirs: dict[str, Path], ckpts: dict[str, Path], progress: bool) -> None:
+def _downstream(cfg: DbffConfig, stages: Stages, out: Path, stores: dict[str, Path], run_dirs: dict[str, Path],
+                ckpts: dict[str, Path], progress: bool) -> None:
     """Cost labels on both drives -> the cost MLP on the training drive -> Table II and the
     clustering on the held-out drive, with ``demo.encoder``'s frozen encoder."""
-    from dbff.clustering import ClusterConfig, cluster_store
-    from dbff.costmap import COSTMAP_FILE, CostmapConfig, evaluate_costmap, train_costmap
-    from dbff.costs import CostConfig, label_store
+    from dbff.clustering import cluster_store
+    from dbff.costmap import COSTMAP_FILE, evaluate_costmap, train_costmap
+    from dbff.costs import label_store
 
-    cost_cfg = from_dict(CostConfig, sections.get("costs") or {}, "costs")
-    costmap_cfg = from_dict(CostmapConfig, sections.get("costmap") or {}, "costmap")
-    cluster_cfg = from_dict(ClusterConfig, sections.get("cluster") or {}, "cluster")
+    demo = cfg.demo
     encoder = ckpts[demo.encoder]
     with stages("cost labels"):
         # The normalisation comes from the training drive; the held-out drive reuses it.
-        label_store(stores["train"], cost_cfg, runs=[run_dirs["train"]], progress=progress)
-        label_store(stores["test"], cost_cfg, stats=stores["train"], runs=[run_dirs["test"]], progress=progress)
+        label_store(stores["train"], cfg.costs, runs=[run_dirs["train"]], progress=progress)
+        label_store(stores["test"], cfg.costs, stats=stores["train"], runs=[run_dirs["test"]], progress=progress)
     mlp = out / "costmap" / "mlp" / COSTMAP_FILE
     with stages("costmap"):
         if not _fresh([mlp], [encoder]):
-            train_costmap(encoder, [stores["train"]], mlp.parent, costmap_cfg, progress=progress)
+            train_costmap(encoder, [stores["train"]], mlp.parent, cfg.costmap, progress=progress)
         if not _fresh([out / "costmap" / "table2.json"], [mlp, *ckpts.values()]):
             evaluate_costmap(mlp, list(ckpts.values()), [stores["test"]], out / "costmap",
-                             max_samples=demo.costmap_eval_samples, progress=progress)
+                             max_samples=demo.costmap_eval_samples, precision=cfg.costmap.precision,
+                             progress=progress)
     with stages("cluster"):
         if not _fresh([out / "cluster" / "clusters.json"], [encoder]):
-            cluster_store(encoder, stores["test"], out / "cluster", cfg=cluster_cfg, progress=progress)
+            cluster_store(encoder, stores["test"], out / "cluster", cfg=cfg.cluster, progress=progress)
 
 
 def write_timings(stages: Stages, out: Path) -> None:

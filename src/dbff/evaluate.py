@@ -31,9 +31,10 @@ from dbff.config import atomic_write_text, to_dict, write_config
 from dbff.data import BevPair, BevPairDataset, collate_pairs
 from dbff.errors import InputError
 from dbff.metrics import (
-    DISTANCE_BINS_M, FILL, MODALITIES, SSIM_BORDER, SSIM_KERNEL, SSIM_SIGMA, FidSet, MeanAccumulator, Scored,
+    FILL, MODALITIES, SSIM_BORDER, SSIM_KERNEL, SSIM_SIGMA, FidSet, MeanAccumulator, Scored,
     TileSpec, cut_tiles, image01, update_mae, update_ssim,
 )
+from dbff.settings import EvalConfig  # noqa: F401  (the evaluate config section)
 from dbff.store import DatasetStore
 from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, model_input, model_target
 
@@ -49,54 +50,6 @@ INPUT_ROW = "Baseline (input)"
 FILL_ROW = "Baseline (NN fill)"
 DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
 """Row names of the registered models, as the paper writes them."""
-
-
-@dataclass
-class EvalConfig:
-    """The ``evaluate:`` section of a preset."""
-
-    max_samples: int | None = None
-    """At most this many samples of each store, evenly spread over it (None: all)."""
-    strip_rows: int | None = None
-    """Score lateral strips of this many rows (all columns; random rows from ``seed``) instead of full maps."""
-    fid: bool = True
-    """Compute FID (on a CPU the Inception network is by far the slowest part)."""
-    fid_weights: str | None = None
-    """Published Inception weights (file or folder), ``"random"`` for the seeded fallback, or None
-    to look in the torch hub cache (falls back with a warning)."""
-    fid_tile: int = 256
-    """FID tile side (cells)."""
-    fid_min_observed: float = 0.5
-    """Keep a tile when at least this fraction of its cells was observed by the target."""
-    fid_max_tiles_per_map: int | None = None
-    """Use at most this many of a map's kept tiles, evenly spread over them (None: all), for speed."""
-    fid_resize: int | None = 299
-    """Side tiles are resized to before the Inception network (299 as published; None: native)."""
-    distance_bins_m: list[list[float]] = field(default_factory=lambda: [list(b) for b in DISTANCE_BINS_M])
-    """Forward distance bins (m) for the MAE split; the last includes its upper edge."""
-    truth: bool = True
-    """Also score against the true terrain where a store has it."""
-    device: str = "cpu"
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.max_samples is not None and self.max_samples < 1:
-            raise InputError(f"evaluate.max_samples: expected a positive integer or null, got {self.max_samples}")
-        if self.strip_rows is not None and self.strip_rows < 2 * SSIM_BORDER + 1:
-            raise InputError(f"evaluate.strip_rows: at least {2 * SSIM_BORDER + 1} rows (the SSIM window), got {self.strip_rows}")
-        if self.fid_tile < 16:
-            raise InputError(f"evaluate.fid_tile: expected at least 16 cells, got {self.fid_tile}")
-        if not 0.0 <= self.fid_min_observed <= 1.0:
-            raise InputError(f"evaluate.fid_min_observed: expected a fraction in [0, 1], got {self.fid_min_observed}")
-        if self.fid_max_tiles_per_map is not None and self.fid_max_tiles_per_map < 1:
-            raise InputError(f"evaluate.fid_max_tiles_per_map: expected a positive integer or null, got {self.fid_max_tiles_per_map}")
-        for b in self.distance_bins_m:
-            if len(b) != 2 or not b[0] < b[1]:
-                raise InputError(f"evaluate.distance_bins_m: each bin is [lo, hi] with lo < hi (m), got {b}")
-
-    @property
-    def bins(self) -> tuple[tuple[float, float], ...]:
-        return tuple((float(lo), float(hi)) for lo, hi in self.distance_bins_m)
 
 
 @dataclass
@@ -341,11 +294,15 @@ def score_methods(methods: Sequence[Method], stores: Sequence[str | Path], cfg: 
     )
 
 
-def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: Sequence[dict] = ()) -> list[Method]:
+def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: Sequence[dict] = (),
+                       precision: str = "auto") -> list[Method]:
     """One row per checkpoint (``dbff train`` output), named as the paper names the model; a grid
-    different from the stores' is worth a warning (the model still runs on any grid)."""
-    from dbff.training import load_checkpoint
+    different from the stores' is worth a warning (the model still runs on any grid). The models
+    run in ``precision`` (resolved for ``device``; outputs are fp32 either way)."""
+    from dbff.hardware import resolve_precision
+    from dbff.training import grid_mismatch, load_checkpoint
 
+    bf16 = resolve_precision(precision, device).bf16
     methods: list[Method] = []
     for ck in ckpts:
         loaded = load_checkpoint(ck, map_location=device)
@@ -353,10 +310,23 @@ def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: 
         if any(m.name == name for m in methods):
             name = f"{name} ({Path(ck).stem})"
         for g in grids:
-            if loaded.grid and any(loaded.grid.get(k) != v for k, v in g.items() if k in loaded.grid):
-                log.warning("%s was trained on grid %s, evaluated on %s", ck, loaded.grid, g)
-        methods.append(Method(name, loaded.model, loaded.parameter_count, f"{ck} (step {loaded.step})"))
+            mismatch = grid_mismatch(loaded.grid, g) if loaded.grid else None
+            if mismatch:
+                log.warning("%s: %s (evaluated on %s)", ck, mismatch, g)
+        predict = _Autocast(loaded.model, device) if bf16 else loaded.model
+        methods.append(Method(name, predict, loaded.parameter_count, f"{ck} (step {loaded.step})"))
     return methods
+
+
+class _Autocast:
+    """A model run under bf16 autocast, returning fp32."""
+
+    def __init__(self, model: torch.nn.Module, device: str) -> None:
+        self.model, self.device_type = model, torch.device(device).type
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(device_type=self.device_type, dtype=torch.bfloat16):
+            return self.model(x).float()
 
 
 def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir: str | Path,
@@ -365,15 +335,20 @@ def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir:
     """Table I for ``ckpts`` (plus the baselines and any extra ``methods``) on ``stores``; writes
     ``out_dir/table1.md``, ``table1.json`` and ``config.yaml`` and prints the tables.
     ``extractor``: see :func:`score_methods`."""
+    from dbff.hardware import resolve_precision
+
     cfg = cfg or EvalConfig()
     out = Path(out_dir)
     grids = [DatasetStore.open(s).grid.to_dict() for s in stores]
-    rows = [*baselines(), *checkpoint_methods(ckpts, cfg.device, grids), *(methods or [])]
+    precision = resolve_precision(cfg.precision, cfg.device)
+    log.info("precision: %s", precision.describe())
+    rows = [*baselines(), *checkpoint_methods(ckpts, cfg.device, grids, precision.value), *(methods or [])]
     result = score_methods(rows, stores, cfg, progress=progress, extractor=extractor)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "table1.md", render_markdown(result))
     atomic_write_text(out / "table1.json", json.dumps(_jsonable(to_json(result)), indent=1, allow_nan=False))
-    write_config({"evaluate": to_dict(cfg), "checkpoints": [str(c) for c in ckpts], "stores": [str(s) for s in stores],
+    write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "precision": precision.describe(),
+                  "checkpoints": [str(c) for c in ckpts], "stores": [str(s) for s in stores],
                   "fid_extractor": result.fid_extractor}, out / "config.yaml", extra={"command": "dbff evaluate"})
     if print_table:
         print_tables(result)

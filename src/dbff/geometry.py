@@ -8,16 +8,19 @@ y left, z up. The ego frame used by the maps is yaw-only (see :mod:`dbff.grid`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from dbff.errors import InputError
+
+if TYPE_CHECKING:  # scipy loads on first use: configs are checked without it
+    from scipy.spatial.transform import Rotation
 
 
 def make_T(rot: Rotation | np.ndarray, trans: np.ndarray) -> np.ndarray:
     """Homogeneous 4x4 transform(s) from a rotation and a translation (m); batched if given many."""
-    mat = rot.as_matrix() if isinstance(rot, Rotation) else np.asarray(rot, dtype=np.float64)
+    mat = rot.as_matrix() if hasattr(rot, "as_matrix") else np.asarray(rot, dtype=np.float64)
     trans = np.asarray(trans, dtype=np.float64)
     batch = mat.shape[:-2]
     T = np.zeros(batch + (4, 4), dtype=np.float64)
@@ -29,6 +32,8 @@ def make_T(rot: Rotation | np.ndarray, trans: np.ndarray) -> np.ndarray:
 
 def T_from_xyz_quat(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     """4x4 transform(s) from position(s) (m) and quaternion(s) ``(qx, qy, qz, qw)``."""
+    from scipy.spatial.transform import Rotation
+
     return make_T(Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64)), xyz)
 
 
@@ -48,6 +53,8 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def yaw_of(quat_xyzw: np.ndarray) -> np.ndarray:
     """Heading (rad) of the body x axis projected onto the horizontal plane."""
+    from scipy.spatial.transform import Rotation
+
     R = Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64)).as_matrix()
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
@@ -68,6 +75,8 @@ class EgoFrame:
 
     def T_world_ego(self) -> np.ndarray:
         """4x4 transform from ego to world coordinates."""
+        from scipy.spatial.transform import Rotation
+
         return make_T(Rotation.from_euler("z", self.yaw), self.xyz)
 
     def T_ego_world(self) -> np.ndarray:
@@ -122,6 +131,8 @@ class Trajectory:
         self.xyz = xyz
         self.quat_xyzw = quat / norms[:, None]
         self.max_gap_s = float(max_gap_s)
+        from scipy.spatial.transform import Rotation, Slerp
+
         self._rot = Rotation.from_quat(self.quat_xyzw)
         self._slerp = Slerp(self.t, self._rot)
 

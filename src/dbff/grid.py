@@ -29,8 +29,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch is imported where a method needs it: configs load without it
+    import torch
 
 
 @dataclass(frozen=True)
@@ -101,6 +105,8 @@ class BevGrid:
 
         ``row`` and ``col`` are int64 tensors; they are only meaningful where ``inside`` is True.
         """
+        import torch
+
         x = x_m.to(torch.float64)
         y = y_m.to(torch.float64)
         col = torch.floor(x * self.inv_res)

@@ -27,68 +27,20 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Iterator
-from dataclasses import dataclass
-from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from dbff.errors import InputError
+from dbff.settings import LossConfig
 from dbff.models.discriminator import UNetDiscriminator
-from dbff.perceptual import DEFAULT_LAYERS, VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
+from dbff.perceptual import VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
 from dbff.tensors import OUT_CHANNELS, ModelBatch, image_units
 from dbff.weights import describe_search, find_weights
 
 log = logging.getLogger(__name__)
 
-Perceptual = Literal["auto", "vgg16", "feature-matching", "none"]
-
-
-@dataclass
-class LossConfig:
-    """Loss weights and choices (config section ``loss``).
-
-    Defaults: L1 leads (``l_rec = 1``) because MAE is the headline metric and the adversarial term
-    alone would trade it for texture; ``l_adv = 0.01`` is pix2pix's L1:GAN ratio (100:1), enough to
-    sharpen texture without the BCE (about 0.7 per head) swamping an L1 of about 0.1 in model
-    units; ``l_perp = 0.1`` puts the LPIPS-style distance (about 0.1-0.5 before training) at a
-    fraction of L1 as in perceptual-loss inpainting setups. ``warmup_steps`` of L1 only gives the
-    discriminator a plausible generator to start from.
-    """
-
-    l_rec: float = 1.0
-    l_adv: float = 0.01
-    l_perp: float = 0.1
-    warmup_steps: int = 500
-    perceptual: Perceptual = "auto"
-    """``auto``: VGG16 when its weights are found, else feature matching with a warning."""
-    perceptual_weights: str | None = None
-    """VGG16 weight file (or a folder holding ``vgg16-397923af.pth``); None: the torch hub cache."""
-    perceptual_layers: tuple[str, ...] = DEFAULT_LAYERS
-    d_base_channels: int = 8
-    """Discriminator widths 8, 16, 32, 64, 64 (0.33 M parameters): its forward costs about a third
-    of UNet's (base 16) on the same map (3.0 vs 9.0 GFLOP on 128 x 752); a step runs D forward and
-    backward on 2-3 maps and once more in the generator's pass, so at 8 D's share of a step is about
-    the generator's, at 16 (1.3x UNet per map) about four times it. Raise it on a GPU."""
-    d_sees_mask: bool = True
-    """Give the discriminator the label's two mask channels after the masked map, so it need not
-    infer where the holes are (they are the same for real and fake)."""
-    cutmix: bool = False
-    """CutMix consistency regularisation of the discriminator (Schonfeld et al.)."""
-    cutmix_prob: float = 0.5
-    """Share of discriminator steps that add the CutMix terms."""
-
-    def __post_init__(self) -> None:
-        for name in ("l_rec", "l_adv", "l_perp"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
-        if self.d_base_channels < 1:
-            raise ValueError(f"d_base_channels must be >= 1, got {self.d_base_channels}")
-        if not 0.0 <= self.cutmix_prob <= 1.0:
-            raise ValueError(f"cutmix_prob must be in [0, 1], got {self.cutmix_prob}")
 
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

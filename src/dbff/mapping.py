@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -57,13 +57,11 @@ import torch
 from dbff.errors import InputError
 from dbff.geometry import EgoFrame
 from dbff.grid import BevGrid
+from dbff.settings import MapperConfig  # noqa: F401  (the mapper's config section)
 
-Strategy = Literal["avg", "idw", "closest"]
-SourceSel = Literal["stereo", "lidar", "all"]
 
 SOURCE_STEREO = 0
 SOURCE_LIDAR = 1
-_STRATEGIES = ("avg", "idw", "closest")
 
 _MAX_POINTS = 2**32
 """Closest packs the point index into the low 32 bits of an int64 key."""
@@ -72,34 +70,6 @@ _KEY_NONE = torch.iinfo(torch.int64).max
 """Closest's "no point yet" key."""
 _Z_HALF = 2**15
 """Voxel z slices are clamped to [-_Z_HALF, _Z_HALF) so a voxel id fits an int64."""
-
-
-@dataclass
-class MapperConfig:
-    """Which points and which strategy make each layer (defaults: the paper's)."""
-
-    rgb_strategy: Strategy = "closest"
-    rgb_source: SourceSel = "stereo"
-    height_strategy: Strategy = "idw"
-    height_source: SourceSel = "lidar"
-    idw_d_min_m: float = 1.0
-    """IDW weight is ``1 / max(range_m, idw_d_min_m)`` (m); see the module docstring for why."""
-    voxel_downsample: bool = False
-    """Keep only the minimum-range point per 3-D voxel of ``res_m`` (per source) before mapping."""
-
-    def __post_init__(self) -> None:
-        for name in ("rgb_strategy", "height_strategy"):
-            if getattr(self, name) not in _STRATEGIES:
-                raise InputError(
-                    f"mapper.{name}: {getattr(self, name)!r} is not one of {list(_STRATEGIES)}"
-                )
-        for name in ("rgb_source", "height_source"):
-            if getattr(self, name) not in ("stereo", "lidar", "all"):
-                raise InputError(
-                    f"mapper.{name}: {getattr(self, name)!r} is not one of ['stereo', 'lidar', 'all']"
-                )
-        if not (math.isfinite(self.idw_d_min_m) and self.idw_d_min_m > 0):
-            raise InputError(f"mapper.idw_d_min_m must be a positive number, got {self.idw_d_min_m!r}")
 
 
 @dataclass

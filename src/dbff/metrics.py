@@ -35,6 +35,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from dbff.settings import DISTANCE_BINS_M, SSIM_BORDER, SSIM_KERNEL  # noqa: F401  (the evaluate section's too)
 from dbff.tensors import HEIGHT_SCALE_M, height_unit, to_rgb
 
 log = logging.getLogger(__name__)
@@ -42,12 +43,6 @@ log = logging.getLogger(__name__)
 FILL = 0.5
 """Image value ([0, 1] units) of target-unobserved cells in both images for SSIM and FID."""
 SSIM_SIGMA = 1.5
-SSIM_KERNEL = 11
-"""Gaussian window side: ``2 * int(3.5 * sigma + 0.5) + 1``, scikit-image's truncation."""
-SSIM_BORDER = (SSIM_KERNEL - 1) // 2
-"""Cells this close to the map edge are not scored for SSIM (their window leaves the map)."""
-DISTANCE_BINS_M: tuple[tuple[float, float], ...] = ((0.0, 6.0), (6.0, 20.0), (20.0, 30.0))
-"""Forward distance bins (m) of the MAE split; the last bin includes its upper edge."""
 MODALITIES = ("rgb", "height")
 
 

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dbff.settings import PERCEPTUAL_LAYERS
 from dbff.weights import load_checked
 
 VGG16_FILE = "vgg16-397923af.pth"
@@ -27,9 +28,8 @@ VGG16_FILE = "vgg16-397923af.pth"
 _VGG16_CFG = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M")
 VGG16_RELU = {"relu1_2": 3, "relu2_2": 8, "relu3_3": 15, "relu4_3": 22, "relu5_3": 29}
 """Index in ``features`` of each named ReLU (block_conv, 1-based as in the VGG paper)."""
-DEFAULT_LAYERS = ("relu1_2", "relu2_2", "relu3_3", "relu4_3")
-"""LPIPS's VGG layers without relu5_3: at 2 cm a relu5_3 cell spans 16 x 16 px = 32 cm and costs a
-third more compute for little texture signal; relu1_2..relu4_3 cover 2 cm to 16 cm detail."""
+DEFAULT_LAYERS = PERCEPTUAL_LAYERS
+"""LPIPS's VGG layers without relu5_3 (see :data:`dbff.settings.PERCEPTUAL_LAYERS`)."""
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

@@ -42,28 +42,33 @@ class Completer:
     ``Completer.from_checkpoint("runs/train/bayes/last.ckpt")(bev_map)`` takes a
     :class:`dbff.mapping.BevMap` (what :class:`dbff.mapping.LocalMapper` returns on the robot) or
     :class:`dbff.data.BevLayers` (one map or a batch) on the model's grid and returns a
-    :class:`CompletedMap` on the same device as the model. ``precision="bf16"`` runs under bf16
-    autocast (faster on CPUs with AMX and on recent GPUs). The model sees exactly what training
-    fed it (:mod:`dbff.tensors`).
+    :class:`CompletedMap` on the same device as the model. ``precision``: ``auto`` (bf16 autocast
+    where the device computes bf16 natively, else fp32; :func:`dbff.hardware.resolve_precision`),
+    ``32`` or ``bf16-mixed``; :attr:`precision` is the resolved value. The model sees exactly
+    what training fed it (:mod:`dbff.tensors`).
     """
 
     def __init__(
-        self, model: torch.nn.Module, device: str | torch.device = "cpu", precision: str = "32", name: str | None = None
+        self, model: torch.nn.Module, device: str | torch.device = "cpu", precision: str = "auto", name: str | None = None
     ) -> None:
-        if precision not in ("32", "bf16"):
-            raise InputError(f"precision: expected '32' or 'bf16', got {precision!r}")
+        from dbff.hardware import resolve_precision
+
         self.device = torch.device(device)
+        self.precision = resolve_precision(precision, self.device).value
         self.model = model.to(self.device).eval()
-        self.precision = precision
         self.name = name or getattr(model, "name", "model")
+        self.grid: dict = {}
+        """The training grid (:class:`dbff.grid.BevGrid` fields) when loaded from a checkpoint."""
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "32") -> "Completer":
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto") -> "Completer":
         """Load the generator of a ``dbff train`` checkpoint."""
         from dbff.training import load_checkpoint
 
         loaded = load_checkpoint(path, map_location="cpu")
-        return cls(loaded.model, device=device, precision=precision, name=loaded.name)
+        completer = cls(loaded.model, device=device, precision=precision, name=loaded.name)
+        completer.grid = loaded.grid
+        return completer
 
     @torch.no_grad()
     def __call__(self, input_map) -> CompletedMap:
@@ -72,7 +77,7 @@ class Completer:
         layers = _as_layers(input_map)
         batched = layers.rgb.dim() == 4
         x = model_input(_to(layers, self.device))
-        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16-mixed"):
             y = self.model(x)
         y = y.float()
         rgb_u8 = (to_rgb(y) * 255.0).round().to(torch.uint8)
@@ -104,26 +109,37 @@ def predict_store(
     max_samples: int | None = None,
     panels: int = 4,
     device: str = "cpu",
-    precision: str = "32",
+    precision: str = "auto",
     progress: bool = True,
 ) -> list[Path]:
     """Complete the maps of a store: ``out/maps/<slot>.npz`` (``rgb_u8``, ``height_m``) per sample
     and ``out/panels_<slot>.png`` (input / prediction / label, RGB and height) for the first
-    ``panels`` of them. Resumable: samples whose ``.npz`` exists are skipped."""
+    ``panels`` of them. Resumable: samples whose ``.npz`` exists are skipped, as long as ``out``
+    holds predictions of the same checkpoint, store and precision; otherwise its maps and panels
+    are replaced (``out`` holds one prediction, the one its ``config.yaml`` names)."""
     from rich.progress import track
 
     from dbff import figures
     from dbff.data import BevPairDataset
     from dbff.show import read_sample
     from dbff.store import DatasetStore
+    from dbff.training import grid_mismatch
 
+    if max_samples is not None and max_samples < 1:
+        raise InputError(f"max_samples={max_samples}: must be >= 1 (None predicts every sample)")
     completer = Completer.from_checkpoint(ckpt, device=device, precision=precision)
     store = DatasetStore.open(store_path)
     ds = BevPairDataset(store_path, indices=indices)
     order = list(range(len(ds)))[: max_samples if max_samples else None]
     if not order:
         raise InputError(f"{store_path}: no complete samples to predict")
+    mismatch = grid_mismatch(completer.grid, store.grid.to_dict())
+    if mismatch:
+        log.warning("%s: %s; predictions on %s will be poor", ckpt, mismatch, store_path)
     out = Path(out)
+    source = {"checkpoint": str(Path(ckpt).resolve()), "checkpoint_mtime": Path(ckpt).stat().st_mtime,
+              "store": str(Path(store_path).resolve()), "precision": completer.precision}
+    _clear_other_prediction(out, source)
     (out / "maps").mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for k in track(order, description=f"predict {completer.name}", disable=not progress):
@@ -145,14 +161,37 @@ def predict_store(
                 maps, store.grid, out / f"panels_{slot}.png", title=f"{completer.name} on {Path(store_path).name}, sample {slot}",
                 columns=("input", "prediction", "label"),
             ))
+    for stale in [*(out / "maps").glob("*.npz"), *out.glob("panels_*.png")]:
+        if stale not in written:  # from an earlier call with other samples or panels
+            stale.unlink()
     write_config(
         {"checkpoint": str(ckpt), "store": str(store_path), "samples": [int(ds.slots[k]) for k in order],
-         "device": device, "precision": precision, "model": completer.name},
+         "device": device, "precision": completer.precision, "model": completer.name},
         out / "config.yaml",
         extra={"command": "dbff predict"},
     )
-    atomic_write_text(out / "index.json", json.dumps({"maps": [str(p.relative_to(out)) for p in written if p.suffix == ".npz"]}, indent=1))
+    atomic_write_text(out / "index.json", json.dumps(
+        {"maps": [str(p.relative_to(out)) for p in written if p.suffix == ".npz"], "source": source}, indent=1))
     return written
+
+
+def _clear_other_prediction(out: Path, source: dict) -> None:
+    """Delete the maps and panels in ``out`` unless its ``index.json`` says they were made from
+    ``source`` (same checkpoint file, store and precision), so a folder never mixes predictions."""
+    index = out / "index.json"
+    maps = list((out / "maps").glob("*.npz")) if (out / "maps").is_dir() else []
+    panels = list(out.glob("panels_*.png"))
+    if not maps and not panels:
+        return
+    try:
+        same = json.loads(index.read_text()).get("source") == source
+    except (OSError, ValueError):
+        same = False
+    if not same:
+        log.info("%s: replacing %d maps of another prediction", out, len(maps))
+        index.unlink(missing_ok=True)
+        for p in [*maps, *panels]:
+            p.unlink()
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:

@@ -36,6 +36,8 @@ from importlib import metadata
 from pathlib import Path
 from urllib.parse import quote
 
+import yaml
+
 from dbff.config import atomic_temp, atomic_write_text
 from dbff.errors import InputError
 
@@ -230,6 +232,30 @@ def versions() -> dict[str, str]:
     return out
 
 
+def machine(run: Path) -> dict[str, str]:
+    """The machine this report is written on (CPU model and extensions, ISA limit, torch threads)
+    and the precision the run's stages used, as their configs record it."""
+    from dbff import hardware
+
+    out = {"cpu": hardware.cpu_model(), "cpu extensions": ", ".join(hardware.vector_extensions()) or "none known",
+           "ISA limit": hardware.isa_limit() or "none"}
+    try:
+        import torch
+
+        out["torch threads"] = str(torch.get_num_threads())
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    for path in [run / "config.yaml", *sorted(run.glob("train/*/config.yaml")), run / "eval" / "config.yaml"]:
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError):
+            continue
+        if isinstance(data, dict) and data.get("precision"):
+            rel = path.relative_to(run).as_posix()
+            out[f"precision ({rel})" if rel != "config.yaml" else "precision"] = str(data["precision"])
+    return out
+
+
 # ------------------------------------------------------------------------------ writing
 
 
@@ -243,8 +269,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     g = _Gather(run, out.resolve())
     sections = [g.table1(), g.panels(), g.table2(), g.clustering(), g.data(), g.timings(), g.configs()]
-    ver = versions()
-    sections.append(Section("Versions", [Block("md", "\n".join(["| | version |", "|---|---|",
+    ver = {**machine(run), **versions()}
+    sections.append(Section("Versions", [Block("md", "\n".join(["| | |", "|---|---|",
                                                                 *(f"| {k} | {v} |" for k, v in ver.items())]))],
                             anchor="versions"))
     title = f"dbff report: {run.name}"

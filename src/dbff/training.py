@@ -41,9 +41,9 @@ import os
 import random
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Literal, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -53,12 +53,13 @@ import lightning as L
 from lightning.pytorch.callbacks import Callback
 
 import dbff
-from dbff.config import atomic_temp, from_dict, to_dict, write_config
+from dbff.config import atomic_temp, to_dict, write_config
 from dbff.data import BevPairDataset, collate_pairs
 from dbff.errors import InputError
 from dbff.grid import BevGrid
-from dbff.losses import GanLoss, LossConfig
+from dbff.losses import GanLoss
 from dbff.models import BevModel, create_model, proximal_px_for
+from dbff.settings import TrainConfig  # noqa: F401  (the training config section)
 from dbff.store import DatasetStore
 from dbff.tensors import ModelBatch, image_units, model_batch
 
@@ -67,88 +68,6 @@ log = logging.getLogger(__name__)
 CKPT_KEY = "dbff"
 """Checkpoint entry holding dbff's own state (step, RNG states); its presence marks a dbff checkpoint."""
 LAST_CKPT = "last.ckpt"
-
-
-@dataclass
-class TrainConfig:
-    """Everything a training run needs besides the data: model, loss, optimiser, schedule.
-
-    Written to ``out_dir/config.yaml`` as three sections: ``model:`` (``name`` plus the model's
-    keyword arguments), ``loss:`` (:class:`dbff.losses.LossConfig`) and ``train:`` (the rest).
-    """
-
-    model: str = "bayes-unet-e2"
-    """Registered generator name (:func:`dbff.models.model_names`)."""
-    model_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Keyword arguments of :func:`dbff.models.create_model` (e.g. ``base_channels``)."""
-    loss: LossConfig = field(default_factory=LossConfig)
-    lr_g: float = 2e-4
-    """Generator Adam learning rate."""
-    lr_d: float = 2e-4
-    """Discriminator Adam learning rate."""
-    betas: tuple[float, float] = (0.5, 0.999)
-    """Adam betas of both optimisers (the usual GAN choice)."""
-    batch_size: int = 4
-    """Global batch (samples per step over all devices); must divide by the world size."""
-    crop: tuple[str, int] | tuple[str, int, int] | None = ("strip", 256)
-    """Training window: ``["strip", rows]`` (full 30 m forward extent, a band of lateral rows; what
-    Bayes-UNet/e2 needs), ``["crop", h, w]`` or null (full maps)."""
-    max_steps: int = 2000
-    """Training steps (generator updates) in total, counted across resumes."""
-    val_every_steps: int = 500
-    """Validate every this many steps (and at the end); 0: only at the end."""
-    val_fraction: float = 0.1
-    """Fraction of each run's samples (the last ones in time) held out, when ``val_runs`` is unset."""
-    val_runs: list[str] | None = None
-    """Run names held out for validation (overrides ``val_fraction``)."""
-    val_max_batches: int | None = 16
-    """At most this many validation batches per device per validation (null: all)."""
-    seed: int = 0
-    precision: Literal["32", "bf16-mixed"] = "32"
-    """``bf16-mixed``: bf16 autocast (recent GPUs, CPUs with AMX); weights stay fp32."""
-    num_workers: int = 2
-    """DataLoader worker processes per device (0: load in the training process)."""
-    ckpt_every_steps: int = 500
-    """Write ``step-NNNNNN.ckpt`` and refresh ``last.ckpt`` every this many steps (and at the end)."""
-    log_every_steps: int = 10
-    """Log losses (TensorBoard and one console line) every this many steps."""
-    deterministic: bool = False
-    """``torch.use_deterministic_algorithms`` (slower on GPUs; needed for bit-exact resume there)."""
-
-    def __post_init__(self) -> None:
-        for name in ("batch_size", "max_steps", "ckpt_every_steps", "log_every_steps"):
-            if getattr(self, name) < 1:
-                raise InputError(f"config train.{name}: must be >= 1, got {getattr(self, name)}")
-        if self.val_every_steps < 0:
-            raise InputError(f"config train.val_every_steps: must be >= 0, got {self.val_every_steps}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise InputError(f"config train.val_fraction: must lie in [0, 1), got {self.val_fraction}")
-        if self.num_workers < 0:
-            raise InputError(f"config train.num_workers: must be >= 0, got {self.num_workers}")
-        self.crop = tuple(self.crop) if self.crop is not None else None  # YAML gives lists
-
-    @classmethod
-    def from_sections(cls, model: dict[str, Any] | None, loss: dict[str, Any] | None,
-                      train: dict[str, Any] | None) -> "TrainConfig":
-        """Build from the ``model:``, ``loss:`` and ``train:`` sections of a preset (clear errors)."""
-        model = dict(model or {})
-        name = model.pop("name", cls.model)
-        if not isinstance(name, str):
-            raise InputError(f"config model.name: expected a string, got {name!r}")
-        train = dict(train or {})
-        for key in ("model", "model_kwargs", "loss"):
-            if key in train:
-                raise InputError(f"config train.{key}: set it in the {key.split('_')[0]}: section instead")
-        cfg = from_dict(cls, train, "train")
-        cfg.model = name
-        cfg.model_kwargs = model
-        cfg.loss = from_dict(LossConfig, loss or {}, "loss")
-        return cfg
-
-    def sections(self) -> dict[str, Any]:
-        """The ``model`` / ``loss`` / ``train`` sections (plain YAML-able data)."""
-        train = {k: v for k, v in to_dict(self).items() if k not in ("model", "model_kwargs", "loss")}
-        return {"model": {"name": self.model, **to_dict(self.model_kwargs)}, "loss": to_dict(self.loss), "train": train}
 
 
 # ------------------------------------------------------------------------------------- metrics
@@ -336,7 +255,7 @@ class DbffModule(L.LightningModule):
     ``step`` counts completed steps (across resumes); the loss's warm-up is scheduled on it.
     """
 
-    def __init__(self, cfg: TrainConfig, grid: BevGrid) -> None:
+    def __init__(self, cfg: TrainConfig, grid: BevGrid, stores: Sequence[str | Path] = ()) -> None:
         super().__init__()
         self.automatic_optimization = False
         self.cfg = cfg
@@ -353,6 +272,7 @@ class DbffModule(L.LightningModule):
             "grid": to_dict(grid),
             "loss": self.loss.describe(),
             "dbff_version": dbff.__version__,
+            "data": [str(Path(p).resolve()) for p in stores],
         })
         self._val_sums: dict[str, list[torch.Tensor]] = {}
         self._t_last, self._step_last = time.perf_counter(), self.step
@@ -498,13 +418,24 @@ class StepCheckpoint(Callback):
 
     def save(self, trainer: L.Trainer, step: int) -> Path:
         path = self.out_dir / f"step-{step:06d}.ckpt"
-        # Every rank must call save_checkpoint (it synchronises); rank 0 writes.
-        trainer.save_checkpoint(path, weights_only=False)
-        if trainer.is_global_zero:
-            fd, tmp = atomic_temp(self.out_dir / LAST_CKPT)
-            os.close(fd)
-            shutil.copyfile(path, tmp)
-            os.replace(tmp, self.out_dir / LAST_CKPT)
+        # Written under a temporary name and renamed, so a kill or a full disk mid-write never
+        # leaves a truncated step-*.ckpt or last.ckpt that looks complete. Every rank must call
+        # save_checkpoint (it synchronises); rank 0 writes.
+        tmp = self.out_dir / f".{path.name}.partial"
+        try:
+            trainer.save_checkpoint(tmp, weights_only=False)
+            if trainer.is_global_zero:
+                os.replace(tmp, path)
+                fd, tmp_last = atomic_temp(self.out_dir / LAST_CKPT)
+                os.close(fd)
+                try:
+                    shutil.copyfile(path, tmp_last)
+                    os.replace(tmp_last, self.out_dir / LAST_CKPT)
+                finally:
+                    Path(tmp_last).unlink(missing_ok=True)
+        finally:
+            if trainer.is_global_zero:
+                tmp.unlink(missing_ok=True)
         trainer.strategy.barrier("dbff_ckpt")
         return path
 
@@ -547,10 +478,19 @@ def train(
     from lightning.pytorch.loggers import TensorBoardLogger
     from lightning.pytorch.strategies import DDPStrategy
 
+    from dbff.hardware import accelerator_device, resolve_precision
+
     _quiet_lightning()
     stores = [Path(p) for p in stores]
     if not stores:
         raise InputError("train: no dataset store given (--data)")
+    if devices < 1 or num_nodes < 1:
+        raise InputError(f"train: --devices and --num-nodes must be >= 1, got {devices} and {num_nodes}")
+    if num_nodes > 1:
+        _check_multinode(num_nodes)
+    precision = resolve_precision(cfg.precision, accelerator_device(accelerator))
+    cfg = dataclasses.replace(cfg, precision=precision.value)
+    log.info("precision: %s", precision.describe())
     grid = _common_grid(stores)
     out_dir = Path(out_dir)
     last = out_dir / LAST_CKPT
@@ -559,15 +499,13 @@ def train(
     if last.exists():
         if not resume:
             raise FileExistsError(f"{last} exists: pass --resume to continue it, or choose another --out")
-        ckpt_path, start_step = last, _check_resumable(last, cfg, grid)
+        ckpt_path, start_step = last, _check_resumable(last, cfg, grid, stores)
         log.info("resuming %s at step %d", last, start_step)
-    out_dir.mkdir(parents=True, exist_ok=True)
 
     L.seed_everything(cfg.seed, workers=False, verbose=False)
-    module = DbffModule(cfg, grid)
+    module = DbffModule(cfg, grid, stores)
     data = DbffDataModule(stores, cfg, start_step=start_step)
-    if devices < 1 or num_nodes < 1:
-        raise InputError(f"train: --devices and --num-nodes must be >= 1, got {devices} and {num_nodes}")
+    out_dir.mkdir(parents=True, exist_ok=True)
     multi = devices * num_nodes > 1
     trainer = L.Trainer(
         accelerator=accelerator,
@@ -594,7 +532,8 @@ def train(
     )
     if trainer.is_global_zero:
         write_config(cfg.sections(), out_dir / "config.yaml", extra={
-            "dbff_version": dbff.__version__, "data": [str(p) for p in stores], "grid": to_dict(grid),
+            "dbff_version": dbff.__version__, "precision": precision.describe(),
+            "data": [str(p) for p in stores], "grid": to_dict(grid),
             "world_size": trainer.world_size, "per_device_batch": cfg.batch_size // trainer.world_size,
             "model_config": to_dict(module.model.config), "parameter_count": module.model.parameter_count(),
             "loss_describe": module.loss.describe(),
@@ -607,8 +546,39 @@ def train(
     log.info("training %s (%d parameters) on %d samples (%d for validation), %d steps of %d, world size %d",
              cfg.model, module.model.parameter_count(), len(data.train_set),
              len(data.val_set) if data.val_set is not None else 0, cfg.max_steps, cfg.batch_size, trainer.world_size)
-    trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    if num_nodes > 1:
+        log.info("waiting for all %d nodes at %s:%s (this is node %s)", num_nodes, os.environ.get("MASTER_ADDR"),
+                 os.environ.get("MASTER_PORT", "default port"), os.environ.get("NODE_RANK", "from the cluster"))
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    except SystemExit:
+        # Lightning turns Ctrl+C into a graceful shutdown and exit(1), ignoring SIGINT from then
+        # on; report it as an interruption (the command line prints how to resume, exit 130).
+        if trainer.interrupted:
+            import signal
+
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt from None
+        raise
+    if trainer.interrupted:
+        raise KeyboardInterrupt
     return last
+
+
+_CLUSTER_ENV = ("SLURM_JOB_ID", "TORCHELASTIC_RUN_ID", "LSB_JOBID", "OMPI_COMM_WORLD_SIZE", "KUBERNETES_SERVICE_HOST")
+
+
+def _check_multinode(num_nodes: int) -> None:
+    """Without a cluster launcher, a multi-node run needs ``MASTER_ADDR`` and ``NODE_RANK`` on each
+    machine; without them every process would wait for nodes that never come."""
+    if any(os.environ.get(k) for k in _CLUSTER_ENV):
+        return
+    missing = [k for k in ("MASTER_ADDR", "NODE_RANK") if not os.environ.get(k)]
+    if missing:
+        raise InputError(
+            f"--num-nodes {num_nodes}: set {' and '.join(missing)} (and MASTER_PORT) on each machine, "
+            "e.g. MASTER_ADDR=head NODE_RANK=0 on the first, or launch with SLURM / torchrun; "
+            "on one machine use --devices instead")
 
 
 def _common_grid(stores: Sequence[Path]) -> BevGrid:
@@ -619,12 +589,23 @@ def _common_grid(stores: Sequence[Path]) -> BevGrid:
     return grids[0]
 
 
-def _check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid) -> int:
-    """The step of checkpoint ``path`` after checking it was written by the same configuration
-    (all but ``max_steps`` and the logging / checkpoint / validation cadence may differ)."""
+def _check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid, stores: Sequence[Path] = ()) -> int:
+    """The step of checkpoint ``path`` after checking it was written by the same configuration on
+    the same stores (all but ``max_steps``, the logging / checkpoint / validation cadence and the
+    precision may differ; a changed precision is logged)."""
     ckpt = _load(path)
     hp = ckpt["hyper_parameters"]
-    free = {"max_steps", "val_every_steps", "val_max_batches", "ckpt_every_steps", "log_every_steps", "num_workers"}
+    free = {"max_steps", "val_every_steps", "val_max_batches", "ckpt_every_steps", "log_every_steps", "num_workers",
+            "precision"}
+    before = hp["train"]["train"].get("precision")
+    if before is not None and before != cfg.precision:
+        log.warning("%s was trained in precision %s; it continues in %s", path, before, cfg.precision)
+    trained_on = hp.get("data")
+    if trained_on is not None and stores:
+        now = [str(Path(p).resolve()) for p in stores]
+        if sorted(trained_on) != sorted(now):
+            raise InputError(f"{path}: cannot resume on other data (trained on {trained_on}, now {now}); "
+                             "use the same --data or another --out")
     old, new = hp["train"], cfg.sections()
     diffs = []
     for section in ("model", "loss", "train"):
@@ -659,6 +640,16 @@ class LoadedModel:
     parameter_count: int
     grid: dict[str, Any] = dataclasses.field(default_factory=dict)
     """The training stores' grid (:class:`dbff.grid.BevGrid` fields)."""
+
+
+def grid_mismatch(trained: dict[str, Any], grid: dict[str, Any]) -> str | None:
+    """What differs between a checkpoint's training grid and a store's (None: nothing). A model
+    runs on any grid, but a different cell size shows it a world at another scale."""
+    diffs = [f"{k} {trained[k]} -> {v}" for k, v in grid.items() if k in trained and trained[k] != v]
+    if not diffs:
+        return None
+    scale = " (another cell size: the model sees the world at another scale)" if any(d.startswith("res_m") for d in diffs) else ""
+    return f"trained on another grid: {', '.join(diffs)}{scale}"
 
 
 def _load(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -32,7 +32,7 @@ train:
   max_steps: 60
   batch_size: 2
   crop: [strip, 128]
-  precision: bf16-mixed
+  precision: auto   # bf16 autocast where the CPU or GPU computes bf16 natively, else fp32
   val_every_steps: 0
   val_max_batches: 2
   num_workers: 0

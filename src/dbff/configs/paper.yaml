@@ -29,4 +29,4 @@ train:
   lr_d: 2.0e-4
   val_every_steps: 1000
   ckpt_every_steps: 2000
-  precision: bf16-mixed
+  precision: auto   # bf16 autocast where the CPU or GPU computes bf16 natively, else fp32

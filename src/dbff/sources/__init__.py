@@ -22,6 +22,8 @@ class Source:
     description: str
     module: str
     """Module holding ``guess(path)`` and ``open_run(path, **options)``; imported on use."""
+    config: str | None = None
+    """``module:Class`` of the options dataclass (the reader's preset section), checked up front."""
 
     def _mod(self):
         return importlib.import_module(self.module)
@@ -36,9 +38,9 @@ class Source:
 _REGISTRY: dict[str, Source] = {}
 
 
-def register(name: str, description: str, module: str) -> None:
-    """Register a reader module under ``name``."""
-    _REGISTRY[name] = Source(name, description, module)
+def register(name: str, description: str, module: str, config: str | None = None) -> None:
+    """Register a reader module under ``name`` (``config``: its options class, ``module:Class``)."""
+    _REGISTRY[name] = Source(name, description, module, config)
 
 
 def sources() -> dict[str, Source]:
@@ -77,7 +79,11 @@ def open_run(path: str | Path, source: str | None = None, **options) -> Run:
 
 
 register("sim", "dbff's built-in off-road world (a folder written by `dbff simulate`)", "dbff.sources.sim.reader")
-register("tartandrive", "TartanDrive 2.0 processed run folder (kitti/all_topics/<run>/)", "dbff.sources.tartandrive")
-register("kitti", "KITTI odometry sequence folder (sequences/NN/ with velodyne/, calib.txt, times.txt)", "dbff.sources.kitti")
-register("folder", "plain folder: poses.txt/.csv + clouds/ with .npy/.ply/.pcd per frame", "dbff.sources.folder")
-register("rosbag", "ROS log: a .bag, a folder of .bag files, a ROS2 bag folder, a .mcap or .db3 (pip install 'dbff[ros]')", "dbff.sources.rosbag")
+register("tartandrive", "TartanDrive 2.0 processed run folder (kitti/all_topics/<run>/)", "dbff.sources.tartandrive",
+         "dbff.sources.tartandrive:TartanDriveConfig")
+register("kitti", "KITTI odometry sequence folder (sequences/NN/ with velodyne/, calib.txt, times.txt)",
+         "dbff.sources.kitti", "dbff.sources.kitti:KittiConfig")
+register("folder", "plain folder: poses.txt/.csv + clouds/ with .npy/.ply/.pcd per frame", "dbff.sources.folder",
+         "dbff.sources.folder:FolderConfig")
+register("rosbag", "ROS log: a .bag, a folder of .bag files, a ROS2 bag folder, a .mcap or .db3 (pip install 'dbff[ros]')",
+         "dbff.sources.rosbag", "dbff.sources.rosbag:RosbagConfig")

@@ -12,6 +12,7 @@ Pieces (each deterministic from ``SimConfig.seed``):
   travel and wheel speed (50 Hz), 10 Hz true poses and drifted odometry;
 * :mod:`.render`, :mod:`.stereo`, :mod:`.lidar`: z-buffer splatting of terrain samples into the
   stereo image, the VLP-32C range images (per-point firing times) and the Livox rosette;
+* :mod:`.simulator`: :func:`simulate`, which drives them all and writes a run;
 * :mod:`.writer`, :mod:`.reader`: the run folder.
 
 Frames. Vehicle: x forward, y left, z up, origin on the ground under the vehicle centre at static
@@ -24,6 +25,14 @@ odometry and ``Run.true_poses`` the truth.
 """
 
 from dbff.sources.sim.config import SimConfig
-from dbff.sources.sim.simulate import simulate
 
 __all__ = ["SimConfig", "simulate"]
+
+
+def __getattr__(name: str):
+    # The simulator imports torch; its config must load without it (dbff.settings).
+    if name == "simulate":
+        from dbff.sources.sim.simulator import simulate
+
+        return simulate
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -78,10 +78,17 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
     """Simulate a run and write it to the folder ``out`` atomically (built next to it, then
     renamed); refuses an existing ``out`` unless ``overwrite``. Sensor frames render in
     ``workers`` processes (default: min(2, CPU count)); the result does not depend on it."""
+    from dbff.sources.sim.reader import guess
+
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out}: already exists; choose another --out or pass --overwrite")
+    if out.exists():
+        if not overwrite:
+            raise InputError(f"{out}: already exists; choose another --out or pass --overwrite")
+        if not guess(out):
+            raise InputError(f"{out}: exists and is not a run folder written by `dbff simulate`; --overwrite "
+                             "replaces only run folders (remove it yourself or choose another --out)")
     out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale(out)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -110,6 +117,29 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
         torch.set_num_threads(threads)
     log.info("wrote %s in %.1f s", out, time.perf_counter() - t_start)
     return out
+
+
+def _remove_stale(out: Path) -> None:
+    """Delete the temporary folders (``.<name>.tmp-<pid>``, ``.<name>.old-<pid>``) that a killed
+    ``simulate`` of ``out`` left behind; a folder whose process is still alive is left alone."""
+    for p in out.parent.glob(f".{out.name}.*-*"):
+        kind, _, pid = p.name[len(out.name) + 2:].partition("-")
+        if kind not in ("tmp", "old") or not pid.isdigit() or not p.is_dir() or _alive(int(pid)):
+            continue
+        log.info("removing %s, left by an interrupted simulation", p)
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # a folder of this very process can only be left from an earlier call
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's live process
+    return True
 
 
 class _FrameRenderer:
