@@ -137,6 +137,7 @@ class BevPairDataset(Dataset):
             keep = [store.run_names.index(r) for r in runs]
             run_index = np.asarray(store.group["meta/run_index"][:])
             slots = slots[np.isin(run_index[slots], keep)]
+        store.check_chunks(slots)  # a damaged sample is named now, not read as zeros later
         self.slots = slots
         self._store: DatasetStore | None = None
         self._pid: int | None = None

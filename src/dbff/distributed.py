@@ -152,6 +152,7 @@ class _TaskResult:
 
     written: int = 0
     points_mapped: int = 0
+    label_cells_observed: int = 0
     frames_skipped: set[tuple[int, int]] = field(default_factory=set)
     nonfinite: dict[tuple[int, int], int] = field(default_factory=dict)
     reloads: int = 0
@@ -209,6 +210,7 @@ def _generate_task(
             store.write_sample(sample_record(sample, maps, run))
             res.written += 1
             res.points_mapped += maps.n_points
+            res.label_cells_observed += int((maps.label.mask_stereo | maps.label.mask_lidar).sum())
         res.sample = None
     except Exception as exc:  # reported with its run and sample; the other tasks go on
         res.error, res.traceback = _error(exc), traceback.format_exc()
@@ -388,6 +390,7 @@ def generate_distributed(
                             continue
                         summary.written += res.written
                         summary.points_mapped += res.points_mapped
+                        summary.label_cells_observed += res.label_cells_observed
                         skipped[k] |= res.frames_skipped
                         nonfinite[k].update(res.nonfinite)
                         reloads[k] += res.reloads
@@ -421,6 +424,10 @@ def generate_distributed(
             )
     for f in failures:
         log.error("%s", f.describe())
+    if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
+        raise InputError(
+            f"{', '.join(names)}: every one of the {summary.written} samples is empty: no point landed in any map; "
+            "check that the clouds hold finite points and the extrinsics put them around the vehicle")
     summary.elapsed_s = time.perf_counter() - t_start
     if summary.elapsed_s > 0:
         summary.pairs_per_s = summary.written / summary.elapsed_s

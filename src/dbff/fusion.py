@@ -170,6 +170,9 @@ class GenerateSummary:
     """NaN/inf points in the registered frames (passed to the mapper, which drops them)."""
     points_mapped: int = 0
     """Points handed to the mapper, input and label maps together."""
+    label_cells_observed: int = 0
+    """Cells of the written label maps that some point landed in (0 for every sample: the clouds
+    are empty, non-finite or outside every map, which :func:`generate` reports as an error)."""
     elapsed_s: float = 0.0
     """Wall time (s) of the whole call (planning, mapping, writing)."""
     pairs_per_s: float = 0.0
@@ -706,8 +709,14 @@ def generate(
             store.write_sample(sample_record(sample, maps, runs[sample.run_index]))
             summary.written += 1
             summary.points_mapped += maps.n_points
+            summary.label_cells_observed += int((maps.label.mask_stereo | maps.label.mask_lidar).sum())
             bar.advance(task)
     close(builder)
+    if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
+        raise InputError(
+            f"{', '.join(r.name for r in runs)}: every one of the {summary.written} samples is empty: no point landed in "
+            f"any map ({summary.points_mapped} points mapped, {summary.points_nonfinite} of the frames' points NaN or "
+            "infinite); check that the clouds hold finite points and the extrinsics put them around the vehicle")
     summary.elapsed_s = time.perf_counter() - t_start
     if summary.elapsed_s > 0:
         summary.pairs_per_s = summary.written / summary.elapsed_s

@@ -45,6 +45,7 @@ def read_sample(store, slot: int) -> dict[str, dict[str, np.ndarray]]:
         done = store.complete_indices()
         hint = f"complete samples: {done[:10].tolist()}{' ...' if len(done) > 10 else ''}" if len(done) else "none is complete yet"
         raise InputError(f"{store.path}: sample {slot} is not complete ({hint}); rerun `dbff generate` to finish it")
+    store.check_chunks([slot])
     maps = {s: _as_map(store.read_layers(s, slot)) for s in ("input", "label")}
     if store.with_truth:
         maps["truth"] = _as_map(store.read_layers("truth", slot))

@@ -20,12 +20,17 @@ sample's run is ``runs[meta/run_index]``), a fingerprint of the sample plan, the
 the format version. The effective config is also written as YAML inside the store folder,
 ``<store>/config.yaml``, so it travels with the data.
 
-Chunks (flat file names, ``<array>/c.<i>.<j>...``): one sample per chunk along N, so separate writers (zarr 3 has no synchronizers) never
-share a chunk; map layers are chunked by ``rows_per_chunk`` lateral rows x the full forward width,
-so a strip (all 30 m forward, a few metres lateral) reads only a few chunks. Completeness is the
-``complete`` flag, never chunk existence (empty chunks are not written). Chunk files are written
+Chunks (flat file names, ``<array>/c.<i>.<j>...``): one sample per chunk along N, so separate
+writers (zarr 3 has no synchronizers) never share a chunk; map layers are chunked by
+``rows_per_chunk`` lateral rows x the full forward width, so a strip (all 30 m forward, a few
+metres lateral) reads only a few chunks. Completeness is the ``complete`` flag, written last.
+Every chunk of a sample is written, even one that holds only the fill value (root attribute
+``every_chunk_written``), so a missing chunk file of a complete sample means damage, never "all
+zeros": on a local store, readers (:meth:`DatasetStore.check_chunks`) refuse such samples by name
+and ``dbff generate`` rewrites them (:meth:`DatasetStore.repair`). Chunk files are written
 atomically by zarr (temporary file + rename), so a killed writer leaves no torn chunk; a sample
-without its flag is rewritten in full on the next run.
+without its flag is rewritten in full on the next run. A chunk that cannot be decoded is reported
+with its store, sample and array.
 
 Paths: a local folder, a ``file://`` URL (taken as the local folder), or any other fsspec URL
 (``s3://bucket/data.zarr``, ``gs://...``, ``memory://...``) when fsspec and the backend for that
@@ -310,7 +315,11 @@ class DatasetStore:
         """One array by path (e.g. ``input/rgb``), opened once per store object."""
         a = self._arrays.get(name)
         if a is None:
-            a = self._arrays[name] = self.group[name]
+            a = self.group[name]
+            if self.attrs.get("every_chunk_written"):
+                # Runtime setting, not stored in the array's metadata: set it on every open.
+                a = a.with_config({"write_empty_chunks": True})
+            self._arrays[name] = a
         return a
 
     # ------------------------------------------------------------------------------ create / open
@@ -351,7 +360,9 @@ class DatasetStore:
         H, W = grid.shape
         rows = min(store_cfg.rows_per_chunk, H)
         root = zarr.open_group(str(path), mode="w", zarr_format=3)
-        cfg = {"write_empty_chunks": False}
+        # Chunks equal to the fill value are written too: a missing chunk file then always means a
+        # damaged store (see the module docstring); they compress to a few bytes.
+        cfg = {"write_empty_chunks": True}
         # Flat chunk names ("c.12.0.0") rather than nested folders: one folder per array instead of
         # one per sample and row block; creating and deleting them dominated small writes.
         keys = {"name": "default", "separator": "."}
@@ -382,6 +393,7 @@ class DatasetStore:
             "n_samples": n,
             "with_truth": bool(with_truth),
             "plan_sha256": plan_fingerprint(plan),
+            "every_chunk_written": True,
         }
         root.attrs.update(attrs)
         # Only the config sections, so the file doubles as a preset (``--preset <store>/config.yaml``);
@@ -411,7 +423,13 @@ class DatasetStore:
                 f"{path}: not a complete dbff dataset store (format_version "
                 f"{attrs.get('format_version')!r}, expected {FORMAT_VERSION})"
             )
-        return cls(path, group)
+        store = cls(path, group)
+        where = _where(path)
+        missing = [n for n in store.array_names() if not where.has(f"{n}/zarr.json")]
+        if missing:
+            raise InputError(f"{path}: damaged store: array {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''} "
+                             "is missing; regenerate it (`dbff generate ... --overwrite`)")
+        return store
 
     @classmethod
     def open_or_create(
@@ -459,6 +477,7 @@ class DatasetStore:
                 "pass overwrite=True (--overwrite) to replace it, or write to another path"
             )
         store.remove_partials()
+        store.repair()
         return store
 
     def remove_partials(self) -> int:
@@ -517,13 +536,69 @@ class DatasetStore:
         layers = TRUTH_LAYERS if section == "truth" else MAP_LAYERS
         out = {}
         for name, (_, ch) in layers.items():
-            a = self.array(f"{section}/{name}")
-            out[name] = a[slot, :, rows, cols] if ch else a[slot, rows, cols]
+            out[name] = self._read(f"{section}/{name}", (slot, slice(None), rows, cols) if ch else (slot, rows, cols), slot)
         return out
 
     def read_meta(self, slot: int | slice | np.ndarray = slice(None)) -> dict[str, np.ndarray]:
         """Metadata arrays (all samples by default)."""
-        return {name: self.array(f"meta/{name}")[slot] for name in META}
+        return {name: self._read(f"meta/{name}", slot, slot) for name in META}
+
+    def _read(self, name: str, selection: Any, slot: Any) -> np.ndarray:
+        """``array(name)[selection]``; a chunk that cannot be read names the store, sample and array."""
+        try:
+            return self.array(name)[selection]
+        except Exception as exc:  # zarr and the codecs raise many types for a damaged chunk
+            which = f"sample {slot}" if isinstance(slot, (int, np.integer)) else "samples"
+            raise InputError(f"{self.path}: {which}: cannot read {name} ({type(exc).__name__}: {exc}); the store "
+                             "is damaged: regenerate it (`dbff generate ... --overwrite`)") from exc
+
+    # ---------------------------------------------------------------------------------- damage
+
+    def missing_chunks(self, slots: Sequence[int] | np.ndarray | None = None) -> dict[int, list[str]]:
+        """Chunk files (``<array>/c.<slot>...``) that samples ``slots`` (default: every complete one)
+        should have and lack. Only a local store written with every chunk (the
+        ``every_chunk_written`` attribute) can tell; elsewhere this is always empty."""
+        if not isinstance(self.path, Path) or not self.attrs.get("every_chunk_written"):
+            return {}
+        slots = self.complete_indices() if slots is None else np.asarray(slots, dtype=np.int64)
+        missing: dict[int, list[str]] = {}
+        for name in self.array_names():
+            a = self.array(name)
+            try:
+                present = {e.name for e in os.scandir(self.path / name)}
+            except FileNotFoundError:
+                present = set()
+            per_sample = [range((n + c - 1) // c) for n, c in zip(a.shape[1:], a.chunks[1:])]
+            tails = [".".join(str(i) for i in idx) for idx in np.ndindex(*[len(r) for r in per_sample])] if per_sample else [""]
+            for slot in slots.tolist():
+                for tail in tails:
+                    key = f"c.{slot}.{tail}" if tail else f"c.{slot}"
+                    if key not in present:
+                        missing.setdefault(int(slot), []).append(f"{name}/{key}")
+        return missing
+
+    def check_chunks(self, slots: Sequence[int] | np.ndarray | None = None) -> None:
+        """Raise a one-line :class:`InputError` naming the first damaged sample among ``slots``."""
+        missing = self.missing_chunks(slots)
+        if missing:
+            slot = min(missing)
+            files = missing[slot]
+            more = f" and {len(files) - 1} more" if len(files) > 1 else ""
+            others = f"; {len(missing) - 1} other sample(s) too" if len(missing) > 1 else ""
+            raise InputError(f"{self.path}: damaged store: sample {slot} lacks chunk file {files[0]}{more}{others}; "
+                             "rerun `dbff generate` with the same arguments to repair it")
+
+    def repair(self) -> list[int]:
+        """Mark complete samples with missing chunk files incomplete, so generation rewrites them;
+        returns their slots."""
+        bad = sorted(self.missing_chunks())
+        if bad:
+            log.warning("%s: %d complete sample(s) lack chunk files (e.g. %s); they will be generated again",
+                        self.path, len(bad), self.missing_chunks([bad[0]])[bad[0]][0])
+            complete = self.array("complete")
+            for slot in bad:
+                complete[slot] = False
+        return bad
 
     def array_names(self) -> list[str]:
         """Paths of every array in the store (e.g. ``input/rgb``), sorted."""

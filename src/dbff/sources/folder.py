@@ -3,8 +3,9 @@
 Layout::
 
     <run>/poses.txt  or  poses.csv     rows "t x y z qx qy qz qw" (s, m, quaternion), T_world_vehicle;
-                                       whitespace (.txt) or comma (.csv) separated, '#' comments and
-                                       one header row allowed
+                                       separated by white space, commas or semicolons; '#' comments;
+                                       one header row allowed, which may name the columns in another
+                                       order (e.g. "t,x,y,z,qw,qx,qy,qz")
     <run>/clouds/<frame>.npy|.ply|.pcd one stream named "clouds", or
     <run>/clouds/<stream>/<frame>.*    one stream per subfolder (e.g. stereo/, lidar/)
     <cloud folder>/timestamps.txt      optional: one stamp (s) per file, files in name order; without
@@ -263,27 +264,60 @@ def _stamp_from_name(path: Path) -> float:
     )
 
 
+_POSE_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
+_COLUMN_ALIASES = {"time": "t", "timestamp": "t", "stamp": "t", "time_s": "t", "t_s": "t"}
+
+
 def read_poses_file(path: Path, max_gap_s: float) -> Trajectory:
-    """A trajectory from a ``t x y z qx qy qz qw`` table (``.csv`` comma, else whitespace separated)."""
-    rows = []
-    sep = "," if path.suffix == ".csv" else None
+    """A trajectory from a ``t x y z qx qy qz qw`` table, separated by commas, semicolons or white
+    space. A header row naming the columns (``t,x,y,z,qw,qx,qy,qz``, any order) sets their order;
+    without one it is ``t x y z qx qy qz qw``. Quaternions must be unit length, and a vehicle
+    upside down (its z axis pointing down: typically quaternions in w x y z order read as x y z w)
+    is refused."""
+    rows: list[list[float]] = []
+    linenos: list[int] = []
+    order = list(range(8))
     for lineno, line in enumerate(path.read_text().splitlines(), start=1):
         text = line.split("#", 1)[0].strip()
         if not text:
+            if not rows and line.strip().startswith("#"):
+                order = _header_order(line.strip().lstrip("#"), order)
             continue
-        parts = [p for p in text.split(sep) if p.strip()] if sep else text.split()
+        parts = [p for p in re.split(r"[,;\s]+", text) if p]
         try:
             vals = [float(p) for p in parts]
         except ValueError:
             if not rows:
-                continue  # a header row
+                order = _header_order(text, order)  # a header row
+                continue
             raise InputError(f"{path}:{lineno}: not a row of numbers: {line.strip()!r}") from None
         if len(vals) != 8:
             raise InputError(f"{path}:{lineno}: expected 8 values (t x y z qx qy qz qw), got {len(vals)}")
-        rows.append(vals)
+        rows.append([vals[i] for i in order])
+        linenos.append(lineno)
     if not rows:
-        raise InputError(f"{path}: no poses")
-    return Trajectory.from_array(np.array(rows), max_gap_s=max_gap_s, name=str(path))
+        raise InputError(f"{path}: no poses (expected rows of 8 numbers: t x y z qx qy qz qw)")
+    arr = np.array(rows)
+    norm = np.linalg.norm(arr[:, 4:8], axis=1)
+    bad = np.flatnonzero(~(np.abs(norm - 1.0) < 1e-2))
+    if bad.size:
+        raise InputError(f"{path}:{linenos[bad[0]]}: quaternion has norm {norm[bad[0]]:.4g}, expected 1 "
+                         f"({bad.size} such rows)")
+    qx, qy, qz, qw = (arr[:, 4 + i] / norm for i in range(4))
+    up_z = 1.0 - 2.0 * (qx * qx + qy * qy)  # world z of the vehicle's z axis
+    if np.median(up_z) < 0:
+        raise InputError(f"{path}: the vehicle is upside down in most poses (its z axis points down); the "
+                         "quaternion columns are probably in w x y z order: this reader expects "
+                         "t x y z qx qy qz qw, or a header row naming the columns (e.g. t,x,y,z,qw,qx,qy,qz)")
+    return Trajectory.from_array(arr, max_gap_s=max_gap_s, name=str(path))
+
+
+def _header_order(text: str, default: list[int]) -> list[int]:
+    """Column order from a header naming all eight pose columns; ``default`` otherwise."""
+    names = [_COLUMN_ALIASES.get(n.lower(), n.lower()) for n in re.split(r"[,;\s]+", text.strip()) if n]
+    if sorted(names) != sorted(_POSE_COLUMNS):
+        return default
+    return [names.index(c) for c in _POSE_COLUMNS]
 
 
 class _Loader:

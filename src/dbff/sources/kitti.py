@@ -105,6 +105,13 @@ def read_poses(path: Path) -> np.ndarray:
     T = np.zeros((rows.shape[0], 4, 4))
     T[:, :3, :] = rows.reshape(-1, 3, 4)
     T[:, 3, 3] = 1.0
+    R = T[:, :3, :3]
+    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero(~(err < 1e-3) | ~(np.linalg.det(R) > 0))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"{path}:{i + 1}: the 3x3 part of the pose is not a rotation (|R^T R - I| = {err[i]:.2g}, "
+                         f"det {np.linalg.det(R[i]):.3g}); {bad.size} such rows")
     return T
 
 
