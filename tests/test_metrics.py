@@ -169,6 +169,20 @@ def _frechet(f1: np.ndarray, f2: np.ndarray) -> float:
     return float(((mu1 - mu2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean))
 
 
+@pytest.mark.parametrize("n1, n2, d", [(6, 9, 40), (50, 40, 8), (3, 3, 3)])
+def test_frechet_distance_matches_the_matrix_square_root(n1, n2, d):
+    """Both branches (nuclear norm of A B^T with fewer samples than dimensions, eigenvalues of
+    S1 S2 with more) against scipy's sqrtm of the covariance product."""
+    from dbff.metrics import frechet_distance
+
+    g = np.random.default_rng(n1 + d)
+    f1 = g.normal(size=(n1, d)) * g.uniform(0.1, 2.0, d)
+    f2 = g.normal(size=(n2, d)) + 0.3
+    got = frechet_distance(torch.from_numpy(f1), torch.from_numpy(f2))
+    assert got == pytest.approx(_frechet(f1, f2), rel=1e-6, abs=1e-9)
+    assert frechet_distance(torch.from_numpy(f1), torch.from_numpy(f1)) == pytest.approx(0.0, abs=1e-9)
+
+
 class FirstFeatures(torch.nn.Module):
     """The first ``k`` of the module's pool features: a 2048 x 2048 eigen-decomposition takes
     minutes on a loaded 2-core machine, 64 x 64 none (the full size runs in the slow test)."""

@@ -195,7 +195,7 @@ class FidInceptionV3(nn.Module):
     """
 
     num_features = NUM_FEATURES
-    """Read by torchmetrics' ``FrechetInceptionDistance`` instead of probing with a dummy image."""
+    """Width of the pool features (2048)."""
 
     def __init__(self, resize_to: int | None = INPUT_SIZE) -> None:
         super().__init__()

@@ -17,7 +17,7 @@ true terrain of simulated runs, cells with a finite true height).
   enter every local window with the same value on both sides. The map is averaged over channels,
   then over scored cells at least :data:`SSIM_BORDER` cells from the map edge (as scikit-image
   crops its mean, so an unmasked map gives exactly skimage's number), pooled over the dataset.
-- FID: torchmetrics' ``FrechetInceptionDistance`` with :class:`dbff.inception.FidInceptionV3` on
+- FID: :func:`frechet_distance` of :class:`dbff.inception.FidInceptionV3` features on
   square tiles (:func:`tile_origins`: the fewest ``tile`` x ``tile`` windows covering the map,
   evenly spaced) whose target-observed fraction is at least ``min_observed``; the same tiles are
   cut from the target (real) and the prediction (fake), both with the target's unobserved cells
@@ -203,52 +203,75 @@ def cut_tiles(img01: torch.Tensor, observed: torch.Tensor, tiles: list[tuple[int
     return torch.stack([filled[b, :, r:r + s, c:c + s] for b, r, c, s in tiles])
 
 
+def frechet_distance(real: torch.Tensor, fake: torch.Tensor) -> float:
+    """The Frechet distance of two feature sets ``(n1, d)`` and ``(n2, d)`` (their Gaussians:
+    sample means and covariances with ``n - 1``), computed in float64.
+
+    ``|mu1 - mu2|^2 + tr S1 + tr S2 - 2 tr sqrt(S1 S2)``. With ``A``, ``B`` the centred features over
+    ``sqrt(n - 1)`` (``S1 = A^T A``, ``S2 = B^T B``), the non-zero eigenvalues of ``S1 S2`` are the
+    squared singular values of the ``n1 x n2`` matrix ``A B^T``, so ``tr sqrt(S1 S2)`` is its
+    nuclear norm: exact, and for the few hundred tiles of an evaluation far cheaper than the
+    eigenvalues of a 2048 x 2048 product (about 4 s each on 2 cores). With more samples than
+    dimensions the ``d x d`` form is the smaller one and is used instead."""
+    x, y = real.double(), fake.double()
+    n1, n2 = x.shape[0], y.shape[0]
+    if n1 < 2 or n2 < 2:
+        raise ValueError(f"Frechet distance needs at least 2 samples per set, got {n1} and {n2}")
+    mu1, mu2 = x.mean(0), y.mean(0)
+    a = (x - mu1) / math.sqrt(n1 - 1)
+    b = (y - mu2) / math.sqrt(n2 - 1)
+    d = x.shape[1]
+    if n1 * n2 <= d * d:
+        cross = torch.linalg.matrix_norm(a @ b.T, ord="nuc")
+    else:
+        cross = torch.linalg.eigvals((a.T @ a) @ (b.T @ b)).sqrt().real.sum()
+    return float((mu1 - mu2).square().sum() + a.square().sum() + b.square().sum() - 2 * cross)
+
+
 class FidSet(nn.Module):
-    """FIDs of several predictors against one real set, with torchmetrics underneath.
+    """FIDs of several predictors against one real set.
 
-    Each predictor has its own ``FrechetInceptionDistance``; the real tiles are fed once to a
-    reference metric whose real-feature sums are given to every predictor's metric at
-    :meth:`compute` (they would all see the same real tiles anyway). ``extractor`` is shared.
+    The real tiles go through ``extractor`` once; each predictor's tiles once per predictor; the
+    features (``(n, d)`` per set, float64) are kept and :func:`frechet_distance` compares them.
     """
-
-    _REAL_STATES = ("real_features_sum", "real_features_cov_sum", "real_features_num_samples")
 
     def __init__(self, extractor: nn.Module, names: Sequence[str], batch: int = 8) -> None:
         super().__init__()
-        from torchmetrics.image.fid import FrechetInceptionDistance
-
         self.batch = int(batch)
-        self.reference = FrechetInceptionDistance(feature=extractor, reset_real_features=False)
-        self.fakes = nn.ModuleDict({n: FrechetInceptionDistance(feature=extractor) for n in names})
+        self.extractor = extractor
+        self.names = list(names)
+        self._real: list[torch.Tensor] = []
+        self._fake: dict[str, list[torch.Tensor]] = {n: [] for n in self.names}
 
-    def _feed(self, metric, tiles: torch.Tensor, real: bool) -> None:
-        for i in range(0, tiles.shape[0], self.batch):
-            metric.update(tiles[i:i + self.batch], real=real)
+    @torch.no_grad()
+    def _features(self, tiles: torch.Tensor) -> list[torch.Tensor]:
+        return [self.extractor(tiles[i:i + self.batch]).reshape(min(self.batch, tiles.shape[0] - i), -1).double().cpu()
+                for i in range(0, tiles.shape[0], self.batch)]
 
     def update_real(self, tiles: torch.Tensor) -> None:
         """Real (target) tiles ``(N, 3, s, s)`` in [0, 1]."""
         if tiles.shape[0]:
-            self._feed(self.reference, tiles, real=True)
+            self._real += self._features(tiles)
 
     def update_fake(self, name: str, tiles: torch.Tensor) -> None:
         """Predicted tiles of predictor ``name``, cut at the same places as the real ones."""
         if tiles.shape[0]:
-            self._feed(self.fakes[name], tiles, real=False)
+            self._fake[name] += self._features(tiles)
 
     @property
     def n_real(self) -> int:
-        return int(self.reference.real_features_num_samples)
+        return sum(int(f.shape[0]) for f in self._real)
 
     def compute(self) -> dict[str, float]:
         """FID per predictor; NaN (with a warning) where fewer than two tiles were kept."""
         out = {}
-        for name, metric in self.fakes.items():
-            if self.n_real < 2 or int(metric.fake_features_num_samples) < 2:
+        real = torch.cat(self._real) if self._real else None
+        for name in self.names:
+            n_fake = sum(int(f.shape[0]) for f in self._fake[name])
+            if self.n_real < 2 or n_fake < 2:
                 log.warning("FID %s: %d real / %d predicted tiles; at least 2 of each are needed, reporting NaN",
-                            name, self.n_real, int(metric.fake_features_num_samples))
+                            name, self.n_real, n_fake)
                 out[name] = math.nan
                 continue
-            for state in self._REAL_STATES:
-                setattr(metric, state, getattr(self.reference, state).clone())
-            out[name] = float(metric.compute())
+            out[name] = frechet_distance(real, torch.cat(self._fake[name]))
         return out
