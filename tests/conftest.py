@@ -52,3 +52,28 @@ def tiny_store(tmp_path_factory, tiny_preset, tiny_run) -> Path:
     res = run_dbff("generate", tiny_run, "--preset", tiny_preset, "--out", out)
     assert res.returncode == 0, res.stderr
     return out
+
+
+TINY_TRAIN = """
+model: {base_channels: 4}
+loss: {warmup_steps: 1, perceptual: feature-matching}
+train: {max_steps: 2, batch_size: 1, crop: [strip, 32], num_workers: 0, val_every_steps: 0, val_max_batches: 1,
+        ckpt_every_steps: 100, log_every_steps: 1}
+"""
+
+
+@pytest.fixture(scope="session")
+def tiny_train_preset(tmp_path_factory, tiny_preset) -> Path:
+    """The tiny world's preset plus a two-step training of base-4 models."""
+    preset = tmp_path_factory.mktemp("train") / "train.yaml"
+    preset.write_text(tiny_preset.read_text() + TINY_TRAIN)
+    return preset
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tiny_train_preset, tiny_store) -> Path:
+    """A UNet trained for two steps on the tiny store, by `dbff train`."""
+    out = tiny_train_preset.parent / "unet"
+    res = run_dbff("train", "--model", "unet", "--data", tiny_store, "--out", out, "--preset", tiny_train_preset)
+    assert res.returncode == 0, res.stderr
+    return out / "last.ckpt"

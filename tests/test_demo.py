@@ -4,11 +4,14 @@ nothing, and the report rendered in headless Chromium with every picture loaded.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 
 import pytest
+import yaml
 
-from conftest import TINY_PRESET, run_dbff
+from conftest import TINY_PRESET
 from test_report import render_in_chromium
 
 TINY_DEMO = TINY_PRESET + """\
@@ -26,14 +29,21 @@ STAGES = ["simulate", "generate", "train unet", "train unet-e2", "train bayes-un
           "cost labels", "costmap", "cluster", "report"]
 
 
+def dbff_in(cwd, *args, timeout: float = 900) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dbff", *map(str, args)], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout)
+
+
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
+    """The README's main command on the tiny world, from a working directory where the output
+    folder is named like a preset (``demo``), as a user running it twice would have it."""
     root = tmp_path_factory.mktemp("demo")
     preset = root / "tiny_demo.yaml"
     preset.write_text(TINY_DEMO)
-    res = run_dbff("demo", "--preset", preset, "--out", root / "out")
+    res = dbff_in(root, "demo", "--preset", preset.name, "--out", "demo")
     assert res.returncode == 0, res.stderr[-3000:]
-    return root / "out", preset, res
+    return root / "demo", preset, res
 
 
 @pytest.mark.slow
@@ -58,23 +68,35 @@ def test_demo_writes_every_stage_and_the_report(demo_run):
         assert f"| {row} |" in table2, row
     page = (out / "report" / "index.html").read_text()
     assert "was not run" not in page  # every part of the pipeline is in the report
+    # The precision the hardware chose, named in the log, the run's config and the report.
+    from dbff.hardware import resolve_precision
+
+    chosen = resolve_precision("auto", "cpu").describe()
+    assert f"precision: {chosen}" in " ".join(res.stderr.split())
+    assert yaml.safe_load((out / "config.yaml").read_text())["precision"] == chosen
+    assert yaml.safe_load((out / "train" / "unet" / "config.yaml").read_text())["train"]["precision"] == chosen.split()[0]
+    assert f"| precision | {chosen} |" in (out / "report" / "report.md").read_text()
     for section in ("Table I", "Table II", "Stage-wise feature clustering", "density versus range", "Time per stage"):
         assert section in page, section
 
 
+def _files(root) -> dict:
+    return {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in root.rglob("*") if p.is_file()}
+
+
 @pytest.mark.slow
-def test_demo_resumes_without_redoing_work(demo_run):
+def test_demo_run_twice_resumes_in_seconds_and_rewrites_nothing(demo_run):
     out, preset, _ = demo_run
-    before = {p: p.stat().st_mtime for p in [out / "eval" / "table1.json", out / "costmap" / "mlp" / "costmap.pt",
-                                              out / "costmap" / "table2.json", out / "cluster" / "clusters.json",
-                                              out / "train" / "bayes-unet-e2" / "last.ckpt"]}
+    before = _files(out)
+    timings = (out / "timings.json").read_text()
     t0 = time.perf_counter()
-    res = run_dbff("demo", "--preset", preset, "--out", out)
+    res = dbff_in(out.parent, "demo", "--preset", preset.name, "--out", "demo")
+    elapsed = time.perf_counter() - t0
     assert res.returncode == 0, res.stderr[-3000:]
-    assert {p: p.stat().st_mtime for p in before} == before
-    stages = json.loads((out / "timings.json").read_text())["stages_s"]
-    assert stages["simulate"] < 1.0 and stages["costmap"] < 1.0 and stages["cluster"] < 1.0
-    assert time.perf_counter() - t0 < 120
+    assert _files(out) == before  # not one file written again, the timings of the real run kept
+    assert (out / "timings.json").read_text() == timings
+    assert "done before" in res.stderr
+    assert elapsed < 30, elapsed
 
 
 @pytest.mark.slow

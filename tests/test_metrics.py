@@ -183,6 +183,18 @@ def test_frechet_distance_matches_the_matrix_square_root(n1, n2, d):
     assert frechet_distance(torch.from_numpy(f1), torch.from_numpy(f1)) == pytest.approx(0.0, abs=1e-9)
 
 
+def _reference_fid(f1: np.ndarray, f2: np.ndarray) -> float:
+    """scipy's matrix square root for small feature sizes; torchmetrics' own FID formula
+    (eigenvalues of the 2048 x 2048 covariance product, seconds rather than a minute) for the
+    published width."""
+    if f1.shape[1] <= 256:
+        return _frechet(f1, f2)
+    from torchmetrics.image.fid import _compute_fid
+
+    x, y = torch.from_numpy(f1), torch.from_numpy(f2)
+    return float(_compute_fid(x.mean(0), torch.cov(x.T), y.mean(0), torch.cov(y.T)))
+
+
 class FirstFeatures(torch.nn.Module):
     """The first ``k`` of the module's pool features: a 2048 x 2048 eigen-decomposition takes
     minutes on a loaded 2-core machine, 64 x 64 none (the full size runs in the slow test)."""
@@ -210,7 +222,7 @@ def test_fidset_matches_the_frechet_formula_on_the_same_features(small_net, k):
     got = fs.compute()
     with torch.no_grad():
         fr = small_net(real).double().numpy()
-        ref = {n: _frechet(fr, small_net(fakes[n]).double().numpy()) for n in ("close", "far")}
+        ref = {n: _reference_fid(fr, small_net(fakes[n]).double().numpy()) for n in ("close", "far")}
     for n in ref:
         assert got[n] == pytest.approx(ref[n], rel=1e-3, abs=1e-6)
     assert got["close"] < got["far"]

@@ -182,9 +182,13 @@ def test_prediction_depends_only_on_proximal_columns():
 @pytest.mark.parametrize("shape", [(256, 1500), (1500, 1500)], ids=["strip", "full-map"])
 @pytest.mark.parametrize("name", model_names())
 def test_paper_grid_shapes(name, shape):
-    """Default models on a 2 cm training strip and on the full 30 m x 30 m map (bf16 inference)."""
+    """Default models on a 2 cm training strip and on the full 30 m x 30 m map, in the precision
+    dbff picks for this CPU (bf16 where it is native; emulated bf16 would take minutes here)."""
+    from dbff.hardware import resolve_precision
+
     model = create_model(name).eval()
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+    bf16 = resolve_precision("auto", "cpu").bf16
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         y = model(torch.randn(1, 6, *shape))
     assert y.shape == (1, 4, *shape) and torch.isfinite(y.float()).all()
 

@@ -5,31 +5,12 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 import torch
 
 from conftest import run_dbff
 from dbff.data import BevPairDataset
 from dbff.mapping import BevMap
 from dbff.tensors import HEIGHT_SCALE_M, model_input
-
-TINY_TRAIN = """
-model: {base_channels: 4}
-loss: {warmup_steps: 1, perceptual: feature-matching}
-train: {max_steps: 2, batch_size: 1, crop: [strip, 32], num_workers: 0, val_every_steps: 0, val_max_batches: 1,
-        ckpt_every_steps: 100, log_every_steps: 1}
-"""
-
-
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory, tiny_preset, tiny_store):
-    preset = tmp_path_factory.mktemp("train") / "train.yaml"
-    preset.write_text(tiny_preset.read_text() + TINY_TRAIN)
-    out = preset.parent / "unet"
-    res = run_dbff("train", "--model", "unet", "--data", tiny_store, "--out", out, "--preset", preset)
-    assert res.returncode == 0, res.stderr
-    return out / "last.ckpt"
-
 
 def test_completer_matches_the_model(tiny_ckpt, tiny_store):
     from dbff.predict import Completer

@@ -438,6 +438,53 @@ def test_folder_errors_and_pose_gaps(tmp_path):
         open_run(tmp_path / "e")
 
 
+def _pose_rows(n: int = 6, yaw_step: float = 0.1) -> np.ndarray:
+    """``t x y z qx qy qz qw`` of a vehicle driving level along a gentle curve."""
+    t = np.arange(n) * 0.1
+    q = Rotation.from_euler("z", yaw_step * np.arange(n)[:, None]).as_quat()
+    return np.column_stack([t, t * 2.0, t * 0.1, np.zeros(n), q])
+
+
+def test_poses_with_semicolons_named_columns_and_bad_quaternions(tmp_path):
+    from dbff.sources.folder import read_poses_file
+
+    rows = _pose_rows()
+    want = read_poses_file(_write(tmp_path / "ref.txt", rows, " "), 0.5)
+    got = read_poses_file(_write(tmp_path / "semi.csv", rows, ";"), 0.5)  # European CSV
+    np.testing.assert_allclose(got.to_array(), want.to_array())
+    # A header naming the columns in w x y z order is read in that order.
+    wxyz = rows[:, [0, 1, 2, 3, 7, 4, 5, 6]]
+    got = read_poses_file(_write(tmp_path / "wxyz.csv", wxyz, ",", header="time,x,y,z,qw,qx,qy,qz"), 0.5)
+    np.testing.assert_allclose(got.to_array(), want.to_array())
+    # Without the header, w x y z read as x y z w puts the vehicle upside down: refused.
+    with pytest.raises(InputError, match=r"wxyz_bare.csv: the vehicle is upside down.*w x y z order"):
+        read_poses_file(_write(tmp_path / "wxyz_bare.csv", wxyz, ","), 0.5)
+    bad = rows.copy()
+    bad[3, 4:] *= 2.0
+    with pytest.raises(InputError, match=r"norm.csv:4: quaternion has norm 2, expected 1"):
+        read_poses_file(_write(tmp_path / "norm.csv", bad, ","), 0.5)
+
+
+def _write(path, rows: np.ndarray, sep: str, header: str | None = None):
+    text = (header + "\n" if header else "") + "".join(sep.join(repr(float(v)) for v in r) + "\n" for r in rows)
+    path.write_text(text)
+    return path
+
+
+def test_kitti_poses_that_are_not_rotations_are_refused(tmp_path):
+    from dbff.sources.kitti import read_poses
+
+    good = "".join(f"1 0 0 {i} 0 1 0 0 0 0 1 0\n" for i in range(3))
+    (tmp_path / "ok.txt").write_text(good)
+    assert read_poses(tmp_path / "ok.txt").shape == (3, 4, 4)
+    (tmp_path / "scaled.txt").write_text(good + "2 0 0 3 0 2 0 0 0 0 2 0\n")
+    with pytest.raises(InputError, match=r"scaled.txt:4: the 3x3 part of the pose is not a rotation"):
+        read_poses(tmp_path / "scaled.txt")
+    (tmp_path / "mirror.txt").write_text("1 0 0 0 0 1 0 0 0 0 -1 0\n")
+    with pytest.raises(InputError, match=r"mirror.txt:1: .*not a rotation.*det -1"):
+        read_poses(tmp_path / "mirror.txt")
+
+
 # ------------------------------------------------------------------------------------ registry
 
 

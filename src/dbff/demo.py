@@ -43,21 +43,38 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
+class Stage:
+    """One stage of a demo run: its name and whether it found its work already done."""
+
+    name: str
+    skipped: bool = False
+
+
+@dataclass
 class Stages:
-    """Wall time of each stage, in order."""
+    """Wall time of each stage, in order, and which stages found their outputs already made."""
 
     seconds: dict[str, float] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
 
     @contextmanager
-    def __call__(self, name: str) -> Iterator[None]:
+    def __call__(self, name: str) -> Iterator[Stage]:
         log.info("[bold]demo: %s[/bold]", name, extra={"markup": True})
+        stage = Stage(name)
         t0 = time.perf_counter()
-        yield
+        yield stage
         self.seconds[name] = time.perf_counter() - t0
+        if stage.skipped:
+            self.skipped.append(name)
+            log.info("demo: %s was done before", name)
 
     @property
     def total(self) -> float:
         return sum(self.seconds.values())
+
+    @property
+    def did_work(self) -> bool:
+        return any(name not in self.skipped for name in self.seconds)
 
 
 def _simulate(args: tuple[dict, str]) -> str:
@@ -97,44 +114,50 @@ def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
     log.info("precision: %s", precision.describe())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_config(cfg.sections(), out / "config.yaml", extra={"command": "dbff demo", "precision": precision.describe()})
+    _write_if_changed(out / "config.yaml", cfg.sections(), {"command": "dbff demo", "precision": precision.describe()})
     stages = Stages()
 
     drives = {"train": (demo.train_seed, demo.train_length_m), "test": (demo.test_seed, demo.test_length_m)}
     run_dirs = {k: out / "runs" / f"sim{seed}" for k, (seed, _) in drives.items()}
-    with stages("simulate"):
+    with stages("simulate") as st:
         sim = to_dict(cfg.sim)
         todo = [({**sim, "seed": seed, "length_m": length, "name": f"sim{seed}"}, str(run_dirs[k]))
                 for k, (seed, length) in drives.items() if not (run_dirs[k] / "config.yaml").exists()]
         if todo:
             with ProcessPoolExecutor(len(todo), mp_context=mp.get_context("spawn")) as ex:
                 list(ex.map(_simulate, todo))
+        st.skipped = not todo
 
     stores = {k: out / "data" / f"{k}.zarr" for k in drives}
-    with stages("generate"):
-        for k in drives:
-            generate(open_run(run_dirs[k]), stores[k], grid=cfg.grid, mapper_cfg=cfg.mapper, fusion_cfg=cfg.fusion,
-                     store_cfg=cfg.store, progress=progress)
+    with stages("generate") as st:
+        written = [generate(open_run(run_dirs[k]), stores[k], grid=cfg.grid, mapper_cfg=cfg.mapper,
+                            fusion_cfg=cfg.fusion, store_cfg=cfg.store, progress=progress).written for k in drives]
+        st.skipped = not any(written)
 
     ckpts = []
     for name in demo.models:
-        run = out / "train" / name
-        with stages(f"train {name}"):
-            ckpts.append(train(dataclasses.replace(cfg.train, model=name), [stores["train"]], run, devices=1,
+        last = out / "train" / name / "last.ckpt"
+        with stages(f"train {name}") as st:
+            before = last.stat().st_mtime_ns if last.exists() else None
+            ckpts.append(train(dataclasses.replace(cfg.train, model=name), [stores["train"]], last.parent, devices=1,
                                accelerator="cpu", resume=True))
+            st.skipped = before is not None and last.stat().st_mtime_ns == before
 
-    with stages("evaluate"):
-        if not _fresh([out / "eval" / "table1.json"], ckpts):
+    with stages("evaluate") as st:
+        st.skipped = _fresh([out / "eval" / "table1.json"], ckpts)
+        if not st.skipped:
             evaluate(ckpts, [stores["test"]], out / "eval", cfg=cfg.evaluate, progress=progress)
 
-    with stages("predict"):
-        for name, ck in zip(demo.models, ckpts):
-            if not _fresh([out / "pred" / name / "index.json"], [ck]):
-                predict_store(ck, stores["test"], out / "pred" / name, max_samples=demo.panels, panels=demo.panels,
-                              precision=cfg.evaluate.precision, progress=progress)
+    with stages("predict") as st:
+        todo = [(name, ck) for name, ck in zip(demo.models, ckpts) if not _fresh([out / "pred" / name / "index.json"], [ck])]
+        for name, ck in todo:
+            predict_store(ck, stores["test"], out / "pred" / name, max_samples=demo.panels, panels=demo.panels,
+                          precision=cfg.evaluate.precision, progress=progress)
+        st.skipped = not todo
 
-    with stages("show"):
-        if not (out / "show" / "range_profile.json").is_file():
+    with stages("show") as st:
+        st.skipped = (out / "show" / "range_profile.json").is_file()
+        if not st.skipped:
             from dbff.show import show_store
 
             show_store(stores["test"], out / "show", max_samples=demo.show_samples, run_path=run_dirs["test"])
@@ -142,13 +165,31 @@ def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
     if demo.downstream:
         _downstream(cfg, stages, out, stores, run_dirs, dict(zip(demo.models, ckpts)), progress)
 
-    write_timings(stages, out)
-    with stages("report"):
-        from dbff.report import write_report
+    report = out / "report" / "index.html"
+    if stages.did_work or not report.is_file():
+        write_timings(stages, out)
+        with stages("report"):
+            from dbff.report import write_report
 
-        write_report(out)
-    write_timings(stages, out)
+            write_report(out)
+        write_timings(stages, out)
+    else:
+        with stages("report") as st:
+            st.skipped = True
     return stages
+
+
+def _write_if_changed(path: Path, data: dict, extra: dict) -> None:
+    """``write_config`` unless ``path`` already holds exactly that (a rerun rewrites nothing)."""
+    import yaml
+
+    want = {**extra, **data}
+    try:
+        if yaml.safe_load(path.read_text()) == yaml.safe_load(yaml.safe_dump(want, sort_keys=False)):
+            return
+    except (OSError, yaml.YAMLError):
+        pass
+    write_config(data, path, extra=extra)
 
 
 def _downstream(cfg: DbffConfig, stages: Stages, out: Path, stores: dict[str, Path], run_dirs: dict[str, Path],
@@ -161,34 +202,50 @@ def _downstream(cfg: DbffConfig, stages: Stages, out: Path, stores: dict[str, Pa
 
     demo = cfg.demo
     encoder = ckpts[demo.encoder]
-    with stages("cost labels"):
+    with stages("cost labels") as st:
         # The normalisation comes from the training drive; the held-out drive reuses it.
-        label_store(stores["train"], cfg.costs, runs=[run_dirs["train"]], progress=progress)
-        label_store(stores["test"], cfg.costs, stats=stores["train"], runs=[run_dirs["test"]], progress=progress)
+        written = [label_store(stores["train"], cfg.costs, runs=[run_dirs["train"]], progress=progress).written,
+                   label_store(stores["test"], cfg.costs, stats=stores["train"], runs=[run_dirs["test"]],
+                               progress=progress).written]
+        st.skipped = not any(written)
     mlp = out / "costmap" / "mlp" / COSTMAP_FILE
-    with stages("costmap"):
-        if not _fresh([mlp], [encoder]):
+    with stages("costmap") as st:
+        train_mlp = not _fresh([mlp], [encoder])
+        if train_mlp:
             train_costmap(encoder, [stores["train"]], mlp.parent, cfg.costmap, progress=progress)
-        if not _fresh([out / "costmap" / "table2.json"], [mlp, *ckpts.values()]):
+        table = not _fresh([out / "costmap" / "table2.json"], [mlp, *ckpts.values()])
+        if table:
             evaluate_costmap(mlp, list(ckpts.values()), [stores["test"]], out / "costmap",
                              max_samples=demo.costmap_eval_samples, precision=cfg.costmap.precision,
                              progress=progress)
-    with stages("cluster"):
-        if not _fresh([out / "cluster" / "clusters.json"], [encoder]):
+        st.skipped = not (train_mlp or table)
+    with stages("cluster") as st:
+        st.skipped = _fresh([out / "cluster" / "clusters.json"], [encoder])
+        if not st.skipped:
             cluster_store(encoder, stores["test"], out / "cluster", cfg=cfg.cluster, progress=progress)
 
 
 def write_timings(stages: Stages, out: Path) -> None:
-    """``timings.json`` and ``timings.md`` (a table of seconds per stage)."""
-    data = {"stages_s": {k: round(v, 1) for k, v in stages.seconds.items()}, "total_s": round(stages.total, 1)}
+    """``timings.json`` and ``timings.md`` (a table of seconds per stage). A stage this run found
+    done keeps the time it took when it ran (from the previous ``timings.json``)."""
+    seconds = dict(stages.seconds)
+    try:
+        before = json.loads((out / "timings.json").read_text()).get("stages_s", {})
+    except (OSError, ValueError):
+        before = {}
+    for name in stages.skipped:
+        if name in before:
+            seconds[name] = before[name]
+    total = sum(seconds.values())
+    data = {"stages_s": {k: round(v, 1) for k, v in seconds.items()}, "total_s": round(total, 1)}
     atomic_write_text(out / "timings.json", json.dumps(data, indent=1))
-    lines = ["| stage | seconds |", "|---|---:|", *(f"| {k} | {v:.1f} |" for k, v in stages.seconds.items()),
-             f"| **total** | **{stages.total:.1f}** |"]
+    lines = ["| stage | seconds |", "|---|---:|", *(f"| {k} | {v:.1f} |" for k, v in seconds.items()),
+             f"| **total** | **{total:.1f}** |"]
     atomic_write_text(out / "timings.md", "\n".join(lines) + "\n")
 
 
 def print_timings(stages: Stages) -> None:
-    """The per-stage table on the console."""
+    """This run's seconds per stage on the console (stages found done say so)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -196,7 +253,6 @@ def print_timings(stages: Stages) -> None:
     table.add_column("stage")
     table.add_column("seconds", justify="right")
     for k, v in stages.seconds.items():
-        table.add_row(k, f"{v:.1f}")
+        table.add_row(k + (" [dim](done before)[/dim]" if k in stages.skipped else ""), f"{v:.1f}")
     table.add_row("[bold]total[/bold]", f"[bold]{stages.total:.1f}[/bold]")
     Console(stderr=True).print(table)
-

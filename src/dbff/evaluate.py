@@ -365,7 +365,7 @@ def conventions(result: EvalResult) -> dict[str, str]:
         "mae": "RGB in [0, 1] units, mean over the 3 channels; height in metres; cell-weighted over the dataset",
         "mae_splits": "input_observed / input_unobserved: whether the input observed the cell (same modality); "
                       "distance bins: forward distance of the column centre from the ego vehicle",
-        "ssim": f"torchmetrics SSIM map (gaussian sigma {SSIM_SIGMA}, {SSIM_KERNEL}x{SSIM_KERNEL}, data range 1); "
+        "ssim": f"SSIM map (gaussian sigma {SSIM_SIGMA}, {SSIM_KERNEL}x{SSIM_KERNEL}, data range 1); "
                 f"target-unobserved cells set to {FILL} in both images before filtering (so they enter every local "
                 f"window identically); averaged over channels, then over scored cells at least {SSIM_BORDER} cells "
                 "from the map edge (scikit-image's crop), cell-weighted over the dataset",

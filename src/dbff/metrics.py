@@ -10,7 +10,7 @@ true terrain of simulated runs, cells with a finite true height).
   cells of all maps (a cell-weighted mean, so a map with few observed cells counts little). Splits:
   cells the *input* observed (its own mask for the same modality) vs not, and forward distance
   bins by the column's centre distance from the ego vehicle (0-6, 6-20, 20-30 m by default).
-- SSIM: torchmetrics' full SSIM map (gaussian window, sigma 1.5, 11 x 11, data range 1, K1 0.01,
+- SSIM: the full SSIM map (:func:`ssim_map`; gaussian window, sigma 1.5, 11 x 11, data range 1, K1 0.01,
   K2 0.03) on images in [0, 1]; height through :func:`dbff.tensors.height_unit` (the fixed
   :data:`dbff.tensors.HEIGHT_RANGE_M`). Before filtering, cells the target did not observe are set
   to :data:`FILL` (0.5, i.e. 0 in model units: mid-grey, ego ground level) in BOTH images, so they
@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from dbff.settings import DISTANCE_BINS_M, SSIM_BORDER, SSIM_KERNEL  # noqa: F401  (the evaluate section's too)
@@ -135,14 +136,25 @@ def fill_unobserved(img: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
 
 
 def ssim_map(pred01: torch.Tensor, target01: torch.Tensor) -> torch.Tensor:
-    """torchmetrics' SSIM map ``(B, H, W)`` (averaged over channels) of images in [0, 1]."""
-    from torchmetrics.functional.image import structural_similarity_index_measure
-
-    _, full = structural_similarity_index_measure(
-        pred01, target01, gaussian_kernel=True, sigma=SSIM_SIGMA, kernel_size=SSIM_KERNEL, data_range=1.0,
-        k1=0.01, k2=0.03, return_full_image=True, reduction="none",
-    )
-    return full.mean(dim=1)
+    """The SSIM map ``(B, H, W)`` (averaged over channels) of images in [0, 1]: Gaussian window
+    (sigma :data:`SSIM_SIGMA`, :data:`SSIM_KERNEL` taps), data range 1, K1 0.01, K2 0.03, as
+    torchmetrics and scikit-image (``gaussian_weights``, population covariance) compute it. The
+    window is applied as two 1-D passes (22 multiply-adds per cell instead of 121), in the input's
+    dtype; cells within :data:`SSIM_BORDER` of the edge see reflected padding and are not scored."""
+    B, C, H, W = pred01.shape
+    x = torch.arange(SSIM_KERNEL, dtype=pred01.dtype, device=pred01.device) - (SSIM_KERNEL - 1) / 2
+    g = torch.exp(-(x / SSIM_SIGMA) ** 2 / 2)
+    g = g / g.sum()
+    stats = torch.cat([pred01, target01, pred01 * pred01, target01 * target01, pred01 * target01], dim=1)
+    stats = F.pad(stats, (SSIM_BORDER,) * 4, mode="reflect")
+    n = stats.shape[1]
+    stats = F.conv2d(stats, g.view(1, 1, -1, 1).expand(n, 1, -1, 1), groups=n)
+    stats = F.conv2d(stats, g.view(1, 1, 1, -1).expand(n, 1, 1, -1), groups=n)
+    mu_x, mu_y, xx, yy, xy = stats.split(C, dim=1)
+    c1, c2 = 0.01**2, 0.03**2
+    sxx, syy, sxy = xx - mu_x * mu_x, yy - mu_y * mu_y, xy - mu_x * mu_y
+    ssim = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (sxx + syy + c2))
+    return ssim.mean(dim=1)
 
 
 def ssim_scored(observed: torch.Tensor) -> torch.Tensor:

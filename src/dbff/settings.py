@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from dbff.config import apply_overrides, from_dict, load_yaml, to_dict
+from dbff.config import apply_overrides, coerce, from_dict, load_yaml, to_dict
 from dbff.costs import CostConfig
 from dbff.errors import InputError
 from dbff.fusion import FusionConfig
@@ -67,8 +67,6 @@ def check_model_args(name: Any, kwargs: dict[str, Any], where: str = "model") ->
     if unknown:
         raise InputError(f"config {where}.{unknown[0]}: model {name!r} takes no such argument; "
                          f"it accepts: {', '.join(accepted)}")
-    from dbff.config import coerce
-
     return {k: coerce(accepted[k], v, f"{where}.{k}") for k, v in kwargs.items()}
 
 

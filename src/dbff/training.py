@@ -500,6 +500,9 @@ def train(
         if not resume:
             raise FileExistsError(f"{last} exists: pass --resume to continue it, or choose another --out")
         ckpt_path, start_step = last, _check_resumable(last, cfg, grid, stores)
+        if start_step >= cfg.max_steps:
+            log.info("%s is at step %d >= train.max_steps=%d: nothing to do", last, start_step, cfg.max_steps)
+            return last
         log.info("resuming %s at step %d", last, start_step)
 
     L.seed_everything(cfg.seed, workers=False, verbose=False)
@@ -540,9 +543,6 @@ def train(
         })
     if cfg.batch_size % trainer.world_size:
         raise InputError(f"config train.batch_size={cfg.batch_size} does not divide by the world size {trainer.world_size}")
-    if start_step >= cfg.max_steps:
-        log.info("%s is at step %d >= train.max_steps=%d: nothing to do", last, start_step, cfg.max_steps)
-        return last
     log.info("training %s (%d parameters) on %d samples (%d for validation), %d steps of %d, world size %d",
              cfg.model, module.model.parameter_count(), len(data.train_set),
              len(data.val_set) if data.val_set is not None else 0, cfg.max_steps, cfg.batch_size, trainer.world_size)

@@ -2,12 +2,16 @@
 # paper's 2 cm cells and 30 m forward range (so its pictures show the real claim: dense near,
 # sparse far) on a narrower 8 m lateral band, one 60 m training drive and one held-out drive of
 # another seed, and trains each model briefly. Quality claims live in benchmarks/quality.py.
-# Budget (15 min on 2 cores, quiet): with 80 steps (40 adversarial) and 5 evaluated samples the
-# demo took 1016 s, with 64 (16) and 3 samples 910 s. An adversarial step costs about 3x an L1-only
-# one (4 s vs 1.25 s here) and each FID costs a fixed ~4 s (a 2048 x 2048 matrix square root; 20
-# of them with the truth target), so the demo keeps 15 of its 60 steps adversarial, scores 3
-# held-out samples against the label only (`dbff evaluate` scores simulated stores against the
-# truth too by default), and clusters one sample.
+#
+# Budget: under 8 minutes on 2 cores in fp32 (no bf16 needed). On a 2-core Skylake Xeon (AVX-512
+# without bf16, so fp32) the previous settings (60 steps of two 128-row strips, the last 15
+# adversarial, 4 FID tiles per map, full-band clustering) took 1070 s: simulate 141 s, training
+# 189 / 248 / 276 s, evaluate 63 s. The simulation costs about 300 CPU-seconds for the two drives
+# whatever the split; an adversarial step costs 3-4x an L1 step (the discriminator sees the full
+# 30 m strip). So the demo trains on one 96-row strip per step with a 4-wide discriminator for 30
+# steps, the last 6 adversarial, scores Table I on 3 held-out samples against the label only with
+# one FID tile per map (`dbff evaluate` scores simulated stores against the truth too by default),
+# and computes costmap features and clusters on the central 200 rows (4 m) of the band.
 grid:
   length_m: 30.0
   width_m: 8.0
@@ -23,15 +27,17 @@ demo:
   train_length_m: 60.0
   test_length_m: 45.0
   models: [unet, unet-e2, bayes-unet-e2]
+  show_samples: 4
   costmap_eval_samples: 2
 model:
   base_channels: 16
 loss:
-  warmup_steps: 45
+  warmup_steps: 24
+  d_base_channels: 4
 train:
-  max_steps: 60
-  batch_size: 2
-  crop: [strip, 128]
+  max_steps: 30
+  batch_size: 1
+  crop: [strip, 96]
   precision: auto   # bf16 autocast where the CPU or GPU computes bf16 natively, else fp32
   val_every_steps: 0
   val_max_batches: 2
@@ -40,7 +46,12 @@ train:
   log_every_steps: 10
 evaluate:
   max_samples: 3
-  fid_max_tiles_per_map: 4
+  fid_max_tiles_per_map: 1
   truth: false
+costmap:
+  rows: 200
 cluster:
   max_samples: 1
+  rows: 200
+  random_seeds: 1
+  kmeans_seeds: 2

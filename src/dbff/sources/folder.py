@@ -242,7 +242,7 @@ def read_cloud(path: Path, time_field: str | None = None, time_scale_s: float = 
     if arr.shape[1] == 4:
         return xyz, decode_packed_rgb(np.asarray(arr[:, 3], dtype=np.float32)), None
     if arr.shape[1] == 6:
-        return xyz, np.clip(arr[:, 3:], 0, 255).astype(np.uint8), None
+        return xyz, np.clip(np.nan_to_num(arr[:, 3:]), 0, 255).astype(np.uint8), None
     return xyz, None, None
 
 

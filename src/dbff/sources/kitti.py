@@ -34,7 +34,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from dbff.errors import InputError
 from dbff.geometry import Trajectory, make_T
@@ -210,6 +209,8 @@ def open_run(path: str | Path, config: KittiConfig | None = None, **options) -> 
     if T_w0_cam0.shape[0] != len(times):
         raise InputError(f"{poses_path}: {T_w0_cam0.shape[0]} poses for the {len(times)} stamps of {seq / 'times.txt'}")
     T_world_velo = make_T(R_Z_UP_FROM_CAM, np.zeros(3)) @ T_w0_cam0 @ Tr
+    from scipy.spatial.transform import Rotation
+
     quat = Rotation.from_matrix(T_world_velo[:, :3, :3]).as_quat()
     poses = Trajectory(times, T_world_velo[:, :3, 3], quat, max_gap_s=cfg.max_gap_s, name=str(poses_path))
 
