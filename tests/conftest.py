@@ -10,14 +10,18 @@ from pathlib import Path
 import pytest
 
 TINY_PRESET = """\
-# A tiny world for tests: 30 m of trail, decimated sensors, a 12 m x 12 m grid at 4 cm.
+# A tiny world for tests: 30 m of trail, decimated sensors that see 20 m (the maps reach 12 m)
+# through a 10 m corridor, sampling the terrain coarsely from 3-4 m on, a 12 m x 12 m grid at
+# 4 cm. 2.4x faster to simulate than the default sensors with the same samples (25 s vs 60 s).
 grid: {length_m: 12.0, width_m: 12.0, res_m: 0.04, proximal_m: 2.4}
 sim:
   name: tiny
   seed: 3
   length_m: 30.0
-  stereo: {decimation: 4}
-  velodyne: {n_azimuth: 600}
+  world: {half_width_m: 10.0, ahead_m: 25.0}
+  stereo: {decimation: 4, max_range_m: 20.0, sample_rings_m: [3.0, 6.0, 12.0]}
+  velodyne: {n_azimuth: 600, max_range_m: 20.0, sample_rings_m: [4.0, 10.0]}
+  livox: {max_range_m: 20.0, sample_rings_m: [4.0, 10.0]}
 fusion: {past_s: 2.0, future_m: 13.0, sample_every_frames: 3}
 """
 

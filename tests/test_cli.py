@@ -52,6 +52,6 @@ def test_unrecognised_folder_asks_for_source(tmp_path):
 
 
 def test_bad_override_and_unknown_preset(tmp_path):
-    assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--preset", "nope"), "unknown preset 'nope'")
+    assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--preset", "nope"), "--preset nope: unknown preset")
     assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--set", "sim.nope=1"), "unknown key sim.nope")
     assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--set", "grid"), "expected KEY=VALUE")

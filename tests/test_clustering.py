@@ -256,15 +256,9 @@ def test_pipeline_is_seeded_and_the_feature_cache_changes_nothing():
 
 
 @pytest.mark.slow
-def test_cluster_command_end_to_end(tmp_path, tiny_store):
-    train = tmp_path / "train"
-    res = run_dbff("train", "--data", tiny_store, "--model", "unet", "--out", train, "--accelerator", "cpu",
-                   "--set", "model.base_channels=4", "--set", "train.max_steps=2", "--set", "train.batch_size=1",
-                   "--set", "train.crop=[strip, 32]", "--set", "train.num_workers=0", "--set", "train.val_every_steps=0",
-                   "--set", "train.val_max_batches=1", "--set", "loss.perceptual=none")
-    assert res.returncode == 0, res.stderr
+def test_cluster_command_end_to_end(tmp_path, tiny_store, tiny_ckpt):
     out = tmp_path / "cluster"
-    res = run_dbff("cluster", train / "last.ckpt", "--data", tiny_store, "--out", out, "--k", "5", "--samples", "1",
+    res = run_dbff("cluster", tiny_ckpt, "--data", tiny_store, "--out", out, "--k", "5", "--samples", "1",
                    "--fit-cells", "3000")
     assert res.returncode == 0, res.stderr
     data = json.loads((out / "clusters.json").read_text())
@@ -281,5 +275,5 @@ def test_cluster_command_end_to_end(tmp_path, tiny_store):
     assert "Stage-1 clusters" in (out / "clusters.md").read_text()
     assert (out / "config.yaml").is_file()
     # A bad k is a one-line error.
-    res = run_dbff("cluster", train / "last.ckpt", "--data", tiny_store, "--out", out, "--k", "1")
+    res = run_dbff("cluster", tiny_ckpt, "--data", tiny_store, "--out", out, "--k", "1")
     assert res.returncode == 2 and "cluster.k" in res.stderr

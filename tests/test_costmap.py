@@ -164,10 +164,17 @@ def test_training_writes_a_self_contained_checkpoint(trained, labelled):
     assert summary["cells_train"] > 0 and summary["cells_held_out"] > 0
     assert 0 <= summary["held_out_mae_mlp"] <= 1 and 0 <= summary["held_out_mae_constant_mean"] <= 1
     assert (path.parent / "config.yaml").is_file()
-    # The tiny store is one short drive: a selection slice and its margins would leave almost
-    # nothing to fit, so training falls back to all training cells and the last step.
-    assert summary["cells_fit"] == summary["cells_train"] and summary["cells_select"] == 0
-    assert summary["selected_step"] == summary["steps_run"] == TINY_CFG.steps
+    # One drive: the selection slice is carved from the middle of its training stretch.
+    assert summary["cells_select"] > 0 and summary["cells_fit"] + summary["cells_select"] <= summary["cells_train"]
+    # When the cells left to fit after the slice are fewer than a quarter batch, training falls
+    # back to all training cells and keeps the last step: a batch just large enough for that.
+    import dataclasses
+
+    big_batch = dataclasses.replace(TINY_CFG, batch_cells=4 * (summary["cells_fit"] + 1))
+    greedy = train_costmap(model, [labelled], path.parent.parent / "greedy", big_batch, progress=False)
+    fallback = json.loads((greedy.parent / "train_summary.json").read_text())
+    assert fallback["cells_fit"] == fallback["cells_train"] and fallback["cells_select"] == 0
+    assert fallback["selected_step"] == fallback["steps_run"] == TINY_CFG.steps
     cm = load_costmap(path)
     # The MLP's feature standardisation travels in the checkpoint (fitted, not the identity).
     ck = torch.load(path, weights_only=True)

@@ -178,9 +178,13 @@ def test_prediction_depends_only_on_proximal_columns():
         assert not torch.allclose(model.latents(x3).psi, a.psi)
 
 
+PAPER_SHAPES = [(name, (256, 1500), "strip") for name in model_names()] + [("bayes-unet-e2", (1500, 1500), "full-map")]
+"""Every model on a training strip; the full map for Bayes-UNet/e2, whose split at the proximal
+columns is the only shape logic beyond the padding to the stride that all models share."""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("shape", [(256, 1500), (1500, 1500)], ids=["strip", "full-map"])
-@pytest.mark.parametrize("name", model_names())
+@pytest.mark.parametrize("name, shape", [p[:2] for p in PAPER_SHAPES], ids=[f"{n}-{i}" for n, _, i in PAPER_SHAPES])
 def test_paper_grid_shapes(name, shape):
     """Default models on a 2 cm training strip and on the full 30 m x 30 m map, in the precision
     dbff picks for this CPU (bf16 where it is native; emulated bf16 would take minutes here)."""

@@ -297,7 +297,8 @@ def test_simulate_overwrite_replaces_only_run_folders(tmp_path, tiny_preset):
 @pytest.mark.slow
 def test_a_killed_simulation_leaves_nothing_behind_after_the_rerun(tmp_path, tiny_preset):
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "dbff", "simulate", "--preset", tiny_preset, "--out", out],
+    proc = subprocess.Popen([sys.executable, "-m", "dbff", "simulate", "--preset", str(tiny_preset), "--out", str(out),
+                             "--length", "12"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not list(tmp_path.glob(".run.tmp-*")) and time.time() < deadline:
@@ -306,7 +307,7 @@ def test_a_killed_simulation_leaves_nothing_behind_after_the_rerun(tmp_path, tin
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert list(tmp_path.glob(".run.tmp-*")) and not out.exists()
-    res = run_dbff("simulate", "--preset", tiny_preset, "--out", out)
+    res = run_dbff("simulate", "--preset", tiny_preset, "--out", out, "--length", 12)
     assert res.returncode == 0, res.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
@@ -331,14 +332,18 @@ def test_predict_replaces_another_checkpoints_maps(tiny_ckpt, tiny_store, tmp_pa
     assert "other.ckpt" in (out / "config.yaml").read_text()
 
 
-def test_predict_rejects_zero_samples_and_warns_about_another_grid(tiny_ckpt, tiny_run, tiny_preset, tmp_path):
+def test_predict_rejects_zero_samples_and_warns_about_another_grid(tiny_ckpt, tiny_store, tmp_path):
     assert_one_line_error(invoke("predict", tiny_ckpt, "--data", tmp_path, "--max-samples", 0), "--max-samples 0")
-    coarse = tmp_path / "coarse.zarr"
-    res = run_dbff("generate", tiny_run, "--preset", tiny_preset, "--out", coarse, "--set", "grid.res_m=0.06")
+    # The tiny 4 cm checkpoint, relabelled as trained at 2 cm on a 6 m x 6 m grid.
+    ckpt = torch.load(tiny_ckpt, weights_only=True)
+    ckpt["hyper_parameters"]["grid"] = {**ckpt["hyper_parameters"]["grid"], "res_m": 0.02, "length_m": 6.0,
+                                        "width_m": 6.0, "proximal_m": 1.2}
+    fine = tmp_path / "fine.ckpt"
+    torch.save(ckpt, fine)
+    res = run_dbff("predict", fine, "--data", tiny_store, "--out", tmp_path / "p", "--max-samples", 1, "--panels", 0)
     assert res.returncode == 0, res.stderr
-    res = run_dbff("predict", tiny_ckpt, "--data", coarse, "--out", tmp_path / "p", "--max-samples", 1, "--panels", 0)
-    assert res.returncode == 0, res.stderr
-    assert "trained on another grid: res_m 0.04 -> 0.06" in " ".join(res.stderr.split())
+    assert "trained on another grid: length_m 6.0 -> 12.0, width_m 6.0 -> 12.0, res_m 0.02 -> 0.04" in " ".join(res.stderr.split())
+    assert "another cell size" in " ".join(res.stderr.split())
 
 
 # ---------------------------------------------------------------------------- sources

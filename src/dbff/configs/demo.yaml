@@ -11,7 +11,11 @@
 # 30 m strip). So the demo trains on one 96-row strip per step with a 4-wide discriminator for 30
 # steps, the last 6 adversarial, scores Table I on 3 held-out samples against the label only with
 # one FID tile per map (`dbff evaluate` scores simulated stores against the truth too by default),
-# and computes costmap features and clusters on the central 200 rows (4 m) of the band.
+# and computes costmap features and clusters on the central 200 rows (4 m) of the band. A schedule
+# this short needs a larger generator learning rate than the default 2e-4: with it the 30-step
+# models trailed the input itself on height (MAE 0.108-0.151 m against 0.113 m); at 1e-3 UNet and
+# Bayes-UNet/e2 reached 0.047 / 0.045 m and beat the NN fill on RGB MAE (0.077 vs 0.081); at 3e-3
+# Bayes-UNet/e2 got worse again (0.055 m).
 grid:
   length_m: 30.0
   width_m: 8.0
@@ -35,6 +39,7 @@ loss:
   warmup_steps: 24
   d_base_channels: 4
 train:
+  lr_g: 1.0e-3
   max_steps: 30
   batch_size: 1
   crop: [strip, 96]

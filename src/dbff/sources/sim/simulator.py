@@ -84,7 +84,7 @@ def simulate(cfg: SimConfig, out: str | Path, progress: bool = True, overwrite: 
     if out.exists():
         if not overwrite:
             raise InputError(f"{out}: already exists; choose another --out or pass --overwrite")
-        if not guess(out):
+        if out.is_file() or (any(out.iterdir()) and not guess(out)):
             raise InputError(f"{out}: exists and is not a run folder written by `dbff simulate`; --overwrite "
                              "replaces only run folders (remove it yourself or choose another --out)")
     out.parent.mkdir(parents=True, exist_ok=True)
