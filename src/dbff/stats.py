@@ -1,0 +1,68 @@
+"""Intervals for comparisons on held-out data: the paired bootstrap over samples, and over
+training seeds where a method was trained more than once.
+
+A cell-weighted MAE pools its cells over samples: ``MAE = sum_i s_i / sum_i c_i`` with ``s_i``
+the summed absolute error and ``c_i`` the scored cells of sample ``i``. Two methods scored on the
+same samples share the ``c_i`` (the cells come from the target), so their difference is
+``sum_i (s_a,i - s_b,i) / sum_i c_i``. The bootstrap resamples samples with replacement (the same
+draw for both methods: paired), and, for a method with several training seeds, first the seeds
+(with replacement, independently per method: seeds of different models are not paired); a draw's
+difference is the mean over its drawn seeds of each method's pooled MAE. The interval is the
+percentile interval of ``n_boot`` draws.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A difference ``a - b`` of pooled means, its percentile interval, and what is behind it."""
+
+    value: float
+    low: float
+    high: float
+    level: float
+    n_samples: int
+    n_seeds: tuple[int, int]
+
+    @property
+    def excludes_zero(self) -> bool:
+        return self.low > 0 or self.high < 0
+
+    def describe(self, digits: int = 4) -> str:
+        return (f"{self.value:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}] "
+                f"({self.level:.0%}; {self.n_samples} samples, seeds {self.n_seeds[0]} vs {self.n_seeds[1]})")
+
+
+def pooled(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Pooled mean per seed: ``sums`` (S, N), ``counts`` (N,) -> (S,)."""
+    total = counts.sum()
+    return sums.sum(axis=1) / total if total else np.full(sums.shape[0], np.nan)
+
+
+def paired_difference(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, n_boot: int = 2000,
+                      level: float = 0.95, seed: int = 0) -> Interval:
+    """Pooled mean of ``a`` minus that of ``b`` with a paired bootstrap interval.
+
+    ``sums_a`` ``(S_a, N)`` and ``sums_b`` ``(S_b, N)``: per training seed and held-out sample,
+    the summed error; ``counts`` ``(N,)``: the cells scored per sample (shared)."""
+    a, b = np.atleast_2d(np.asarray(sums_a, float)), np.atleast_2d(np.asarray(sums_b, float))
+    c = np.asarray(counts, float)
+    n = c.shape[0]
+    if a.shape[1] != n or b.shape[1] != n:
+        raise ValueError(f"per-sample sums {a.shape}, {b.shape} do not match {n} samples")
+    value = float(pooled(a, c).mean() - pooled(b, c).mean())
+    rng = np.random.default_rng(seed)
+    draws = np.empty(n_boot)
+    for k in range(n_boot):
+        idx = rng.integers(0, n, n)
+        sa = a[rng.integers(0, a.shape[0], a.shape[0])][:, idx]
+        sb = b[rng.integers(0, b.shape[0], b.shape[0])][:, idx]
+        cc = c[idx]
+        draws[k] = pooled(sa, cc).mean() - pooled(sb, cc).mean()
+    lo, hi = np.nanpercentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    return Interval(value, float(lo), float(hi), level, n, (a.shape[0], b.shape[0]))

@@ -1,0 +1,83 @@
+"""Ablations of a trained model, each against the same removal done another way by hand."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dbff.ablation import ablated, ablations_for
+from dbff.errors import InputError
+from dbff.models import create_model
+from dbff.models.blocks import fill_prior, pad_to_stride
+
+SHAPE = (1, 6, 40, 200)
+
+
+def _bayes():
+    torch.manual_seed(0)
+    return create_model("bayes-unet-e2", base_channels=4, latent_dim=8, proximal_px=64).eval()
+
+
+def _input():
+    g = torch.Generator().manual_seed(1)
+    obs = (torch.rand(SHAPE[0], 2, *SHAPE[2:], generator=g) < 0.5).float()
+    y = torch.rand(SHAPE[0], 4, *SHAPE[2:], generator=g) * 2 - 1
+    return torch.cat([y[:, :3] * obs[:, :1], y[:, 3:] * obs[:, 1:], obs], dim=1)
+
+
+@torch.no_grad()
+def test_each_bayes_ablation_equals_the_removal_done_by_hand():
+    model, x = _bayes(), _input()
+    intact = model(x)
+    assert ablations_for(model) == ["prior-only", "no-fill-prior", "psi=0", "psi=mean", "chi=0", "distal-skips=0"]
+
+    def by_hand(patch) -> torch.Tensor:
+        """The forward with one latent replaced, by overriding the submodule's forward itself."""
+        module, fn = patch
+        original = module.forward
+        module.forward = lambda *a, **k: fn(original(*a, **k))
+        try:
+            return model(x)
+        finally:
+            del module.forward
+
+    for name, patch in (("psi=0", (model.prediction, torch.zeros_like)),
+                        ("psi=mean", (model.prediction, lambda o: o.mean(dim=(-2, -1), keepdim=True).expand_as(o))),
+                        ("chi=0", (model.update, torch.zeros_like))):
+        with ablated(model, name):
+            got = model(x)
+        assert torch.equal(got, by_hand(patch)), name
+        assert not torch.allclose(got, intact), name
+
+    # Distal skips: run the parts of the forward by hand and zero them.
+    xin, prior = model._prepare(x)
+    skips, latent5, _ = model._run(xin)
+    cut = [s.clone() for s in skips]
+    for k, s in enumerate(cut):
+        s[..., model.proximal_px // 2**k:] = 0
+    want = (model.decoder([*cut, latent5]) + prior)[..., :SHAPE[2], :SHAPE[3]]
+    with ablated(model, "distal-skips=0"):
+        assert torch.allclose(model(x), want, atol=1e-6)
+    assert torch.equal(model(x), intact)  # every hook is gone
+
+
+@torch.no_grad()
+def test_prior_ablations_against_the_prior_and_a_model_built_without_it():
+    model, x = _bayes(), _input()
+    with ablated(model, "prior-only"):
+        got = model(x)
+    xp = pad_to_stride(x)
+    assert torch.equal(got, fill_prior(xp, model._fill_regions(xp.shape[-1]))[..., :SHAPE[2], :SHAPE[3]])
+    bare = create_model("bayes-unet-e2", **{**model.config, "fill_prior": False}).eval()
+    bare.load_state_dict(model.state_dict())
+    with ablated(model, "no-fill-prior"):
+        assert torch.equal(model(x), bare(x))
+    assert model.config["fill_prior"] is True
+
+
+def test_unknown_ablation_lists_the_ones_that_apply():
+    unet = create_model("unet", base_channels=4)
+    assert ablations_for(unet) == ["prior-only", "no-fill-prior"]
+    with pytest.raises(InputError, match=r"ablation 'psi=0' does not apply to unet; it has: prior-only, no-fill-prior"):
+        with ablated(unet, "psi=0"):
+            pass

@@ -1,0 +1,53 @@
+"""Paired bootstrap intervals of pooled-MAE differences, against scipy's bootstrap and hand cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from dbff.stats import paired_difference
+
+
+def _case(n: int = 40, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    cells = rng.integers(500, 5000, n).astype(float)
+    err_a = rng.normal(0.10, 0.02, n)
+    err_b = err_a + rng.normal(0.01, 0.01, n)  # b is worse by about 0.01, sample by sample
+    return err_a * cells, err_b * cells, cells
+
+
+def test_one_seed_matches_scipys_paired_percentile_bootstrap():
+    sa, sb, c = _case()
+    got = paired_difference(sa, sb, c, n_boot=4000, seed=0)
+    ref = scipy.stats.bootstrap((sa, sb, c), lambda a, b, cc, axis=-1: (a.sum(axis) - b.sum(axis)) / cc.sum(axis),
+                                paired=True, vectorized=True, method="percentile", n_resamples=4000, random_state=1)
+    assert got.value == pytest.approx((sa.sum() - sb.sum()) / c.sum(), rel=1e-12)
+    width = ref.confidence_interval.high - ref.confidence_interval.low
+    # Different random draws: the endpoints agree to a few percent of the width.
+    assert got.low == pytest.approx(ref.confidence_interval.low, abs=0.08 * width)
+    assert got.high == pytest.approx(ref.confidence_interval.high, abs=0.08 * width)
+    assert got.excludes_zero and got.high < 0
+    assert (got.n_samples, got.n_seeds) == (40, (1, 1))
+
+
+def test_a_constant_per_cell_shift_has_no_spread_and_identical_methods_none_at_all():
+    sa, _, c = _case()
+    shifted = paired_difference(sa + 0.02 * c, sa, c, n_boot=500)
+    assert shifted.value == pytest.approx(0.02) and shifted.low == pytest.approx(0.02) == shifted.high
+    same = paired_difference(sa, sa, c, n_boot=500)
+    assert (same.value, same.low, same.high) == (0.0, 0.0, 0.0) and not same.excludes_zero
+
+
+def test_training_seeds_add_their_spread():
+    """Three seeds of ``a`` that differ by a constant per-cell offset each: the value is the mean
+    over seeds, and the interval widens against the single-seed one by the seed-to-seed spread."""
+    sa, sb, c = _case(n=60)
+    seeds = np.stack([sa + d * c for d in (-0.004, 0.0, 0.004)])
+    one = paired_difference(sa, sb, c, n_boot=3000)
+    three = paired_difference(seeds, sb, c, n_boot=3000)
+    assert three.value == pytest.approx(one.value, abs=1e-12)  # the offsets average out
+    assert (three.high - three.low) > (one.high - one.low) + 0.002
+    assert three.n_seeds == (3, 1)
+    with pytest.raises(ValueError, match="do not match 60 samples"):
+        paired_difference(seeds[:, :10], sb, c)
