@@ -1,290 +1,402 @@
-"""Quality benchmark (issue 4): train UNet, UNet/e2 and Bayes-UNet/e2 with equal optimiser steps on
-simulated runs and score them on held-out simulated runs (other seeds), per run.
+"""Quality benchmark: do the learned models beat a hole fill, which parts earn their cost, and how
+sure are we? Three models x several training seeds, scored on held-out worlds with intervals.
 
-Stages (each resumable; outputs under ``--work``, default ``bench_out/quality``):
+Scales (``--scale``):
 
-1. data: simulate the training seeds and the held-out seeds (two processes) and build one
-   future-fusion store per run on the paper's grid (30 m x 30 m at 2 cm);
-2. train: the three models, the same seed, data, batch, strips and number of optimiser steps;
-3. evaluate: Table I on each held-out run (``dbff.evaluate``), against the label and against the
-   true terrain, printed per run and as the mean over runs, with the bars of issue 4.
+* ``science`` (default): the preset ``science`` (the paper's 30 m x 30 m at 8 cm; see
+  ``dbff/configs/science.yaml`` for why), 4 training worlds, 3 held-out worlds, 3 training seeds
+  per model, about 150 minutes on 2 cores;
+* ``paper``: the paper's 2 cm grid, 1 training seed per model and fewer steps (a shorter run);
+* ``--smoke``: a tiny pipeline check (CI).
 
-Every measurement is a JSON line on stdout; ``<work>/quality.md`` collects the tables.
+Stages (each resumable; outputs under ``--work``, default ``bench_out/quality_<scale>``):
 
-    python benchmarks/quality.py                     # the full benchmark (<= 60 min on 2 cores)
-    python benchmarks/quality.py --steps 100         # fewer optimiser steps per model
-    python benchmarks/quality.py --smoke             # tiny pipeline check (CI)
+1. ``data``: simulate every world and build one future-fusion store per world (two processes);
+   the held-out worlds' seeds (901-903) appear nowhere else in dbff (not in tests, not in the demo);
+2. ``train``: every model x seed on the training worlds, validated on a world of its own (no map
+   of it shares ground with a training map);
+3. ``evaluate``: Table I of every checkpoint on each held-out world, with per-sample records;
+4. ``ablate``: every Bayes-UNet/e2 checkpoint with each part removed, on the held-out worlds;
+5. ``verdicts``: the bars, each a difference or ratio with a 95 % interval from a paired bootstrap
+   over the held-out samples (pooled over the worlds) and over the training seeds; written as
+   ``<work>/quality.md``, ``<work>/verdicts.jsonl`` and printed as JSON lines.
+
+    python benchmarks/quality.py                          # the science scale, everything
+    python benchmarks/quality.py --stage data             # only simulate and generate
+    python benchmarks/quality.py --scale paper            # the 2 cm comparison, shorter
+    python benchmarks/quality.py --smoke                  # tiny pipeline check (CI)
+    python benchmarks/quality.py --results benchmarks/results/quality.jsonl   # also write the verdicts there
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, load_average, parser  # noqa: E402
+from _common import emit, load_average, machine_fields, parser  # noqa: E402
 
 BENCH = "quality"
 MODELS = ("unet", "unet-e2", "bayes-unet-e2")
-PAPER_GAIN = {"rgb": 0.24, "height": 0.55}
-"""Bayes-UNet/e2's relative MAE gain over the input in the paper's Table I (REFERENCE.md section 1)."""
 
 log = logging.getLogger("quality")
 
 
 @dataclass(frozen=True)
-class Setup:
-    """What the benchmark builds; ``--smoke`` shrinks every size."""
+class Scale:
+    """What the benchmark builds and trains at one scale."""
 
-    train_seeds: tuple[int, ...] = (1, 2, 3, 4)
-    test_seeds: tuple[int, ...] = (101, 102, 103)
+    preset: str | None
+    """Preset with the grid, fusion, model, loss, train and evaluate sections (None: tiny, inline)."""
+    train_worlds: tuple[int, ...] = (11, 12, 13, 14)
+    val_worlds: tuple[int, ...] = (15,)
+    """Validation during training (``train.val_runs``): whole worlds, so nothing overlaps."""
+    test_worlds: tuple[int, ...] = (901, 902, 903)
     train_length_m: float = 120.0
     test_length_m: float = 80.0
-    grid: dict | None = None
-    """``None``: the paper's grid (30 m x 30 m at 2 cm)."""
-    sample_every_frames: int = 2
-    steps: int = 300
-    batch_size: int = 2
-    strip_rows: int = 128
-    precision: str = "auto"
-    base_channels: int = 16
-    max_eval_samples: int | None = 6
-    """Held-out samples scored per run (evenly spread; full 1500 x 1500 maps, fp32)."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds per model (weights, sample order, crops)."""
+    overrides: tuple[str, ...] = ()
+    """``--set`` overrides on top of the preset."""
+    max_eval_samples: int | None = 12
+    """Held-out samples scored per world (evenly spread)."""
+    sim_overrides: tuple[str, ...] = ()
 
 
-SMOKE = Setup(
-    train_seeds=(1,), test_seeds=(101,), train_length_m=45.0, test_length_m=45.0,
-    grid={"length_m": 12.0, "width_m": 4.0, "res_m": 0.04, "proximal_m": 2.4}, sample_every_frames=4,
-    steps=4, batch_size=2, strip_rows=32, precision="32", base_channels=8, max_eval_samples=2,
-)
+SCALES = {
+    "science": Scale("science"),
+    "paper": Scale("paper", seeds=(0,), max_eval_samples=6,
+                   overrides=("train.max_steps=300", "loss.warmup_steps=200", "train.batch_size=2",
+                              "train.crop=[strip, 128]", "train.lr_g=1e-3", "train.val_every_steps=0",
+                              "train.num_workers=0", "evaluate.fid_max_tiles_per_map=4")),
+    "smoke": Scale(None, train_worlds=(11,), val_worlds=(), test_worlds=(901,), train_length_m=45.0, test_length_m=45.0,
+                   seeds=(0, 1), max_eval_samples=2,
+                   overrides=("train.val_fraction=0", "grid.length_m=12", "grid.width_m=4", "grid.res_m=0.04", "grid.proximal_m=2.4",
+                              "fusion.sample_every_frames=4", "model.base_channels=4", "loss.warmup_steps=2",
+                              "loss.perceptual=feature-matching", "loss.d_base_channels=4", "train.max_steps=3",
+                              "train.batch_size=2", "train.crop=[strip, 32]", "train.num_workers=0",
+                              "train.val_every_steps=0", "train.val_max_batches=1", "train.precision=32",
+                              "evaluate.fid=false"),
+                   sim_overrides=("sim.stereo.decimation=4", "sim.velodyne.n_azimuth=600", "sim.velodyne.max_range_m=20",
+                                  "sim.livox.max_range_m=20", "sim.world.half_width_m=10")),
+}
 
 
-def _grid(setup: Setup):
-    from dbff.grid import BevGrid
+def settings(scale: Scale):
+    from dbff.settings import load_settings
 
-    return BevGrid(**setup.grid) if setup.grid else BevGrid()
+    return load_settings(scale.preset, [*scale.overrides, *scale.sim_overrides])
 
 
-def _make_run(args: tuple[int, float, str, str, dict | None, int]) -> dict:
-    """Simulate one seed and build its store (in a worker process, one torch thread)."""
-    seed, length_m, run_dir, store_path, grid_kw, every = args
+# -------------------------------------------------------------------------------------- data
+
+
+def _make_world(args: tuple[str, int, float, str, str, list[str]]) -> dict:
+    """Simulate one world and build its store (in a worker process, one torch thread)."""
+    preset, seed, length_m, run_dir, store_path, overrides = args
     import torch
 
     torch.set_num_threads(1)
-    from dbff.fusion import FusionConfig, generate
-    from dbff.grid import BevGrid
-    from dbff.mapping import MapperConfig
+    from dbff.fusion import generate
+    from dbff.settings import load_settings
     from dbff.sources import open_run
-    from dbff.sources.sim import SimConfig, simulate
+    from dbff.sources.sim import simulate
 
+    cfg = load_settings(preset or None, [*overrides, f"sim.seed={seed}", f"sim.name=sim{seed}", f"sim.length_m={length_m}"])
     t0 = time.perf_counter()
     if not (Path(run_dir) / "config.yaml").exists():
-        simulate(SimConfig(seed=seed, name=f"sim{seed}", length_m=length_m), Path(run_dir), progress=False, overwrite=True)
+        simulate(cfg.sim, Path(run_dir), progress=False, overwrite=True)
     t_sim = time.perf_counter() - t0
-    grid = BevGrid(**grid_kw) if grid_kw else BevGrid()
-    summary = generate(
-        open_run(run_dir), store_path, grid=grid, mapper_cfg=MapperConfig(),
-        fusion_cfg=FusionConfig(sample_every_frames=every), progress=False,
-    )
-    return {"seed": seed, "sim_s": t_sim, "gen_s": time.perf_counter() - t0 - t_sim, "pairs": summary.written + summary.skipped_existing}
+    summary = generate(open_run(run_dir), store_path, grid=cfg.grid, mapper_cfg=cfg.mapper, fusion_cfg=cfg.fusion,
+                       store_cfg=cfg.store, progress=False)
+    return {"seed": seed, "sim_s": t_sim, "gen_s": time.perf_counter() - t0 - t_sim,
+            "pairs": summary.written + summary.skipped_existing}
 
 
-def stage_data(setup: Setup, work: Path, workers: int) -> tuple[list[Path], list[Path]]:
-    """Simulated runs and their stores; returns (train stores, held-out stores)."""
+def stage_data(scale: Scale, work: Path, workers: int) -> tuple[list[Path], list[Path]]:
+    """Simulated worlds and their stores; returns (training + validation stores, held-out stores)."""
     jobs, train, test = [], [], []
-    for seeds, length, out in ((setup.train_seeds, setup.train_length_m, train), (setup.test_seeds, setup.test_length_m, test)):
+    worlds = (*scale.train_worlds, *scale.val_worlds)
+    for seeds, length, out in ((worlds, scale.train_length_m, train), (scale.test_worlds, scale.test_length_m, test)):
         for s in seeds:
             store = work / "data" / f"sim{s}.zarr"
             out.append(store)
-            jobs.append((s, length, str(work / "runs" / f"sim{s}"), str(store), setup.grid, setup.sample_every_frames))
+            jobs.append((scale.preset or "", s, length, str(work / "runs" / f"sim{s}"), str(store),
+                         [*scale.overrides, *scale.sim_overrides]))
     t0 = time.perf_counter()
     if workers > 1:
         import multiprocessing as mp
 
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            results = list(ex.map(_make_run, jobs))
+            results = list(ex.map(_make_world, jobs))
     else:
-        results = [_make_run(j) for j in jobs]
+        results = [_make_world(j) for j in jobs]
     for r in results:
-        emit(BENCH, "data", "pairs", r["pairs"], "pairs", "simulate + generate one run", 1, seed=r["seed"],
+        emit(BENCH, "data", "pairs", r["pairs"], "pairs", "simulate + generate one world", 1, world=r["seed"],
              sim_s=round(r["sim_s"], 1), gen_s=round(r["gen_s"], 1))
-    emit(BENCH, "data", "wall", round(time.perf_counter() - t0, 1), "s", "all runs", len(jobs), workers=workers)
+    emit(BENCH, "data", "wall", round(time.perf_counter() - t0, 1), "s", "all worlds", len(jobs), workers=workers)
     return train, test
 
 
-def stage_train(setup: Setup, work: Path, stores: list[Path]) -> dict[str, Path]:
-    """The three models with the same seed, data, batch, strips and optimiser steps."""
-    from dbff.training import TrainConfig, train
+# ------------------------------------------------------------------------------------- train
 
+
+def stage_train(scale: Scale, work: Path, stores: list[Path]) -> dict[tuple[str, int], Path]:
+    """Every model x seed: the same data, batch, strips and optimiser steps."""
+    from dbff.training import train
+
+    base = settings(scale).train
+    if scale.val_worlds:
+        base = dataclasses.replace(base, val_runs=[f"sim{w}" for w in scale.val_worlds])
     ckpts = {}
-    for name in MODELS:
-        cfg = TrainConfig.from_sections(
-            {"name": name, "base_channels": setup.base_channels},
-            {"warmup_steps": 2 * setup.steps // 3},  # L1 first: MAE is the headline; GAN terms for the last third
-            {"max_steps": setup.steps, "batch_size": setup.batch_size, "crop": ["strip", setup.strip_rows],
-             "precision": setup.precision, "val_every_steps": 0, "val_max_batches": 4, "num_workers": 1,
-             "ckpt_every_steps": max(setup.steps // 4, 1), "log_every_steps": 25, "seed": 0},
-        )
-        t0 = time.perf_counter()
-        ckpts[name] = train(cfg, stores, work / "train" / name, devices=1, accelerator="cpu", resume=True)
-        emit(BENCH, name, "train_wall", round(time.perf_counter() - t0, 1), "s", "dbff.training.train (resumed part)",
-             setup.steps, batch=setup.batch_size, strip_rows=setup.strip_rows, precision=setup.precision)
+    for seed in scale.seeds:
+        for name in MODELS:
+            cfg = dataclasses.replace(base, model=name, seed=seed)
+            t0 = time.perf_counter()
+            ckpts[(name, seed)] = train(cfg, stores, work / "train" / f"{name}-s{seed}", devices=1, accelerator="cpu",
+                                        resume=True)
+            emit(BENCH, name, "train_wall", round(time.perf_counter() - t0, 1), "s", "dbff.training.train (resumed part)",
+                 cfg.max_steps, seed=seed, batch=cfg.batch_size, crop=list(cfg.crop or []), precision=cfg.precision)
     return ckpts
 
 
-def _finished_run(out: Path, store: Path, ckpts: list[Path], cfg) -> dict | None:
-    """The per-run dict of an evaluation already written to ``out`` with the same checkpoints,
-    store and settings (the stage resumes run by run); ``None`` otherwise."""
-    import dataclasses
+def val_curves(work: Path) -> dict[str, list[tuple[int, float]]]:
+    """Validation masked L1 (``val/l1_all``) by step of every training run, from its TensorBoard log."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    import yaml
-
-    try:
-        done = json.loads((out / "table1.json").read_text())
-        written = yaml.safe_load((out / "config.yaml").read_text())
-    except (OSError, ValueError, yaml.YAMLError):
-        return None
-    same = (written.get("evaluate") == json.loads(json.dumps(dataclasses.asdict(cfg)))
-            and [str(c) for c in written.get("checkpoints", [])] == [str(c) for c in ckpts]
-            and [str(s) for s in written.get("stores", [])] == [str(store)]
-            and all(Path(c).stat().st_mtime < (out / "table1.json").stat().st_mtime for c in ckpts))
-    if not same:
-        return None
-    run = {"run": store.stem, "fid_extractor": done["fid_extractor"], "samples": done["tables"]["label"]["samples"]}
-    run.update({target: t["rows"] for target, t in done["tables"].items()})
-    return run
-
-
-def stage_evaluate(setup: Setup, work: Path, ckpts: dict[str, Path], stores: list[Path]) -> list[dict]:
-    """Table I per held-out run; returns one dict per run (target -> method -> scores)."""
-    from dbff.evaluate import EvalConfig, evaluate
-
-    per_run = []
-    cfg = EvalConfig(max_samples=setup.max_eval_samples, fid_max_tiles_per_map=4)
-    for store in stores:
-        t0 = time.perf_counter()
-        out = work / "eval" / store.stem
-        run = _finished_run(out, store, [ckpts[m] for m in MODELS], cfg)
-        if run is None:
-            res = evaluate([ckpts[m] for m in MODELS], [store], out, print_table=False, progress=False, cfg=cfg)
-            run = {"run": store.stem, "fid_extractor": res.fid_extractor, "samples": res.tables["label"].samples}
-            run.update({target: table.rows for target, table in res.tables.items()})
-        else:
-            log.info("%s: evaluated before (%s), reused", store.stem, out / "table1.json")
-        for target in ("label", "truth"):
-            for method, r in run.get(target, {}).items():
-                emit(BENCH, method, "scores", {k: r[k] for k in ("rgb_mae", "rgb_ssim", "rgb_fid", "height_mae_m",
-                                                                 "height_ssim", "height_fid")},
-                     "", f"evaluate vs {target}", run["samples"], run=store.stem, mae_splits=r["mae_splits"])
-        emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1, run=store.stem)
-        per_run.append(run)
-    return per_run
-
-
-def bars(per_run: list[dict], target: str = "label") -> list[tuple[str, bool, str]]:
-    """Issue 4's quality bars on the held-out runs: (bar, holds, the numbers behind it)."""
-    import numpy as np
-
-    from dbff.evaluate import DISPLAY_NAMES, FILL_ROW, INPUT_ROW
-
-    models = [DISPLAY_NAMES[m] for m in MODELS]
-    out = []
-    for m in models:
-        for base in (INPUT_ROW, FILL_ROW):
-            ok, why = True, []
-            for run in per_run:
-                r, b = run[target][m], run[target][base]
-                for key, better in (("rgb_mae", "lower"), ("height_mae_m", "lower"), ("rgb_ssim", "higher"), ("height_ssim", "higher")):
-                    holds = r[key] < b[key] if better == "lower" else r[key] > b[key]
-                    ok &= bool(holds)
-                    if not holds:
-                        why.append(f"{run['run']} {key} {r[key]:.4f} vs {b[key]:.4f}")
-            out.append((f"{m} beats {base} on RGB/height MAE and SSIM on every run", ok, "; ".join(why) or "all hold"))
-
-    def mean(method: str, fn) -> float:
-        return float(np.mean([fn(run[target][method]) for run in per_run]))
-
-    bayes = DISPLAY_NAMES["bayes-unet-e2"]
-    far = {
-        "RGB MAE 20-30 m": lambda r: r["mae_splits"]["rgb"]["20-30m"],
-        "height MAE 20-30 m": lambda r: r["mae_splits"]["height"]["20-30m"],
-    }
-    for what, fn in far.items():
-        for other in (DISPLAY_NAMES["unet-e2"], DISPLAY_NAMES["unet"]):
-            a, b = mean(bayes, fn), mean(other, fn)
-            out.append((f"{bayes} beats {other} on {what} (mean over runs)", a < b, f"{a:.4f} vs {b:.4f}"))
-    for key in ("rgb_ssim", "height_ssim"):
-        for other in (DISPLAY_NAMES["unet-e2"], DISPLAY_NAMES["unet"]):
-            a, b = mean(bayes, lambda r: r[key]), mean(other, lambda r: r[key])
-            out.append((f"{bayes} beats {other} on {key} (mean over runs)", a > b, f"{a:.4f} vs {b:.4f}"))
-    for mod, key in (("rgb", "rgb_mae"), ("height", "height_mae_m")):
-        a, b = mean(bayes, lambda r: r[key]), mean(INPUT_ROW, lambda r: r[key])
-        out.append((f"{bayes} MAE gain over the input, {mod}", a < b,
-                    f"{1 - a / b:.1%} (paper: {PAPER_GAIN[mod]:.0%})"))
+    out = {}
+    for tb in sorted((work / "train").glob("*/tb")):
+        acc = EventAccumulator(str(tb))
+        acc.Reload()
+        if "val/l1_all" in acc.Tags().get("scalars", []):
+            out[tb.parent.name] = [(e.step, e.value) for e in acc.Scalars("val/l1_all")]
     return out
 
 
-def write_report(work: Path, per_run: list[dict], checks: list[tuple[str, bool, str]], setup: Setup, wall_s: float) -> Path:
-    """``quality.md``: per-run Table I rows (vs label and vs truth), the far-range split, the bars."""
-    from dbff.evaluate import DISPLAY_NAMES, FILL_ROW, INPUT_ROW
+# ---------------------------------------------------------------------------------- evaluate
 
-    rows = [INPUT_ROW, FILL_ROW, *[DISPLAY_NAMES[m] for m in MODELS]]
-    lines = [f"# Quality benchmark ({wall_s / 60:.1f} min on this machine)", "",
-             f"Setup: {json.dumps(setup.__dict__)}", f"FID feature extractor: {per_run[0]['fid_extractor']}", ""]
-    for target in ("label", "truth"):
-        if target not in per_run[0]:
-            continue
-        lines += [f"## Against the {target}", "",
-                  "| run | method | RGB MAE | RGB SSIM | RGB FID | height MAE (m) | height SSIM | height FID | RGB MAE 20-30 m | height MAE 20-30 m (m) |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for run in per_run:
-            for m in rows:
-                r = run[target][m]
-                lines.append(f"| {run['run']} | {m} | {r['rgb_mae']:.4f} | {r['rgb_ssim']:.4f} | {r['rgb_fid']:.3f} | "
-                             f"{r['height_mae_m']:.4f} | {r['height_ssim']:.4f} | {r['height_fid']:.3f} | "
-                             f"{r['mae_splits']['rgb']['20-30m']:.4f} | {r['mae_splits']['height']['20-30m']:.4f} |")
-        lines.append("")
-    lines += ["## Bars (against the label)", "", "| bar | holds | numbers |", "|---|---|---|"]
-    lines += [f"| {b} | {'yes' if ok else 'NO'} | {why} |" for b, ok, why in checks]
-    path = work / "quality.md"
+
+def _fresh(out: Path, inputs: list[Path], name: str) -> bool:
+    return (out / name).is_file() and all(p.stat().st_mtime < (out / name).stat().st_mtime for p in inputs)
+
+
+def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[str, dict]:
+    """Table I of every checkpoint on each held-out world (resumes world by world); returns
+    world -> the ``table1.json`` data."""
+    from dbff.evaluate import evaluate
+
+    cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples)
+    paths = [ckpts[k] for k in sorted(ckpts)]
+    per_world = {}
+    for store in stores:
+        out = work / "eval" / store.stem
+        t0 = time.perf_counter()
+        if not _fresh(out, paths, "table1.json"):
+            evaluate(paths, [store], out, cfg, progress=False, print_table=False)
+        per_world[store.stem] = json.loads((out / "table1.json").read_text())
+        emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1,
+             world=store.stem, checkpoints=len(paths))
+    return per_world
+
+
+def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[int, dict]:
+    """Every Bayes-UNet/e2 checkpoint with each part removed, on the held-out worlds; seed -> data."""
+    from dbff.ablation import ablate
+
+    cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples)
+    out = {}
+    for seed in scale.seeds:
+        ck = ckpts[("bayes-unet-e2", seed)]
+        folder = work / "ablate" / f"s{seed}"
+        t0 = time.perf_counter()
+        if not _fresh(folder, [ck], "ablation.json"):
+            ablate(ck, stores, folder, cfg, progress=False)
+        out[seed] = json.loads((folder / "ablation.json").read_text())
+        emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.ablation.ablate", 1, seed=seed)
+    return out
+
+
+# ---------------------------------------------------------------------------------- verdicts
+
+
+@dataclass
+class Records:
+    """Per-sample ``(sum, cells)`` of every row, pooled over the held-out worlds: row name ->
+    record -> group -> ``(S, N)`` sums (S seeds) and ``(N,)`` counts."""
+
+    sums: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
+    counts: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    samples: int = 0
+    worlds: int = 0
+
+    def pair(self, a: str, b: str, record: str, group: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.sums[a][record][group], self.sums[b][record][group], self.counts[record][group]
+
+
+def gather(per_world: dict[str, dict], target: str = "label") -> Records:
+    """Rows of every world's Table I, the seeds of one model stacked (row names ``UNet (unet-s1)``
+    become ``UNet``), samples concatenated over the worlds."""
+    from dbff.evaluate import DISPLAY_NAMES
+
+    names = {v: v for v in DISPLAY_NAMES.values()}
+    rec = Records(worlds=len(per_world))
+    seeds: dict[str, dict[str, dict[str, list[list[np.ndarray]]]]] = {}
+    counts: dict[str, dict[str, list[np.ndarray]]] = {}
+    for data in per_world.values():
+        table = data["tables"][target]
+        rec.samples += table["samples"]
+        by_row: dict[str, list[dict]] = {}
+        for row, r in table["rows"].items():
+            base = row.split(" (")[0] if row.split(" (")[0] in names else row
+            by_row.setdefault(base, []).append(r["per_sample"])
+        for base, per in by_row.items():
+            for record, groups in per[0].items():
+                for group in groups:
+                    arrs = [np.asarray(p[record][group], float) for p in per]  # seeds of this world
+                    seeds.setdefault(base, {}).setdefault(record, {}).setdefault(group, []).append([a[:, 0] for a in arrs])
+                    counts.setdefault(record, {}).setdefault(group, {})[id(table)] = arrs[0][:, 1]
+    for base, records in seeds.items():
+        rec.sums[base] = {r: {g: np.concatenate([np.stack(w) for w in worlds], axis=1) for g, worlds in groups.items()}
+                          for r, groups in records.items()}
+    rec.counts = {r: {g: np.concatenate(list(per.values())) for g, per in groups.items()} for r, groups in counts.items()}
+    return rec
+
+
+def verdicts(per_world: dict[str, dict], ablations: dict[int, dict], scale: Scale, command: str) -> list[dict]:
+    """The bars, each with its value, 95 % interval and what is behind it."""
+    from dbff.evaluate import DISPLAY_NAMES, FILL_ROW, INPUT_ROW
+    from dbff.stats import paired_difference, paired_ratio
+
+    rec = gather(per_world)
+    bins = [g for g in rec.counts["rgb_mae"] if g.endswith("m") and "-" in g and rec.counts["rgb_mae"][g].sum() > 0]
+    far = sorted(bins, key=lambda g: float(g.split("-")[0]))[-1]  # the farthest bin with scored cells
+    common = {"n_samples": rec.samples, "n_worlds": rec.worlds, **_provenance(command, settings(scale).train.precision)}
+    out = []
+
+    def add(bar: str, iv, holds: bool, n_seeds: int, **extra) -> None:
+        out.append({"bar": bar, "holds": bool(holds), "value": round(iv.value, 6), "ci": [round(iv.low, 6), round(iv.high, 6)],
+                    "n_seeds": n_seeds, **common, **extra})
+
+    models = [DISPLAY_NAMES[m] for m in MODELS]
+    for m in models:
+        n_seeds = rec.sums[m]["rgb_mae"]["all"].shape[0]
+        for record, label in (("rgb_mae", "RGB MAE"), ("height_mae", "height MAE")):
+            for group, where in (("all", "overall"), (far, far)):
+                iv = paired_difference(*rec.pair(m, FILL_ROW, record, group))
+                add(f"{m} - NN fill, {label}, {where}", iv, iv.high < 0, n_seeds, want="< 0")
+            iv = paired_ratio(*rec.pair(m, INPUT_ROW, record, "input_observed"))
+            add(f"{m} / input, {label} on input-observed cells", iv, iv.high <= 1.1, n_seeds, want="<= 1.1")
+    bayes, e2 = DISPLAY_NAMES["bayes-unet-e2"], DISPLAY_NAMES["unet-e2"]
+    n_seeds = rec.sums[bayes]["rgb_mae"]["all"].shape[0]
+    for record, group, label, better in (("rgb_mae", far, f"RGB MAE {far}", -1), ("height_mae", far, f"height MAE {far}", -1),
+                                         ("ssim", "rgb", "RGB SSIM", 1), ("ssim", "height", "height SSIM", 1)):
+        iv = paired_difference(*rec.pair(bayes, e2, record, group))
+        add(f"{bayes} - {e2}, {label}", iv, (iv.high < 0) if better < 0 else (iv.low > 0), n_seeds,
+            want="< 0" if better < 0 else "> 0")
+    if ablations:
+        out += _psi_verdicts(ablations, far, common)
+    return out
+
+
+def _psi_verdicts(ablations: dict[int, dict], far: str, common: dict) -> list[dict]:
+    """Zeroing psi raises Bayes-UNet/e2's far-bin MAE by at least 5 % (ratio interval above 1.05
+    for RGB or height), pooled over seeds and worlds."""
+    from dbff.stats import paired_ratio
+
+    out = []
+    for record, label in (("rgb_mae", "RGB"), ("height_mae", "height")):
+        a, b, c = [], [], None
+        for data in ablations.values():
+            per = data["per_sample"]["label"]
+            a.append(np.asarray(per["psi=0"][record][far], float)[:, 0])
+            b.append(np.asarray(per["intact"][record][far], float)[:, 0])
+            c = np.asarray(per["intact"][record][far], float)[:, 1]
+        iv = paired_ratio(np.stack(a), np.stack(b), c)
+        out.append({"bar": f"Bayes-UNet/e2 with psi=0 / intact, {label} MAE {far}", "holds": bool(iv.low >= 1.05),
+                    "value": round(iv.value, 6), "ci": [round(iv.low, 6), round(iv.high, 6)], "n_seeds": len(a),
+                    "want": ">= 1.05", **common})
+    return out
+
+
+def _provenance(command: str, precision: str) -> dict[str, Any]:
+    m = machine_fields(precision=precision)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                                cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    return {"cpu": m["cpu"], "precision": m["precision"], "command": command, "commit": commit}
+
+
+def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: list[dict], curves: dict, wall_s: float) -> Path:
+    """``quality.md``: the setup, the verdicts with intervals, mean Table I over worlds, the validation curves."""
     from dbff.config import atomic_write_text
 
+    lines = [f"# Quality benchmark, scale {scale.preset or 'smoke'} ({wall_s / 60:.1f} min in this invocation)", "",
+             f"Setup: {json.dumps(dataclasses.asdict(scale))}", "",
+             "## Verdicts (95 % paired bootstrap over held-out samples pooled over worlds, and over training seeds)", "",
+             "| bar | holds | value | 95 % interval | want | seeds | samples | worlds |", "|---|---|---|---|---|---|---|---|"]
+    for c in checks:
+        lines.append(f"| {c['bar']} | {'yes' if c['holds'] else 'NO'} | {c['value']:+.4f} | [{c['ci'][0]:+.4f}, {c['ci'][1]:+.4f}] | "
+                     f"{c['want']} | {c['n_seeds']} | {c['n_samples']} | {c['n_worlds']} |")
+    lines += ["", "## Validation masked L1 by step (each training run)", ""]
+    for name, pts in curves.items():
+        lines.append(f"- {name}: " + ", ".join(f"{s}: {v:.4f}" for s, v in pts))
+    for world, data in per_world.items():
+        lines += ["", f"## {world}", "", (work / "eval" / world / "table1.md").read_text().split("\n", 1)[1]]
+    path = work / "quality.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--work", type=Path, default=Path("bench_out/quality"), help="working folder (resumable)")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps per model (default 300)")
+    p.add_argument("--scale", choices=("science", "paper"), default="science")
+    p.add_argument("--work", type=Path, default=None, help="working folder (resumable; default bench_out/quality_<scale>)")
     p.add_argument("--workers", type=int, default=2, help="processes for simulation and generation")
-    p.add_argument("--stage", choices=("data", "train", "all"), default="all", help="stop after this stage")
+    p.add_argument("--stage", choices=("data", "train", "evaluate", "all"), default="all", help="stop after this stage")
+    p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) to this file")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
-    setup = SMOKE if args.smoke else Setup()
-    if args.steps:
-        setup = Setup(**{**setup.__dict__, "steps": args.steps})
-    work = args.work if not args.smoke else args.work.with_name(args.work.name + "_smoke")
+    name = "smoke" if args.smoke else args.scale
+    scale = SCALES[name]
+    work = args.work or Path("bench_out") / f"quality_{name}"
     work.mkdir(parents=True, exist_ok=True)
+    command = "python benchmarks/quality.py " + " ".join(sys.argv[1:])
     t0 = time.perf_counter()
-    emit(BENCH, "setup", "load_average", round(load_average(), 2), "", "start", 1, setup=setup.__dict__)
-    train, test = stage_data(setup, work, args.workers)
+    emit(BENCH, "setup", "load_average", round(load_average(), 2), "", "start", 1, scale=dataclasses.asdict(scale))
+    train_stores, test_stores = stage_data(scale, work, args.workers)
     if args.stage == "data":
         return
-    ckpts = stage_train(setup, work, train)
+    ckpts = stage_train(scale, work, train_stores)
     if args.stage == "train":
         return
-    per_run = stage_evaluate(setup, work, ckpts, test)
-    checks = bars(per_run)
-    for b, ok, why in checks:
-        emit(BENCH, "bar", b, ok, "", "mean over held-out runs" if "mean" in b else "every held-out run", len(per_run), numbers=why)
+    per_world = stage_evaluate(scale, work, ckpts, test_stores)
+    ablations = stage_ablate(scale, work, ckpts, test_stores)
+    if args.stage == "evaluate":
+        return
+    checks = verdicts(per_world, ablations, scale, command)
+    from dbff.config import atomic_write_text
+
+    atomic_write_text(work / "verdicts.jsonl", "".join(json.dumps(c) + "\n" for c in checks))
+    if args.results:
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.results, "".join(json.dumps(c) + "\n" for c in checks))
+    for c in checks:
+        emit(BENCH, "bar", c["bar"], c["holds"], "", "paired bootstrap over held-out samples and training seeds",
+             c["n_samples"], estimate=c["value"], ci=c["ci"], want=c["want"], n_seeds=c["n_seeds"], n_worlds=c["n_worlds"])
     wall = time.perf_counter() - t0
-    report = write_report(work, per_run, checks, setup, wall)
+    report = write_report(work, scale, per_world, checks, val_curves(work), wall)
     emit(BENCH, "total", "wall", round(wall, 1), "s", "this invocation (stages already done are skipped)", 1,
          load_average=round(load_average(), 2), report=str(report))
 

@@ -81,3 +81,39 @@ def test_unknown_ablation_lists_the_ones_that_apply():
     with pytest.raises(InputError, match=r"ablation 'psi=0' does not apply to unet; it has: prior-only, no-fill-prior"):
         with ablated(unet, "psi=0"):
             pass
+
+
+def test_ablate_scores_every_part_on_a_store_and_pairs_it_with_the_intact_model(tiny_store, tmp_path):
+    """A random Bayes-UNet/e2 as a checkpoint, on the tiny store: one row per ablation, each the
+    same score as the removal run as its own predictor, and its paired change."""
+    from dbff.ablation import ablate
+    from dbff.evaluate import EvalConfig, Method, score_methods
+    from dbff.store import DatasetStore
+    from dbff.training import CKPT_KEY
+
+    grid = DatasetStore.open(tiny_store).grid
+    torch.manual_seed(0)
+    model = create_model("bayes-unet-e2", base_channels=4, latent_dim=8, proximal_px=64).eval()
+    ckpt = tmp_path / "bayes.ckpt"
+    torch.save({CKPT_KEY: {"step": 0}, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
+                "hyper_parameters": {"model": model.name, "model_config": model.config, "train": {}, "grid": grid.to_dict()}},
+               ckpt)
+    cfg = EvalConfig(max_samples=3, precision="32")
+    data = ablate(ckpt, [tiny_store], tmp_path / "ab", cfg, progress=False)
+    label = data["tables"]["label"]
+    assert list(label["mae"]) == ["intact", *ablations_for(model)] and label["samples"] == 3
+    assert set(data["tables"]) == {"label", "truth"}
+
+    def prior(x):
+        xp = pad_to_stride(x)
+        return fill_prior(xp, model._fill_regions(xp.shape[-1]))[..., :x.shape[-2], :x.shape[-1]]
+
+    ref = score_methods([Method("prior", prior)], [tiny_store], cfg, progress=False).tables["label"].rows["prior"]
+    assert label["mae"]["prior-only"]["rgb"]["all"] == pytest.approx(ref["rgb_mae"], rel=1e-9)
+    assert label["mae"]["prior-only"]["height"]["all"] == pytest.approx(ref["height_mae_m"], rel=1e-9)
+    for name in ablations_for(model):
+        iv = label["vs_intact"][name]["RGB MAE"]
+        assert iv["value"] == pytest.approx(label["mae"][name]["rgb"]["all"] - label["mae"]["intact"]["rgb"]["all"], abs=1e-12)
+        assert iv["low"] <= iv["value"] <= iv["high"] and iv["n_samples"] == 3
+    md = (tmp_path / "ab" / "ablation.md").read_text()
+    assert "| psi=0 |" in md and "ablation - intact" in md and (tmp_path / "ab" / "config.yaml").is_file()

@@ -13,7 +13,8 @@ import yaml
 
 from conftest import run_dbff
 from dbff.data import BevPairDataset, collate_pairs
-from dbff.evaluate import FILL_ROW, INPUT_ROW, EvalConfig, Method, evaluate, nearest_fill, nn_fill, sample_indices
+from dbff.evaluate import (FILL_ROW, INPUT_ROW, EvalConfig, Method, evaluate, nearest_fill, nn_fill, paired_intervals,
+                           sample_indices)
 from dbff.inception import FidExtractor, fid_extractor
 from dbff.tensors import model_input, model_target
 
@@ -84,7 +85,7 @@ def test_evaluate_writes_table_i_with_every_row(tiny_store, tmp_path):
     methods = [Method("identity", lambda x: x[:, :4].clone()), Method("oracle", _oracle(tiny_store, 2))]
     out = tmp_path / "eval"
     fx = FidExtractor(FirstFeatures(), "InceptionV3 first 64 pool features, RANDOM init", None, False)
-    evaluate([], [tiny_store], out, cfg, progress=False, methods=methods, print_table=False, extractor=fx)
+    result = evaluate([], [tiny_store], out, cfg, progress=False, methods=methods, print_table=False, extractor=fx)
     data = json.loads((out / "table1.json").read_text())
     md = (out / "table1.md").read_text()
     assert yaml.safe_load((out / "config.yaml").read_text())["evaluate"]["max_samples"] == 2
@@ -94,7 +95,8 @@ def test_evaluate_writes_table_i_with_every_row(tiny_store, tmp_path):
         assert list(table["rows"]) == names and table["samples"] == 2
         assert table["fid_tiles"]["rgb"] >= 2 and table["fid_tiles"]["height"] >= 2
     for name in names:
-        assert md.count(f"| {name} |") == 4  # main and split tables, label and truth
+        # Main and split tables, and (but for the reference) the paired comparison, label and truth.
+        assert md.count(f"| {name} |") == (4 if name == FILL_ROW else 6), name
     assert "FID feature extractor: InceptionV3" in md and "RANDOM" in md and "[-3, 3] m" in md
 
     rows = data["tables"]["label"]["rows"]
@@ -114,6 +116,21 @@ def test_evaluate_writes_table_i_with_every_row(tiny_store, tmp_path):
     assert base["mae_splits"]["rgb"]["20-30m"] is None and base["mae_splits"]["rgb"]["0-6m"] > 0
     truth = data["tables"]["truth"]["rows"]["oracle"]
     assert truth["height_mae_m"] > 0 and math.isfinite(truth["rgb_ssim"])  # the label is not the truth
+
+    # Per-sample records pool back to the table's numbers; the paired comparison uses them.
+    for name, row in rows.items():
+        for mod, key in (("rgb", "rgb_mae"), ("height", "height_mae_m")):
+            per = np.asarray(row["per_sample"][f"{mod}_mae"]["all"], float)
+            assert per.shape == (2, 2) and per[:, 0].sum() / per[:, 1].sum() == pytest.approx(row[key], rel=1e-12)
+        ssim = np.asarray(row["per_sample"]["ssim"]["rgb"], float)
+        assert ssim[:, 0].sum() / ssim[:, 1].sum() == pytest.approx(row["rgb_ssim"], rel=1e-12)
+    paired = paired_intervals(result.tables["label"], FILL_ROW)
+    fill_mae = rows[FILL_ROW]["rgb_mae"]
+    oracle_iv = paired["oracle"]["RGB MAE"]
+    # The oracle's error is 0 on every sample: the difference is minus the fill's, whatever the draw.
+    assert oracle_iv.value == pytest.approx(-fill_mae) and oracle_iv.high < 0
+    assert "RGB MAE, far bin" not in paired["oracle"]  # the 12 m grid has no cell in 20-30 m
+    assert "| Baseline (input) |" in md.split("against the NN fill")[1]
 
 
 def test_cli_evaluate_baselines_on_strips(tiny_store, tmp_path):

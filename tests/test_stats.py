@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from dbff.stats import paired_difference
+from dbff.stats import paired_difference, paired_ratio
 
 
 def _case(n: int = 40, seed: int = 0):
@@ -51,3 +51,12 @@ def test_training_seeds_add_their_spread():
     assert three.n_seeds == (3, 1)
     with pytest.raises(ValueError, match="do not match 60 samples"):
         paired_difference(seeds[:, :10], sb, c)
+
+
+def test_the_ratio_of_pooled_means():
+    sa, sb, c = _case()
+    iv = paired_ratio(sb, sa, c, n_boot=1000)  # b is about 0.01 worse on a mean of 0.1
+    assert iv.value == pytest.approx(sb.sum() / sa.sum(), rel=1e-12)
+    assert iv.low > 1.0 and iv.excludes(1.0) and iv.low <= iv.value <= iv.high
+    exact = paired_ratio(2 * sa, sa, c, n_boot=200)
+    assert exact.value == pytest.approx(2.0) and exact.low == pytest.approx(2.0) == exact.high

@@ -23,12 +23,18 @@ held-out samples that excludes 0 (:func:`dbff.stats.paired_difference`).
 
 from __future__ import annotations
 
+import json
+import math
 from contextlib import contextmanager
-from typing import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import torch
 
 from dbff.errors import InputError
+
+if TYPE_CHECKING:
+    from dbff.settings import EvalConfig
 
 COMMON = ("prior-only", "no-fill-prior")
 BAYES = ("psi=0", "psi=mean", "chi=0", "distal-skips=0")
@@ -90,3 +96,125 @@ def _zero_distal_skips(proximal_px: int):
         return (feats, *args[1:])
 
     return hook
+
+
+# ------------------------------------------------------------------------------------ scoring
+
+
+def ablation_methods(ckpt: str | Path, device: str = "cpu", precision: str = "auto") -> tuple[list, str]:
+    """``Method`` rows for ``ckpt``: the intact model, then one per applicable ablation; and the
+    model's name."""
+    from dbff.evaluate import DISPLAY_NAMES, Method, checkpoint_methods
+
+    (intact,) = checkpoint_methods([ckpt], device, precision=precision)
+    model = intact.predict.model if hasattr(intact.predict, "model") else intact.predict
+
+    def run_without(name: str):
+        def predict(x: torch.Tensor) -> torch.Tensor:
+            with ablated(model, name):
+                return intact.predict(x)
+        return predict
+
+    rows = [Method(INTACT, intact.predict, intact.parameters, intact.source)]
+    rows += [Method(name, run_without(name), intact.parameters, f"{intact.source} with {name}")
+             for name in ablations_for(model)]
+    return rows, DISPLAY_NAMES.get(model.name, model.name)
+
+
+INTACT = "intact"
+"""Row name of the unablated model."""
+
+
+def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, cfg: "EvalConfig | None" = None,
+           progress: bool = True) -> dict[str, Any]:
+    """Score ``ckpt`` intact and with each part removed on ``stores`` (MAE by distance bin, RGB
+    and height, against the label and, on simulated stores, the truth) and compare every ablation
+    with the intact model, paired over the samples; writes ``ablation.md``, ``ablation.json`` and
+    ``config.yaml`` into ``out_dir`` and returns the JSON data."""
+    import dataclasses
+
+    from dbff.config import atomic_write_text, to_dict, write_config
+    from dbff.evaluate import EvalConfig, paired_intervals, score_methods
+    from dbff.hardware import resolve_precision
+
+    cfg = dataclasses.replace(cfg or EvalConfig(), fid=False)
+    precision = resolve_precision(cfg.precision, cfg.device)
+    methods, model_name = ablation_methods(ckpt, cfg.device, precision.value)
+    result = score_methods(methods, stores, cfg, progress=progress)
+    data: dict[str, Any] = {"checkpoint": str(ckpt), "model": model_name, "stores": [str(s) for s in stores],
+                            "samples": result.samples_per_store, "precision": precision.describe(), "tables": {},
+                            "per_sample": {}}
+    for target, table in result.tables.items():
+        rows = {name: {mod: r["mae_splits"][mod] | {"all": r[f"{mod}_mae" if mod == "rgb" else "height_mae_m"]}
+                       for mod in ("rgb", "height")} for name, r in table.rows.items()}
+        paired = paired_intervals(table, INTACT)
+        data["tables"][target] = {
+            "samples": table.samples,
+            "mae": rows,
+            "vs_intact": {name: {col: dataclasses.asdict(iv) for col, iv in cols.items()} for name, cols in paired.items()},
+        }
+        data["per_sample"][target] = {name: r["per_sample"] for name, r in table.rows.items()}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "ablation.json", json.dumps(_finite(data), indent=1))
+    atomic_write_text(out / "ablation.md", render_markdown(data))
+    write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "checkpoint": str(ckpt),
+                  "stores": [str(s) for s in stores]}, out / "config.yaml",
+                 extra={"command": "dbff ablate", "precision": precision.describe()})
+    return data
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def render_markdown(data: dict[str, Any]) -> str:
+    """``ablation.md``: MAE by distance bin per ablation, and each ablation's change against the
+    intact model with its paired 95 % interval."""
+    n = sum(data["samples"].values())
+    parts = [f"# Ablations of {data['model']}", "",
+             f"Checkpoint `{data['checkpoint']}`; {n} samples of {', '.join(f'`{s}`' for s in data['stores'])}; "
+             f"precision {data['precision']}. Each row removes one part at inference (see `dbff.ablation`). "
+             "RGB MAE in [0, 1] units, height in m; lower is better."]
+    for target, table in data["tables"].items():
+        first = next(iter(table["mae"].values()))
+        groups = [g for g in first["rgb"] if g not in ("input_observed", "input_unobserved")]
+        header = ["row", *[f"RGB {g}" for g in groups], *[f"height {g}" for g in groups]]
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for name, r in table["mae"].items():
+            cells = [_fmt(r["rgb"].get(g)) for g in groups] + [_fmt(r["height"].get(g)) for g in groups]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        parts += ["", f"## Against the {target} ({table['samples']} samples)", "", *lines]
+        cols = sorted({c for v in table["vs_intact"].values() for c in v}, key=_column_order)
+        if cols:
+            lines = ["| ablation - intact | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+            for name, ivs in table["vs_intact"].items():
+                cells = []
+                for c in cols:
+                    iv = ivs.get(c)
+                    if iv is None:
+                        cells.append("n/a")
+                        continue
+                    raised = iv["low"] > 0 if "MAE" in c else iv["high"] < 0
+                    cells.append(f"{iv['value']:+.4f} [{iv['low']:+.4f}, {iv['high']:+.4f}]" + (" **(matters)**" if raised else ""))
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            parts += ["", "Change against the intact model (paired bootstrap over samples, 95 %); **(matters)**: "
+                          "removing the part makes it worse with the interval excluding 0.", "", *lines]
+    return "\n".join(parts) + "\n"
+
+
+def _fmt(v: Any) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f}"
+
+
+def _column_order(c: str) -> int:
+    from dbff.evaluate import PAIRED
+
+    titles = [t for t, *_ in PAIRED]
+    return titles.index(c) if c in titles else len(titles)

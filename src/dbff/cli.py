@@ -438,6 +438,37 @@ def evaluate(
     run_evaluate(ckpts or [], data, out, cfg, progress=True)
 
 
+@command()
+def ablate(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train`.")],
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Held-out store(s) (repeatable).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for ablation.md, ablation.json and config.yaml.")] = Path("ablate"),
+    max_samples: Annotated[Optional[int], typer.Option(help="At most N samples per store, evenly spread.")] = None,
+    device: Annotated[Optional[str], typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
+    preset: PresetOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """What each part of a trained model contributes: MAE by distance bin with the part removed
+    (Bayes-UNet/e2: psi, chi, the distal skips; every model: the fill prior), each compared with
+    the intact model, paired over the held-out samples with a 95 % interval."""
+    import dataclasses
+
+    from dbff.config import from_dict, to_dict
+
+    base = _settings(preset, set_).evaluate
+    options = {"max_samples": max_samples, "device": device}
+    cfg = from_dict(type(base), {**to_dict(base), **{k: v for k, v in options.items() if v is not None}}, "evaluate")
+    cfg = dataclasses.replace(cfg, device=_device(cfg.device))
+    from rich.console import Console
+    from rich.markdown import Markdown
+
+    from dbff.ablation import ablate as run_ablate
+
+    run_ablate(checkpoint, data, out, cfg, progress=True)
+    Console().print(Markdown((out / "ablation.md").read_text()))
+    log.info("wrote %s", out / "ablation.md")
+
+
 costmap_app = typer.Typer(
     name="costmap", help="Downstream costmap (the paper's Table II): cost labels, the cost MLP, evaluation.",
     no_args_is_help=True,

@@ -40,6 +40,7 @@ from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, model_input, model_targ
 
 if TYPE_CHECKING:
     from dbff.inception import FidExtractor
+    from dbff.stats import Interval
 
 log = logging.getLogger(__name__)
 
@@ -182,6 +183,10 @@ class _Target:
                 "mae_splits": {mod: {k: v for k, v in mae[mod].items() if k != "all"} for mod in MODALITIES},
                 "cells": {mod: self.mae[m.name][mod].counts.get("all", 0) if mod in self.mae[m.name] else 0
                           for mod in MODALITIES},
+                # (sum, cells) of every sample, in order: paired intervals over samples.
+                "per_sample": {**{f"{mod}_mae": {k: [list(v) for v in per] for k, per in self.mae[m.name][mod].per_add.items()}
+                                  for mod in MODALITIES if mod in self.mae[m.name]},
+                               "ssim": {k: [list(v) for v in per] for k, per in self.ssim[m.name].per_add.items()}},
             }
         return table
 
@@ -308,7 +313,8 @@ def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: 
         loaded = load_checkpoint(ck, map_location=device)
         name = DISPLAY_NAMES.get(loaded.name, loaded.name)
         if any(m.name == name for m in methods):
-            name = f"{name} ({Path(ck).stem})"
+            # Checkpoints are usually RUN/last.ckpt: the run folder tells them apart.
+            name = f"{name} ({Path(ck).parent.name if Path(ck).stem == 'last' else Path(ck).stem})"
         for g in grids:
             mismatch = grid_mismatch(loaded.grid, g) if loaded.grid else None
             if mismatch:
@@ -439,6 +445,62 @@ def split_rows(table: TableRows) -> list[list[str]]:
     return out
 
 
+PAIRED = (("RGB MAE", "rgb_mae", "all", -1), ("height MAE (m)", "height_mae", "all", -1),
+          ("RGB MAE, far bin", "rgb_mae", "far", -1), ("height MAE, far bin (m)", "height_mae", "far", -1),
+          ("RGB SSIM", "ssim", "rgb", 1), ("height SSIM", "ssim", "height", 1))
+"""Columns of the paired comparison: title, per-sample record, group (``far``: the last distance
+bin), and which sign of ``method - reference`` is better (-1: lower is better)."""
+
+
+def paired_intervals(table: TableRows, reference: str, level: float = 0.95, n_boot: int = 2000,
+                     seed: int = 0) -> dict[str, dict[str, "Interval"]]:
+    """``method - reference`` for every other row and :data:`PAIRED` column, with a paired
+    bootstrap interval over the table's samples (:func:`dbff.stats.paired_difference`)."""
+    from dbff.stats import paired_difference
+
+    ref = table.rows[reference]["per_sample"]
+    out: dict[str, dict[str, Interval]] = {}
+    for name, row in table.rows.items():
+        if name == reference:
+            continue
+        out[name] = {}
+        for title, record, group, _ in PAIRED:
+            key = _group_key(row["per_sample"][record], group)
+            if key is None:
+                continue
+            a, b = np.asarray(row["per_sample"][record][key], float), np.asarray(ref[record][key], float)
+            if not a.size or not (a[:, 1] > 0).any():
+                continue
+            out[name][title] = paired_difference(a[:, 0], b[:, 0], a[:, 1], n_boot=n_boot, level=level, seed=seed)
+    return out
+
+
+def _group_key(groups: dict[str, Any], group: str) -> str | None:
+    """``far``: the last distance bin's name (bins are named ``lo-hi m``); otherwise ``group``."""
+    if group != "far":
+        return group if group in groups else None
+    bins = [k for k in groups if k.endswith("m") and "-" in k]
+    return bins[-1] if bins else None
+
+
+def paired_rows(table: TableRows, reference: str) -> tuple[list[str], list[list[str]]]:
+    """The header and cells of the paired comparison against ``reference`` (Markdown)."""
+    intervals = paired_intervals(table, reference)
+    header = [f"method - {reference}", *[t for t, *_ in PAIRED]]
+    rows = []
+    for name, cols in intervals.items():
+        cells = [name]
+        for title, _, _, better in PAIRED:
+            iv = cols.get(title)
+            if iv is None:
+                cells.append("n/a")
+                continue
+            mark = " **(better)**" if iv.excludes_zero and iv.value * better > 0 else (" (worse)" if iv.excludes_zero else "")
+            cells.append(f"{iv.value:+.4f} [{iv.low:+.4f}, {iv.high:+.4f}]{mark}")
+        rows.append(cells)
+    return header, rows
+
+
 def _md_table(header: Sequence[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -472,6 +534,12 @@ def render_markdown(result: EvalResult) -> str:
         parts += ["", f"## Scored {_TARGET_TITLE[key]} ({table.samples} samples; FID tiles: {tiles})", "",
                   _md_table(MAIN_COLUMNS, main_rows(table)), "", "MAE splits (RGB in [0, 1] units, height in m):", "",
                   _md_table(split_columns(table), split_rows(table))]
+        if FILL_ROW in table.rows and len(table.rows) > 1 and table.samples >= 2:
+            header, rows = paired_rows(table, FILL_ROW)
+            parts += ["", f"Each method against the NN fill, paired over the {table.samples} samples: the "
+                          "difference of the pooled means and its 95 % bootstrap interval (2000 draws; one "
+                          "training seed per checkpoint). **(better)** / (worse): the interval excludes 0.", "",
+                      _md_table(header, rows)]
     return "\n".join(parts) + "\n"
 
 

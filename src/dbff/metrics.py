@@ -98,15 +98,20 @@ def split_masks(scored: Scored, modality: str, bins: Sequence[tuple[float, float
 
 @dataclass
 class MeanAccumulator:
-    """Cell-weighted means of named groups over a dataset: float64 sums and counts."""
+    """Cell-weighted means of named groups over a dataset: float64 sums and counts, and each
+    :meth:`add`'s own ``(sum, count)`` (one per sample when samples come one at a time), for
+    paired intervals over samples (:func:`dbff.stats.paired_difference`)."""
 
     sums: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    per_add: dict[str, list[tuple[float, int]]] = field(default_factory=dict)
 
     def add(self, name: str, values: torch.Tensor, mask: torch.Tensor) -> None:
         """Add ``values`` at ``mask`` (same shape) to group ``name``."""
-        self.sums[name] = self.sums.get(name, 0.0) + float(values[mask].double().sum())
-        self.counts[name] = self.counts.get(name, 0) + int(mask.sum())
+        s, c = float(values[mask].double().sum()), int(mask.sum())
+        self.sums[name] = self.sums.get(name, 0.0) + s
+        self.counts[name] = self.counts.get(name, 0) + c
+        self.per_add.setdefault(name, []).append((s, c))
 
     def means(self) -> dict[str, float]:
         """Mean per group; NaN for a group that never had a cell."""

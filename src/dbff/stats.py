@@ -33,6 +33,10 @@ class Interval:
     def excludes_zero(self) -> bool:
         return self.low > 0 or self.high < 0
 
+    def excludes(self, x: float) -> bool:
+        """The interval lies entirely on one side of ``x`` (e.g. 1 for a ratio)."""
+        return self.low > x or self.high < x
+
     def describe(self, digits: int = 4) -> str:
         return (f"{self.value:+.{digits}f} [{self.low:+.{digits}f}, {self.high:+.{digits}f}] "
                 f"({self.level:.0%}; {self.n_samples} samples, seeds {self.n_seeds[0]} vs {self.n_seeds[1]})")
@@ -50,12 +54,26 @@ def paired_difference(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray
 
     ``sums_a`` ``(S_a, N)`` and ``sums_b`` ``(S_b, N)``: per training seed and held-out sample,
     the summed error; ``counts`` ``(N,)``: the cells scored per sample (shared)."""
+    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a - b, n_boot, level, seed)
+
+
+def paired_ratio(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, n_boot: int = 2000,
+                 level: float = 0.95, seed: int = 0) -> Interval:
+    """Pooled mean of ``a`` over that of ``b`` (e.g. 1.08: 8 % higher), paired as
+    :func:`paired_difference`."""
+    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a / b if b else np.nan, n_boot, level, seed)
+
+
+def paired_bootstrap(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, stat, n_boot: int = 2000,
+                     level: float = 0.95, seed: int = 0) -> Interval:
+    """``stat(pooled mean of a, pooled mean of b)`` (each the mean over its seeds) with a paired
+    bootstrap interval: samples resampled together, seeds of each method on their own."""
     a, b = np.atleast_2d(np.asarray(sums_a, float)), np.atleast_2d(np.asarray(sums_b, float))
     c = np.asarray(counts, float)
     n = c.shape[0]
     if a.shape[1] != n or b.shape[1] != n:
         raise ValueError(f"per-sample sums {a.shape}, {b.shape} do not match {n} samples")
-    value = float(pooled(a, c).mean() - pooled(b, c).mean())
+    value = float(stat(pooled(a, c).mean(), pooled(b, c).mean()))
     rng = np.random.default_rng(seed)
     draws = np.empty(n_boot)
     for k in range(n_boot):
@@ -63,6 +81,6 @@ def paired_difference(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray
         sa = a[rng.integers(0, a.shape[0], a.shape[0])][:, idx]
         sb = b[rng.integers(0, b.shape[0], b.shape[0])][:, idx]
         cc = c[idx]
-        draws[k] = pooled(sa, cc).mean() - pooled(sb, cc).mean()
+        draws[k] = stat(pooled(sa, cc).mean(), pooled(sb, cc).mean())
     lo, hi = np.nanpercentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
     return Interval(value, float(lo), float(hi), level, n, (a.shape[0], b.shape[0]))
