@@ -253,3 +253,94 @@ def test_fill_prior_is_the_untrained_floor(name):
         y = model(x)
     assert torch.allclose(y[:, :3][x[:, 4:5].expand(-1, 3, -1, -1) > 0], torch.tensor(0.5))
     assert torch.allclose(y[:, 3][x[:, 5] > 0], torch.tensor(-0.25))
+
+
+# ----------------------------------------------------------------- options of issue 11 (default off)
+
+
+def _sparse_input(shape=(2, 6, 40, 200), seed=3) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    obs = (torch.rand(shape[0], 2, *shape[2:], generator=g) < 0.3).float()
+    y = torch.rand(shape[0], 4, *shape[2:], generator=g) * 2 - 1
+    return torch.cat([y[:, :3] * obs[:, :1], y[:, 3:] * obs[:, 1:], obs], dim=1)
+
+
+@pytest.mark.parametrize("name", model_names())
+def test_input_blend_against_a_hand_computed_head(name):
+    """With the head's weights zeroed, the output is the head's bias ``b`` in the holes and
+    ``c * input + (1 - c) * b`` where the input saw the cell, ``c = sigmoid(bias of the confidence)``."""
+    model = _small(name, fill_prior=False, input_blend=True).eval()
+    head = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    assert head.out_channels == 6 and model.head_channels == 6
+    b = torch.tensor([0.1, -0.2, 0.3, -0.4])
+    conf_logit = torch.tensor([math.log(0.25 / 0.75), math.log(0.8 / 0.2)])  # c = 0.25 (RGB), 0.8 (height)
+    torch.nn.init.zeros_(head.weight)
+    with torch.no_grad():
+        head.bias.copy_(torch.cat([b, conf_logit]))
+    x = _sparse_input()
+    with torch.no_grad():
+        y = model(x)
+    assert y.shape == (2, 4, 40, 200)
+    want = b.view(1, 4, 1, 1).expand(2, 4, 40, 200).clone()
+    for ch, seen, c in ((0, 4, 0.25), (1, 4, 0.25), (2, 4, 0.25), (3, 5, 0.8)):
+        m = x[:, seen] > 0.5
+        want[:, ch][m] = c * x[:, ch][m] + (1 - c) * b[ch]
+    torch.testing.assert_close(y, want, atol=1e-6, rtol=0)
+
+
+def test_input_blend_adds_two_head_channels_and_nothing_else():
+    plain, blended = _small("unet"), _small("unet", input_blend=True)
+    assert plain.head_channels == 4 and blended.head_channels == 6
+    head = [n for n, m in plain.named_modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    a, b = plain.state_dict(), blended.state_dict()
+    assert set(a) == set(b)
+    differ = {k: (tuple(a[k].shape), tuple(b[k].shape)) for k in a if a[k].shape != b[k].shape}
+    assert differ == {f"{head}.weight": ((4, *a[f"{head}.weight"].shape[1:]), (6, *a[f"{head}.weight"].shape[1:])),
+                      f"{head}.bias": ((4,), (6,))}
+
+
+def test_residual_update_passes_the_prediction_through():
+    """``update="residual"``: chi = psi + gain * attention. A gain of 0 gives chi = psi exactly; a
+    gain of 1 gives psi plus the attention output."""
+    model = _small("bayes-unet-e2", update="residual", latent_dim=8).eval()
+    x = _sparse_input()
+    torch.nn.init.zeros_(model.gain.weight)
+    captured = {}
+    model.update.register_forward_hook(lambda m, i, out: captured.__setitem__("att", out))
+    for bias, gain in ((-60.0, 0.0), (60.0, 1.0)):
+        torch.nn.init.constant_(model.gain.bias, bias)
+        with torch.no_grad():
+            lat = model.latents(x)
+        torch.testing.assert_close(lat.chi, lat.psi + gain * captured["att"], atol=1e-6, rtol=0)
+    assert model.fuse.in_channels == 8  # fuse(chi), not fuse([psi, chi])
+    assert _small("bayes-unet-e2", latent_dim=8).fuse.in_channels == 16
+    with pytest.raises(InputError, match="update 'kalman' is not one of"):
+        _small("bayes-unet-e2", update="kalman")
+
+
+def test_distal_skip_dropout_drops_whole_samples_in_training_only():
+    """In training, a dropped sample's forward equals the forward with its distal skips zeroed (the
+    ablation, itself checked against a removal by hand in test_ablation); a kept sample's equals
+    the intact forward; in eval the option changes nothing. (GroupNorm: no mode-dependent layers.)"""
+    from dbff.ablation import ablated
+
+    x = _sparse_input(shape=(1, 6, 40, 200))
+    ref = _small("bayes-unet-e2").eval()
+    drop = _small("bayes-unet-e2", distal_skip_dropout=0.5)
+    drop.load_state_dict(ref.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(drop.eval()(x), ref(x), atol=0, rtol=0)
+        with ablated(ref, "distal-skips=0"):
+            zeroed = ref(x)
+        intact = ref(x)
+        drop.train()
+        outcomes = set()
+        for seed in range(12):
+            torch.manual_seed(seed)
+            keep = bool(torch.rand(1) >= 0.5)  # the draw the forward makes first
+            torch.manual_seed(seed)
+            torch.testing.assert_close(drop(x), intact if keep else zeroed, atol=1e-5, rtol=0)
+            outcomes.add(keep)
+        assert outcomes == {True, False}
+    with pytest.raises(InputError, match="distal_skip_dropout must lie in"):
+        _small("bayes-unet-e2", distal_skip_dropout=1.0)

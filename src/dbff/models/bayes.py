@@ -80,6 +80,11 @@ from dbff.models.unet import E2Encoder
 
 log = logging.getLogger(__name__)
 
+UPDATES = ("concat", "residual")
+"""How the update reaches the decoder: ``concat``: ``fuse(concat(psi, chi))`` with ``chi`` the
+attention (the default); ``residual``: a Kalman-like ``chi = psi + gain * attention`` (``gain`` a
+sigmoid of a 1x1 conv of ``[psi, theta]``), ``fuse(chi)``, so the prediction passes through."""
+
 DEFAULT_PROXIMAL_PX = 304
 """The paper's 6 m at 2 cm (300 px) snapped up to the stride 16 (one latent column = 32 cm)."""
 
@@ -226,6 +231,9 @@ class BayesUNetE2(BevModel):
         latent_dim: int = 64,
         gru_kernel: int = 3,
         fill_prior: bool = True,
+        input_blend: bool = False,
+        update: str = "concat",
+        distal_skip_dropout: float = 0.0,
     ) -> None:
         snapped = proximal_px_for(proximal_px)
         if snapped != proximal_px:
@@ -238,7 +246,14 @@ class BayesUNetE2(BevModel):
             "latent_dim": latent_dim,
             "gru_kernel": gru_kernel,
             "fill_prior": fill_prior,
+            "input_blend": input_blend,
+            "update": update,
+            "distal_skip_dropout": distal_skip_dropout,
         }
+        if update not in UPDATES:
+            raise InputError(f"bayes-unet-e2: update {update!r} is not one of {list(UPDATES)}")
+        if not 0.0 <= distal_skip_dropout < 1.0:
+            raise InputError(f"bayes-unet-e2: distal_skip_dropout must lie in [0, 1), got {distal_skip_dropout}")
         super().__init__(config, encoder.out_channels)
         self.proximal_px = snapped
         c5 = self.stage_channels[-1]
@@ -246,8 +261,13 @@ class BayesUNetE2(BevModel):
         self.prediction = ColumnGRU(c5, latent_dim, gru_kernel)
         self.measurement = nn.Conv2d(c5, latent_dim, 1)
         self.update = LocalCrossAttention(latent_dim, attn_window_rows)
-        self.fuse = nn.Conv2d(2 * latent_dim, c5, 1)
-        self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.out_channels)
+        if update == "residual":
+            # chi = psi + gain * attention: the prediction passes through, the measurement corrects it.
+            self.gain = nn.Conv2d(2 * latent_dim, latent_dim, 1)
+            self.fuse = nn.Conv2d(latent_dim, c5, 1)
+        else:
+            self.fuse = nn.Conv2d(2 * latent_dim, c5, 1)
+        self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.head_channels)
 
     def latents(self, x: torch.Tensor) -> BayesLatents:
         """The stage-5 prediction, measurement and update of ``x`` (B, 6, H, W), for inspection."""
@@ -282,9 +302,20 @@ class BayesUNetE2(BevModel):
         lp, ld = prox5.shape[-1], dist5.shape[-1]
         theta = self.measurement(dist5)
         psi = self.prediction(prox5, ld, lp).to(theta.dtype)
-        chi = self.update(psi, theta, lp, lp)
-        distal = self.fuse(torch.cat([psi, chi], dim=1))
+        att = self.update(psi, theta, lp, lp)
+        if self.config["update"] == "residual":
+            chi = psi + torch.sigmoid(self.gain(torch.cat([psi, theta], dim=1))) * att
+            distal = self.fuse(chi)
+        else:
+            chi = att
+            distal = self.fuse(torch.cat([psi, chi], dim=1))
         latent5 = torch.cat([prox5, distal.to(prox5.dtype)], dim=-1)
+        p = self.config["distal_skip_dropout"]
+        if self.training and p > 0:
+            # Whole samples lose their distal skips, so the decoder must also read the distal
+            # region through the fused latent (at inference every skip is there).
+            keep = (torch.rand(x.shape[0], 1, 1, 1, device=x.device) >= p).to(f_d[0].dtype)
+            f_d = [f * keep for f in f_d[:-1]] + [f_d[-1]]
         skips = [torch.cat([a, b], dim=-1) for a, b in zip(f_p[:-1], f_d[:-1])]
         return skips, latent5, BayesLatents(psi=psi, theta=theta, chi=chi, col0=lp)
 

@@ -150,6 +150,16 @@ def fill_prior(x: torch.Tensor, regions: Sequence[tuple[int, int]]) -> torch.Ten
     return torch.cat(parts, dim=-1)
 
 
+def blend_input(pred: torch.Tensor, x: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
+    """``conf * input + (1 - conf) * pred`` where the input observed the cell (RGB by the stereo
+    mask, height by the LiDAR mask), ``pred`` elsewhere: ``pred`` (B, 4, H, W), ``x`` the model
+    input (B, 6, H, W), ``conf`` (B, 2, H, W) in [0, 1] (RGB, height)."""
+    seen_rgb, seen_h = x[:, 4:5] > 0.5, x[:, 5:6] > 0.5
+    rgb = torch.where(seen_rgb, conf[:, :1] * x[:, :3] + (1 - conf[:, :1]) * pred[:, :3], pred[:, :3])
+    h = torch.where(seen_h, conf[:, 1:] * x[:, 3:4] + (1 - conf[:, 1:]) * pred[:, 3:4], pred[:, 3:4])
+    return torch.cat([rgb, h], dim=1)
+
+
 def crop_stage_features(feats: Sequence[torch.Tensor], h: int, w: int) -> list[torch.Tensor]:
     """Crop padded stage features to the input's size: stage ``k`` to
     ``(ceil(h / 2**(k-1)), ceil(w / 2**(k-1)))``."""
@@ -174,11 +184,22 @@ class BevModel(nn.Module):
     is ``prior + network(filled input)``. A nearest-neighbour fill is already a strong completion
     of sparse far-field maps (it is a Table I baseline), so the network need not relearn it and
     spends its capacity on what the fill gets wrong (noise, texture, structure).
+
+    ``config["input_blend"]`` (default False): the decoder also predicts a confidence per cell for
+    RGB and for height (two more head channels, sigmoid), and at the cells the input observed the
+    output is ``c * input + (1 - c) * prediction``: the network can keep what the input saw where
+    that is already right (near the vehicle) and correct it where it is noisy (far out); holes
+    take the prediction alone.
     """
 
     name: str = ""
     in_channels: int = 6
     out_channels: int = 4
+
+    @property
+    def head_channels(self) -> int:
+        """Channels of the decoder's head: the 4 outputs, plus 2 confidences with ``input_blend``."""
+        return self.out_channels + (2 if self.config.get("input_blend", False) else 0)
 
     def __init__(self, config: dict[str, Any], stage_channels: Sequence[int]) -> None:
         super().__init__()
@@ -191,8 +212,13 @@ class BevModel(nn.Module):
         h, w = x.shape[-2:]
         xin, prior = self._prepare(x)
         y = self._forward_padded(xin)
+        conf = None
+        if y.shape[1] > self.out_channels:  # input_blend: confidences follow the 4 outputs
+            y, conf = y[:, : self.out_channels], torch.sigmoid(y[:, self.out_channels:].float())
         if prior is not None:
             y = y + prior.to(y.dtype)
+        if conf is not None:
+            y = blend_input(y.float(), pad_to_stride(x).float(), conf)
         return y[..., :h, :w]
 
     def encode(self, x: torch.Tensor) -> list[torch.Tensor]:

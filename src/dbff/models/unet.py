@@ -27,11 +27,11 @@ class UNet(BevModel):
 
     name = "unet"
 
-    def __init__(self, base_channels: int = 16, fill_prior: bool = True) -> None:
+    def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False) -> None:
         widths = stage_widths(base_channels)
-        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior}, widths)
+        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend}, widths)
         self.encoder = Encoder(self.in_channels, widths)
-        self.decoder = Decoder(widths, widths, self.out_channels)
+        self.decoder = Decoder(widths, widths, self.head_channels)
 
     def _encode_padded(self, x: torch.Tensor) -> list[torch.Tensor]:
         return self.encoder(x)
@@ -81,11 +81,12 @@ class UNetE2(BevModel):
 
     name = "unet-e2"
 
-    def __init__(self, base_channels: int = 16, fill_prior: bool = True) -> None:
+    def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False) -> None:
         encoder = E2Encoder(base_channels)
-        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior}, encoder.out_channels)
+        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend},
+                         encoder.out_channels)
         self.encoder = encoder
-        self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.out_channels)
+        self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.head_channels)
 
     def _encode_padded(self, x: torch.Tensor) -> list[torch.Tensor]:
         return self.encoder(x)
