@@ -47,7 +47,37 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, machine_fields, parser  # noqa: E402
 
 BENCH = "quality"
-MODELS = ("unet", "unet-e2", "bayes-unet-e2")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One trained configuration: a row of the tables, trained once per seed."""
+
+    label: str
+    """Row name in the tables (training seeds of one variant are pooled under it)."""
+    model: str
+    kwargs: tuple[tuple[str, Any], ...] = ()
+    """Model arguments on top of the preset's ``model:`` section."""
+
+    @property
+    def folder(self) -> str:
+        return self.label.lower().replace("/", "").replace(" ", "-").replace(",", "")
+
+
+BLEND = (("input_blend", True),)
+VARIANTS = (
+    Variant("UNet", "unet", BLEND),
+    Variant("UNet/e2", "unet-e2", BLEND),
+    Variant("Bayes-UNet/e2", "bayes-unet-e2", BLEND),
+    Variant("Bayes-UNet/e2 residual", "bayes-unet-e2", (*BLEND, ("update", "residual"), ("distal_skip_dropout", 0.5))),
+)
+"""The three models of the paper, each with the confidence blend with the input (``input_blend``:
+without it every model degraded the cells the input saw, 0.048 m against the input's own 0.011 m
+on the demo's height), and Bayes-UNet/e2 twice: as the paper builds it (the update's output
+concatenated with the prediction) and with the residual, Kalman-like update plus distal-skip
+dropout in training, the two changes meant to make the prediction step carry information. The
+``no-blend`` ablation scores every checkpoint without its blend."""
+PAPER_MODEL, BASELINE_MODEL = "Bayes-UNet/e2", "UNet/e2"
 
 log = logging.getLogger("quality")
 
@@ -70,6 +100,7 @@ class Scale:
     """``--set`` overrides on top of the preset."""
     max_eval_samples: int | None = 12
     """Held-out samples scored per world (evenly spread)."""
+    variants: tuple[Variant, ...] = VARIANTS
     sim_overrides: tuple[str, ...] = ()
 
 
@@ -152,7 +183,8 @@ def stage_data(scale: Scale, work: Path, workers: int) -> tuple[list[Path], list
 
 
 def stage_train(scale: Scale, work: Path, stores: list[Path]) -> dict[tuple[str, int], Path]:
-    """Every model x seed: the same data, batch, strips and optimiser steps."""
+    """Every variant x seed (seed by seed, so a partial run has every variant once): the same
+    data, batch, strips and optimiser steps; returns (variant label, seed) -> checkpoint."""
     from dbff.training import train
 
     base = settings(scale).train
@@ -160,12 +192,12 @@ def stage_train(scale: Scale, work: Path, stores: list[Path]) -> dict[tuple[str,
         base = dataclasses.replace(base, val_runs=[f"sim{w}" for w in scale.val_worlds])
     ckpts = {}
     for seed in scale.seeds:
-        for name in MODELS:
-            cfg = dataclasses.replace(base, model=name, seed=seed)
+        for v in scale.variants:
+            cfg = dataclasses.replace(base, model=v.model, model_kwargs={**base.model_kwargs, **dict(v.kwargs)}, seed=seed)
             t0 = time.perf_counter()
-            ckpts[(name, seed)] = train(cfg, stores, work / "train" / f"{name}-s{seed}", devices=1, accelerator="cpu",
-                                        resume=True)
-            emit(BENCH, name, "train_wall", round(time.perf_counter() - t0, 1), "s", "dbff.training.train (resumed part)",
+            ckpts[(v.label, seed)] = train(cfg, stores, work / "train" / f"{v.folder}-s{seed}", devices=1,
+                                           accelerator="cpu", resume=True)
+            emit(BENCH, v.label, "train_wall", round(time.perf_counter() - t0, 1), "s", "dbff.training.train (resumed part)",
                  cfg.max_steps, seed=seed, batch=cfg.batch_size, crop=list(cfg.crop or []), precision=cfg.precision)
     return ckpts
 
@@ -193,16 +225,20 @@ def _fresh(out: Path, inputs: list[Path], name: str) -> bool:
 def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[str, dict]:
     """Table I of every checkpoint on each held-out world (resumes world by world); returns
     world -> the ``table1.json`` data."""
-    from dbff.evaluate import evaluate
+    from dbff.evaluate import checkpoint_methods, evaluate
 
     cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples)
-    paths = [ckpts[k] for k in sorted(ckpts)]
-    per_world = {}
+    keys = sorted(ckpts, key=lambda k: ([v.label for v in scale.variants].index(k[0]), k[1]))
+    paths = [ckpts[k] for k in keys]
+    per_world, methods = {}, None
     for store in stores:
         out = work / "eval" / store.stem
         t0 = time.perf_counter()
         if not _fresh(out, paths, "table1.json"):
-            evaluate(paths, [store], out, cfg, progress=False, print_table=False)
+            if methods is None:  # rows named "<variant> #<seed>"; gather pools the seeds
+                methods = [dataclasses.replace(m, name=f"{label} #{seed}")
+                           for m, (label, seed) in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), keys)]
+            evaluate([], [store], out, cfg, progress=False, print_table=False, methods=methods)
         per_world[store.stem] = json.loads((out / "table1.json").read_text())
         emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1,
              world=store.stem, checkpoints=len(paths))
@@ -210,19 +246,20 @@ def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path],
 
 
 def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[int, dict]:
-    """Every Bayes-UNet/e2 checkpoint with each part removed, on the held-out worlds; seed -> data."""
+    """Every checkpoint with each part removed, on the held-out worlds (without FID: the ablations
+    are read by their MAE); (variant label, seed) -> the ``ablation.json`` data."""
     from dbff.ablation import ablate
 
-    cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples)
+    cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples, fid=False)
     out = {}
-    for seed in scale.seeds:
-        ck = ckpts[("bayes-unet-e2", seed)]
-        folder = work / "ablate" / f"s{seed}"
+    for (label, seed), ck in sorted(ckpts.items()):
+        folder = work / "ablate" / f"{ck.parent.name}"
         t0 = time.perf_counter()
         if not _fresh(folder, [ck], "ablation.json"):
             ablate(ck, stores, folder, cfg, progress=False)
-        out[seed] = json.loads((folder / "ablation.json").read_text())
-        emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.ablation.ablate", 1, seed=seed)
+        out[(label, seed)] = json.loads((folder / "ablation.json").read_text())
+        emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.ablation.ablate", 1,
+             variant=label, seed=seed)
     return out
 
 
@@ -244,11 +281,8 @@ class Records:
 
 
 def gather(per_world: dict[str, dict], target: str = "label") -> Records:
-    """Rows of every world's Table I, the seeds of one model stacked (row names ``UNet (unet-s1)``
-    become ``UNet``), samples concatenated over the worlds."""
-    from dbff.evaluate import DISPLAY_NAMES
-
-    names = {v: v for v in DISPLAY_NAMES.values()}
+    """Rows of every world's Table I, the seeds of one variant stacked (rows ``UNet #0``,
+    ``UNet #1`` become ``UNet``), samples concatenated over the worlds."""
     rec = Records(worlds=len(per_world))
     seeds: dict[str, dict[str, dict[str, list[list[np.ndarray]]]]] = {}
     counts: dict[str, dict[str, list[np.ndarray]]] = {}
@@ -257,7 +291,7 @@ def gather(per_world: dict[str, dict], target: str = "label") -> Records:
         rec.samples += table["samples"]
         by_row: dict[str, list[dict]] = {}
         for row, r in table["rows"].items():
-            base = row.split(" (")[0] if row.split(" (")[0] in names else row
+            base = row.rsplit(" #", 1)[0]
             by_row.setdefault(base, []).append(r["per_sample"])
         for base, per in by_row.items():
             for record, groups in per[0].items():
@@ -272,9 +306,9 @@ def gather(per_world: dict[str, dict], target: str = "label") -> Records:
     return rec
 
 
-def verdicts(per_world: dict[str, dict], ablations: dict[int, dict], scale: Scale, command: str) -> list[dict]:
+def verdicts(per_world: dict[str, dict], ablations: dict[tuple[str, int], dict], scale: Scale, command: str) -> list[dict]:
     """The bars, each with its value, 95 % interval and what is behind it."""
-    from dbff.evaluate import DISPLAY_NAMES, FILL_ROW, INPUT_ROW
+    from dbff.evaluate import FILL_ROW, INPUT_ROW
     from dbff.stats import paired_difference, paired_ratio
 
     rec = gather(per_world)
@@ -287,7 +321,7 @@ def verdicts(per_world: dict[str, dict], ablations: dict[int, dict], scale: Scal
         out.append({"bar": bar, "holds": bool(holds), "value": round(iv.value, 6), "ci": [round(iv.low, 6), round(iv.high, 6)],
                     "n_seeds": n_seeds, **common, **extra})
 
-    models = [DISPLAY_NAMES[m] for m in MODELS]
+    models = [v.label for v in scale.variants]
     for m in models:
         n_seeds = rec.sums[m]["rgb_mae"]["all"].shape[0]
         for record, label in (("rgb_mae", "RGB MAE"), ("height_mae", "height MAE")):
@@ -296,24 +330,29 @@ def verdicts(per_world: dict[str, dict], ablations: dict[int, dict], scale: Scal
                 add(f"{m} - NN fill, {label}, {where}", iv, iv.high < 0, n_seeds, want="< 0")
             iv = paired_ratio(*rec.pair(m, INPUT_ROW, record, "input_observed"))
             add(f"{m} / input, {label} on input-observed cells", iv, iv.high <= 1.1, n_seeds, want="<= 1.1")
-    bayes, e2 = DISPLAY_NAMES["bayes-unet-e2"], DISPLAY_NAMES["unet-e2"]
-    n_seeds = rec.sums[bayes]["rgb_mae"]["all"].shape[0]
-    for record, group, label, better in (("rgb_mae", far, f"RGB MAE {far}", -1), ("height_mae", far, f"height MAE {far}", -1),
-                                         ("ssim", "rgb", "RGB SSIM", 1), ("ssim", "height", "height SSIM", 1)):
-        iv = paired_difference(*rec.pair(bayes, e2, record, group))
-        add(f"{bayes} - {e2}, {label}", iv, (iv.high < 0) if better < 0 else (iv.low > 0), n_seeds,
-            want="< 0" if better < 0 else "> 0")
-    if ablations:
-        out += _psi_verdicts(ablations, far, common)
+    bayes_like = [v.label for v in scale.variants if v.model == "bayes-unet-e2"]
+    e2 = next((v.label for v in scale.variants if v.model == "unet-e2"), None)
+    for bayes in bayes_like if e2 else []:
+        n_seeds = rec.sums[bayes]["rgb_mae"]["all"].shape[0]
+        for record, group, label, better in (("rgb_mae", far, f"RGB MAE {far}", -1), ("height_mae", far, f"height MAE {far}", -1),
+                                             ("ssim", "rgb", "RGB SSIM", 1), ("ssim", "height", "height SSIM", 1)):
+            iv = paired_difference(*rec.pair(bayes, e2, record, group))
+            add(f"{bayes} - {e2}, {label}", iv, (iv.high < 0) if better < 0 else (iv.low > 0), n_seeds,
+                want="< 0" if better < 0 else "> 0")
+    for bayes in bayes_like:
+        per_seed = {seed: data for (label, seed), data in ablations.items() if label == bayes}
+        if per_seed:
+            out += _psi_verdicts(bayes, per_seed, far, common)
     return out
 
 
-def _psi_verdicts(ablations: dict[int, dict], far: str, common: dict) -> list[dict]:
-    """Zeroing psi raises Bayes-UNet/e2's far-bin MAE by at least 5 % (ratio interval above 1.05
-    for RGB or height), pooled over seeds and worlds."""
+def _psi_verdicts(label: str, ablations: dict[int, dict], far: str, common: dict) -> list[dict]:
+    """Zeroing psi raises the far-bin MAE of the Bayes variant ``label`` by at least 5 % (ratio
+    interval above 1.05 for RGB or height), pooled over seeds and worlds."""
     from dbff.stats import paired_ratio
 
     out = []
+    name = label
     for record, label in (("rgb_mae", "RGB"), ("height_mae", "height")):
         a, b, c = [], [], None
         for data in ablations.values():
@@ -321,11 +360,37 @@ def _psi_verdicts(ablations: dict[int, dict], far: str, common: dict) -> list[di
             a.append(np.asarray(per["psi=0"][record][far], float)[:, 0])
             b.append(np.asarray(per["intact"][record][far], float)[:, 0])
             c = np.asarray(per["intact"][record][far], float)[:, 1]
-        iv = paired_ratio(np.stack(a), np.stack(b), c)
-        out.append({"bar": f"Bayes-UNet/e2 with psi=0 / intact, {label} MAE {far}", "holds": bool(iv.low >= 1.05),
+        iv = paired_ratio(np.stack(a), np.stack(b), c, paired_seeds=True)
+        out.append({"bar": f"{name} with psi=0 / intact, {label} MAE {far}", "holds": bool(iv.low >= 1.05),
                     "value": round(iv.value, 6), "ci": [round(iv.low, 6), round(iv.high, 6)], "n_seeds": len(a),
                     "want": ">= 1.05", **common})
     return out
+
+
+def ablation_rows(ablations: dict[tuple[str, int], dict], far: str) -> list[str]:
+    """Markdown rows: per variant and ablation, ablated / intact MAE against the label (overall,
+    the far bin, input-observed cells) with 95 % intervals pooled over seeds and samples."""
+    from dbff.stats import paired_ratio
+
+    rows = []
+    for label in dict.fromkeys(k[0] for k in ablations):
+        per_seed = [ablations[k]["per_sample"]["label"] for k in sorted(ablations) if k[0] == label]
+        for name in per_seed[0]:
+            if name == "intact":
+                continue
+            cells = []
+            for record in ("rgb_mae", "height_mae"):
+                for group in ("all", far, "input_observed"):
+                    a = np.stack([np.asarray(p[name][record][group], float)[:, 0] for p in per_seed])
+                    b = np.stack([np.asarray(p["intact"][record][group], float)[:, 0] for p in per_seed])
+                    c = np.asarray(per_seed[0]["intact"][record][group], float)[:, 1]
+                    if c.sum() == 0:
+                        cells.append("-")
+                        continue
+                    iv = paired_ratio(a, b, c, paired_seeds=True)
+                    cells.append(f"{iv.value:.3f} [{iv.low:.3f}, {iv.high:.3f}]")
+            rows.append(f"| {label} | {name} | {len(per_seed)} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def _provenance(command: str, precision: str) -> dict[str, Any]:
@@ -338,7 +403,8 @@ def _provenance(command: str, precision: str) -> dict[str, Any]:
     return {"cpu": m["cpu"], "precision": m["precision"], "command": command, "commit": commit}
 
 
-def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: list[dict], curves: dict, wall_s: float) -> Path:
+def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: list[dict], curves: dict, wall_s: float,
+                 ablations: dict[tuple[str, int], dict] | None = None) -> Path:
     """``quality.md``: the setup, the verdicts with intervals, mean Table I over worlds, the validation curves."""
     from dbff.config import atomic_write_text
 
@@ -349,6 +415,14 @@ def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: l
     for c in checks:
         lines.append(f"| {c['bar']} | {'yes' if c['holds'] else 'NO'} | {c['value']:+.4f} | [{c['ci'][0]:+.4f}, {c['ci'][1]:+.4f}] | "
                      f"{c['want']} | {c['n_seeds']} | {c['n_samples']} | {c['n_worlds']} |")
+    if ablations:
+        rec = gather(per_world)
+        bins = [g for g in rec.counts["rgb_mae"] if g.endswith("m") and "-" in g and rec.counts["rgb_mae"][g].sum() > 0]
+        far = sorted(bins, key=lambda g: float(g.split("-")[0]))[-1]
+        lines += ["", "## Ablations: ablated / intact MAE against the label (95 % paired bootstrap over samples and seeds)", "",
+                  "A part carries information where removing it raises the error: ratio above 1, interval excluding 1.", "",
+                  f"| variant | removed | seeds | RGB all | RGB {far} | RGB input-observed | height all | height {far} | "
+                  "height input-observed |", "|---|---|---|---|---|---|---|---|---|", *ablation_rows(ablations, far)]
     lines += ["", "## Validation masked L1 by step (each training run)", ""]
     for name, pts in curves.items():
         lines.append(f"- {name}: " + ", ".join(f"{s}: {v:.4f}" for s, v in pts))
@@ -396,7 +470,7 @@ def main() -> None:
         emit(BENCH, "bar", c["bar"], c["holds"], "", "paired bootstrap over held-out samples and training seeds",
              c["n_samples"], estimate=c["value"], ci=c["ci"], want=c["want"], n_seeds=c["n_seeds"], n_worlds=c["n_worlds"])
     wall = time.perf_counter() - t0
-    report = write_report(work, scale, per_world, checks, val_curves(work), wall)
+    report = write_report(work, scale, per_world, checks, val_curves(work), wall, ablations)
     emit(BENCH, "total", "wall", round(wall, 1), "s", "this invocation (stages already done are skipped)", 1,
          load_average=round(load_average(), 2), report=str(report))
 

@@ -117,3 +117,18 @@ def test_ablate_scores_every_part_on_a_store_and_pairs_it_with_the_intact_model(
         assert iv["low"] <= iv["value"] <= iv["high"] and iv["n_samples"] == 3
     md = (tmp_path / "ab" / "ablation.md").read_text()
     assert "| psi=0 |" in md and "ablation - intact" in md and (tmp_path / "ab" / "config.yaml").is_file()
+
+
+@torch.no_grad()
+def test_no_blend_is_the_prediction_without_the_confidence_blend():
+    torch.manual_seed(0)
+    model = create_model("unet", base_channels=4, input_blend=True).eval()
+    x = _input()
+    assert ablations_for(model) == ["prior-only", "no-fill-prior", "no-blend"]
+    xin, prior = model._prepare(x)
+    want = (model._forward_padded(xin)[:, :4] + prior)[..., :SHAPE[2], :SHAPE[3]]  # the head's 4 outputs + prior
+    intact = model(x)
+    with ablated(model, "no-blend"):
+        assert torch.equal(model(x), want)
+    assert not torch.allclose(intact, want)
+    assert torch.equal(model(x), intact) and model.config["input_blend"] is True

@@ -60,3 +60,19 @@ def test_the_ratio_of_pooled_means():
     assert iv.low > 1.0 and iv.excludes(1.0) and iv.low <= iv.value <= iv.high
     exact = paired_ratio(2 * sa, sa, c, n_boot=200)
     assert exact.value == pytest.approx(2.0) and exact.low == pytest.approx(2.0) == exact.high
+
+
+def test_paired_seeds_for_two_scorings_of_the_same_networks():
+    """An ablation scores the same three networks twice. When the ablation scales every network's
+    error by exactly 1.1, the ratio is 1.1 with no spread if the seeds are drawn together; drawn
+    apart (as for two different models) the seed-to-seed spread widens it."""
+    sa, _, c = _case(n=30)
+    nets = np.stack([sa * f for f in (0.8, 1.0, 1.3)])  # three very different training seeds
+    together = paired_ratio(1.1 * nets, nets, c, n_boot=500, paired_seeds=True)
+    assert together.value == pytest.approx(1.1) and together.low == pytest.approx(1.1) == together.high
+    apart = paired_ratio(1.1 * nets, nets, c, n_boot=500)
+    assert apart.high - apart.low > 0.2
+    same = paired_difference(nets, nets, c, n_boot=200, paired_seeds=True)
+    assert (same.low, same.high) == (0.0, 0.0)
+    with pytest.raises(ValueError, match="as many seeds on both sides"):
+        paired_ratio(nets, nets[:2], c, paired_seeds=True)

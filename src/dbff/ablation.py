@@ -7,13 +7,17 @@ code stay as they are, and ``ablated(model, name)`` undoes itself on exit:
   (models trained with ``fill_prior``) - what the network adds over its own prior.
 * ``no-fill-prior``: the model runs as if built without the prior (holes stay 0 in its input and
   nothing is added to its output) - how much the trained network leans on the prior.
+* ``no-blend`` (models trained with ``input_blend``): the output is the network's prediction
+  everywhere, without the confidence blend with the input at the cells the input observed - what
+  the blend keeps of the input;
 * Bayes-UNet/e2 only:
 
   - ``psi=0``: the prediction step's output is zeroed (the update then queries with zeros and
     the fusion sees no prediction);
   - ``psi=mean``: psi replaced by its mean over the latent rows and columns of each map and
     channel (its level stays, its spatial content goes);
-  - ``chi=0``: the measurement update's output is zeroed;
+  - ``chi=0``: the measurement update's output (the attention) is zeroed; with
+    ``update="residual"`` that leaves ``chi = psi``, the prediction alone;
   - ``distal-skips=0``: the decoder's skip features (stages 1-4) of the distal columns are
     zeroed, so the distal region reaches the decoder only through the stage-5 fusion.
 
@@ -43,6 +47,8 @@ BAYES = ("psi=0", "psi=mean", "chi=0", "distal-skips=0")
 def ablations_for(model: torch.nn.Module) -> list[str]:
     """The ablations that apply to ``model`` (by its registry name and config)."""
     names = list(COMMON) if model.config.get("fill_prior", False) else []
+    if model.config.get("input_blend", False):
+        names.append("no-blend")
     if getattr(model, "name", "") == "bayes-unet-e2":
         names += BAYES
     return names
@@ -59,6 +65,8 @@ def ablated(model: torch.nn.Module, name: str) -> Iterator[torch.nn.Module]:
     try:
         if name == "no-fill-prior":
             model.config["fill_prior"] = False
+        elif name == "no-blend":
+            model.config["input_blend"] = False
         elif name == "prior-only":
             saved_forward = model._forward_padded
             model._forward_padded = lambda x: torch.zeros(x.shape[0], model.out_channels, *x.shape[-2:],

@@ -9,6 +9,10 @@ draw for both methods: paired), and, for a method with several training seeds, f
 (with replacement, independently per method: seeds of different models are not paired); a draw's
 difference is the mean over its drawn seeds of each method's pooled MAE. The interval is the
 percentile interval of ``n_boot`` draws.
+
+``paired_seeds=True`` is for two scorings of the same trained models (an ablation against the
+intact checkpoint): seed ``k`` of ``a`` and of ``b`` is one network, so the seeds are drawn
+together too.
 """
 
 from __future__ import annotations
@@ -49,37 +53,42 @@ def pooled(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
 
 
 def paired_difference(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, n_boot: int = 2000,
-                      level: float = 0.95, seed: int = 0) -> Interval:
+                      level: float = 0.95, seed: int = 0, paired_seeds: bool = False) -> Interval:
     """Pooled mean of ``a`` minus that of ``b`` with a paired bootstrap interval.
 
     ``sums_a`` ``(S_a, N)`` and ``sums_b`` ``(S_b, N)``: per training seed and held-out sample,
     the summed error; ``counts`` ``(N,)``: the cells scored per sample (shared)."""
-    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a - b, n_boot, level, seed)
+    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a - b, n_boot, level, seed, paired_seeds)
 
 
 def paired_ratio(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, n_boot: int = 2000,
-                 level: float = 0.95, seed: int = 0) -> Interval:
+                 level: float = 0.95, seed: int = 0, paired_seeds: bool = False) -> Interval:
     """Pooled mean of ``a`` over that of ``b`` (e.g. 1.08: 8 % higher), paired as
     :func:`paired_difference`."""
-    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a / b if b else np.nan, n_boot, level, seed)
+    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a / b if b else np.nan, n_boot, level, seed,
+                            paired_seeds)
 
 
 def paired_bootstrap(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, stat, n_boot: int = 2000,
-                     level: float = 0.95, seed: int = 0) -> Interval:
+                     level: float = 0.95, seed: int = 0, paired_seeds: bool = False) -> Interval:
     """``stat(pooled mean of a, pooled mean of b)`` (each the mean over its seeds) with a paired
-    bootstrap interval: samples resampled together, seeds of each method on their own."""
+    bootstrap interval: samples resampled together, seeds of each method on their own (or
+    together, with ``paired_seeds``: the same networks scored two ways)."""
     a, b = np.atleast_2d(np.asarray(sums_a, float)), np.atleast_2d(np.asarray(sums_b, float))
     c = np.asarray(counts, float)
     n = c.shape[0]
     if a.shape[1] != n or b.shape[1] != n:
         raise ValueError(f"per-sample sums {a.shape}, {b.shape} do not match {n} samples")
+    if paired_seeds and a.shape[0] != b.shape[0]:
+        raise ValueError(f"paired seeds need as many seeds on both sides, got {a.shape[0]} and {b.shape[0]}")
     value = float(stat(pooled(a, c).mean(), pooled(b, c).mean()))
     rng = np.random.default_rng(seed)
     draws = np.empty(n_boot)
     for k in range(n_boot):
         idx = rng.integers(0, n, n)
-        sa = a[rng.integers(0, a.shape[0], a.shape[0])][:, idx]
-        sb = b[rng.integers(0, b.shape[0], b.shape[0])][:, idx]
+        ia = rng.integers(0, a.shape[0], a.shape[0])
+        sa = a[ia][:, idx]
+        sb = b[ia if paired_seeds else rng.integers(0, b.shape[0], b.shape[0])][:, idx]
         cc = c[idx]
         draws[k] = stat(pooled(sa, cc).mean(), pooled(sb, cc).mean())
     lo, hi = np.nanpercentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])

@@ -217,7 +217,7 @@ class BevModel(nn.Module):
             y, conf = y[:, : self.out_channels], torch.sigmoid(y[:, self.out_channels:].float())
         if prior is not None:
             y = y + prior.to(y.dtype)
-        if conf is not None:
+        if conf is not None and self.config.get("input_blend", False):  # (the ``no-blend`` ablation clears it)
             y = blend_input(y.float(), pad_to_stride(x).float(), conf)
         return y[..., :h, :w]
 
