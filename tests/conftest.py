@@ -62,8 +62,10 @@ TINY_TRAIN = """
 model: {base_channels: 4}
 loss: {warmup_steps: 1, perceptual: feature-matching}
 train: {max_steps: 2, batch_size: 1, crop: [strip, 32], num_workers: 0, val_every_steps: 0, val_max_batches: 1,
-        ckpt_every_steps: 100, log_every_steps: 1}
+        ckpt_every_steps: 100, log_every_steps: 1, val_max_overlap: 1.0}
 """
+# (val_max_overlap 1: the tiny drive covers 15 m under a 12 m map, so a validation gap would
+# leave two training samples; the gap is tested in test_training.py.)
 
 
 @pytest.fixture(scope="session")

@@ -357,3 +357,48 @@ def test_missing_weights_fall_back_loudly_and_random_is_seeded(tmp_path, monkeyp
     with torch.no_grad():
         f = chosen.net(x)
     assert f.shape == (2, 2048) and torch.isfinite(f).all() and f.std() > 0
+
+
+def _kid_by_loops(x: np.ndarray, y: np.ndarray) -> float:
+    """The unbiased MMD^2 under (x.y/d + 1)^3, one pair at a time."""
+    d = x.shape[1]
+
+    def k(a, b):
+        return (float(a @ b) / d + 1) ** 3
+
+    m, n = len(x), len(y)
+    sxx = sum(k(x[i], x[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    syy = sum(k(y[i], y[j]) for i in range(n) for j in range(n) if i != j) / (n * (n - 1))
+    sxy = sum(k(x[i], y[j]) for i in range(m) for j in range(n)) / (m * n)
+    return sxx + syy - 2 * sxy
+
+
+def test_kid_against_torchmetrics_and_a_loop_over_pairs():
+    from torchmetrics.image.kid import poly_mmd
+
+    from dbff.metrics import kernel_inception_distance
+
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(12, 40)), rng.normal(0.3, 1.2, size=(12, 40))
+    got = kernel_inception_distance(torch.from_numpy(x), torch.from_numpy(y))
+    assert got == pytest.approx(float(poly_mmd(torch.from_numpy(x), torch.from_numpy(y))), rel=1e-10)
+    z = rng.normal(0.3, 1.2, size=(7, 40))  # unequal set sizes: torchmetrics assumes equal ones
+    assert kernel_inception_distance(torch.from_numpy(x), torch.from_numpy(z)) == pytest.approx(_kid_by_loops(x, z), rel=1e-10)
+    # Unbiased: two draws of one distribution average to about 0 (FID from this few is far above 0).
+    same = [kernel_inception_distance(torch.from_numpy(rng.normal(size=(10, 40))), torch.from_numpy(rng.normal(size=(10, 40))))
+            for _ in range(60)]
+    assert abs(np.mean(same)) < 3 * np.std(same) / np.sqrt(len(same))
+    assert np.isnan(kernel_inception_distance(torch.from_numpy(x[:1]), torch.from_numpy(y)))
+
+
+def test_a_fid_from_fewer_tiles_than_dimensions_is_marked():
+    from dbff.evaluate import RANK_DEFICIENT, TableRows, fid_note, main_rows
+
+    row = {"parameters": None, "rgb_mae": 0.1, "rgb_fid": 12.5, "rgb_kid": 0.01, "rgb_ssim": 0.5, "height_mae_m": 0.05,
+           "height_fid": 3.25, "height_kid": -0.002, "height_ssim": 0.6}
+    few = TableRows("label", 3, {"rgb": 24, "height": 3000}, feature_dim=2048, rows={"m": row})
+    cells = main_rows(few)[0]
+    assert cells[3] == "12.5000" + RANK_DEFICIENT and cells[7] == "3.2500" and cells[4] == "0.0100"
+    assert "24 rgb tiles, fewer than its 2048 feature dimensions" in fid_note(few)
+    enough = TableRows("label", 3, {"rgb": 2048, "height": 3000}, feature_dim=2048, rows={"m": row})
+    assert RANK_DEFICIENT not in "".join(main_rows(enough)[0]) and fid_note(enough) is None

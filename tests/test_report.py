@@ -40,6 +40,26 @@ CLUSTERS_MD = """# Stage-wise clustering: bayes-unet-e2, k = 10, samples [0]
 """
 
 
+def table1_json(shift_height: float = -0.01) -> dict:
+    """A ``table1.json`` by hand: 4 samples, the NN fill, and a model whose per-cell error differs
+    from the fill's by the same amount on every sample (so its interval has no spread)."""
+    cells = [1000, 1200, 900, 1100]
+
+    def row(rgb_err: float, h_err: float, params=None) -> dict:
+        per = {"rgb_mae": {g: [[rgb_err * c, c] for c in cells] for g in ("all", "0-6m", "20-30m")},
+               "height_mae": {g: [[h_err * c, c] for c in cells] for g in ("all", "0-6m", "20-30m")},
+               "ssim": {"rgb": [[0.5, 1]] * 4, "height": [[0.6, 1]] * 4}}
+        return {"parameters": params, "rgb_mae": rgb_err, "height_mae_m": h_err, "rgb_fid": 1.0, "height_fid": 1.0,
+                "rgb_ssim": 0.5, "height_ssim": 0.6, "per_sample": per,
+                "mae_splits": {"rgb": {"0-6m": rgb_err, "6-20m": None, "20-30m": rgb_err},
+                               "height": {"0-6m": h_err, "6-20m": None, "20-30m": h_err}}}
+
+    rows = {"Baseline (input)": row(0.2, 0.3), "Baseline (NN fill)": row(0.1, 0.05),
+            "Bayes-UNet/e2": row(0.08, 0.05 + shift_height, 2_100_000)}
+    return {"tables": {"label": {"target": "label", "samples": 4, "fid_tiles": {"rgb": 12}, "fid_feature_dim": 2048,
+                                 "rows": rows}}}
+
+
 def _png(path: Path, size: tuple[int, int], colour: tuple[int, int, int]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.new("RGB", size, colour).save(path)
@@ -49,7 +69,7 @@ def fake_run(root: Path) -> Path:
     """A run folder in the demo's layout, without the costmap stage (Table II)."""
     (root / "eval").mkdir(parents=True)
     (root / "eval" / "table1.md").write_text(TABLE1)
-    (root / "eval" / "table1.json").write_text("{}")
+    (root / "eval" / "table1.json").write_text(json.dumps(table1_json()))
     for i, model in enumerate(("unet", "bayes-unet-e2")):
         _png(root / "pred" / model / "panels_3.png", (64 + i, 40), (200, 30 * i, 0))
         (root / "train" / model).mkdir(parents=True)
@@ -75,8 +95,10 @@ def test_report_gathers_every_part_and_names_the_missing_one(tmp_path):
     page = write_report(run)
     assert page == run / "report" / "index.html"
     text = page.read_text()
-    # Tables: timings, Table I, the cluster table, the range-profile summary, versions.
-    assert text.count("<table>") == 5
+    # Tables: the verdict, timings, Table I, the cluster table, the range-profile summary, versions.
+    assert text.count("<table>") == 6
+    assert text.index("Verdict") < text.index("Table I: map completion")
+    assert "Lowest height MAE of the models: <strong>Bayes-UNet/e2</strong>" in text and "beats the fill" in text
     assert "bayes-unet-e2</td>" in text and "1.4990" in text
     assert "Table II" in text and "costmap/table2.md" in text and "was not run" in text
     assert "agrees better than both" in text
@@ -104,13 +126,13 @@ def test_report_shows_table2_when_the_costmap_stage_ran(tmp_path):
     (run / "costmap" / "eval" / "table2.md").write_text(
         "# Table II\n\n| input features | 0-4 m/s |\n|---|---:|\n| Raw | 0.1238 |\n")
     text = write_report(run).read_text()
-    assert text.count("<table>") == 6 and "<td>Raw</td>" in text and "costmap/table2.md" not in text
+    assert text.count("<table>") == 7 and "<td>Raw</td>" in text and "costmap/table2.md" not in text
 
 
 def test_report_of_an_empty_folder_says_what_is_missing(tmp_path):
     page = write_report(tmp_path)
     text = page.read_text()
-    assert text.count('class="missing"') == 7
+    assert text.count('class="missing"') == 8
     assert "eval/table1.md" in text and "cluster/clusters.json" in text
 
 
@@ -187,4 +209,25 @@ def test_report_renders_in_headless_chromium(tmp_path):
     assert sizes["img/pred/bayes-unet-e2/panels_3.png"] == "65x40"
     assert sizes["img/cluster/bayes-unet-e2/clusters.png"] == "90x30"
     assert all(v != "pending" and not v.startswith("0x") for v in sizes.values()), sizes
-    assert dom.count("<table>") == 5 and "Table I: map completion" in dom
+    assert dom.count("<table>") == 6 and "Table I: map completion" in dom
+
+
+def test_headline_says_who_beats_the_fill_with_intervals():
+    from dbff.evaluate import headline
+
+    better = headline(table1_json(-0.01))
+    # A constant per-cell shift: the paired interval is exactly the shift.
+    assert "Lowest RGB MAE of the models: **Bayes-UNet/e2** (0.0800; NN fill 0.1000)" in better
+    assert "-0.0200 [-0.0200, -0.0200]: beats the fill" in better and "-0.0100 [-0.0100, -0.0100]: beats the fill" in better
+    assert "4 of 4 model x MAE comparisons are won" in better
+    worse = headline(table1_json(+0.02))
+    assert "+0.0200 [+0.0200, +0.0200]: worse than the fill" in worse and "2 of 4" in worse
+    assert "Lowest height MAE of the models: **Bayes-UNet/e2** (0.0700; NN fill 0.0500)" in worse
+
+
+def test_the_mae_by_range_plot_is_written(tmp_path):
+    from dbff.evaluate import plot_mae_by_range
+
+    path = plot_mae_by_range(table1_json(), tmp_path / "mae.png")
+    with Image.open(path) as im:
+        assert im.size[0] > 600 and im.size[1] > 250

@@ -27,6 +27,7 @@ from dbff.training import (
     build_model,
     collate_batch,
     load_checkpoint,
+    footprint_overlap,
     split_stores,
     train,
 )
@@ -39,7 +40,10 @@ def tiny_cfg(max_steps: int, **train_kw) -> TrainConfig:
     train_section = {
         "batch_size": 2, "crop": ["strip", 64], "max_steps": max_steps, "val_every_steps": 3,
         "ckpt_every_steps": 3, "log_every_steps": 1, "num_workers": 0, "deterministic": True,
-        "lr_g": 2e-3, "lr_d": 2e-3, **train_kw,
+        "lr_g": 2e-3, "lr_d": 2e-3,
+        # The tiny drive covers 15 m of path under a 12 m map: a validation gap would leave two
+        # training samples (the gap itself: test_validation_keeps_a_spatial_gap_from_training).
+        "val_max_overlap": 1.0, **train_kw,
     }
     return TrainConfig.from_sections(dict(MODEL), dict(LOSS), train_section)
 
@@ -99,6 +103,55 @@ def test_split_holds_out_the_last_samples_of_each_run(tiny_store):
     assert len(by_run.train[0]) == 0 and len(by_run.val[0]) == n
     with pytest.raises(InputError, match="nope"):
         split_stores([tiny_store], 0.1, ["nope"])
+
+
+def _overlap_by_points(a, b, grid, n=20000, seed=0):
+    """Monte-Carlo reference: the fraction of random points of footprint ``a`` (x, y, yaw) that
+    fall inside footprint ``b``, by the point-in-rectangle test in ``b``'s ego frame."""
+    rng = np.random.default_rng(seed)
+    f, l = rng.uniform(0, grid.length_m, n), rng.uniform(-grid.width_m / 2, grid.width_m / 2, n)
+    wx = a[0] + np.cos(a[2]) * f - np.sin(a[2]) * l
+    wy = a[1] + np.sin(a[2]) * f + np.cos(a[2]) * l
+    dx, dy = wx - b[0], wy - b[1]
+    fb, lb = np.cos(b[2]) * dx + np.sin(b[2]) * dy, -np.sin(b[2]) * dx + np.cos(b[2]) * dy
+    return float(np.mean((fb >= 0) & (fb <= grid.length_m) & (np.abs(lb) <= grid.width_m / 2)))
+
+
+def test_footprint_overlap_against_hand_cases_and_points_in_rectangles():
+    grid = BevGrid(length_m=30.0, width_m=30.0, res_m=0.5)
+    # Straight ahead by d: (30 - d) / 30 of the map is shared; sideways by 30 m or behind by 30 m: nothing.
+    for d in (0.0, 1.5, 10.0, 28.5):
+        got = footprint_overlap(np.array([[0.0, 0.0]]), np.zeros(1), np.array([[d, 0.0]]), np.zeros(1), grid)[0]
+        assert got == pytest.approx((30 - d) / 30, abs=0.02)
+    assert footprint_overlap(np.array([[0.0, 0.0]]), np.zeros(1), np.array([[0.0, 30.5], [-30.5, 0.0]]),
+                             np.zeros(2), grid)[0] == pytest.approx(0.0, abs=0.02)
+    assert footprint_overlap(np.array([[0.0, 0.0]]), np.zeros(1), np.zeros((0, 2)), np.zeros(0), grid)[0] == 0.0
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        a, b = np.r_[rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi)], np.r_[rng.uniform(-20, 20, 2), rng.uniform(-np.pi, np.pi)]
+        got = footprint_overlap(a[None, :2], a[2:], b[None, :2], b[2:], grid)[0]
+        assert got == pytest.approx(_overlap_by_points(a, b, grid), abs=0.03)
+
+
+def test_validation_keeps_a_spatial_gap_from_training(tiny_store):
+    """With the default ``val_max_overlap`` no validation sample shares more than 5 % of its ground
+    with a training sample (by the point-in-rectangle reference); without the gap the last
+    training maps cover most of the first validation map's ground."""
+    store = DatasetStore.open(tiny_store)
+    pose, yaw = np.asarray(store.array("meta/pose")[:]), np.asarray(store.array("meta/yaw")[:])
+
+    def worst(split):
+        return max(_overlap_by_points((*pose[v, :2], yaw[v]), (*pose[t, :2], yaw[t]), store.grid, n=4000)
+                   for v in split.val[0] for t in split.train[0])
+
+    no_gap = split_stores([tiny_store], 0.1, None, val_max_overlap=1.0)
+    assert worst(no_gap) > 0.5
+    gap = split_stores([tiny_store], 0.1, None, val_max_overlap=0.05)
+    assert len(gap.train[0]) > 0 and np.array_equal(gap.val[0], no_gap.val[0])
+    assert set(gap.train[0]) < set(no_gap.train[0])
+    assert worst(gap) <= 0.05 + 0.02  # the reference's own sampling error
+    with pytest.raises(InputError, match="every training sample shares more than 0% of its ground"):
+        split_stores([tiny_store], 0.9, None, val_max_overlap=0.0)
 
 
 def test_config_sections_round_trip_and_errors():

@@ -112,6 +112,8 @@ class TableRows:
     samples: int = 0
     tiles: dict[str, int] = field(default_factory=dict)
     """FID tiles kept per modality."""
+    feature_dim: int = 0
+    """Dimensions of the FID features (a FID from fewer tiles than this is marked)."""
     rows: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Method name -> ``rgb_mae``, ``rgb_fid``, ``rgb_ssim``, ``height_mae_m``, ``height_fid``,
     ``height_ssim``, ``parameters``, ``mae_splits`` {modality: {split: value}}, ``cells``."""
@@ -168,7 +170,9 @@ class _Target:
 
     def result(self, methods: Sequence[Method]) -> TableRows:
         fids = {mod: self.fid[mod].compute() for mod in MODALITIES} if self.fid is not None else None
-        table = TableRows(self.name, self.samples, {mod: self.fid[mod].n_real for mod in MODALITIES} if self.fid else {})
+        kids = {mod: self.fid[mod].compute_kid() for mod in MODALITIES} if self.fid is not None else None
+        table = TableRows(self.name, self.samples, {mod: self.fid[mod].n_real for mod in MODALITIES} if self.fid else {},
+                          max(f.feature_dim for f in self.fid.values()) if self.fid else 0)
         for m in methods:
             mae = {mod: self.mae[m.name][mod].means() if mod in self.mae[m.name] else {} for mod in MODALITIES}
             ssim = self.ssim[m.name].means()
@@ -176,9 +180,11 @@ class _Target:
                 "parameters": m.parameters,
                 "rgb_mae": mae["rgb"].get("all", math.nan),
                 "rgb_fid": fids["rgb"][m.name] if fids else math.nan,
+                "rgb_kid": kids["rgb"][m.name] if kids else math.nan,
                 "rgb_ssim": ssim.get("rgb", math.nan),
                 "height_mae_m": mae["height"].get("all", math.nan),
                 "height_fid": fids["height"][m.name] if fids else math.nan,
+                "height_kid": kids["height"][m.name] if kids else math.nan,
                 "height_ssim": ssim.get("height", math.nan),
                 "mae_splits": {mod: {k: v for k, v in mae[mod].items() if k != "all"} for mod in MODALITIES},
                 "cells": {mod: self.mae[m.name][mod].counts.get("all", 0) if mod in self.mae[m.name] else 0
@@ -352,7 +358,9 @@ def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir:
     result = score_methods(rows, stores, cfg, progress=progress, extractor=extractor)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "table1.md", render_markdown(result))
-    atomic_write_text(out / "table1.json", json.dumps(_jsonable(to_json(result)), indent=1, allow_nan=False))
+    data = _jsonable(to_json(result))
+    atomic_write_text(out / "table1.json", json.dumps(data, indent=1, allow_nan=False))
+    plot_mae_by_range(data, out / "mae_by_range.png")
     write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "precision": precision.describe(),
                   "checkpoints": [str(c) for c in ckpts], "stores": [str(s) for s in stores],
                   "fid_extractor": result.fid_extractor}, out / "config.yaml", extra={"command": "dbff evaluate"})
@@ -360,6 +368,67 @@ def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir:
         print_tables(result)
     log.info("wrote %s and %s (%.0f s)", out / "table1.md", out / "table1.json", result.seconds)
     return result
+
+
+def tables_from_json(data: dict[str, Any]) -> dict[str, TableRows]:
+    """The :class:`TableRows` of a ``table1.json``."""
+    return {k: TableRows(t["target"], t["samples"], dict(t.get("fid_tiles", {})), t.get("fid_feature_dim", 0), t["rows"])
+            for k, t in data["tables"].items()}
+
+
+HEADLINE = (("RGB MAE", "RGB MAE, overall"), ("RGB MAE, far bin", "RGB MAE, far bin"),
+            ("height MAE (m)", "height MAE, overall"), ("height MAE, far bin (m)", "height MAE, far bin"))
+
+
+def headline(data: dict[str, Any], target: str = "label") -> str:
+    """The verdict of a ``table1.json`` in a few lines of Markdown: which model is best on each MAE
+    and whether each beats the NN fill, with the paired 95 % interval of the difference."""
+    tables = tables_from_json(data)
+    table = tables.get(target) or next(iter(tables.values()))
+    models = [n for n in table.rows if n not in (INPUT_ROW, FILL_ROW)]
+    if not models or FILL_ROW not in table.rows:
+        return "No trained model was scored."
+    lines = [f"Scored {_TARGET_TITLE[table.target]}, {table.samples} held-out samples, one training seed per "
+             "checkpoint; intervals: paired 95 % bootstrap over the samples."]
+    for record, title in (("rgb_mae", "RGB MAE"), ("height_mae_m", "height MAE")):
+        best = min(models, key=lambda n: table.rows[n][record])
+        fill = table.rows[FILL_ROW][record]
+        lines.append(f"- Lowest {title} of the models: **{best}** ({table.rows[best][record]:.4f}; NN fill {fill:.4f}).")
+    if table.samples < 2:
+        return "\n".join(lines)
+    intervals = paired_intervals(table, FILL_ROW)
+    header = ["model - NN fill", *[t for _, t in HEADLINE]]
+    rows = []
+    for name in models:
+        cells = [name]
+        for key, _ in HEADLINE:
+            iv = intervals[name].get(key)
+            if iv is None:
+                cells.append("n/a")
+                continue
+            verdict = "beats the fill" if iv.high < 0 else ("worse than the fill" if iv.low > 0 else "no clear difference")
+            cells.append(f"{iv.value:+.4f} [{iv.low:+.4f}, {iv.high:+.4f}]: {verdict}")
+        rows.append(cells)
+    wins = sum(1 for name in models for key, _ in HEADLINE if (iv := intervals[name].get(key)) is not None and iv.high < 0)
+    total = sum(1 for name in models for key, _ in HEADLINE if intervals[name].get(key) is not None)
+    lines.append(f"- Against the NN fill: {wins} of {total} model x MAE comparisons are won with the interval excluding 0.")
+    return "\n".join([*lines, "", _md_table(header, rows)])
+
+
+def plot_mae_by_range(data: dict[str, Any], path: Path, target: str = "label") -> Path | None:
+    """``path`` (PNG): MAE by forward distance bin, RGB and height, one line per method (the
+    baselines dashed), from a ``table1.json``; None when there are no distance bins."""
+    from dbff.figures import save_mae_by_range
+
+    tables = tables_from_json(data)
+    table = tables.get(target) or next(iter(tables.values()))
+    first = next(iter(table.rows.values()))
+    bins = [k for k in first["mae_splits"]["rgb"] if k.endswith("m") and "-" in k]
+    if not bins:
+        return None
+    series = {name: {mod: [r["mae_splits"][mod].get(b) for b in bins] for mod in MODALITIES} for name, r in table.rows.items()}
+    return save_mae_by_range(series, bins, {INPUT_ROW, FILL_ROW}, path,
+                             f"MAE by range, {_TARGET_TITLE[table.target]} ({table.samples} samples)")
 
 
 def conventions(result: EvalResult) -> dict[str, str]:
@@ -395,7 +464,7 @@ def to_json(result: EvalResult) -> dict[str, Any]:
         "methods": result.methods,
         "conventions": conventions(result),
         "seconds": round(result.seconds, 1),
-        "tables": {k: {"target": t.target, "samples": t.samples, "fid_tiles": t.tiles, "rows": t.rows}
+        "tables": {k: {"target": t.target, "samples": t.samples, "fid_tiles": t.tiles, "fid_feature_dim": t.feature_dim, "rows": t.rows}
                    for k, t in result.tables.items()},
     }
 
@@ -420,13 +489,37 @@ def _params(n: int | None) -> str:
     return "-" if n is None else f"{n / 1e6:.2f} M"
 
 
-MAIN_COLUMNS = ("method", "params", "RGB MAE", "RGB FID", "RGB SSIM", "height MAE (m)", "height FID", "height SSIM")
+MAIN_COLUMNS = ("method", "params", "RGB MAE", "RGB FID", "RGB KID", "RGB SSIM", "height MAE (m)", "height FID",
+                "height KID", "height SSIM")
+RANK_DEFICIENT = "\u2020"
+"""Marks a FID from fewer tiles than feature dimensions (see :func:`fid_note`)."""
+
+
+def _fid(table: TableRows, mod: str, v: float) -> str:
+    deficient = table.tiles.get(mod, 0) < table.feature_dim and not math.isnan(v)
+    return _num(v) + (RANK_DEFICIENT if deficient else "")
+
+
+def fid_note(table: TableRows) -> str | None:
+    """The footnote of a table whose FIDs are marked, or None."""
+    few = {m: n for m, n in table.tiles.items() if n < table.feature_dim}
+    if not few:
+        return None
+    return (f"{RANK_DEFICIENT} FID from {', '.join(f'{n} {m}' for m, n in few.items())} tiles, fewer than its "
+            f"{table.feature_dim} feature dimensions: the covariances are rank-deficient and the FID is mostly "
+            "bias (it falls as tiles are added); compare KID (unbiased at any tile count) or score more tiles "
+            "(evaluate.fid_max_tiles_per_map, more samples).")
 
 
 def main_rows(table: TableRows) -> list[list[str]]:
-    """Table I cells, one list per method."""
-    return [[name, _params(r["parameters"]), _num(r["rgb_mae"]), _num(r["rgb_fid"]), _num(r["rgb_ssim"]),
-             _num(r["height_mae_m"]), _num(r["height_fid"]), _num(r["height_ssim"])] for name, r in table.rows.items()]
+    """Table I cells, one list per method (FIDs from too few tiles marked)."""
+    return [[name, _params(r["parameters"]), _num(r["rgb_mae"]), _fid(table, "rgb", r["rgb_fid"]),
+             _kid(r.get("rgb_kid")), _num(r["rgb_ssim"]), _num(r["height_mae_m"]), _fid(table, "height", r["height_fid"]),
+             _kid(r.get("height_kid")), _num(r["height_ssim"])] for name, r in table.rows.items()]
+
+
+def _kid(v: float | None) -> str:
+    return "n/a" if v is None or math.isnan(v) else f"{v:.4f}"
 
 
 def split_columns(table: TableRows) -> list[str]:
@@ -531,8 +624,9 @@ def render_markdown(result: EvalResult) -> str:
     ]
     for key, table in result.tables.items():
         tiles = ", ".join(f"{v} {k}" for k, v in table.tiles.items()) or "none"
-        parts += ["", f"## Scored {_TARGET_TITLE[key]} ({table.samples} samples; FID tiles: {tiles})", "",
-                  _md_table(MAIN_COLUMNS, main_rows(table)), "", "MAE splits (RGB in [0, 1] units, height in m):", "",
+        note = fid_note(table)
+        parts += ["", f"## Scored {_TARGET_TITLE[key]} ({table.samples} samples; FID / KID tiles: {tiles})", "",
+                  _md_table(MAIN_COLUMNS, main_rows(table)), *(["", note] if note else []), "", "MAE splits (RGB in [0, 1] units, height in m):", "",
                   _md_table(split_columns(table), split_rows(table))]
         if FILL_ROW in table.rows and len(table.rows) > 1 and table.samples >= 2:
             header, rows = paired_rows(table, FILL_ROW)
@@ -561,3 +655,6 @@ def print_tables(result: EvalResult, console=None) -> None:
             for r in rows:
                 t.add_row(*r)
             console.print(t)
+        note = fid_note(table)
+        if note:
+            console.print(note)

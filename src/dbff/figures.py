@@ -189,6 +189,27 @@ def save_attribution(
     return _save(fig, path)
 
 
+def save_mae_by_range(series: Mapping[str, Mapping[str, list]], bins: list[str], baselines: set[str], path: Path,
+                      title: str = "") -> Path:
+    """MAE by forward distance bin: ``series`` method -> ``rgb`` / ``height`` -> one value per bin
+    (None: no cells), one line per method, ``baselines`` dashed."""
+    plt = _plt()
+    centres = [sum(float(v) for v in b[:-1].split("-")) / 2 for b in bins]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    for ax, mod, unit in ((axes[0], "rgb", "RGB MAE ([0, 1] units)"), (axes[1], "height", "height MAE (m)")):
+        for name, per in series.items():
+            ys = [np.nan if v is None else v for v in per[mod]]
+            ax.plot(centres, ys, "--" if name in baselines else "-", marker="o", label=name)
+        ax.set_xticks(centres, bins)
+        ax.set_xlabel("forward distance from the vehicle")
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
 def _observed_fraction(mask) -> float | None:
     return None if mask is None else float(np.asarray(mask, dtype=bool).mean())
 

@@ -220,6 +220,22 @@ def cut_tiles(img01: torch.Tensor, observed: torch.Tensor, tiles: list[tuple[int
     return torch.stack([filled[b, :, r:r + s, c:c + s] for b, r, c, s in tiles])
 
 
+def kernel_inception_distance(real: torch.Tensor, fake: torch.Tensor) -> float:
+    """KID: the unbiased estimate of the squared maximum mean discrepancy between feature sets
+    ``(m, d)`` and ``(n, d)`` under the cubic polynomial kernel ``k(x, y) = (x . y / d + 1)^3``,
+    over all pairs (no subsets), in float64. Unlike FID it has no bias at small sample sizes, so
+    it stays comparable when the tiles are fewer than the feature dimensions; it can be slightly
+    negative when two sets are alike."""
+    x, y = real.double(), fake.double()
+    m, n, d = x.shape[0], y.shape[0], x.shape[1]
+    if m < 2 or n < 2:
+        return math.nan
+    kxx, kyy, kxy = [(a @ b.T / d + 1) ** 3 for a, b in ((x, x), (y, y), (x, y))]
+    sxx = (kxx.sum() - kxx.diagonal().sum()) / (m * (m - 1))
+    syy = (kyy.sum() - kyy.diagonal().sum()) / (n * (n - 1))
+    return float(sxx + syy - 2 * kxy.mean())
+
+
 def frechet_distance(real: torch.Tensor, fake: torch.Tensor) -> float:
     """The Frechet distance of two feature sets ``(n1, d)`` and ``(n2, d)`` (their Gaussians:
     sample means and covariances with ``n - 1``), computed in float64.
@@ -278,6 +294,21 @@ class FidSet(nn.Module):
     @property
     def n_real(self) -> int:
         return sum(int(f.shape[0]) for f in self._real)
+
+    @property
+    def feature_dim(self) -> int:
+        """Dimensions of the extractor's features (0 before any real tile)."""
+        return int(self._real[0].shape[1]) if self._real else 0
+
+    def compute_kid(self) -> dict[str, float]:
+        """KID (:func:`kernel_inception_distance`) per predictor; NaN with fewer than two tiles."""
+        real = torch.cat(self._real) if self._real else None
+        out = {}
+        for name in self.names:
+            fake = self._fake[name]
+            out[name] = (kernel_inception_distance(real, torch.cat(fake))
+                         if real is not None and fake and real.shape[0] >= 2 else math.nan)
+        return out
 
     def compute(self) -> dict[str, float]:
         """FID per predictor; NaN (with a warning) where fewer than two tiles were kept."""

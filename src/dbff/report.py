@@ -110,11 +110,38 @@ class _Gather:
             s.blocks.append(self.missing("Timing", "timings.json", "written by `dbff demo`"))
         return s
 
+    def verdict(self) -> Section:
+        """The headline: which model is best, and whether each beats the NN fill (with intervals)."""
+        from dbff.evaluate import headline
+
+        s = Section("Verdict", anchor="verdict")
+        path = self.run / "eval" / "table1.json"
+        if path.is_file():
+            s.blocks.append(Block("md", headline(json.loads(path.read_text()))))
+        else:
+            s.blocks.append(self.missing("Evaluation", "eval/table1.json", "`dbff evaluate CKPT... --data STORE --out eval`"))
+        return s
+
     def table1(self) -> Section:
         s = Section("Table I: map completion", anchor="table1")
         path = self.run / "eval" / "table1.md"
         s.blocks.append(self.md_file(path) if path.is_file()
                         else self.missing("Evaluation", "eval/table1.md", "`dbff evaluate CKPT... --data STORE --out eval`"))
+        plot = self.run / "eval" / "mae_by_range.png"
+        if plot.is_file():
+            s.blocks.append(self.image(plot, "MAE by forward distance, every method (baselines dashed)"))
+        return s
+
+    def ablations(self) -> Section | None:
+        """``dbff ablate`` outputs anywhere under the run folder (none: no section)."""
+        found = sorted(self.run.glob("**/ablation.md"))
+        found = [p for p in found if self.out not in p.parents]
+        if not found:
+            return None
+        s = Section("Ablations: what each model part contributes", anchor="ablations")
+        for p in found:
+            s.blocks.append(Block("md", f"From `{p.parent.relative_to(self.run)}`:"))
+            s.blocks.append(self.md_file(p))
         return s
 
     def panels(self) -> Section:
@@ -268,7 +295,9 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     out = Path(out) if out is not None else run / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
     g = _Gather(run, out.resolve())
-    sections = [g.table1(), g.panels(), g.table2(), g.clustering(), g.data(), g.timings(), g.configs()]
+    sections = [g.verdict(), g.table1(), g.ablations(), g.panels(), g.table2(), g.clustering(), g.data(), g.timings(),
+                g.configs()]
+    sections = [s for s in sections if s is not None]
     ver = {**machine(run), **versions()}
     sections.append(Section("Versions", [Block("md", "\n".join(["| | |", "|---|---|",
                                                                 *(f"| {k} | {v} |" for k, v in ver.items())]))],

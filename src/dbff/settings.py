@@ -190,6 +190,9 @@ class TrainConfig:
     """Fraction of each run's samples (the last ones in time) held out, when ``val_runs`` is unset."""
     val_runs: list[str] | None = None
     """Run names held out for validation (overrides ``val_fraction``)."""
+    val_max_overlap: float = 0.05
+    """With ``val_fraction``: training samples sharing more than this fraction of their ground
+    footprint with a validation sample of their run are dropped from training (1: no gap)."""
     val_max_batches: int | None = 16
     """At most this many validation batches per device per validation (null: all)."""
     seed: int = 0
@@ -214,6 +217,8 @@ class TrainConfig:
             raise InputError(f"config train.val_every_steps: must be >= 0, got {self.val_every_steps}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise InputError(f"config train.val_fraction: must lie in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.val_max_overlap <= 1.0:
+            raise InputError(f"config train.val_max_overlap: must lie in [0, 1], got {self.val_max_overlap}")
         if self.num_workers < 0:
             raise InputError(f"config train.num_workers: must be >= 0, got {self.num_workers}")
         self.crop = tuple(self.crop) if self.crop is not None else None  # YAML gives lists

@@ -28,7 +28,12 @@ Validation split
     ``val_runs`` names whole runs held out for validation (across all stores); otherwise
     ``val_fraction`` of every run's samples, the *last* ones in time, so validation pairs form a
     contiguous block rather than random neighbours of training pairs (neighbouring pairs share
-    most of their points). Validation reads the same window shape as training, at the offsets of
+    most of their points). Even so, the last training maps before that block cover much of the
+    same ground as the first validation maps (92-97 % of the footprint for adjacent samples), so
+    training samples whose ground footprint (the grid's rectangle placed at the sample's pose)
+    shares more than ``val_max_overlap`` of itself with any validation sample of the same run are
+    dropped from training (:func:`footprint_overlap`). Whole validation runs are not checked: runs
+    of different logs have unrelated frames. Validation reads the same window shape as training, at the offsets of
     epoch 0 (fixed), and reports the masked L1 (:func:`masked_l1`) of RGB, height and both.
 """
 
@@ -146,16 +151,55 @@ class Split:
     val: list[np.ndarray]
 
 
-def split_stores(stores: Sequence[Path], val_fraction: float, val_runs: Sequence[str] | None) -> Split:
+def footprint_cells(xy: np.ndarray, yaw: np.ndarray, grid: BevGrid, cell_m: float = 0.5) -> list[np.ndarray]:
+    """The ground each sample's map covers: for poses ``xy`` (N, 2) and ``yaw`` (N,), the sorted
+    world cells (``cell_m`` squares, as int64 keys) whose centre lies in the grid's rectangle
+    (forward ``[0, length_m]``, lateral ``[-width_m / 2, width_m / 2]``) placed at that pose.
+    Computed by mapping each world cell centre near the rectangle into the ego frame."""
+    half_diag = math.hypot(grid.length_m, grid.width_m / 2)
+    out = []
+    for (x0, y0), th in zip(np.asarray(xy, float), np.asarray(yaw, float)):
+        ix = np.arange(math.floor((x0 - half_diag) / cell_m), math.ceil((x0 + half_diag) / cell_m) + 1)
+        iy = np.arange(math.floor((y0 - half_diag) / cell_m), math.ceil((y0 + half_diag) / cell_m) + 1)
+        gx, gy = np.meshgrid(ix, iy, indexing="ij")
+        dx, dy = (gx + 0.5) * cell_m - x0, (gy + 0.5) * cell_m - y0
+        fwd, lat = math.cos(th) * dx + math.sin(th) * dy, -math.sin(th) * dx + math.cos(th) * dy
+        inside = (fwd >= 0) & (fwd <= grid.length_m) & (np.abs(lat) <= grid.width_m / 2)
+        out.append(np.sort(gx[inside].astype(np.int64) * (1 << 32) + gy[inside].astype(np.int64)))
+    return out
+
+
+def footprint_overlap(xy_a: np.ndarray, yaw_a: np.ndarray, xy_b: np.ndarray, yaw_b: np.ndarray, grid: BevGrid,
+                      cell_m: float = 0.5) -> np.ndarray:
+    """(Na,): for each sample of ``a``, the largest fraction of its footprint (see
+    :func:`footprint_cells`) that one sample of ``b`` also covers; 0 where ``b`` is empty."""
+    ca, cb = footprint_cells(xy_a, yaw_a, grid, cell_m), footprint_cells(xy_b, yaw_b, grid, cell_m)
+    reach = 2 * math.hypot(grid.length_m, grid.width_m / 2)
+    xy_a, xy_b = np.asarray(xy_a, float).reshape(-1, 2), np.asarray(xy_b, float).reshape(-1, 2)
+    out = np.zeros(len(ca))
+    for i, a in enumerate(ca):
+        if not a.size:
+            continue
+        near = np.flatnonzero(np.hypot(*(xy_b - xy_a[i]).T) <= reach)
+        for j in near:
+            out[i] = max(out[i], np.intersect1d(a, cb[j], assume_unique=True).size / a.size)
+    return out
+
+
+def split_stores(stores: Sequence[Path], val_fraction: float, val_runs: Sequence[str] | None,
+                 val_max_overlap: float = 1.0) -> Split:
     """Training / validation slots of every store (see the module docstring)."""
     train, val = [], []
     found: set[str] = set()
+    dropped = 0
     for path in stores:
         store = DatasetStore.open(path)
         slots = store.complete_indices()
         run_index = np.asarray(store.array("meta/run_index")[:])[slots]
         frame_index = np.asarray(store.array("meta/frame_index")[:])[slots]
         is_val = np.zeros(slots.shape, dtype=bool)
+        near_val = np.zeros(slots.shape, dtype=bool)
+        poses = yaws = None
         for r, run in enumerate(store.run_names):
             in_run = np.flatnonzero(run_index == r)
             if val_runs is not None:
@@ -166,8 +210,23 @@ def split_stores(stores: Sequence[Path], val_fraction: float, val_runs: Sequence
                 order = in_run[np.argsort(frame_index[in_run], kind="stable")]
                 k = min(in_run.size - 1, math.ceil(val_fraction * in_run.size))
                 is_val[order[in_run.size - k:]] = True
-        train.append(slots[~is_val])
+                if val_max_overlap < 1.0:
+                    if poses is None:
+                        poses = np.asarray(store.array("meta/pose")[:])[slots, :2]
+                        yaws = np.asarray(store.array("meta/yaw")[:])[slots]
+                    t, v = order[: in_run.size - k], order[in_run.size - k:]
+                    near_val[t] = footprint_overlap(poses[t], yaws[t], poses[v], yaws[v], store.grid) > val_max_overlap
+        if near_val.any() and not (~is_val & ~near_val).any():
+            raise InputError(
+                f"{store.path}: every training sample shares more than {val_max_overlap:.0%} of its ground with a "
+                f"validation sample (the runs are too short for train.val_fraction={val_fraction}); use longer runs, "
+                "train.val_runs (whole runs held out), train.val_fraction=0 or train.val_max_overlap=1 (no gap)")
+        dropped += int(near_val.sum())
+        train.append(slots[~is_val & ~near_val])
         val.append(slots[is_val])
+    if dropped:
+        log.info("validation gap: %d training sample(s) dropped, each sharing more than %.0f %% of its ground with a "
+                 "validation sample (train.val_max_overlap)", dropped, 100 * val_max_overlap)
     if val_runs is not None:
         missing = sorted(set(val_runs) - found)
         if missing:
@@ -183,7 +242,7 @@ class DbffDataModule(L.LightningDataModule):
         self.stores = [Path(p) for p in stores]
         self.cfg = cfg
         self.start_step = start_step
-        self.split = split_stores(self.stores, cfg.val_fraction, cfg.val_runs)
+        self.split = split_stores(self.stores, cfg.val_fraction, cfg.val_runs, cfg.val_max_overlap)
         self.train_set = self._dataset(self.split.train)
         self.val_set = self._dataset(self.split.val) if sum(len(v) for v in self.split.val) else None
 

@@ -39,6 +39,7 @@ loss:
   warmup_steps: 24
   d_base_channels: 4
 train:
+  val_fraction: 0   # scored on the held-out drive instead (a gapped validation split would drop half of a 60 m drive)
   lr_g: 1.0e-3
   max_steps: 30
   batch_size: 1
