@@ -19,7 +19,7 @@ demo: {train_seed: 3, test_seed: 4, train_length_m: 24.0, test_length_m: 20.0, s
 model: {base_channels: 4}
 loss: {warmup_steps: 1, perceptual: feature-matching}
 train: {max_steps: 2, batch_size: 1, crop: [strip, 32], num_workers: 0, val_every_steps: 0, val_max_batches: 1,
-        ckpt_every_steps: 100, log_every_steps: 1}
+        ckpt_every_steps: 100, log_every_steps: 1, val_fraction: 0}
 evaluate: {fid: false, max_samples: 2}
 costmap: {steps: 20, batch_cells: 256, cells_per_sample: 512}
 cluster: {k: 4, max_samples: 1, fit_cells: 2000, n_init: 1}

@@ -56,6 +56,16 @@ Design choices (the paper leaves these open; REFERENCE.md section 8):
   features unchanged (they are the state; there is no measurement there).
 - Skips: the UNet skips (stages 1-4) BYPASS the fusion: they are the encoders' features, proximal
   and distal concatenated along the forward axis, straight into the decoder.
+- Options (default off, so the design above is what a plain ``create_model`` builds and older
+  checkpoints load unchanged), added because the trained design lets the skips route around the
+  filter: removing psi from a demo checkpoint moved its distal L1 by 0.0002, removing the distal
+  skips by 0.03. ``update="residual"``: ``chi = psi + sigmoid(W_g [psi, theta]) * attention`` and
+  the decoder gets ``fuse(chi)``, a Kalman-like update in which the prediction passes through and
+  the measurement corrects it by a learned per-cell gain. ``distal_skip_dropout = p``: in
+  training, each sample loses its distal skips (stages 1-4) with probability ``p``, so the
+  decoder must also read the distal region through the fused latent. ``input_blend``: see
+  :class:`~dbff.models.blocks.BevModel`. ``benchmarks/quality.py`` compares the paper's design with
+  the residual update plus skip dropout (three seeds each) and ablates both (``dbff ablate``).
 - Cost: the two encoder passes cover the same padded area as UNet/e2's single pass; the
   recurrence, the attention and the fusion run at 1/16 resolution (1-3 % of a full-map
   forward on the CPU), so full-map inference costs about 1.0-1.1x UNet/e2
