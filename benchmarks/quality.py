@@ -58,6 +58,8 @@ class Variant:
     model: str
     kwargs: tuple[tuple[str, Any], ...] = ()
     """Model arguments on top of the preset's ``model:`` section."""
+    seeds: tuple[int, ...] | None = None
+    """Train only these of the scale's seeds (None: all of them); a candidate kept for comparison."""
 
     @property
     def folder(self) -> str:
@@ -69,14 +71,17 @@ VARIANTS = (
     Variant("UNet", "unet", BLEND),
     Variant("UNet/e2", "unet-e2", BLEND),
     Variant("Bayes-UNet/e2", "bayes-unet-e2", BLEND),
-    Variant("Bayes-UNet/e2 residual", "bayes-unet-e2", (*BLEND, ("update", "residual"), ("distal_skip_dropout", 0.5))),
+    Variant("Bayes-UNet/e2 residual", "bayes-unet-e2", (*BLEND, ("update", "residual"), ("distal_skip_dropout", 0.5)),
+            seeds=(0,)),
 )
 """The three models of the paper, each with the confidence blend with the input (``input_blend``:
 without it every model degraded the cells the input saw, 0.048 m against the input's own 0.011 m
 on the demo's height), and Bayes-UNet/e2 twice: as the paper builds it (the update's output
 concatenated with the prediction) and with the residual, Kalman-like update plus distal-skip
-dropout in training, the two changes meant to make the prediction step carry information. The
-``no-blend`` ablation scores every checkpoint without its blend."""
+dropout in training, the two changes meant to make the prediction step carry information (one
+seed: a candidate whose seed-0 ablation showed no effect of psi, kept so the comparison can be
+rerun; the 2-core budget goes to the three models' seeds). The ``no-blend`` ablation scores every
+checkpoint without its blend."""
 PAPER_MODEL, BASELINE_MODEL = "Bayes-UNet/e2", "UNet/e2"
 
 log = logging.getLogger("quality")
@@ -193,6 +198,8 @@ def stage_train(scale: Scale, work: Path, stores: list[Path]) -> dict[tuple[str,
     ckpts = {}
     for seed in scale.seeds:
         for v in scale.variants:
+            if v.seeds is not None and seed not in v.seeds:
+                continue
             cfg = dataclasses.replace(base, model=v.model, model_kwargs={**base.model_kwargs, **dict(v.kwargs)}, seed=seed)
             t0 = time.perf_counter()
             ckpts[(v.label, seed)] = train(cfg, stores, work / "train" / f"{v.folder}-s{seed}", devices=1,

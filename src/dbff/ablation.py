@@ -21,8 +21,9 @@ code stay as they are, and ``ablated(model, name)`` undoes itself on exit:
   - ``distal-skips=0``: the decoder's skip features (stages 1-4) of the distal columns are
     zeroed, so the distal region reaches the decoder only through the stage-5 fusion.
 
-A part "carries information" when removing it raises the error, with a paired interval over
-held-out samples that excludes 0 (:func:`dbff.stats.paired_difference`).
+A part "carries information" when removing it raises the error by at least ``MIN_EFFECT`` (1 %)
+of the intact value, with a paired interval over held-out samples that excludes 0
+(:func:`dbff.stats.paired_difference`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,10 @@ if TYPE_CHECKING:
 
 COMMON = ("prior-only", "no-fill-prior")
 BAYES = ("psi=0", "psi=mean", "chi=0", "distal-skips=0")
+MIN_EFFECT = 0.01
+"""An ablation "matters" in ``ablation.md`` where it worsens a column by at least this fraction of
+the intact value (and the interval excludes 0): a +0.0001 change on an MAE of 0.1 is not a part
+earning its cost, however tight its interval."""
 
 
 def ablations_for(model: torch.nn.Module) -> list[str]:
@@ -210,11 +215,29 @@ def render_markdown(data: dict[str, Any]) -> str:
                         cells.append("n/a")
                         continue
                     raised = iv["low"] > 0 if "MAE" in c else iv["high"] < 0
+                    ref = _intact_value(data["per_sample"].get(target, {}).get(INTACT), c)
+                    raised = raised and (ref is None or abs(iv["value"]) >= MIN_EFFECT * abs(ref))
                     cells.append(f"{iv['value']:+.4f} [{iv['low']:+.4f}, {iv['high']:+.4f}]" + (" **(matters)**" if raised else ""))
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
             parts += ["", "Change against the intact model (paired bootstrap over samples, 95 %); **(matters)**: "
-                          "removing the part makes it worse with the interval excluding 0.", "", *lines]
+                          f"removing the part makes it worse by at least {MIN_EFFECT:.0%} of the intact value, with the interval "
+                          "excluding 0.", "", *lines]
     return "\n".join(parts) + "\n"
+
+
+def _intact_value(per_sample: dict | None, title: str) -> float | None:
+    """The intact model's pooled value of the paired column ``title`` (None where unknown)."""
+    from dbff.evaluate import PAIRED, _group_key
+
+    spec = next(((rec, grp) for t, rec, grp, _ in PAIRED if t == title), None)
+    if per_sample is None or spec is None or spec[0] not in per_sample:
+        return None
+    key = _group_key(per_sample[spec[0]], spec[1])
+    if key is None:
+        return None
+    arr = [row for row in per_sample[spec[0]][key] if row[0] is not None]
+    cells = sum(r[1] for r in arr)
+    return sum(r[0] for r in arr) / cells if cells else None
 
 
 def _fmt(v: Any) -> str:

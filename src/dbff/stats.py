@@ -65,8 +65,15 @@ def paired_ratio(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, n_b
                  level: float = 0.95, seed: int = 0, paired_seeds: bool = False) -> Interval:
     """Pooled mean of ``a`` over that of ``b`` (e.g. 1.08: 8 % higher), paired as
     :func:`paired_difference`."""
-    return paired_bootstrap(sums_a, sums_b, counts, lambda a, b: a / b if b else np.nan, n_boot, level, seed,
+    return paired_bootstrap(sums_a, sums_b, counts, _ratio, n_boot, level, seed,
                             paired_seeds)
+
+
+def _ratio(a, b):
+    """``a / b``, NaN where ``b`` is 0 (scalars or arrays)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(b != 0, a / np.where(b != 0, b, 1.0), np.nan)
 
 
 def paired_bootstrap(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray, stat, n_boot: int = 2000,
@@ -84,12 +91,17 @@ def paired_bootstrap(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray,
     value = float(stat(pooled(a, c).mean(), pooled(b, c).mean()))
     rng = np.random.default_rng(seed)
     draws = np.empty(n_boot)
-    for k in range(n_boot):
-        idx = rng.integers(0, n, n)
-        ia = rng.integers(0, a.shape[0], a.shape[0])
-        sa = a[ia][:, idx]
-        sb = b[ia if paired_seeds else rng.integers(0, b.shape[0], b.shape[0])][:, idx]
-        cc = c[idx]
-        draws[k] = stat(pooled(sa, cc).mean(), pooled(sb, cc).mean())
+    chunk = max(1, 2_000_000 // max(1, n * max(a.shape[0], b.shape[0])))  # draws per block, bounded memory
+    for k0 in range(0, n_boot, chunk):
+        k = min(chunk, n_boot - k0)
+        idx = rng.integers(0, n, (k, n))  # resampled samples, shared by a and b (paired)
+        ia = rng.integers(0, a.shape[0], (k, a.shape[0]))  # resampled seeds of a, per draw
+        ib = ia if paired_seeds else rng.integers(0, b.shape[0], (k, b.shape[0]))
+        cc = c[idx].sum(axis=1)  # (k,) cells of each draw
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pa = a[:, idx].sum(axis=2) / cc  # (S_a, k): each seed's pooled mean in each draw
+            pb = b[:, idx].sum(axis=2) / cc
+        cols = np.arange(k)[:, None]
+        draws[k0:k0 + k] = stat(pa[ia, cols].mean(axis=1), pb[ib, cols].mean(axis=1))
     lo, hi = np.nanpercentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
     return Interval(value, float(lo), float(hi), level, n, (a.shape[0], b.shape[0]))
