@@ -648,6 +648,11 @@ def _common_grid(stores: Sequence[Path]) -> BevGrid:
     return grids[0]
 
 
+ADDED_LATER = {("train", "val_max_overlap"): 1.0}
+"""Settings added after checkpoints were first written, and the value that reproduces what the
+older code did (no validation gap): a checkpoint without the key resumes under that value."""
+
+
 def _check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid, stores: Sequence[Path] = ()) -> int:
     """The step of checkpoint ``path`` after checking it was written by the same configuration on
     the same stores (all but ``max_steps``, the logging / checkpoint / validation cadence and the
@@ -666,12 +671,15 @@ def _check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid, stores: Sequen
             raise InputError(f"{path}: cannot resume on other data (trained on {trained_on}, now {now}); "
                              "use the same --data or another --out")
     old, new = hp["train"], cfg.sections()
+    if cfg.val_runs is not None:
+        free.add("val_max_overlap")  # whole validation runs: the gap does not change the split
     diffs = []
     for section in ("model", "loss", "train"):
         for k in sorted(set(old[section]) | set(new[section])):
             if section == "train" and k in free:
                 continue
-            if _plain(old[section].get(k)) != _plain(new[section].get(k)):
+            before = old[section].get(k, ADDED_LATER.get((section, k)))
+            if _plain(before) != _plain(new[section].get(k)):
                 diffs.append(f"{section}.{k}: {old[section].get(k)!r} -> {new[section].get(k)!r}")
     if hp["grid"] != to_dict(grid):
         diffs.append(f"grid: {hp['grid']} -> {to_dict(grid)}")
