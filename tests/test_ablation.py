@@ -132,3 +132,23 @@ def test_no_blend_is_the_prediction_without_the_confidence_blend():
         assert torch.equal(model(x), want)
     assert not torch.allclose(intact, want)
     assert torch.equal(model(x), intact) and model.config["input_blend"] is True
+
+
+def test_a_part_matters_only_where_removing_it_costs_at_least_one_percent():
+    """Hand-built ablation data on an intact RGB MAE of 0.1 (two samples of 100 cells): +0.0005
+    (0.5 %) with a tight interval is not marked, +0.002 (2 %) is, and +0.002 with an interval
+    reaching 0 is not."""
+    from dbff.ablation import MIN_EFFECT, render_markdown
+
+    assert MIN_EFFECT == 0.01
+    groups = {"all": 0.1}
+    iv = lambda v, lo, hi: {"RGB MAE": {"value": v, "low": lo, "high": hi}}  # noqa: E731
+    data = {"model": "bayes-unet-e2", "checkpoint": "c.ckpt", "stores": ["s.zarr"], "samples": {"s.zarr": 2},
+            "precision": "32",
+            "tables": {"label": {"samples": 2,
+                                 "mae": {n: {"rgb": groups, "height": groups} for n in ("intact", "tiny", "real", "unsure")},
+                                 "vs_intact": {"tiny": iv(0.0005, 0.0004, 0.0006), "real": iv(0.002, 0.0015, 0.0025),
+                                               "unsure": iv(0.002, -0.0001, 0.004)}}},
+            "per_sample": {"label": {"intact": {"rgb_mae": {"all": [[9.0, 100], [11.0, 100]]}}}}}
+    rows = {line.split("|")[1].strip(): line for line in render_markdown(data).splitlines() if line.startswith("| ")}
+    assert "(matters)" not in rows["tiny"] and "(matters)" in rows["real"] and "(matters)" not in rows["unsure"]

@@ -376,6 +376,25 @@ def test_resume_on_other_data_is_refused(tiny_store, store_copy, tiny_train_pres
                           "cannot resume on other data")
 
 
+def test_a_checkpoint_from_before_the_validation_gap_resumes_under_the_old_behaviour(tiny_store, tiny_train_preset,
+                                                                                     tmp_path):
+    """Checkpoints written before ``train.val_max_overlap`` existed trained with no gap (1.0): they
+    resume under 1.0 and refuse another gap, which would change their split."""
+    import torch
+
+    out = tmp_path / "t"
+    args = ["train", "--model", "unet", "--out", out, "--preset", tiny_train_preset, "--data", tiny_store]
+    assert invoke(*args, "--set", "train.max_steps=1").exit_code == 0
+    ckpt = torch.load(out / "last.ckpt", weights_only=True)
+    del ckpt["hyper_parameters"]["train"]["train"]["val_max_overlap"]  # as the older code wrote it
+    torch.save(ckpt, out / "last.ckpt")
+    assert_one_line_error(invoke(*args, "--resume", "--set", "train.max_steps=2", "--set", "train.val_max_overlap=0.05"),
+                          "cannot resume with a different configuration (train.val_max_overlap: None -> 0.05)")
+    res = invoke(*args, "--resume", "--set", "train.max_steps=2")  # the preset's 1.0: the old behaviour
+    assert res.exit_code == 0, res.output
+    assert torch.load(out / "last.ckpt", weights_only=True)["dbff"]["step"] == 2
+
+
 def test_several_nodes_without_a_cluster_is_an_error(tiny_store, tmp_path, monkeypatch):
     for k in ("MASTER_ADDR", "NODE_RANK", "SLURM_JOB_ID", "TORCHELASTIC_RUN_ID", "LSB_JOBID", "OMPI_COMM_WORLD_SIZE",
               "KUBERNETES_SERVICE_HOST"):
@@ -392,12 +411,19 @@ def test_ctrl_c_during_training_says_how_to_resume(tiny_store, tiny_train_preset
     out = tmp_path / "t"
     args = [sys.executable, "-m", "dbff", "train", "--model", "unet", "--data", str(tiny_store), "--out", str(out),
             "--preset", str(tiny_train_preset), "--set", "train.max_steps=100000", "--set", "train.ckpt_every_steps=2"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while not (out / "last.ckpt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
+    # The child gets the default SIGINT action back: a shell that starts this suite in the
+    # background hands its children SIGINT ignored, and Python then installs no KeyboardInterrupt.
+    # Its output goes to a file, so a long log cannot fill a pipe that nobody reads while we wait.
+    log_path = tmp_path / "stderr.txt"
+    with open(log_path, "w") as err:
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        deadline = time.time() + 300
+        while not (out / "last.ckpt").exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+    stderr = log_path.read_text()
     assert proc.returncode == 130, stderr[-2000:]
     assert "interrupted; rerun the same command to resume" in stderr
     assert "Traceback" not in stderr

@@ -76,3 +76,35 @@ def test_paired_seeds_for_two_scorings_of_the_same_networks():
     assert (same.low, same.high) == (0.0, 0.0)
     with pytest.raises(ValueError, match="as many seeds on both sides"):
         paired_ratio(nets, nets[:2], c, paired_seeds=True)
+
+
+def _slow_two_level_bootstrap(a, b, c, n_boot, rng):
+    """The two-level bootstrap written as plainly as possible: per draw, resample the samples
+    (shared), then each method's seeds, and average the drawn seeds' pooled MAEs."""
+    out = []
+    for _ in range(n_boot):
+        idx = rng.integers(0, len(c), len(c))
+        means = []
+        for sums in (a, b):
+            seeds = rng.integers(0, len(sums), len(sums))
+            means.append(np.mean([sums[s][idx].sum() / c[idx].sum() for s in seeds]))
+        out.append(means[0] - means[1])
+    return np.percentile(out, [2.5, 97.5])
+
+
+def test_several_seeds_on_both_sides_match_a_plain_loop():
+    sa, sb, c = _case(n=25, seed=3)
+    a = np.stack([sa + d * c for d in (-0.006, 0.001, 0.005)])
+    b = np.stack([sb + d * c for d in (-0.003, 0.004)])
+    got = paired_difference(a, b, c, n_boot=4000, seed=0)
+    lo, hi = _slow_two_level_bootstrap(a, b, c, 4000, np.random.default_rng(7))
+    assert got.value == pytest.approx(np.mean(a.sum(1)) / c.sum() - np.mean(b.sum(1)) / c.sum(), rel=1e-12)
+    width = hi - lo
+    assert got.low == pytest.approx(lo, abs=0.06 * width) and got.high == pytest.approx(hi, abs=0.06 * width)
+    assert got.n_seeds == (3, 2)
+
+
+def test_a_ratio_over_zero_has_no_value_and_no_interval():
+    c = np.array([10.0, 10.0, 10.0])
+    zero = paired_ratio(np.ones(3), np.zeros(3), c, n_boot=100)
+    assert np.isnan(zero.value) and np.isnan(zero.low) and np.isnan(zero.high) and not zero.excludes(1.0)

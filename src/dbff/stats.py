@@ -103,5 +103,7 @@ def paired_bootstrap(sums_a: np.ndarray, sums_b: np.ndarray, counts: np.ndarray,
             pb = b[:, idx].sum(axis=2) / cc
         cols = np.arange(k)[:, None]
         draws[k0:k0 + k] = stat(pa[ia, cols].mean(axis=1), pb[ib, cols].mean(axis=1))
-    lo, hi = np.nanpercentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    finite = draws[np.isfinite(draws)]  # a draw of only empty samples, or a ratio over 0, has no value
+    lo, hi = (np.percentile(finite, [100 * (1 - level) / 2, 100 * (1 + level) / 2]) if finite.size
+              else (np.nan, np.nan))
     return Interval(value, float(lo), float(hi), level, n, (a.shape[0], b.shape[0]))
