@@ -29,7 +29,8 @@ def _input():
 def test_each_bayes_ablation_equals_the_removal_done_by_hand():
     model, x = _bayes(), _input()
     intact = model(x)
-    assert ablations_for(model) == ["prior-only", "no-fill-prior", "psi=0", "psi=mean", "chi=0", "distal-skips=0"]
+    assert ablations_for(model) == ["prior-only", "no-fill-prior", "psi=0", "psi=mean", "chi=0", "distal-latent=0",
+                                     "distal-skips=0"]
 
     def by_hand(patch) -> torch.Tensor:
         """The forward with one latent replaced, by overriding the submodule's forward itself."""
@@ -43,7 +44,8 @@ def test_each_bayes_ablation_equals_the_removal_done_by_hand():
 
     for name, patch in (("psi=0", (model.prediction, torch.zeros_like)),
                         ("psi=mean", (model.prediction, lambda o: o.mean(dim=(-2, -1), keepdim=True).expand_as(o))),
-                        ("chi=0", (model.update, torch.zeros_like))):
+                        ("chi=0", (model.update, torch.zeros_like)),
+                        ("distal-latent=0", (model.fuse, torch.zeros_like))):
         with ablated(model, name):
             got = model(x)
         assert torch.equal(got, by_hand(patch)), name

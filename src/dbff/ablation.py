@@ -18,6 +18,9 @@ code stay as they are, and ``ablated(model, name)`` undoes itself on exit:
     channel (its level stays, its spatial content goes);
   - ``chi=0``: the measurement update's output (the attention) is zeroed; with
     ``update="residual"`` that leaves ``chi = psi``, the prediction alone;
+  - ``distal-latent=0``: the fusion's output (the distal stage-5 latent the decoder starts from)
+    is zeroed, so the whole filter (prediction, measurement and update) is gone and the distal
+    region reaches the decoder only through the skips - whether the decoder reads the filter at all;
   - ``distal-skips=0``: the decoder's skip features (stages 1-4) of the distal columns are
     zeroed, so the distal region reaches the decoder only through the stage-5 fusion.
 
@@ -42,7 +45,7 @@ if TYPE_CHECKING:
     from dbff.settings import EvalConfig
 
 COMMON = ("prior-only", "no-fill-prior")
-BAYES = ("psi=0", "psi=mean", "chi=0", "distal-skips=0")
+BAYES = ("psi=0", "psi=mean", "chi=0", "distal-latent=0", "distal-skips=0")
 MIN_EFFECT = 0.01
 """An ablation "matters" in ``ablation.md`` where it worsens a column by at least this fraction of
 the intact value (and the interval excludes 0): a +0.0001 change on an MAE of 0.1 is not a part
@@ -83,6 +86,8 @@ def ablated(model: torch.nn.Module, name: str) -> Iterator[torch.nn.Module]:
                 lambda m, i, out: out.mean(dim=(-2, -1), keepdim=True).expand_as(out)))
         elif name == "chi=0":
             handles.append(model.update.register_forward_hook(lambda m, i, out: torch.zeros_like(out)))
+        elif name == "distal-latent=0":
+            handles.append(model.fuse.register_forward_hook(lambda m, i, out: torch.zeros_like(out)))
         elif name == "distal-skips=0":
             handles.append(model.decoder.register_forward_pre_hook(_zero_distal_skips(model.proximal_px)))
         yield model
