@@ -152,7 +152,7 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
     import dataclasses
 
     from dbff.config import atomic_write_text, to_dict, write_config
-    from dbff.evaluate import EvalConfig, paired_intervals, score_methods
+    from dbff.evaluate import EvalConfig, finite_json, paired_intervals, score_methods
     from dbff.hardware import resolve_precision
 
     cfg = dataclasses.replace(cfg or EvalConfig(), fid=False)
@@ -174,22 +174,12 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
         data["per_sample"][target] = {name: r["per_sample"] for name, r in table.rows.items()}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "ablation.json", json.dumps(_finite(data), indent=1))
+    atomic_write_text(out / "ablation.json", json.dumps(finite_json(data), indent=1))
     atomic_write_text(out / "ablation.md", render_markdown(data))
     write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "checkpoint": str(ckpt),
                   "stores": [str(s) for s in stores]}, out / "config.yaml",
                  extra={"command": "dbff ablate", "precision": precision.describe()})
     return data
-
-
-def _finite(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def render_markdown(data: dict[str, Any]) -> str:

@@ -358,7 +358,7 @@ def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir:
     result = score_methods(rows, stores, cfg, progress=progress, extractor=extractor)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "table1.md", render_markdown(result))
-    data = _jsonable(to_json(result))
+    data = finite_json(to_json(result))
     atomic_write_text(out / "table1.json", json.dumps(data, indent=1, allow_nan=False))
     plot_mae_by_range(data, out / "mae_by_range.png")
     write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "precision": precision.describe(),
@@ -469,11 +469,12 @@ def to_json(result: EvalResult) -> dict[str, Any]:
     }
 
 
-def _jsonable(x: Any) -> Any:
+def finite_json(x: Any) -> Any:
+    """``x`` (nested dicts, lists, numbers) with every non-finite float as None (strict JSON)."""
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: finite_json(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [finite_json(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
