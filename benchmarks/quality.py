@@ -226,7 +226,18 @@ def val_curves(work: Path) -> dict[str, list[tuple[int, float]]]:
 
 
 def _fresh(out: Path, inputs: list[Path], name: str) -> bool:
-    return (out / name).is_file() and all(p.stat().st_mtime < (out / name).stat().st_mtime for p in inputs)
+    """``out/name`` exists, is newer than every input and was made from exactly these inputs (a run
+    with other ``--seeds`` or ``--variants`` redoes it)."""
+    made_from = out / f"{Path(name).stem}.inputs.json"
+    return ((out / name).is_file() and made_from.is_file()
+            and json.loads(made_from.read_text()) == sorted(map(str, inputs))
+            and all(p.stat().st_mtime < (out / name).stat().st_mtime for p in inputs))
+
+
+def _made_from(out: Path, inputs: list[Path], name: str) -> None:
+    from dbff.config import atomic_write_text
+
+    atomic_write_text(out / f"{Path(name).stem}.inputs.json", json.dumps(sorted(map(str, inputs))))
 
 
 def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[str, dict]:
@@ -246,6 +257,7 @@ def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path],
                 methods = [dataclasses.replace(m, name=f"{label} #{seed}")
                            for m, (label, seed) in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), keys)]
             evaluate([], [store], out, cfg, progress=False, print_table=False, methods=methods)
+            _made_from(out, paths, "table1.json")
         per_world[store.stem] = json.loads((out / "table1.json").read_text())
         emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1,
              world=store.stem, checkpoints=len(paths))
@@ -264,6 +276,7 @@ def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], s
         t0 = time.perf_counter()
         if not _fresh(folder, [ck], "ablation.json"):
             ablate(ck, stores, folder, cfg, progress=False)
+            _made_from(folder, [ck], "ablation.json")
         out[(label, seed)] = json.loads((folder / "ablation.json").read_text())
         emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.ablation.ablate", 1,
              variant=label, seed=seed)
@@ -447,10 +460,18 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2, help="processes for simulation and generation")
     p.add_argument("--stage", choices=("data", "train", "evaluate", "all"), default="all", help="stop after this stage")
     p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) to this file")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="train and score only these training seeds (default: the scale's); a partial run, reported as such")
+    p.add_argument("--variants", nargs="+", default=None, metavar="LABEL", choices=[v.label for v in VARIANTS],
+                   help="train and score only these variants (default: all of them)")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     name = "smoke" if args.smoke else args.scale
     scale = SCALES[name]
+    if args.seeds is not None:
+        scale = dataclasses.replace(scale, seeds=tuple(args.seeds))
+    if args.variants is not None:
+        scale = dataclasses.replace(scale, variants=tuple(v for v in scale.variants if v.label in args.variants))
     work = args.work or Path("bench_out") / f"quality_{name}"
     work.mkdir(parents=True, exist_ok=True)
     command = "python benchmarks/quality.py " + " ".join(sys.argv[1:])
