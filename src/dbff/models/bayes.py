@@ -64,8 +64,9 @@ Design choices (the paper leaves these open; REFERENCE.md section 8):
   the measurement corrects it by a learned per-cell gain. ``distal_skip_dropout = p``: in
   training, each sample loses its distal skips (stages 1-4) with probability ``p``, so the
   decoder must also read the distal region through the fused latent. ``input_blend``: see
-  :class:`~dbff.models.blocks.BevModel`. ``benchmarks/quality.py`` compares the paper's design with
-  the residual update plus skip dropout (three seeds each) and ablates both (``dbff ablate``).
+  :class:`~dbff.models.blocks.BevModel`. ``benchmarks/quality.py`` compares the paper's design
+  (three training seeds) with the residual update plus skip dropout (one) and ablates both
+  (``dbff ablate``); what it measured is under "Measured" below.
 - Cost: the two encoder passes cover the same padded area as UNet/e2's single pass; the
   recurrence, the attention and the fusion run at 1/16 resolution (1-3 % of a full-map
   forward on the CPU), so full-map inference costs about 1.0-1.1x UNet/e2
