@@ -67,6 +67,15 @@ Design choices (the paper leaves these open; REFERENCE.md section 8):
   :class:`~dbff.models.blocks.BevModel`. ``benchmarks/quality.py`` compares the paper's design
   (three training seeds) with the residual update plus skip dropout (one) and ablates both
   (``dbff ablate``); what it measured is under "Measured" below.
+- Measured (``benchmarks/quality.py``, 8 cm science scale, 3 training seeds, 36 held-out samples
+  from 3 worlds, 95 % paired intervals; ``benchmarks/results/quality.jsonl``): the paper's
+  design beats the NN fill (height MAE -0.014 m overall, -0.022 m at 20-30 m) but not UNet/e2
+  (20-30 m height -0.0025 m [-0.0093, +0.0039], RGB -0.0003 [-0.0033, +0.0028]), and the filter
+  is not used: ``psi=0``, ``chi=0`` and ``distal-latent=0`` each change the MAE by at most 0.4 %,
+  while ``distal-skips=0`` doubles the height MAE. The residual update with skip dropout (one
+  seed) leans less on the skips (x1.14 instead of x2.2) but its ``psi=0`` moves the far height
+  MAE by 0.2 %, and it is worse than the paper's design on height. So the default stays the
+  paper's design; both candidates are options so the comparison can be rerun.
 - Cost: the two encoder passes cover the same padded area as UNet/e2's single pass; the
   recurrence, the attention and the fusion run at 1/16 resolution (1-3 % of a full-map
   forward on the CPU), so full-map inference costs about 1.0-1.1x UNet/e2
