@@ -5,9 +5,9 @@ Scales (``--scale``):
 
 * ``science`` (default): the preset ``science`` (the paper's 30 m x 30 m at 8 cm; see
   ``dbff/configs/science.yaml`` for why), 4 training worlds, 3 held-out worlds, 3 training seeds
-  per model (the residual candidate one); measured on 2 cores in fp32: about 110 minutes on an
-  AMD EPYC (Zen 3; data 9, training 75, evaluation and ablation about 25), about 3x that on a
-  2.0 GHz Xeon (Skylake);
+  per model (the residual candidate one); measured on 2 cores in fp32: about 140 minutes on an
+  AMD EPYC (Zen 3; data 9, training 75, evaluation about 45, most of it FID's Inception, ablation
+  9), training about 3x slower on a 2.0 GHz Xeon (Skylake);
 * ``paper``: the paper's 2 cm grid, 1 training seed per model and fewer steps (a shorter run);
 * ``--smoke``: a tiny pipeline check (CI).
 
