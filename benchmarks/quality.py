@@ -5,7 +5,7 @@ Scales (``--scale``):
 
 * ``science`` (default): the preset ``science`` (the paper's 30 m x 30 m at 8 cm; see
   ``dbff/configs/science.yaml`` for why), 4 training worlds, 3 held-out worlds, 3 training seeds
-  per model (the residual candidate one); measured on 2 cores in fp32: about 140 minutes on an
+  per model (the two Bayes candidates one each); measured on 2 cores in fp32: about 140 minutes on an
   AMD EPYC (Zen 3; data 9, training 75, evaluation about 45, most of it FID's Inception, ablation
   9), training about 3x slower on a 2.0 GHz Xeon (Skylake);
 * ``paper``: the paper's 2 cm grid, 1 training seed per model and fewer steps (a shorter run);
@@ -75,15 +75,19 @@ VARIANTS = (
     Variant("Bayes-UNet/e2", "bayes-unet-e2", BLEND),
     Variant("Bayes-UNet/e2 residual", "bayes-unet-e2", (*BLEND, ("update", "residual"), ("distal_skip_dropout", 0.5)),
             seeds=(0,)),
+    Variant("Bayes-UNet/e2 gated", "bayes-unet-e2",
+            (*BLEND, ("update", "residual"), ("distal_skip_dropout", 0.5), ("distal_skip_gate", True)), seeds=(0,)),
 )
 """The three models of the paper, each with the confidence blend with the input (``input_blend``:
 without it every model degraded the cells the input saw, 0.048 m against the input's own 0.011 m
-on the demo's height), and Bayes-UNet/e2 twice: as the paper builds it (the update's output
+on the demo's height), and Bayes-UNet/e2 three times: as the paper builds it (the update's output
 concatenated with the prediction) and with the residual, Kalman-like update plus distal-skip
 dropout in training, the two changes meant to make the prediction step carry information (one
 seed: a candidate whose seed-0 ablation showed no effect of psi, kept so the comparison can be
-rerun; the 2-core budget goes to the three models' seeds). The ``no-blend`` ablation scores every
-checkpoint without its blend."""
+rerun; the 2-core budget goes to the three models' seeds), and the same with the distal skips
+gated by the fused latent (``distal_skip_gate``, one seed), so the skips' detail must pass
+through the filter's output. The ``no-blend`` ablation scores every checkpoint without its
+blend."""
 PAPER_MODEL, BASELINE_MODEL = "Bayes-UNet/e2", "UNet/e2"
 
 log = logging.getLogger("quality")
@@ -242,27 +246,70 @@ def _made_from(out: Path, inputs: list[Path], name: str) -> None:
     atomic_write_text(out / f"{Path(name).stem}.inputs.json", json.dumps(sorted(map(str, inputs))))
 
 
+def _usable_inputs(out: Path, name: str) -> set[str]:
+    """The checkpoints behind ``out/name`` when it is newer than each of them (empty: none usable)."""
+    made_from, table = out / f"{Path(name).stem}.inputs.json", out / name
+    if not (table.is_file() and made_from.is_file()):
+        return set()
+    inputs = json.loads(made_from.read_text())
+    if not all(Path(p).is_file() and Path(p).stat().st_mtime < table.stat().st_mtime for p in inputs):
+        return set()
+    return set(inputs)
+
+
 def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[str, dict]:
-    """Table I of every checkpoint on each held-out world (resumes world by world); returns
-    world -> the ``table1.json`` data."""
-    from dbff.evaluate import checkpoint_methods, evaluate
+    """Table I of every checkpoint on each held-out world; returns world -> the ``table1.json``
+    data, rows ``<variant> #<seed>`` (``gather`` pools the seeds).
+
+    Resumes world by world and checkpoint by checkpoint: an evaluation already made (the world's
+    folder, or a subfolder from a later run that added variants) is reused for the checkpoints it
+    scored, if it is newer than each of them, and only the others are scored, together, into
+    ``<world>/`` (when nothing there is usable) or ``<world>/<variant folders joined by +>/``. So
+    adding a candidate variant does not rescore the others (FID's Inception is most of the cost)."""
+    from dbff.evaluate import FILL_ROW, INPUT_ROW, checkpoint_methods, evaluate
 
     cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples)
-    keys = sorted(ckpts, key=lambda k: ([v.label for v in scale.variants].index(k[0]), k[1]))
-    paths = [ckpts[k] for k in keys]
-    per_world, methods = {}, None
+    order = [v.label for v in scale.variants]
+    folders = {v.label: v.folder for v in scale.variants}
+    keys = sorted(ckpts, key=lambda k: (order.index(k[0]), k[1]))
+    per_world = {}
     for store in stores:
-        out = work / "eval" / store.stem
+        world = work / "eval" / store.stem
         t0 = time.perf_counter()
-        if not _fresh(out, paths, "table1.json"):
-            if methods is None:  # rows named "<variant> #<seed>"; gather pools the seeds
-                methods = [dataclasses.replace(m, name=f"{label} #{seed}")
-                           for m, (label, seed) in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), keys)]
+        parts: list[tuple[Path, list[tuple[str, int]]]] = []  # folder, the checkpoints taken from it
+        covered: set[tuple[str, int]] = set()
+        for folder in [world, *sorted(p for p in world.glob("*") if p.is_dir())]:
+            have = _usable_inputs(folder, "table1.json")
+            take = [k for k in keys if k not in covered and str(ckpts[k]) in have]
+            if take:
+                parts.append((folder, take))
+                covered.update(take)
+        missing = [k for k in keys if k not in covered]
+        if missing:
+            out = world if not _usable_inputs(world, "table1.json") else \
+                world / "+".join(dict.fromkeys(folders[k[0]] for k in missing))
+            paths = [ckpts[k] for k in missing]
+            methods = [dataclasses.replace(m, name=f"{label} #{seed}")
+                       for m, (label, seed) in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), missing)]
             evaluate([], [store], out, cfg, progress=False, print_table=False, methods=methods)
             _made_from(out, paths, "table1.json")
-        per_world[store.stem] = json.loads((out / "table1.json").read_text())
+            parts.append((out, missing))
+        merged: dict | None = None
+        for folder, take in parts:
+            data = json.loads((folder / "table1.json").read_text())
+            names = {INPUT_ROW, FILL_ROW} if merged is None else set()
+            names |= {f"{label} #{seed}" for label, seed in take}
+            if merged is None:
+                merged = data
+                for table in merged["tables"].values():
+                    table["rows"] = {n: r for n, r in table["rows"].items() if n in names}
+            else:
+                for target, table in data["tables"].items():
+                    merged["tables"][target]["rows"].update({n: r for n, r in table["rows"].items() if n in names})
+        merged["parts"] = [str(folder) for folder, _ in parts]
+        per_world[store.stem] = merged
         emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1,
-             world=store.stem, checkpoints=len(paths))
+             world=store.stem, checkpoints=len(keys), scored_now=len(missing))
     return per_world
 
 
@@ -449,7 +496,9 @@ def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: l
     for name, pts in curves.items():
         lines.append(f"- {name}: " + ", ".join(f"{s}: {v:.4f}" for s, v in pts))
     for world, data in per_world.items():
-        lines += ["", f"## {world}", "", (work / "eval" / world / "table1.md").read_text().split("\n", 1)[1]]
+        lines += ["", f"## {world}"]
+        for part in data.get("parts", [str(work / "eval" / world)]):
+            lines += ["", (Path(part) / "table1.md").read_text().split("\n", 1)[1]]
     path = work / "quality.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path

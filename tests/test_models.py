@@ -344,3 +344,40 @@ def test_distal_skip_dropout_drops_whole_samples_in_training_only():
         assert outcomes == {True, False}
     with pytest.raises(InputError, match="distal_skip_dropout must lie in"):
         _small("bayes-unet-e2", distal_skip_dropout=1.0)
+
+
+@torch.no_grad()
+def test_distal_skip_gate_against_a_gate_computed_by_hand():
+    """``distal_skip_gate``: the decoder's distal skips are the encoder's times the sigmoid of a 1x1
+    conv of the fused latent upsampled bilinearly to each skip (computed here in the other order:
+    upsample first, then the conv). Gates forced open give the ungated model's forward; forced
+    shut, the forward with the distal skips zeroed."""
+    from dbff.ablation import ablated
+
+    x = _sparse_input()
+    model = _small("bayes-unet-e2", distal_skip_gate=True, latent_dim=8).eval()
+    for g in model.skip_gates:  # a gate that varies across the map
+        torch.nn.init.normal_(g.bias, std=0.5)
+    seen = {}
+    model.fuse.register_forward_hook(lambda m, i, out: seen.__setitem__("distal", out))
+    model.decoder.register_forward_pre_hook(lambda m, args: seen.__setitem__("skips", [f.clone() for f in args[0][:-1]]))
+    xin, _ = model._prepare(x)
+    f_d = model.encoder(xin[..., model.proximal_px:])
+    model(x)
+    for k, (gate, got) in enumerate(zip(model.skip_gates, seen["skips"])):
+        p = model.proximal_px // 2**k
+        up = torch.nn.functional.interpolate(seen["distal"], size=f_d[k].shape[-2:], mode="bilinear", align_corners=False)
+        want = f_d[k] * torch.sigmoid(torch.nn.functional.conv2d(up, gate.weight, gate.bias))
+        torch.testing.assert_close(got[..., p:], want, atol=1e-5, rtol=1e-5)
+        assert got[..., p:].std() > 0
+    plain = _small("bayes-unet-e2", latent_dim=8).eval()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("skip_gates.")})
+    for bias, want in ((60.0, plain(x)), (-60.0, None)):
+        for g in model.skip_gates:
+            torch.nn.init.zeros_(g.weight)
+            torch.nn.init.constant_(g.bias, bias)
+        if want is None:
+            with ablated(model, "distal-skips=0"):
+                want = model(x)
+        torch.testing.assert_close(model(x), want, atol=1e-5, rtol=1e-5)
+    assert "skip_gates.0.weight" not in plain.state_dict()  # off by default: old checkpoints load

@@ -63,7 +63,10 @@ Design choices (the paper leaves these open; REFERENCE.md section 8):
   the decoder gets ``fuse(chi)``, a Kalman-like update in which the prediction passes through and
   the measurement corrects it by a learned per-cell gain. ``distal_skip_dropout = p``: in
   training, each sample loses its distal skips (stages 1-4) with probability ``p``, so the
-  decoder must also read the distal region through the fused latent. ``input_blend``: see
+  decoder must also read the distal region through the fused latent. ``distal_skip_gate``: each
+  distal skip (stages 1-4) is multiplied by ``sigmoid(G_k(fused distal latent))``, upsampled to
+  the skip's resolution, so the detail of the measurement reaches the decoder only where the
+  filter's output lets it. ``input_blend``: see
   :class:`~dbff.models.blocks.BevModel`. ``benchmarks/quality.py`` compares the paper's design
   (three training seeds) with the residual update plus skip dropout (one) and ablates both
   (``dbff ablate``); what it measured is under "Measured" below.
@@ -254,6 +257,7 @@ class BayesUNetE2(BevModel):
         input_blend: bool = False,
         update: str = "concat",
         distal_skip_dropout: float = 0.0,
+        distal_skip_gate: bool = False,
     ) -> None:
         snapped = proximal_px_for(proximal_px)
         if snapped != proximal_px:
@@ -269,6 +273,7 @@ class BayesUNetE2(BevModel):
             "input_blend": input_blend,
             "update": update,
             "distal_skip_dropout": distal_skip_dropout,
+            "distal_skip_gate": distal_skip_gate,
         }
         if update not in UPDATES:
             raise InputError(f"bayes-unet-e2: update {update!r} is not one of {list(UPDATES)}")
@@ -287,6 +292,12 @@ class BayesUNetE2(BevModel):
             self.fuse = nn.Conv2d(latent_dim, c5, 1)
         else:
             self.fuse = nn.Conv2d(2 * latent_dim, c5, 1)
+        if distal_skip_gate:
+            # One 1x1 conv per skip stage from the fused distal latent to that stage's channels;
+            # bias 0: every gate starts half open.
+            self.skip_gates = nn.ModuleList(nn.Conv2d(c5, c, 1) for c in self.stage_channels[:-1])
+            for g in self.skip_gates:
+                nn.init.zeros_(g.bias)
         self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.head_channels)
 
     def latents(self, x: torch.Tensor) -> BayesLatents:
@@ -330,6 +341,8 @@ class BayesUNetE2(BevModel):
             chi = att
             distal = self.fuse(torch.cat([psi, chi], dim=1))
         latent5 = torch.cat([prox5, distal.to(prox5.dtype)], dim=-1)
+        if self.config.get("distal_skip_gate", False):
+            f_d = [*self._gate_skips(f_d[:-1], distal), f_d[-1]]
         p = self.config["distal_skip_dropout"]
         if self.training and p > 0:
             # Whole samples lose their distal skips, so the decoder must also read the distal
@@ -338,6 +351,16 @@ class BayesUNetE2(BevModel):
             f_d = [f * keep for f in f_d[:-1]] + [f_d[-1]]
         skips = [torch.cat([a, b], dim=-1) for a, b in zip(f_p[:-1], f_d[:-1])]
         return skips, latent5, BayesLatents(psi=psi, theta=theta, chi=chi, col0=lp)
+
+    def _gate_skips(self, skips: list[torch.Tensor], distal: torch.Tensor) -> list[torch.Tensor]:
+        """``distal_skip_gate``: each distal skip times ``sigmoid(G_k distal)``, the gate computed at
+        the latent resolution and upsampled bilinearly to the skip's (a 1x1 conv commutes with
+        the upsampling, so this equals the conv of the upsampled latent)."""
+        out = []
+        for f, gate in zip(skips, self.skip_gates):
+            g = F.interpolate(gate(distal.to(f.dtype)), size=f.shape[-2:], mode="bilinear", align_corners=False)
+            out.append(f * torch.sigmoid(g))
+        return out
 
     def _forward_padded(self, x: torch.Tensor) -> torch.Tensor:
         skips, latent5, _ = self._run(x)
