@@ -20,7 +20,8 @@ import statistics
 import sys
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import psutil
 
@@ -91,7 +92,7 @@ class RssPeak:
         self._proc = psutil.Process()
         self.peak_delta = 0
 
-    def __enter__(self) -> "RssPeak":
+    def __enter__(self) -> RssPeak:
         self._base = self._proc.memory_info().rss
         self._peak = self._base
         self._stop = threading.Event()

@@ -37,7 +37,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, median_time, parser  # noqa: E402
-
 from dbff.clustering import ROWS, ClusterConfig, KMeansModel, cells_of, cluster_store, fit_kmeans  # noqa: E402
 from dbff.models import create_model  # noqa: E402
 

@@ -33,7 +33,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_time, parser  # noqa: E402
-
 from dbff.costs import CostConfig, fit_stats, run_costs, sample_costs, speed_bin, speed_bin_names  # noqa: E402
 from dbff.geometry import Trajectory  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
@@ -115,7 +114,7 @@ def labels(seeds: list[int], length_m: float, slow_mps: float) -> None:
 
 
 def timing(smoke: bool) -> None:
-    from dbff.costmap import CostMLP, FrozenEncoder, _fit, CostmapConfig
+    from dbff.costmap import CostmapConfig, CostMLP, FrozenEncoder, _fit
     from dbff.models import create_model, proximal_px_for
 
     torch.set_num_threads(2)
@@ -132,7 +131,8 @@ def timing(smoke: bool) -> None:
         mlp = CostMLP(f.shape[0]).eval()
         mask = torch.ones(H, W, dtype=torch.bool)
         t_mlp, _, _ = median_time(lambda: mlp.cells(f, mask, 6.0), repeats=2, warmup=0)
-        emit(BENCH, "bayes-unet-e2", "encode_s", round(t_enc, 3), "s", "FrozenEncoder: encode with stage 1 only", 1, shape=[H, W], base_channels=base)
+        emit(BENCH, "bayes-unet-e2", "encode_s", round(t_enc, 3), "s", "FrozenEncoder: encode with stage 1 only", 1,
+             shape=[H, W], base_channels=base)
         emit(BENCH, "bayes-unet-e2", "forward_s", round(t_fwd, 3), "s", "BevModel forward (no grad)", 1, shape=[H, W], base_channels=base)
         emit(BENCH, "mlp", "dense_cells_s", round(t_mlp, 3), "s", "CostMLP on every cell of one map", 1, shape=[H, W])
     mlp = CostMLP(24)

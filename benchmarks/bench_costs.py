@@ -33,7 +33,6 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, parser  # noqa: E402
-
 from dbff.costs import cost_by_class, speed_bin_names  # noqa: E402
 
 BENCH = "costs"

@@ -49,7 +49,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RssPeak, emit, load_average, parser  # noqa: E402
-
 from dbff.fusion import FusionConfig, generate  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
 from dbff.mapping import MapperConfig  # noqa: E402

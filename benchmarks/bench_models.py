@@ -31,7 +31,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, parser  # noqa: E402
-
 from dbff.models import create_model, model_names  # noqa: E402
 
 BENCH = "models"

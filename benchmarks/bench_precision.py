@@ -21,7 +21,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, parser  # noqa: E402
-
 from dbff.hardware import resolve_precision  # noqa: E402
 from dbff.models import create_model  # noqa: E402
 

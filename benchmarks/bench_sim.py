@@ -24,7 +24,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, parser  # noqa: E402
-
 from dbff.sources.sim import SimConfig, simulate  # noqa: E402
 from dbff.sources.sim.config import LivoxConfig, StereoConfig, VelodyneConfig, WorldConfig  # noqa: E402
 from dbff.sources.sim.simulator import World  # noqa: E402

@@ -33,11 +33,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, load_average, parser  # noqa: E402
-
 import lightning as L  # noqa: E402
 from lightning.pytorch.callbacks import Callback  # noqa: E402
 
+from _common import emit, load_average, parser  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
 from dbff.hardware import resolve_precision  # noqa: E402
 from dbff.models import model_names  # noqa: E402

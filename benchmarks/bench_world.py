@@ -26,7 +26,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, parser  # noqa: E402
-
 from dbff.config import from_dict  # noqa: E402
 from dbff.fusion import FusionConfig, generate  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402

@@ -89,9 +89,9 @@ def test_ablate_scores_every_part_on_a_store_and_pairs_it_with_the_intact_model(
     """A random Bayes-UNet/e2 as a checkpoint, on the tiny store: one row per ablation, each the
     same score as the removal run as its own predictor, and its paired change."""
     from dbff.ablation import ablate
+    from dbff.checkpoints import CKPT_KEY
     from dbff.evaluate import EvalConfig, Method, score_methods
     from dbff.store import DatasetStore
-    from dbff.training import CKPT_KEY
 
     grid = DatasetStore.open(tiny_store).grid
     torch.manual_seed(0)

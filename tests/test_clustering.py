@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from sklearn.metrics import adjusted_rand_score
 
+from conftest import run_dbff
 from dbff.clustering import (
     RANDOM,
     ROWS,
@@ -31,8 +32,6 @@ from dbff.clustering import (
 )
 from dbff.data import BevLayers, BevPair, TruthLayers
 from dbff.models import create_model
-
-from conftest import run_dbff
 
 
 def test_noisy_share_hand_case():

@@ -13,8 +13,20 @@ import torch
 
 from conftest import run_dbff
 from dbff.costmap import (
-    RAW_ROW, CostMLP, CostmapConfig, FrozenEncoder, _fit, _predict, _select_split, _split, evaluate_costmap,
-    load_costmap, prediction_input, speed_features, train_costmap, truth_input,
+    RAW_ROW,
+    CostmapConfig,
+    CostMLP,
+    FrozenEncoder,
+    _fit,
+    _predict,
+    _select_split,
+    _split,
+    evaluate_costmap,
+    load_costmap,
+    prediction_input,
+    speed_features,
+    train_costmap,
+    truth_input,
 )
 from dbff.costs import label_store, labelled_slots, read_costs, speed_bin
 from dbff.data import BevPairDataset
@@ -233,8 +245,8 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
 
 
 def _fake_checkpoint(path: Path, model: torch.nn.Module, grid) -> Path:
-    """A checkpoint with the fields :func:`dbff.training.load_checkpoint` reads (no training)."""
-    from dbff.training import CKPT_KEY
+    """A checkpoint with the fields :func:`dbff.checkpoints.load_checkpoint` reads (no training)."""
+    from dbff.checkpoints import CKPT_KEY
 
     torch.save({CKPT_KEY: {"step": 0}, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
                 "hyper_parameters": {"model": model.name, "model_config": model.config, "train": {}, "grid": grid.to_dict()}},

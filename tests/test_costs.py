@@ -18,8 +18,21 @@ from scipy.spatial.transform import Rotation
 
 from conftest import run_dbff
 from dbff.costs import (
-    HDIF_IMU_STATS, BandStats, CostConfig, CostStats, bandpower, cost_attrs, fit_stats, footprint_hits,
-    label_store, labelled_slots, read_costs, resample_series, run_costs, sample_costs, speed_bin,
+    HDIF_IMU_STATS,
+    BandStats,
+    CostConfig,
+    CostStats,
+    bandpower,
+    cost_attrs,
+    fit_stats,
+    footprint_hits,
+    label_store,
+    labelled_slots,
+    read_costs,
+    resample_series,
+    run_costs,
+    sample_costs,
+    speed_bin,
 )
 from dbff.data import BevPairDataset
 from dbff.errors import InputError

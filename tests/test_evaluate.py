@@ -13,8 +13,7 @@ import yaml
 
 from conftest import run_dbff
 from dbff.data import BevPairDataset, collate_pairs
-from dbff.evaluate import (FILL_ROW, INPUT_ROW, EvalConfig, Method, evaluate, nearest_fill, nn_fill, paired_intervals,
-                           sample_indices)
+from dbff.evaluate import FILL_ROW, INPUT_ROW, EvalConfig, Method, evaluate, nearest_fill, nn_fill, paired_intervals, sample_indices
 from dbff.inception import FidExtractor, fid_extractor
 from dbff.tensors import model_input, model_target
 
@@ -91,7 +90,7 @@ def test_evaluate_writes_table_i_with_every_row(tiny_store, tmp_path):
     assert yaml.safe_load((out / "config.yaml").read_text())["evaluate"]["max_samples"] == 2
     names = [INPUT_ROW, FILL_ROW, "identity", "oracle"]
     assert set(data["tables"]) == {"label", "truth"}  # the simulated store has truth
-    for key, table in data["tables"].items():
+    for table in data["tables"].values():
         assert list(table["rows"]) == names and table["samples"] == 2
         assert table["fid_tiles"]["rgb"] >= 2 and table["fid_tiles"]["height"] >= 2
     for name in names:
@@ -118,7 +117,7 @@ def test_evaluate_writes_table_i_with_every_row(tiny_store, tmp_path):
     assert truth["height_mae_m"] > 0 and math.isfinite(truth["rgb_ssim"])  # the label is not the truth
 
     # Per-sample records pool back to the table's numbers; the paired comparison uses them.
-    for name, row in rows.items():
+    for row in rows.values():
         for mod, key in (("rgb", "rgb_mae"), ("height", "height_mae_m")):
             per = np.asarray(row["per_sample"][f"{mod}_mae"]["all"], float)
             assert per.shape == (2, 2) and per[:, 0].sum() / per[:, 1].sum() == pytest.approx(row[key], rel=1e-12)

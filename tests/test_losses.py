@@ -11,13 +11,13 @@ import torch
 from torch import nn
 from torch.nn.utils import parametrize
 
-from test_weights import write_published_vgg16
 from dbff.config import from_dict
 from dbff.errors import InputError
 from dbff.losses import GanLoss, LossConfig, cutmix_box, masked_l1
 from dbff.models.discriminator import DiscriminatorOutput, UNetDiscriminator
 from dbff.perceptual import VGG16_FILE, VGGPerceptual, feature_matching
 from dbff.tensors import ModelBatch
+from test_weights import write_published_vgg16
 
 torch.set_num_threads(2)
 

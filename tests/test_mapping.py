@@ -338,9 +338,11 @@ def test_cloud_helpers_and_errors():
     with pytest.raises(InputError, match="origin"):
         PointCloud.from_origin(np.zeros((2, 3)), np.zeros(2))
     with pytest.raises(InputError, match=">= 0"):
-        LocalMapper(SMALL)(PointCloud(torch.zeros(1, 3), torch.tensor([-1.0]), None, torch.zeros(1, dtype=torch.uint8)), EgoFrame(np.zeros(3), 0.0))
+        LocalMapper(SMALL)(PointCloud(torch.zeros(1, 3), torch.tensor([-1.0]), None, torch.zeros(1, dtype=torch.uint8)),
+                           EgoFrame(np.zeros(3), 0.0))
     with pytest.raises(InputError, match="source"):
-        LocalMapper(SMALL)(PointCloud(torch.zeros(1, 3), torch.ones(1), None, torch.full((1,), 2, dtype=torch.uint8)), EgoFrame(np.zeros(3), 0.0))
+        LocalMapper(SMALL)(PointCloud(torch.zeros(1, 3), torch.ones(1), None, torch.full((1,), 2, dtype=torch.uint8)),
+                           EgoFrame(np.zeros(3), 0.0))
     with pytest.raises(InputError, match="rgb_strategy"):
         MapperConfig(rgb_strategy="median")
     with pytest.raises(InputError, match="height_source"):

@@ -15,8 +15,19 @@ from skimage.metrics import structural_similarity
 from dbff.errors import InputError
 from dbff.inception import WEIGHT_FILES, FidInceptionV3, fid_extractor, random_init_
 from dbff.metrics import (
-    FILL, SSIM_BORDER, FidSet, MeanAccumulator, Scored, TileSpec, cut_tiles, image01, ssim_map, ssim_scored,
-    tile_origins, update_mae, update_ssim,
+    FILL,
+    SSIM_BORDER,
+    FidSet,
+    MeanAccumulator,
+    Scored,
+    TileSpec,
+    cut_tiles,
+    image01,
+    ssim_map,
+    ssim_scored,
+    tile_origins,
+    update_mae,
+    update_ssim,
 )
 from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M
 
@@ -45,7 +56,8 @@ def _slow_mae(pred, target, scored, bins):
                     if not tm[b, i, j]:
                         continue
                     if mod == "rgb":
-                        e = np.mean([abs(min(max((p[b, c, i, j] + 1) / 2, 0), 1) - min(max((t[b, c, i, j] + 1) / 2, 0), 1)) for c in range(3)])
+                        e = np.mean([abs(min(max((p[b, c, i, j] + 1) / 2, 0), 1) - min(max((t[b, c, i, j] + 1) / 2, 0), 1))
+                                     for c in range(3)])
                     else:
                         e = abs(p[b, 3, i, j] - t[b, 3, i, j]) * HEIGHT_SCALE_M
                     groups = ["all", "input_observed" if im[b, i, j] else "input_unobserved"]

@@ -12,9 +12,10 @@ from dbff.data import BevPairDataset
 from dbff.mapping import BevMap
 from dbff.tensors import HEIGHT_SCALE_M, model_input
 
+
 def test_completer_matches_the_model(tiny_ckpt, tiny_store):
+    from dbff.checkpoints import load_checkpoint
     from dbff.predict import Completer
-    from dbff.training import load_checkpoint
 
     completer = Completer.from_checkpoint(tiny_ckpt)
     model = load_checkpoint(tiny_ckpt).model

@@ -221,7 +221,7 @@ def test_a_full_disk_during_a_checkpoint_leaves_no_truncated_checkpoint(tmp_path
     res = invoke("train", "--model", "unet", "--data", tiny_store, "--out", out, "--preset", tiny_train_preset,
                  "--set", "train.max_steps=2", "--set", "train.ckpt_every_steps=1")
     assert_one_line_error(res, "No space left on device")
-    from dbff.training import load_checkpoint
+    from dbff.checkpoints import load_checkpoint
 
     ckpts = sorted(p.name for p in out.iterdir() if p.suffix == ".ckpt" or ".ckpt" in p.name)
     assert ckpts == ["last.ckpt", "step-000001.ckpt"], ckpts  # no partial file under any name

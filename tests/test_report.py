@@ -13,9 +13,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from dbff.report import markdown_to_html, write_report
-
 from conftest import run_dbff
+from dbff.report import markdown_to_html, write_report
 
 TABLE1 = """# Table I: map completion
 

@@ -15,12 +15,12 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from _bags import CLOUD_TOPICS, bag_messages, messages, write_bag, write_messages  # noqa: E402
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run  # noqa: E402
-from test_sources import assert_same_generation, assert_same_maps  # noqa: E402
 from dbff.errors import InputError, MissingDependencyError  # noqa: E402
 from dbff.fusion import FusionConfig, PairBuilder, plan_samples  # noqa: E402
 from dbff.mapping import LocalMapper, MapperConfig  # noqa: E402
 from dbff.sources import guess_source, open_run  # noqa: E402
 from dbff.sources.rosbag import RosbagConfig, decode_pointcloud2  # noqa: E402
+from test_sources import assert_same_generation, assert_same_maps  # noqa: E402
 
 # As test_sources' FUSION, with a past window that does not end on a frame stamp: bag stamps are
 # whole nanoseconds, so a frame exactly on the window's edge could fall either side of it.

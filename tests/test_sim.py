@@ -15,9 +15,8 @@ from dbff.errors import InputError
 from dbff.geometry import EgoFrame, make_T
 from dbff.grid import BevGrid
 from dbff.sources import open_run
-from dbff.sources.sim import SimConfig, simulate
-from dbff.sources.sim import reader
-from dbff.sources.sim.config import LivoxConfig, StereoConfig, VelodyneConfig, VehicleConfig, WorldConfig
+from dbff.sources.sim import SimConfig, reader, simulate
+from dbff.sources.sim.config import LivoxConfig, StereoConfig, VehicleConfig, VelodyneConfig, WorldConfig
 from dbff.sources.sim.lidar import lidar_levels, render_rosette, render_sweep, rosette_angles
 from dbff.sources.sim.render import TerrainTensors, sample_terrain
 from dbff.sources.sim.simulator import World, mount_T

@@ -24,8 +24,8 @@ from _formats import (
     without_point_times,
     write_folder,
     write_kitti,
-    write_ply,
     write_pcd,
+    write_ply,
     write_tartandrive,
 )
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run

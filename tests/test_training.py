@@ -26,8 +26,8 @@ from dbff.training import (
     TrainConfig,
     build_model,
     collate_batch,
-    load_checkpoint,
     footprint_overlap,
+    load_checkpoint,
     split_stores,
     train,
 )
@@ -109,9 +109,9 @@ def _overlap_by_points(a, b, grid, n=20000, seed=0):
     """Monte-Carlo reference: the fraction of random points of footprint ``a`` (x, y, yaw) that
     fall inside footprint ``b``, by the point-in-rectangle test in ``b``'s ego frame."""
     rng = np.random.default_rng(seed)
-    f, l = rng.uniform(0, grid.length_m, n), rng.uniform(-grid.width_m / 2, grid.width_m / 2, n)
-    wx = a[0] + np.cos(a[2]) * f - np.sin(a[2]) * l
-    wy = a[1] + np.sin(a[2]) * f + np.cos(a[2]) * l
+    f, lat = rng.uniform(0, grid.length_m, n), rng.uniform(-grid.width_m / 2, grid.width_m / 2, n)
+    wx = a[0] + np.cos(a[2]) * f - np.sin(a[2]) * lat
+    wy = a[1] + np.sin(a[2]) * f + np.cos(a[2]) * lat
     dx, dy = wx - b[0], wy - b[1]
     fb, lb = np.cos(b[2]) * dx + np.sin(b[2]) * dy, -np.sin(b[2]) * dx + np.cos(b[2]) * dy
     return float(np.mean((fb >= 0) & (fb <= grid.length_m) & (np.abs(lb) <= grid.width_m / 2)))

@@ -33,9 +33,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -143,7 +144,7 @@ INTACT = "intact"
 """Row name of the unablated model."""
 
 
-def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, cfg: "EvalConfig | None" = None,
+def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, cfg: EvalConfig | None = None,
            progress: bool = True) -> dict[str, Any]:
     """Score ``ckpt`` intact and with each part removed on ``stores`` (MAE by distance bin, RGB
     and height, against the label and, on simulated stores, the truth) and compare every ablation

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -26,11 +26,11 @@ app = typer.Typer(
 log = logging.getLogger("dbff")
 
 PresetOpt = Annotated[
-    Optional[str],
+    str | None,
     typer.Option("--preset", "-p", help="Preset name (paper, small, ...) or a YAML file with sections grid/sim/mapper/fusion/store."),
 ]
 SetOpt = Annotated[
-    Optional[list[str]],
+    list[str] | None,
     typer.Option("--set", "-s", help="Override a config value, e.g. --set fusion.past_s=4 (repeatable)."),
 ]
 
@@ -124,8 +124,8 @@ def _device(device: str) -> str:
 @command()
 def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder to write (e.g. runs/sim0).")],
-    seed: Annotated[Optional[int], typer.Option(help="World seed (default from the preset, 0).")] = None,
-    length: Annotated[Optional[float], typer.Option(help="Trail length to drive (m).")] = None,
+    seed: Annotated[int | None, typer.Option(help="World seed (default from the preset, 0).")] = None,
+    length: Annotated[float | None, typer.Option(help="Trail length to drive (m).")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing run folder.")] = False,
@@ -143,14 +143,14 @@ def simulate(
 def generate(
     runs: Annotated[list[Path], typer.Argument(help="Run folder(s) or log path(s).")],
     out: Annotated[str, typer.Option("--out", "-o", help="zarr store to write (e.g. data/sim0.zarr), or an fsspec URL (s3://bucket/sim0.zarr) with fsspec and its backend installed.")],
-    source: Annotated[Optional[str], typer.Option(help="Force a reader instead of guessing from the path.")] = None,
+    source: Annotated[str | None, typer.Option(help="Force a reader instead of guessing from the path.")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
     device: Annotated[str, typer.Option(help="Torch device for the mapper (cpu, cuda, cuda:1).")] = "cpu",
     overwrite: Annotated[bool, typer.Option(help="Replace an existing store instead of resuming it.")] = False,
-    workers: Annotated[Optional[int], typer.Option(help="Generate the runs in parallel on this many Ray workers (implies --ray).")] = None,
+    workers: Annotated[int | None, typer.Option(help="Generate the runs in parallel on this many Ray workers (implies --ray).")] = None,
     ray: Annotated[bool, typer.Option("--ray", help="Generate with Ray on a local cluster (one worker per core unless --workers).")] = False,
-    ray_address: Annotated[Optional[str], typer.Option(help="Join this Ray cluster (e.g. auto, ray://head:10001; implies --ray).")] = None,
+    ray_address: Annotated[str | None, typer.Option(help="Join this Ray cluster (e.g. auto, ray://head:10001; implies --ray).")] = None,
 ) -> None:
     """Future fusion: per sampled pose, an input map (past points) and a label map (past + future).
 
@@ -248,7 +248,7 @@ def show(
     index: Annotated[int, typer.Option("--index", "-i", help="Sample to draw.")] = 0,
     max_samples: Annotated[int, typer.Option(help="Samples used for the range profile (evenly spread).")] = 50,
     run: Annotated[
-        Optional[Path], typer.Option(help="Source run for the attribution figure (default: the run recorded in the store).")
+        Path | None, typer.Option(help="Source run for the attribution figure (default: the run recorded in the store).")
     ] = None,
     device: Annotated[str, typer.Option(help="Torch device for the attribution comparison.")] = "cpu",
 ) -> None:
@@ -266,7 +266,7 @@ def predict(
     checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train` (e.g. runs/train/bayes/last.ckpt).")],
     data: Annotated[Path, typer.Option("--data", "-d", help="zarr store whose input maps to complete.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the completed maps and panels.")] = Path("pred"),
-    max_samples: Annotated[Optional[int], typer.Option(help="Complete at most this many samples (default all).")] = None,
+    max_samples: Annotated[int | None, typer.Option(help="Complete at most this many samples (default all).")] = None,
     panels: Annotated[int, typer.Option(help="Draw input / prediction / label panels for this many samples.")] = 4,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
     precision: Annotated[str, typer.Option(help="auto (bf16 autocast where the device has native bf16, else fp32), 32 or bf16-mixed.")] = "auto",
@@ -313,20 +313,20 @@ def demo(
 def train(
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: config.yaml, last.ckpt, step-N.ckpt, tb/ logs.")],
     stores: Annotated[
-        Optional[list[Path]],
+        list[Path] | None,
         typer.Argument(help="More dataset stores (so that `--data data/*.zarr` works after shell expansion).", show_default=False),
     ] = None,
     data: Annotated[
-        Optional[list[Path]], typer.Option("--data", "-d", help="Dataset store(s) written by `dbff generate` (repeatable).")
+        list[Path] | None, typer.Option("--data", "-d", help="Dataset store(s) written by `dbff generate` (repeatable).")
     ] = None,
     model: Annotated[
-        Optional[str], typer.Option("--model", "-m", help="Generator: unet, unet-e2 or bayes-unet-e2 (default: the preset's model.name).")
+        str | None, typer.Option("--model", "-m", help="Generator: unet, unet-e2 or bayes-unet-e2 (default: the preset's model.name).")
     ] = None,
     preset: Annotated[
-        Optional[str], typer.Option("--preset", "-p", help="Preset name (paper, small, ...) or a YAML file with sections model/loss/train.")
+        str | None, typer.Option("--preset", "-p", help="Preset name (paper, small, ...) or a YAML file with sections model/loss/train.")
     ] = None,
     set_: Annotated[
-        Optional[list[str]], typer.Option("--set", "-s", help="Override a config value, e.g. --set train.max_steps=200 (repeatable).")
+        list[str] | None, typer.Option("--set", "-s", help="Override a config value, e.g. --set train.max_steps=200 (repeatable).")
     ] = None,
     devices: Annotated[int, typer.Option(help="Devices (GPUs, or CPU processes) per node; more than one runs DDP.")] = 1,
     num_nodes: Annotated[int, typer.Option("--num-nodes", help="Machines for DDP (launch the command on each).")] = 1,
@@ -359,19 +359,19 @@ def cluster(
     checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train` (e.g. demo/train/bayes-unet-e2/last.ckpt).")],
     data: Annotated[Path, typer.Option("--data", "-d", help="zarr store whose samples to cluster (truth layers add the ARI).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for clusters.png / .json / .md and config.yaml.")] = Path("cluster"),
-    k: Annotated[Optional[int], typer.Option("--k", "-k", help="Clusters per encoder stage [default: 10].")] = None,
-    samples: Annotated[Optional[int], typer.Option(help="Store samples used (evenly spread; the figure draws the first) [default: 2].")] = None,
-    index: Annotated[Optional[int], typer.Option("--index", "-i", help="Store sample drawn in the figure.")] = None,
-    fit_cells: Annotated[Optional[int], typer.Option(help="Cells per row per stage drawn at random to fit each k-means [default: 20000].")] = None,
-    baselines: Annotated[Optional[bool], typer.Option("--baselines/--no-baselines", help="Also cluster raw input channels and a random encoder (ARI) [default: on].")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="Seed of the fitting subsample, k-means and the random encoder [default: 0].")] = None,
-    rows: Annotated[Optional[int], typer.Option(help="Central lateral band of this many rows (all forward columns); default full maps.")] = None,
-    random_seeds: Annotated[Optional[int], typer.Option(help="Random encoders whose stage-1 ARI is averaged [default: 3].")] = None,
-    kmeans_seeds: Annotated[Optional[int], typer.Option(help="k-means seeds the stage-1 ARI of every method is averaged over [default: 3].")] = None,
-    device: Annotated[Optional[str], typer.Option(help="Torch device (cpu, cuda, cuda:1) [default: cpu].")] = None,
-    precision: Annotated[Optional[str], typer.Option(help="Of the encoders: auto, 32 or bf16-mixed [default: auto].")] = None,
-    preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="Preset or YAML file with a cluster: section (the options above win).")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override, e.g. --set cluster.n_init=5.")] = None,
+    k: Annotated[int | None, typer.Option("--k", "-k", help="Clusters per encoder stage [default: 10].")] = None,
+    samples: Annotated[int | None, typer.Option(help="Store samples used (evenly spread; the figure draws the first) [default: 2].")] = None,
+    index: Annotated[int | None, typer.Option("--index", "-i", help="Store sample drawn in the figure.")] = None,
+    fit_cells: Annotated[int | None, typer.Option(help="Cells per row per stage drawn at random to fit each k-means [default: 20000].")] = None,
+    baselines: Annotated[bool | None, typer.Option("--baselines/--no-baselines", help="Also cluster raw input channels and a random encoder (ARI) [default: on].")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the fitting subsample, k-means and the random encoder [default: 0].")] = None,
+    rows: Annotated[int | None, typer.Option(help="Central lateral band of this many rows (all forward columns); default full maps.")] = None,
+    random_seeds: Annotated[int | None, typer.Option(help="Random encoders whose stage-1 ARI is averaged [default: 3].")] = None,
+    kmeans_seeds: Annotated[int | None, typer.Option(help="k-means seeds the stage-1 ARI of every method is averaged over [default: 3].")] = None,
+    device: Annotated[str | None, typer.Option(help="Torch device (cpu, cuda, cuda:1) [default: cpu].")] = None,
+    precision: Annotated[str | None, typer.Option(help="Of the encoders: auto, 32 or bf16-mixed [default: auto].")] = None,
+    preset: Annotated[str | None, typer.Option("--preset", "-p", help="Preset or YAML file with a cluster: section (the options above win).")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override, e.g. --set cluster.n_init=5.")] = None,
 ) -> None:
     """Cluster each encoder stage's features (k-means) of input, label and reconstruction: the
     paper's cluster figure, noisy-cluster shares and (simulated stores) ARI with the true terrain."""
@@ -398,7 +398,7 @@ def cluster(
 @command()
 def report(
     run_dir: Annotated[Path, typer.Argument(help="Output folder of `dbff demo` (or of the pipeline's commands).")],
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report).")] = None,
 ) -> None:
     """One static page (HTML + Markdown, opens offline) with the tables, pictures, configs,
     timings and versions of a run folder; parts that were not run are named as such."""
@@ -411,15 +411,15 @@ def report(
 @command()
 def evaluate(
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Test store(s) written by `dbff generate` (repeatable).")],
-    ckpts: Annotated[Optional[list[Path]], typer.Argument(help="Checkpoint(s) written by `dbff train` (none: baselines only).")] = None,
+    ckpts: Annotated[list[Path] | None, typer.Argument(help="Checkpoint(s) written by `dbff train` (none: baselines only).")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for table1.md, table1.json and config.yaml.")] = Path("eval"),
-    max_samples: Annotated[Optional[int], typer.Option(help="At most N samples per store, evenly spread.")] = None,
+    max_samples: Annotated[int | None, typer.Option(help="At most N samples per store, evenly spread.")] = None,
     fid_weights: Annotated[
-        Optional[str], typer.Option(help="Published FID Inception weights (file or folder), or 'random' for the seeded fallback.")
+        str | None, typer.Option(help="Published FID Inception weights (file or folder), or 'random' for the seeded fallback.")
     ] = None,
-    strip_rows: Annotated[Optional[int], typer.Option(help="Score lateral strips of N rows (all columns) instead of full maps.")] = None,
-    device: Annotated[Optional[str], typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
-    precision: Annotated[Optional[str], typer.Option(help="Of the models: auto, 32 or bf16-mixed [default: the preset's, auto].")] = None,
+    strip_rows: Annotated[int | None, typer.Option(help="Score lateral strips of N rows (all columns) instead of full maps.")] = None,
+    device: Annotated[str | None, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
+    precision: Annotated[str | None, typer.Option(help="Of the models: auto, 32 or bf16-mixed [default: the preset's, auto].")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
 ) -> None:
@@ -443,8 +443,8 @@ def ablate(
     checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train`.")],
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Held-out store(s) (repeatable).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for ablation.md, ablation.json and config.yaml.")] = Path("ablate"),
-    max_samples: Annotated[Optional[int], typer.Option(help="At most N samples per store, evenly spread.")] = None,
-    device: Annotated[Optional[str], typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
+    max_samples: Annotated[int | None, typer.Option(help="At most N samples per store, evenly spread.")] = None,
+    device: Annotated[str | None, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
 ) -> None:
@@ -481,14 +481,14 @@ app.add_typer(costmap_app)
 def costmap_label(
     stores: Annotated[list[Path], typer.Argument(help="Dataset store(s) written by `dbff generate` to add cost labels to.")],
     stats_from: Annotated[
-        Optional[Path], typer.Option(help="Copy the normalisation statistics of this labelled (training) store.")
+        Path | None, typer.Option(help="Copy the normalisation statistics of this labelled (training) store.")
     ] = None,
     run: Annotated[
-        Optional[list[Path]], typer.Option(help="Source run folder(s) in the store's run order (default: the paths it recorded).")
+        list[Path] | None, typer.Option(help="Source run folder(s) in the store's run order (default: the paths it recorded).")
     ] = None,
     hdif: Annotated[bool, typer.Option(help="Normalise with HDIF's published statistics instead of fitting them.")] = False,
-    preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="Preset or YAML file with a costs: section.")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override, e.g. --set costs.shock_weight=0.5.")] = None,
+    preset: Annotated[str | None, typer.Option("--preset", "-p", help="Preset or YAML file with a costs: section.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override, e.g. --set costs.shock_weight=0.5.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace labels made with another recipe or statistics.")] = False,
     fit_all: Annotated[bool, typer.Option(help="Fit the normalisation on the runs of every given store together "
                                                   "(several training stores) instead of the first store's.")] = False,
@@ -533,8 +533,8 @@ def costmap_train(
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Labelled training store(s) (repeatable).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for costmap.pt, config.yaml, train_summary.json.")],
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
-    preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="Preset or YAML file with a costmap: section.")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override, e.g. --set costmap.steps=500.")] = None,
+    preset: Annotated[str | None, typer.Option("--preset", "-p", help="Preset or YAML file with a costmap: section.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override, e.g. --set costmap.steps=500.")] = None,
 ) -> None:
     """Train the pixel-wise cost MLP on sparse IMU labels, from label-map features of the frozen encoder."""
     import json
@@ -555,10 +555,10 @@ def costmap_evaluate(
     costmap: Annotated[Path, typer.Argument(help="costmap.pt (or its folder) written by `dbff costmap train`.")],
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Held-out store(s), labelled with the training statistics.")],
     model: Annotated[
-        Optional[list[Path]], typer.Option("--model", "-m", help="Generator checkpoint(s): one Table II row each (repeatable).")
+        list[Path] | None, typer.Option("--model", "-m", help="Generator checkpoint(s): one Table II row each (repeatable).")
     ] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for table2.md, table2.json, config.yaml.")] = Path("costmap_eval"),
-    max_samples: Annotated[Optional[int], typer.Option(help="At most N samples per store, evenly spread.")] = None,
+    max_samples: Annotated[int | None, typer.Option(help="At most N samples per store, evenly spread.")] = None,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
 ) -> None:
     """Table II: costmap MAE by speed (0-4, 4-8, > 8 m/s) for Raw and each model, plus its checks."""

@@ -52,9 +52,10 @@ import dataclasses
 import json
 import logging
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -478,12 +479,12 @@ def cluster_store(
 ) -> ClusterResult:
     """Cluster a ``dbff train`` checkpoint's encoder stages on samples of a store; writes
     ``clusters.png``, ``clusters.json``, ``clusters.md`` and ``config.yaml`` into ``out``."""
+    from dbff.checkpoints import grid_mismatch, load_checkpoint
     from dbff.config import to_dict as _plain
     from dbff.data import BevPairDataset
+    from dbff.hardware import resolve_precision
     from dbff.store import DatasetStore
     from dbff.tensors import model_input
-    from dbff.hardware import resolve_precision
-    from dbff.training import grid_mismatch, load_checkpoint
 
     cfg = cfg or ClusterConfig()
     device = torch.device(cfg.device)

@@ -44,10 +44,11 @@ import json
 import logging
 import math
 import time
+from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -237,7 +238,7 @@ def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapCo
     recipes = []
     rng = np.random.default_rng(cfg.seed)
     n_labelled = n_observed = 0
-    for si, path in enumerate(stores):
+    for path in stores:
         store = DatasetStore.open(path)
         attrs = require_costs(store)
         recipes.append({"recipe": attrs["recipe"], "stats": attrs["stats"]})
@@ -285,7 +286,8 @@ def _cut(layers, band: slice):
     return BevLayers(layers.rgb[:, band], layers.height_m[band], layers.mask_stereo[band], layers.mask_lidar[band])
 
 
-def _split(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], cfg: CostmapConfig, margin_s: float) -> tuple[np.ndarray, np.ndarray]:
+def _split(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], cfg: CostmapConfig,
+           margin_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Boolean ``(train, held_out)`` over the gathered cells (see :class:`CostmapConfig`)."""
     if cfg.val_runs is not None:
         names = np.array([n.split(":", 1)[1] for n in run_names])
@@ -438,7 +440,7 @@ def fit_cost_mlp(X: torch.Tensor, V: np.ndarray, Y: np.ndarray, fit: np.ndarray,
 
 
 def train_costmap(
-    encoder_ckpt: "str | Path | nn.Module",
+    encoder_ckpt: str | Path | nn.Module,
     stores: Sequence[str | Path],
     out: str | Path,
     cfg: CostmapConfig | None = None,
@@ -531,12 +533,12 @@ class _Generator:
     grid: dict[str, Any]
 
 
-def _generator(src: "str | Path | nn.Module", device: torch.device) -> _Generator:
+def _generator(src: str | Path | nn.Module, device: torch.device) -> _Generator:
     """A generator from a ``dbff train`` checkpoint, or a model given directly (tests, notebooks)."""
     if isinstance(src, nn.Module):
         return _Generator(src.to(device).eval(), getattr(src, "name", type(src).__name__), 0,
                           f"<{getattr(src, 'name', 'model')} given in memory>", {})
-    from dbff.training import load_checkpoint
+    from dbff.checkpoints import load_checkpoint
 
     lm = load_checkpoint(src, map_location=device)
     return _Generator(lm.model, lm.name, lm.step, str(src), lm.grid)
@@ -635,7 +637,7 @@ class CostmapResult:
 
 def evaluate_costmap(
     costmap_ckpt: str | Path,
-    model_ckpts: Sequence["str | Path | nn.Module"],
+    model_ckpts: Sequence[str | Path | nn.Module],
     stores: Sequence[str | Path],
     out: str | Path,
     max_samples: int | None = None,

@@ -60,9 +60,10 @@ import logging
 import math
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Sequence
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -202,7 +203,7 @@ class CostStats:
                 "source": self.source, "runs": list(self.runs)}
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "CostStats":
+    def from_dict(d: dict[str, Any]) -> CostStats:
         def band(b: dict[str, Any]) -> BandStats:
             return BandStats(**{k: (math.nan if v is None else v) for k, v in b.items()})
 
@@ -304,7 +305,7 @@ def _windowed_bandpower(t_grid: np.ndarray, x: np.ndarray, valid: np.ndarray, cf
     return out, ok
 
 
-def run_costs(run: "Run", cfg: CostConfig) -> CostSeries:
+def run_costs(run: Run, cfg: CostConfig) -> CostSeries:
     """The bandpower series of one run (IMU, plus shocks when ``cfg.shock_weight > 0``)."""
     imu: TimeSeries = run.require("imu")  # type: ignore[assignment]
     if "az" not in imu.columns:
@@ -421,7 +422,7 @@ class SampleCosts:
     """s after the sample time."""
 
 
-def sample_costs(run: "Run", series: CostSeries, cost: np.ndarray, grid: BevGrid, t: float, cfg: CostConfig) -> SampleCosts:
+def sample_costs(run: Run, series: CostSeries, cost: np.ndarray, grid: BevGrid, t: float, cfg: CostConfig) -> SampleCosts:
     """The cost layers of the sample at time ``t`` (s): the future path's footprint in the ego
     frame of the estimated pose at ``t``, each cell the mean cost / speed / time ahead of the
     footprint stamps covering it. ``cost``: ``series.cost(cfg, stats)``."""
@@ -470,7 +471,7 @@ def sample_costs(run: "Run", series: CostSeries, cost: np.ndarray, grid: BevGrid
 # ------------------------------------------------------------------------------------------ storage
 
 
-def cost_attrs(store: "DatasetStore") -> dict[str, Any] | None:
+def cost_attrs(store: DatasetStore) -> dict[str, Any] | None:
     """The ``costs/`` group's attributes (recipe, stats, ...), or None if the store has no labels."""
     try:
         group = store.group[COSTS_GROUP]
@@ -479,7 +480,7 @@ def cost_attrs(store: "DatasetStore") -> dict[str, Any] | None:
     return dict(group.attrs)
 
 
-def require_costs(store: "DatasetStore") -> dict[str, Any]:
+def require_costs(store: DatasetStore) -> dict[str, Any]:
     """:func:`cost_attrs`, or a clear error naming the store and the command that adds them."""
     attrs = cost_attrs(store)
     if attrs is None:
@@ -489,14 +490,14 @@ def require_costs(store: "DatasetStore") -> dict[str, Any]:
     return attrs
 
 
-def labelled_slots(store: "DatasetStore") -> np.ndarray:
+def labelled_slots(store: DatasetStore) -> np.ndarray:
     """Slots whose sample and cost labels are both complete."""
     require_costs(store)
     done = np.asarray(store.group[f"{COSTS_GROUP}/complete"][:], dtype=bool)
     return np.flatnonzero(done & store.complete_mask())
 
 
-def read_costs(store: "DatasetStore", slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> SampleCosts:
+def read_costs(store: DatasetStore, slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> SampleCosts:
     """The cost layers of one sample (cropped), ``(h, w)`` float32 each; NaN where not driven."""
     require_costs(store)
     if not store.group[f"{COSTS_GROUP}/complete"][slot]:
@@ -612,7 +613,7 @@ def label_store(
     return LabelSummary(str(store_path), written, skipped, cells, st.to_dict())
 
 
-def _open_costs_group(store: "DatasetStore", attrs: dict[str, Any], overwrite: bool):
+def _open_costs_group(store: DatasetStore, attrs: dict[str, Any], overwrite: bool):
     """The ``costs/`` group for ``attrs``: resumed when it matches, (re)created otherwise."""
     from zarr.codecs import ZstdCodec
 
@@ -641,7 +642,7 @@ def _open_costs_group(store: "DatasetStore", attrs: dict[str, Any], overwrite: b
     return root[COSTS_GROUP]
 
 
-def _remove_group(store: "DatasetStore", root) -> None:
+def _remove_group(store: DatasetStore, root) -> None:
     """Delete the ``costs/`` group (a local folder is moved aside first, so a kill never leaves half)."""
     if isinstance(store.path, Path):
         folder = store.path / COSTS_GROUP
@@ -706,7 +707,7 @@ def cost_by_class(store_path: str | Path, max_samples: int | None = None) -> dic
     return {"store": str(store_path), "samples": int(len(slots)), "classes": out}
 
 
-def _class_names(store: "DatasetStore") -> dict[int, str]:
+def _class_names(store: DatasetStore) -> dict[int, str]:
     """Class id -> name for a simulated store (ids of :mod:`dbff.sources.sim.world`; 255 outside)."""
     from dbff.sources.sim.reader import OUTSIDE_CLS
     from dbff.sources.sim.world import CLASS_NAMES

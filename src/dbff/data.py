@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence, Union
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from dbff.errors import InputError
 from dbff.store import DatasetStore
 from dbff.store import store_path as store_path_of
 
-Crop = Union[None, tuple[str, int], tuple[str, int, int]]
+Crop = None | tuple[str, int] | tuple[str, int, int]
 """``None`` (full map), ``("strip", width_rows)`` or ``("crop", h, w)``."""
 
 

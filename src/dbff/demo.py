@@ -30,11 +30,11 @@ import json
 import logging
 import multiprocessing as mp
 import time
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 from dbff.config import atomic_write_text, from_dict, to_dict, write_config
 from dbff.settings import DbffConfig, DemoConfig, check_model_args  # noqa: F401  (DemoConfig: the demo section)

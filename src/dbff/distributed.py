@@ -44,9 +44,10 @@ import os
 import time
 import traceback
 from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Literal, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Literal
 
 from dbff.errors import InputError, require
 from dbff.fusion import FusionConfig, GenerateSummary, Plan, SamplePlan, join_plans, plan_run
@@ -183,7 +184,7 @@ def _generate_task(
     samples: list[SamplePlan],
     store_path: Path | str,
     grid: BevGrid,
-    mapper_cfg: "MapperConfig",
+    mapper_cfg: MapperConfig,
     fusion_cfg: FusionConfig,
 ) -> _TaskResult:
     """Ray task: build and write a block of samples of one run, in the store it opens itself.
@@ -280,9 +281,9 @@ def generate_distributed(
     runs: Sequence[RunLike],
     store_path: str | Path,
     grid: BevGrid,
-    mapper_cfg: "MapperConfig",
+    mapper_cfg: MapperConfig,
     fusion_cfg: FusionConfig,
-    store_cfg: "StoreConfig | None" = None,
+    store_cfg: StoreConfig | None = None,
     progress: bool = True,
     *,
     workers: int | None = None,

@@ -20,9 +20,10 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -31,8 +32,19 @@ from dbff.config import atomic_write_text, to_dict, write_config
 from dbff.data import BevPair, BevPairDataset, collate_pairs
 from dbff.errors import InputError
 from dbff.metrics import (
-    FILL, MODALITIES, SSIM_BORDER, SSIM_KERNEL, SSIM_SIGMA, FidSet, MeanAccumulator, Scored,
-    TileSpec, cut_tiles, image01, update_mae, update_ssim,
+    FILL,
+    MODALITIES,
+    SSIM_BORDER,
+    SSIM_KERNEL,
+    SSIM_SIGMA,
+    FidSet,
+    MeanAccumulator,
+    Scored,
+    TileSpec,
+    cut_tiles,
+    image01,
+    update_mae,
+    update_ssim,
 )
 from dbff.settings import EvalConfig  # noqa: F401  (the evaluate config section)
 from dbff.store import DatasetStore
@@ -224,7 +236,7 @@ def truth_target(pair: BevPair) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def score_methods(methods: Sequence[Method], stores: Sequence[str | Path], cfg: EvalConfig | None = None,
-                  progress: bool = True, extractor: "FidExtractor | None" = None) -> EvalResult:
+                  progress: bool = True, extractor: FidExtractor | None = None) -> EvalResult:
     """Score every method on every store's samples (pooled); see the module doc.
 
     ``extractor`` replaces the FID network that ``cfg.fid_weights`` would select (any module with
@@ -268,7 +280,7 @@ def score_methods(methods: Sequence[Method], stores: Sequence[str | Path], cfg: 
     columns = (TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar, torch.inference_mode():
         task = bar.add_task("evaluate", total=total)
-        for path, ds, idx, grid in datasets:
+        for _path, ds, idx, grid in datasets:
             dist_all = torch.from_numpy(grid.col_distance_m())
             for i in idx:
                 pair = collate_pairs([ds[i]])
@@ -310,8 +322,8 @@ def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: 
     """One row per checkpoint (``dbff train`` output), named as the paper names the model; a grid
     different from the stores' is worth a warning (the model still runs on any grid). The models
     run in ``precision`` (resolved for ``device``; outputs are fp32 either way)."""
+    from dbff.checkpoints import grid_mismatch, load_checkpoint
     from dbff.hardware import resolve_precision
-    from dbff.training import grid_mismatch, load_checkpoint
 
     bf16 = resolve_precision(precision, device).bf16
     methods: list[Method] = []
@@ -343,7 +355,7 @@ class _Autocast:
 
 def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir: str | Path,
              cfg: EvalConfig | None = None, progress: bool = True, methods: Sequence[Method] | None = None,
-             print_table: bool = True, extractor: "FidExtractor | None" = None) -> EvalResult:
+             print_table: bool = True, extractor: FidExtractor | None = None) -> EvalResult:
     """Table I for ``ckpts`` (plus the baselines and any extra ``methods``) on ``stores``; writes
     ``out_dir/table1.md``, ``table1.json`` and ``config.yaml`` and prints the tables.
     ``extractor``: see :func:`score_methods`."""
@@ -547,7 +559,7 @@ bin), and which sign of ``method - reference`` is better (-1: lower is better)."
 
 
 def paired_intervals(table: TableRows, reference: str, level: float = 0.95, n_boot: int = 2000,
-                     seed: int = 0) -> dict[str, dict[str, "Interval"]]:
+                     seed: int = 0) -> dict[str, dict[str, Interval]]:
     """``method - reference`` for every other row and :data:`PAIRED` column, with a paired
     bootstrap interval over the table's samples (:func:`dbff.stats.paired_difference`)."""
     from dbff.stats import paired_difference
@@ -627,7 +639,8 @@ def render_markdown(result: EvalResult) -> str:
         tiles = ", ".join(f"{v} {k}" for k, v in table.tiles.items()) or "none"
         note = fid_note(table)
         parts += ["", f"## Scored {_TARGET_TITLE[key]} ({table.samples} samples; FID / KID tiles: {tiles})", "",
-                  _md_table(MAIN_COLUMNS, main_rows(table)), *(["", note] if note else []), "", "MAE splits (RGB in [0, 1] units, height in m):", "",
+                  _md_table(MAIN_COLUMNS, main_rows(table)), *(["", note] if note else []), "",
+                  "MAE splits (RGB in [0, 1] units, height in m):", "",
                   _md_table(split_columns(table), split_rows(table))]
         if FILL_ROW in table.rows and len(table.rows) > 1 and table.samples >= 2:
             header, rows = paired_rows(table, FILL_ROW)

@@ -7,8 +7,8 @@ a flat grey so holes are obvious.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 

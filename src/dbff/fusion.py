@@ -42,9 +42,10 @@ import logging
 import math
 import time
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal, Sequence
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -482,7 +483,7 @@ def _overlaps(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3])
 
 
-def _cloud(frames: list[RegisteredFrame]) -> "PointCloud":
+def _cloud(frames: list[RegisteredFrame]) -> PointCloud:
     """Concatenate frames (already in capture order) into one mapper cloud."""
     import torch
 
@@ -508,8 +509,8 @@ def _cloud(frames: list[RegisteredFrame]) -> "PointCloud":
 class PairClouds:
     """The clouds of one sample, in the run-local world frame (world minus the run origin)."""
 
-    input: "PointCloud"
-    label: "PointCloud"
+    input: PointCloud
+    label: PointCloud
     ego: EgoFrame
     """Estimated ego frame at ``t``, run-local (its xyz minus the run origin)."""
 
@@ -518,8 +519,8 @@ class PairClouds:
 class PairMaps:
     """The maps of one sample: input, label, and truth (dict of arrays) for simulated runs."""
 
-    input: "BevMap"
-    label: "BevMap"
+    input: BevMap
+    label: BevMap
     truth: dict[str, np.ndarray] | None
     ego: EgoFrame
     """Estimated ego frame at ``t`` (world frame)."""
@@ -530,7 +531,7 @@ class PairMaps:
 class PairBuilder:
     """Builds the (input, label) maps of planned samples of one run, sharing a frame cache."""
 
-    def __init__(self, run: Run, mapper: "LocalMapper", cfg: FusionConfig) -> None:
+    def __init__(self, run: Run, mapper: LocalMapper, cfg: FusionConfig) -> None:
         self.run = run
         self.mapper = mapper
         self.grid = mapper.grid
@@ -579,7 +580,7 @@ class PairBuilder:
         return PairMaps(inp, lab, truth, ego, len(clouds.input) + len(clouds.label))
 
 
-def _layers(m: "BevMap") -> dict[str, np.ndarray]:
+def _layers(m: BevMap) -> dict[str, np.ndarray]:
     m = m.to("cpu")
     return {
         "rgb": m.rgb_u8.numpy(),
@@ -596,7 +597,7 @@ def _pose7(traj: Trajectory, t: float) -> np.ndarray:
     return np.concatenate([xyz[0], rot.as_quat()[0]])
 
 
-def sample_record(sample: SamplePlan, maps: PairMaps, run: Run) -> "SampleRecord":
+def sample_record(sample: SamplePlan, maps: PairMaps, run: Run) -> SampleRecord:
     """The store record of one built sample (layers as numpy arrays plus metadata)."""
     from dbff.store import SampleMeta, SampleRecord
 
@@ -623,9 +624,9 @@ def generate(
     run: Run | Sequence[Run],
     store_path: str | Path,
     grid: BevGrid,
-    mapper_cfg: "MapperConfig",
+    mapper_cfg: MapperConfig,
     fusion_cfg: FusionConfig,
-    store_cfg: "StoreConfig | None" = None,
+    store_cfg: StoreConfig | None = None,
     progress: bool = True,
     *,
     overwrite: bool = False,

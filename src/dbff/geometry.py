@@ -69,7 +69,7 @@ class EgoFrame:
     """Heading (rad), counter-clockwise from world +x."""
 
     @staticmethod
-    def from_pose(xyz: np.ndarray, quat_xyzw: np.ndarray) -> "EgoFrame":
+    def from_pose(xyz: np.ndarray, quat_xyzw: np.ndarray) -> EgoFrame:
         """Ego frame of a full 6-DoF pose: keep position and yaw, drop roll and pitch."""
         return EgoFrame(np.asarray(xyz, dtype=np.float64).reshape(3), float(yaw_of(quat_xyzw)))
 
@@ -140,7 +140,7 @@ class Trajectory:
         return self.t.shape[0]
 
     @staticmethod
-    def from_array(arr: np.ndarray, *, max_gap_s: float = 0.5, name: str = "poses") -> "Trajectory":
+    def from_array(arr: np.ndarray, *, max_gap_s: float = 0.5, name: str = "poses") -> Trajectory:
         """From an ``(N, 8)`` array of rows ``t x y z qx qy qz qw``."""
         arr = np.asarray(arr, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] != 8:

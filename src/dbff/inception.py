@@ -220,7 +220,7 @@ class FidInceptionV3(nn.Module):
         self.requires_grad_(False)
         self.eval()
 
-    def train(self, mode: bool = True) -> "FidInceptionV3":
+    def train(self, mode: bool = True) -> FidInceptionV3:
         # A frozen extractor: Lightning or a parent's .train() must not change it (no dropout or
         # running statistics anyway, but keep .training honest).
         return super().train(False)

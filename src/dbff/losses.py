@@ -33,9 +33,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.errors import InputError
-from dbff.settings import LossConfig
 from dbff.models.discriminator import UNetDiscriminator
 from dbff.perceptual import VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
+from dbff.settings import LossConfig
 from dbff.tensors import OUT_CHANNELS, ModelBatch, image_units
 from dbff.weights import describe_search, find_weights
 

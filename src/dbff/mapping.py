@@ -48,8 +48,8 @@ clamped to +-2**15 voxels (655 m at 2 cm).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -58,7 +58,6 @@ from dbff.errors import InputError
 from dbff.geometry import EgoFrame
 from dbff.grid import BevGrid
 from dbff.settings import MapperConfig  # noqa: F401  (the mapper's config section)
-
 
 SOURCE_STEREO = 0
 SOURCE_LIDAR = 1
@@ -110,7 +109,7 @@ class PointCloud:
         return self.xyz.device
 
     @staticmethod
-    def empty(device: str | torch.device = "cpu") -> "PointCloud":
+    def empty(device: str | torch.device = "cpu") -> PointCloud:
         """A cloud of zero points."""
         return PointCloud(
             torch.zeros((0, 3), dtype=torch.float64, device=device),
@@ -125,7 +124,7 @@ class PointCloud:
         origin: torch.Tensor | np.ndarray,
         rgb_u8: torch.Tensor | np.ndarray | None = None,
         source: int | torch.Tensor | np.ndarray = SOURCE_LIDAR,
-    ) -> "PointCloud":
+    ) -> PointCloud:
         """Cloud from world points ``(P, 3)`` (m) and the capturing sensor's world origin, either one
         ``(3,)`` for all points or ``(P, 3)`` per point; the range is computed in float64."""
         xyz_t = torch.as_tensor(xyz)
@@ -147,7 +146,7 @@ class PointCloud:
         return PointCloud(xyz_t, rng, rgb, src)
 
     @staticmethod
-    def cat(clouds: Sequence["PointCloud"]) -> "PointCloud":
+    def cat(clouds: Sequence[PointCloud]) -> PointCloud:
         """Concatenate clouds in order (float64 xyz if any input is float64). Clouds without
         colour get black RGB when others have colour (only matters for ``rgb_source="all"``)."""
         clouds = list(clouds)
@@ -172,7 +171,7 @@ class PointCloud:
             )
         return PointCloud(xyz, rng, rgb, src)
 
-    def to(self, device: str | torch.device) -> "PointCloud":
+    def to(self, device: str | torch.device) -> PointCloud:
         """The same cloud on ``device`` (no copy if already there)."""
         return PointCloud(
             self.xyz.to(device),
@@ -206,7 +205,7 @@ class BevMap:
     """``n_in`` (points given), ``n_nonfinite`` (dropped: NaN/inf xyz or range), ``n_outside``
     (finite but off the grid), ``n_voxel_dropped`` (removed by voxel downsampling), ``n_used``."""
 
-    def to(self, device: str | torch.device) -> "BevMap":
+    def to(self, device: str | torch.device) -> BevMap:
         """The same map on ``device``."""
         return BevMap(
             self.rgb_u8.to(device),

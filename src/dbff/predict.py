@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -61,9 +61,9 @@ class Completer:
         """The training grid (:class:`dbff.grid.BevGrid` fields) when loaded from a checkpoint."""
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto") -> "Completer":
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto") -> Completer:
         """Load the generator of a ``dbff train`` checkpoint."""
-        from dbff.training import load_checkpoint
+        from dbff.checkpoints import load_checkpoint
 
         loaded = load_checkpoint(path, map_location="cpu")
         completer = cls(loaded.model, device=device, precision=precision, name=loaded.name)
@@ -120,10 +120,10 @@ def predict_store(
     from rich.progress import track
 
     from dbff import figures
+    from dbff.checkpoints import grid_mismatch
     from dbff.data import BevPairDataset
     from dbff.show import read_sample
     from dbff.store import DatasetStore
-    from dbff.training import grid_mismatch
 
     if max_samples is not None and max_samples < 1:
         raise InputError(f"max_samples={max_samples}: must be >= 1 (None predicts every sample)")

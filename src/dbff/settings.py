@@ -225,7 +225,7 @@ class TrainConfig:
 
     @classmethod
     def from_sections(cls, model: dict[str, Any] | None, loss: dict[str, Any] | None,
-                      train: dict[str, Any] | None) -> "TrainConfig":
+                      train: dict[str, Any] | None) -> TrainConfig:
         """Build from the ``model:``, ``loss:`` and ``train:`` sections of a preset (clear errors)."""
         model = dict(model or {})
         name = model.pop("name", cls.model)
@@ -483,7 +483,7 @@ class DbffConfig:
     config class, passed to it as options."""
 
     @classmethod
-    def from_sections(cls, data: dict[str, Any]) -> "DbffConfig":
+    def from_sections(cls, data: dict[str, Any]) -> DbffConfig:
         """Check and build every section of ``data`` (a loaded preset with overrides applied)."""
         from dbff.sources import sources
 

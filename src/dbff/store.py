@@ -59,9 +59,10 @@ import re
 import shutil
 import urllib.parse
 import urllib.request
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Sequence
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import yaml
@@ -154,7 +155,7 @@ class SampleRecord:
     meta: SampleMeta
 
 
-def plan_fingerprint(plan: Sequence["SamplePlan"]) -> str:
+def plan_fingerprint(plan: Sequence[SamplePlan]) -> str:
     """sha256 of the plan's sample ids and windows: a rerun must plan exactly the same samples."""
     rows = [[p.slot, p.run_name, p.index, repr(p.t), repr(p.t_start), repr(p.t_end)] for p in plan]
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
@@ -299,7 +300,7 @@ def _where(path: Path | str) -> _LocalDir | _RemoteDir:
 class DatasetStore:
     """A zarr v3 group of (input, label) pairs; see the module docstring for the layout."""
 
-    def __init__(self, path: Path | str, group: "zarr.Group") -> None:
+    def __init__(self, path: Path | str, group: zarr.Group) -> None:
         self.path = store_path(path)
         """Local folder, or fsspec URL (see :func:`store_path`)."""
         self.group = group
@@ -311,7 +312,7 @@ class DatasetStore:
         self.with_truth = bool(attrs["with_truth"])
         self._arrays: dict[str, zarr.Array] = {}
 
-    def array(self, name: str) -> "zarr.Array":
+    def array(self, name: str) -> zarr.Array:
         """One array by path (e.g. ``input/rgb``), opened once per store object."""
         a = self._arrays.get(name)
         if a is None:
@@ -329,15 +330,15 @@ class DatasetStore:
         cls,
         path: str | Path,
         *,
-        plan: Sequence["SamplePlan"],
+        plan: Sequence[SamplePlan],
         run_names: Sequence[str],
         grid: BevGrid,
-        mapper_cfg: "MapperConfig",
-        fusion_cfg: "FusionConfig",
+        mapper_cfg: MapperConfig,
+        fusion_cfg: FusionConfig,
         store_cfg: StoreConfig = StoreConfig(),
         with_truth: bool = False,
         overwrite: bool = False,
-    ) -> "DatasetStore":
+    ) -> DatasetStore:
         """Create an empty store with the sample axis preallocated for ``plan``.
 
         ``path``: a local folder or an fsspec URL (module docstring). An existing dbff store is
@@ -406,7 +407,7 @@ class DatasetStore:
         return cls(path, zarr.open_group(str(path), mode="r+"))
 
     @classmethod
-    def open(cls, path: str | Path, mode: Literal["r", "r+"] = "r") -> "DatasetStore":
+    def open(cls, path: str | Path, mode: Literal["r", "r+"] = "r") -> DatasetStore:
         """Open an existing store (read-only by default)."""
         import zarr
 
@@ -436,15 +437,15 @@ class DatasetStore:
         cls,
         path: str | Path,
         *,
-        plan: Sequence["SamplePlan"],
+        plan: Sequence[SamplePlan],
         run_names: Sequence[str],
         grid: BevGrid,
-        mapper_cfg: "MapperConfig",
-        fusion_cfg: "FusionConfig",
+        mapper_cfg: MapperConfig,
+        fusion_cfg: FusionConfig,
         store_cfg: StoreConfig = StoreConfig(),
         with_truth: bool = False,
         overwrite: bool = False,
-    ) -> "DatasetStore":
+    ) -> DatasetStore:
         """Resume an existing store with the same plan and configs, or create one.
 
         A store with a different grid, config or plan is refused (naming what differs) unless

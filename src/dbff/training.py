@@ -3,9 +3,9 @@
 ``train(cfg, stores, out_dir)`` trains one model of :mod:`dbff.models` on one or more dataset
 stores and writes into ``out_dir``: ``config.yaml`` (the effective config), ``last.ckpt`` and
 ``step-NNNNNN.ckpt`` every ``ckpt_every_steps``, TensorBoard logs under ``tb/``.
-``load_checkpoint(path)`` gives the generator back in eval mode. The same call runs on the CPU,
-one GPU or DDP over several (``devices``, ``num_nodes``); ``batch_size`` is the global batch, each
-device gets ``batch_size / world_size``.
+:func:`dbff.checkpoints.load_checkpoint` gives the generator back in eval mode, without
+Lightning. The same call runs on the CPU, one GPU or DDP over several (``devices``,
+``num_nodes``); ``batch_size`` is the global batch, each device gets ``batch_size / world_size``.
 
 Data order, and why a resumed run is exact
     A *step* is one generator update (and one discriminator update once the loss's adversarial
@@ -46,18 +46,27 @@ import os
 import random
 import shutil
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
-
-import numpy as np
-import torch
-from torch.utils.data import ConcatDataset, DataLoader, Sampler
+from typing import Any
 
 import lightning as L
+import numpy as np
+import torch
 from lightning.pytorch.callbacks import Callback
+from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
 import dbff
+
+# Checkpoint loading lives in dbff.checkpoints (no Lightning); re-exported here, its old home.
+from dbff.checkpoints import (
+    CKPT_KEY,
+    LoadedModel,  # noqa: F401
+    grid_mismatch,  # noqa: F401
+    load_checkpoint,  # noqa: F401
+    read_checkpoint,
+)
 from dbff.config import atomic_temp, to_dict, write_config
 from dbff.data import BevPairDataset, collate_pairs
 from dbff.errors import InputError
@@ -70,8 +79,6 @@ from dbff.tensors import ModelBatch, image_units, model_batch
 
 log = logging.getLogger(__name__)
 
-CKPT_KEY = "dbff"
-"""Checkpoint entry holding dbff's own state (step, RNG states); its presence marks a dbff checkpoint."""
 LAST_CKPT = "last.ckpt"
 
 
@@ -657,7 +664,7 @@ def _check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid, stores: Sequen
     """The step of checkpoint ``path`` after checking it was written by the same configuration on
     the same stores (all but ``max_steps``, the logging / checkpoint / validation cadence and the
     precision may differ; a changed precision is logged)."""
-    ckpt = _load(path)
+    ckpt = read_checkpoint(path)
     hp = ckpt["hyper_parameters"]
     free = {"max_steps", "val_every_steps", "val_max_batches", "ckpt_every_steps", "log_every_steps", "num_workers",
             "precision"}
@@ -690,59 +697,3 @@ def _check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid, stores: Sequen
 
 def _plain(v: Any) -> Any:
     return [_plain(x) for x in v] if isinstance(v, (list, tuple)) else v
-
-
-# ------------------------------------------------------------------------------------- loading
-
-
-@dataclass
-class LoadedModel:
-    """A trained generator (eval mode, on ``map_location``) and where it came from."""
-
-    model: BevModel
-    name: str
-    config: dict[str, Any]
-    """The training config sections (``model`` / ``loss`` / ``train``) of the run."""
-    step: int
-    parameter_count: int
-    grid: dict[str, Any] = dataclasses.field(default_factory=dict)
-    """The training stores' grid (:class:`dbff.grid.BevGrid` fields)."""
-
-
-def grid_mismatch(trained: dict[str, Any], grid: dict[str, Any]) -> str | None:
-    """What differs between a checkpoint's training grid and a store's (None: nothing). A model
-    runs on any grid, but a different cell size shows it a world at another scale."""
-    diffs = [f"{k} {trained[k]} -> {v}" for k, v in grid.items() if k in trained and trained[k] != v]
-    if not diffs:
-        return None
-    scale = " (another cell size: the model sees the world at another scale)" if any(d.startswith("res_m") for d in diffs) else ""
-    return f"trained on another grid: {', '.join(diffs)}{scale}"
-
-
-def _load(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises several types for a damaged or foreign file
-        raise InputError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(ckpt, dict) or CKPT_KEY not in ckpt or "hyper_parameters" not in ckpt:
-        raise InputError(f"{path}: not a dbff checkpoint (written by `dbff train`)")
-    return ckpt
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> LoadedModel:
-    """The generator of a ``dbff train`` checkpoint, in eval mode (no loss or discriminator needed)."""
-    ckpt = _load(Path(path), map_location)
-    hp = ckpt["hyper_parameters"]
-    model = create_model(hp["model"], **hp["model_config"])
-    prefix = "model."
-    state = {k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise InputError(f"{path}: weights do not fit {hp['model']} {hp['model_config']}: {exc}") from exc
-    model.to(map_location).eval()
-    return LoadedModel(model=model, name=hp["model"], config=hp["train"], step=int(ckpt[CKPT_KEY]["step"]),
-                       parameter_count=model.parameter_count(), grid=hp["grid"])

@@ -11,7 +11,8 @@ The discriminator (:mod:`dbff.models.discriminator`) is not a generator and is n
 from __future__ import annotations
 
 import inspect
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from dbff.errors import InputError
 from dbff.models.bayes import BayesUNetE2, proximal_px_for

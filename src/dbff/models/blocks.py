@@ -11,7 +11,8 @@ is "not observed" in model units, mask channels 0) and the output is cropped bac
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F

@@ -80,7 +80,8 @@ class UNetDiscriminator(nn.Module):
     def __init__(self, in_channels: int = 4, base_channels: int = 8, depth: int = 4) -> None:
         super().__init__()
         if depth < 1 or base_channels < 1 or in_channels < 1:
-            raise ValueError(f"UNetDiscriminator: in_channels, base_channels and depth must be >= 1, got {in_channels}, {base_channels}, {depth}")
+            raise ValueError("UNetDiscriminator: in_channels, base_channels and depth must be >= 1, "
+                             f"got {in_channels}, {base_channels}, {depth}")
         self.in_channels = in_channels
         self.base_channels = base_channels
         self.depth = depth

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from dbff.errors import InputError
-from dbff.geometry import Trajectory, T_from_xyz_quat, invert_T
+from dbff.geometry import T_from_xyz_quat, Trajectory, invert_T
 
 
 @dataclass(frozen=True)

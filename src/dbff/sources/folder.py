@@ -37,8 +37,7 @@ import numpy as np
 
 from dbff.errors import InputError
 from dbff.geometry import Trajectory
-from dbff.sources._common import Extrinsic, check_increasing, decode_packed_rgb, load_npy, read_timestamps, \
-    uncovered_frames
+from dbff.sources._common import Extrinsic, check_increasing, decode_packed_rgb, load_npy, read_timestamps, uncovered_frames
 from dbff.sources.base import PointFrame, Run, SensorStream
 
 CLOUD_SUFFIXES = (".npy", ".ply", ".pcd")

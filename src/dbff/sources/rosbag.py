@@ -70,9 +70,9 @@ from pathlib import Path
 import numpy as np
 
 from dbff.errors import InputError, require
-from dbff.geometry import Trajectory, T_from_xyz_quat, invert_T
+from dbff.geometry import T_from_xyz_quat, Trajectory, invert_T
 from dbff.sources._common import Extrinsic, check_increasing, decode_packed_rgb, uncovered_frames
-from dbff.sources.base import PointFrame, Run, SensorStream, SensorKind, TimeSeries
+from dbff.sources.base import PointFrame, Run, SensorKind, SensorStream, TimeSeries
 
 log = logging.getLogger(__name__)
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from dbff.errors import InputError
-from dbff.sources._common import load_npy
 from dbff.geometry import EgoFrame, Trajectory
 from dbff.grid import BevGrid
+from dbff.sources._common import load_npy
 from dbff.sources.base import PointFrame, Run, SensorStream, TimeSeries
 from dbff.sources.sim.writer import FORMAT, VERSION
 

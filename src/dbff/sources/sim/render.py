@@ -12,8 +12,8 @@ sensors, so world coordinates of hundreds of metres lose no precision.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -90,7 +90,7 @@ class Samples:
         return int(self.p.shape[0])
 
     @staticmethod
-    def cat(parts: list["Samples"]) -> "Samples":
+    def cat(parts: list[Samples]) -> Samples:
         return Samples(*(torch.cat([getattr(s, f) for s in parts]) for f in ("p", "zlo", "zhi", "half", "cell")))
 
 

@@ -17,8 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from dbff.sources.sim.config import StereoConfig
-from dbff.sources.sim.render import (TerrainTensors, box_range, extent_points, interp_depth, sample_terrain, splat,
-                                     take, winners)
+from dbff.sources.sim.render import TerrainTensors, box_range, extent_points, interp_depth, sample_terrain, splat, take, winners
 
 
 @dataclass
@@ -35,7 +34,7 @@ class Camera:
     """Full-size focal length (px), for the disparity noise model."""
 
     @staticmethod
-    def from_config(cfg: StereoConfig) -> "Camera":
+    def from_config(cfg: StereoConfig) -> Camera:
         d = cfg.decimation
         # Pixel centres: full-size pixel i spans [i - 0.5, i + 0.5]; decimated pixel centres map as
         # (c + 0.5) / d - 0.5.

@@ -1,0 +1,48 @@
+"""Every module of dbff imports alone in a fresh interpreter (no import cycles, no module that only
+works after another was imported), and inference does not import Lightning."""
+
+from __future__ import annotations
+
+import pkgutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+import dbff
+
+MODULES = sorted(m.name for m in pkgutil.walk_packages(dbff.__path__, "dbff.") if m.name != "dbff.__main__")
+INFERENCE = ("dbff.checkpoints", "dbff.predict", "dbff.evaluate", "dbff.ablation", "dbff.costmap", "dbff.clustering")
+"""Modules that load trained checkpoints to run them: none may pull in the trainer (Lightning)."""
+
+
+def _import_alone(module: str) -> tuple[str, int, str]:
+    check = f"import {module}, sys; sys.exit(3 if 'lightning' in sys.modules else 0)"
+    r = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, timeout=300)
+    return module, r.returncode, r.stderr.strip().splitlines()[-1] if r.stderr.strip() else ""
+
+
+@pytest.mark.slow
+def test_every_module_imports_alone_and_inference_without_lightning():
+    assert len(MODULES) > 30 and "dbff.sources.rosbag" in MODULES and "dbff.models.bayes" in MODULES
+    with ThreadPoolExecutor(2) as ex:
+        results = list(ex.map(_import_alone, MODULES))
+    failed = {m: err for m, rc, err in results if rc not in (0, 3)}
+    assert not failed, failed
+    with_lightning = {m for m, rc, _ in results if rc == 3}
+    assert not with_lightning & set(INFERENCE), sorted(with_lightning & set(INFERENCE))
+    assert "dbff.training" in with_lightning  # the check itself can see Lightning
+
+
+def test_the_readme_layout_names_every_module():
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    layout = readme.split("## Layout", 1)[1].split("```")[1]
+    root = Path(dbff.__file__).parent
+    files = sorted(p.relative_to(root) for p in root.rglob("*.py"))
+    missing = [str(f) for f in files if f.name != "__init__.py" and f.name not in layout]
+    assert not missing, f"README layout leaves out {missing}"
+    for folder in sorted({f.parent for f in files if f.parent != Path(".")}):
+        assert f"{folder.name}/" in layout, folder
