@@ -320,44 +320,81 @@ def cluster_samples(
     """Fit and assign the per-stage k-means of ``model``'s encoder (and stage 1 of each baseline)
     over ``samples``; see the module doc. ``samples`` is iterated twice (fit, then assign), so a
     lazy sequence (``__len__`` and ``__iter__`` reading from disk) keeps one map in memory at a time."""
-    from rich.progress import track
-
     t_start = time.perf_counter()
+    if len(samples) == 0:
+        raise InputError("cluster: no samples to cluster")
     # fp32 features even under bf16 autocast (k-means runs on them in fp32).
     methods = [Method("trained", lambda x: [f.float() for f in model.encode(x)], len(model.stage_channels)), *baselines]
-    recon: list[torch.Tensor] = []
+    rows = _Rows(model)
+    fitted = _fit_pass(samples, methods, rows, cfg, progress)
+    k_models, stage1_more, fit_s = _fit_kmeans_models(fitted, methods, cfg)
+    assigned = _assign_pass(samples, methods, rows, fitted, k_models, stage1_more, len(model.stage_channels), progress)
+    result = ClusterResult(model=getattr(model, "name", "model"), k=cfg.k, slots=fitted.slots, stages=[],
+                           labels=assigned.labels, grid_shape=fitted.grid_shape)
+    scored, cls = _scored_cells(assigned, result)
+    result.stages = _stage_results(result, model.stage_channels, len(samples), cfg, fit_s, assigned.assign_s, scored, cls)
+    if scored is not None:
+        _ari_tables(result, methods, assigned.more, stage1_more, len(samples), scored, cls)
+    result.seconds = time.perf_counter() - t_start
+    return result
 
-    def rows_of(s: Sample, i: int) -> dict[str, torch.Tensor]:
-        if i == len(recon):
-            recon.append(reconstruction_input(model, s.x["input"]).cpu())
-        return {**s.x, "reconstruction": recon[i].to(s.x["input"].device)}
 
-    # Pass 1: a seeded subsample of every row's features per method and stage.
-    n_samples = len(samples)
-    if n_samples == 0:
-        raise InputError("cluster: no samples to cluster")
-    per_sample = max(cfg.fit_cells // n_samples, 1)
-    fit: dict[str, list[list[torch.Tensor]]] = {m.name: [[] for _ in range(m.stages)] for m in methods}
-    slots: list[int] = []
-    grid_shape = (0, 0)
-    with_truth = True
+class _Rows:
+    """The rows of one sample (its input and label, and the model's reconstruction of its input),
+    the reconstruction computed once per sample and kept on the CPU for the second pass."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model, self.recon = model, []
+
+    def __call__(self, s: Sample, i: int) -> dict[str, torch.Tensor]:
+        if i == len(self.recon):
+            self.recon.append(reconstruction_input(self.model, s.x["input"]).cpu())
+        return {**s.x, "reconstruction": self.recon[i].to(s.x["input"].device)}
+
+
+@dataclass
+class _Fitted:
+    """Pass 1: a seeded subsample of every row's features per method and stage."""
+
+    fit: dict[str, list[list[torch.Tensor]]]
+    """Method -> stage -> the (n, C) subsamples of every sample and row."""
+    slots: list[int]
+    grid_shape: tuple[int, int]
+    with_truth: bool
+    cache: dict[tuple[int, str, str], list[torch.Tensor]]
+    """(sample, row, method) -> features kept for pass 2 while they fit in ``cfg.cache_mb``."""
+
+
+def _fit_pass(samples: Sequence[Sample], methods: list[Method], rows: _Rows, cfg: ClusterConfig,
+              progress: bool) -> _Fitted:
+    from rich.progress import track
+
+    per_sample = max(cfg.fit_cells // len(samples), 1)
+    out = _Fitted({m.name: [[] for _ in range(m.stages)] for m in methods}, [], (0, 0), True, {})
     gen = torch.Generator().manual_seed(cfg.seed)
-    # Features kept from pass 1 for pass 2 while they fit in cfg.cache_mb (else encoded again).
-    cache: dict[tuple[int, str, str], list[torch.Tensor]] = {}
     cached_bytes = 0
-    for i, s in enumerate(track(samples, total=n_samples, description="cluster: features", disable=not progress)):
-        slots.append(s.slot)
-        with_truth = with_truth and s.cls is not None
-        grid_shape = tuple(s.x["input"].shape[-2:])
-        for row, x in rows_of(s, i).items():
+    for i, s in enumerate(track(samples, total=len(samples), description="cluster: features", disable=not progress)):
+        out.slots.append(s.slot)
+        out.with_truth = out.with_truth and s.cls is not None
+        out.grid_shape = tuple(s.x["input"].shape[-2:])
+        for row, x in rows(s, i).items():
             for m in methods:
                 feats = m.features(x)[: m.stages]
                 for st, f in enumerate(feats):
-                    fit[m.name][st].append(_fit_subsample(f[0], per_sample, gen))
+                    out.fit[m.name][st].append(_fit_subsample(f[0], per_sample, gen))
                 size = sum(f.numel() * f.element_size() for f in feats)
                 if cached_bytes + size <= cfg.cache_mb * 2**20:
-                    cache[(i, row, m.name)] = feats
+                    out.cache[(i, row, m.name)] = feats
                     cached_bytes += size
+    return out
+
+
+def _fit_kmeans_models(fitted: _Fitted, methods: list[Method], cfg: ClusterConfig,
+                       ) -> tuple[dict[str, list[KMeansModel]], dict[str, list[KMeansModel]], list[float]]:
+    """Per method, one k-means per stage; more k-means seeds of stage 1 for the ARI (samples with
+    truth only); the fitting time of each stage of the trained encoder."""
+    def fit(name: str, stage: int, seed: int) -> KMeansModel:
+        return fit_kmeans(torch.cat(fitted.fit[name][stage]), cfg.k, seed=seed, n_init=cfg.n_init, threads=cfg.fit_threads)
 
     k_models: dict[str, list[KMeansModel]] = {}
     fit_s: list[float] = []
@@ -365,77 +402,109 @@ def cluster_samples(
         k_models[m.name] = []
         for st in range(m.stages):
             t0 = time.perf_counter()
-            k_models[m.name].append(fit_kmeans(torch.cat(fit[m.name][st]), cfg.k, seed=cfg.seed, n_init=cfg.n_init,
-                                                 threads=cfg.fit_threads))
+            k_models[m.name].append(fit(m.name, st, cfg.seed))
             if m.name == "trained":
                 fit_s.append(time.perf_counter() - t0)
-    # More k-means seeds of stage 1, for the ARI (samples with truth only).
-    stage1_more = {m.name: [fit_kmeans(torch.cat(fit[m.name][0]), cfg.k, seed=cfg.seed + j, n_init=cfg.n_init,
-                                       threads=cfg.fit_threads) for j in range(1, cfg.kmeans_seeds if with_truth else 1)]
-                   for m in methods}
+    n_more = cfg.kmeans_seeds if fitted.with_truth else 1
+    stage1_more = {m.name: [fit(m.name, 0, cfg.seed + j) for j in range(1, n_more)] for m in methods}
+    return k_models, stage1_more, fit_s
 
-    # Pass 2: every cell of every row to its nearest centre.
-    labels: dict[str, dict[str, list[list[torch.Tensor]]]] = {m.name: {r: [] for r in ROWS} for m in methods}
-    more: dict[str, dict[str, list[list[torch.Tensor]]]] = {m.name: {r: [] for r in ROWS} for m in methods}
-    truth: list[torch.Tensor | None] = []
-    seen: dict[str, list[torch.Tensor]] = {r: [] for r in ROWS}  # per row, its observed cells
-    assign_s = [0.0] * len(model.stage_channels)
-    for i, s in enumerate(track(samples, total=n_samples, description="cluster: assign", disable=not progress)):
-        truth.append(None if s.cls is None else s.cls.cpu())
-        for row, x in rows_of(s, i).items():
-            seen[row].append(observed_cells(x).reshape(-1).cpu())
+
+@dataclass
+class _Assigned:
+    """Pass 2: every cell of every row to its nearest centre."""
+
+    labels: dict[str, dict[str, list[list[torch.Tensor]]]]
+    """Method -> row -> sample -> stage -> cluster map."""
+    more: dict[str, dict[str, list[list[torch.Tensor]]]]
+    """Method -> row -> sample -> the stage-1 cluster maps of the extra k-means seeds."""
+    truth: list[torch.Tensor | None]
+    seen: dict[str, list[torch.Tensor]]
+    """Row -> sample -> its observed cells (flattened)."""
+    assign_s: list[float]
+
+
+def _assign_pass(samples: Sequence[Sample], methods: list[Method], rows: _Rows, fitted: _Fitted,
+                 k_models: dict[str, list[KMeansModel]], stage1_more: dict[str, list[KMeansModel]], n_stages: int,
+                 progress: bool) -> _Assigned:
+    from rich.progress import track
+
+    out = _Assigned({m.name: {r: [] for r in ROWS} for m in methods}, {m.name: {r: [] for r in ROWS} for m in methods},
+                    [], {r: [] for r in ROWS}, [0.0] * n_stages)
+    for i, s in enumerate(track(samples, total=len(samples), description="cluster: assign", disable=not progress)):
+        out.truth.append(None if s.cls is None else s.cls.cpu())
+        for row, x in rows(s, i).items():
+            out.seen[row].append(observed_cells(x).reshape(-1).cpu())
             for m in methods:
                 maps = []
-                feats = cache.pop((i, row, m.name), None)
+                feats = fitted.cache.pop((i, row, m.name), None)
                 for st, f in enumerate(feats if feats is not None else m.features(x)[: m.stages]):
                     t0 = time.perf_counter()
                     maps.append(k_models[m.name][st].assign_map(f[0]).cpu())
                     if m.name == "trained":
-                        assign_s[st] += time.perf_counter() - t0
+                        out.assign_s[st] += time.perf_counter() - t0
                     if st == 0:
-                        more[m.name][row].append([km.assign_map(f[0]).cpu() for km in stage1_more[m.name]])
-                labels[m.name][row].append(maps)
+                        out.more[m.name][row].append([km.assign_map(f[0]).cpu() for km in stage1_more[m.name]])
+                out.labels[m.name][row].append(maps)
+    return out
 
-    result = ClusterResult(model=getattr(model, "name", "model"), k=cfg.k, slots=slots, stages=[],
-                           labels=labels, grid_shape=grid_shape)
-    has_truth = all(t is not None for t in truth)
-    if has_truth:
-        cls = torch.cat([t.reshape(-1) for t in truth])
-        known = cls != OUTSIDE_CLS
-        scored = {"observed": {r: known & torch.cat(seen[r]) for r in ROWS}, "known": {r: known for r in ROWS}}
-        result.ari_cells = {kind: {r: int(m.sum()) for r, m in masks.items()} for kind, masks in scored.items()}
-    for st, ch in enumerate(model.stage_channels):
+
+def _scored_cells(assigned: _Assigned, result: ClusterResult,
+                  ) -> tuple[dict[str, dict[str, torch.Tensor]] | None, torch.Tensor | None]:
+    """Where the ARI is scored (``observed``: cells of known class the row observed; ``known``: all
+    cells of known class) and the true classes, flattened over samples; (None, None) without truth."""
+    if not all(t is not None for t in assigned.truth):
+        return None, None
+    cls = torch.cat([t.reshape(-1) for t in assigned.truth])
+    known = cls != OUTSIDE_CLS
+    scored = {"observed": {r: known & torch.cat(assigned.seen[r]) for r in ROWS}, "known": {r: known for r in ROWS}}
+    result.ari_cells = {kind: {r: int(m.sum()) for r, m in masks.items()} for kind, masks in scored.items()}
+    return scored, cls
+
+
+def _stage_results(result: ClusterResult, stage_channels: Sequence[int], n_samples: int, cfg: ClusterConfig,
+                   fit_s: list[float], assign_s: list[float], scored: dict | None, cls: torch.Tensor | None,
+                   ) -> list[StageResult]:
+    """Per stage of the trained encoder: noisy shares, cluster fractions per row, ARI where there is truth."""
+    stages = []
+    for st, ch in enumerate(stage_channels):
         stage = st + 1
         up = {r: torch.cat([result.upsampled("trained", r, i, stage).reshape(-1) for i in range(n_samples)])
               for r in ROWS}
         share_in, noisy = noisy_share(up["input"], up["label"], cfg.k, cfg.noisy_threshold)
         share_rec, _ = noisy_share(up["reconstruction"], up["label"], cfg.k, cfg.noisy_threshold)
-        result.stages.append(StageResult(
+        stages.append(StageResult(
             stage=stage, channels=int(ch), factor=2 ** st, noisy_share_input=share_in,
             noisy_share_reconstruction=share_rec, noisy_clusters=noisy,
             fractions={r: [round(float(v), 5) for v in cluster_fractions(up[r], cfg.k)] for r in ROWS},
-            ari=_ari_rows(up, cls, scored["observed"]) if has_truth else None, fit_s=fit_s[st], assign_s=assign_s[st],
+            ari=_ari_rows(up, cls, scored["observed"]) if scored is not None else None, fit_s=fit_s[st],
+            assign_s=assign_s[st],
         ))
-    if has_truth:
-        def stage1(name: str, row: str, j: int) -> torch.Tensor:
-            """k-means seed ``j``'s stage-1 clusters of every sample of ``row``, flattened."""
-            maps = [result.labels[name][row][i][0] if j == 0 else more[name][row][i][j - 1] for i in range(n_samples)]
-            return torch.cat([upsample_labels(lab, 1, grid_shape).reshape(-1) for lab in maps])
+    return stages
 
-        result.ari_kmeans_seeds = {kind: {m.name: [_ari_rows({r: stage1(m.name, r, j) for r in ROWS}, cls, masks)
-                                                   for j in range(1 + len(stage1_more[m.name]))] for m in methods}
-                                   for kind, masks in scored.items()}
-        per_method = {kind: {name: _mean_rows(per_seed) for name, per_seed in seeds.items()}
-                      for kind, seeds in result.ari_kmeans_seeds.items()}
-        for kind, table in per_method.items():
-            randoms = [v for name, v in table.items() if name.startswith(RANDOM + "/")]
-            if randoms:
-                result.ari_random_seeds[kind] = randoms
-                table = {name: v for name, v in table.items() if not name.startswith(RANDOM + "/")}
-                table[RANDOM] = _mean_rows(randoms)
-            setattr(result, "ari_stage1" if kind == "observed" else "ari_stage1_known", table)
-    result.seconds = time.perf_counter() - t_start
-    return result
+
+def _ari_tables(result: ClusterResult, methods: list[Method], more: dict, stage1_more: dict[str, list[KMeansModel]],
+                n_samples: int, scored: dict[str, dict[str, torch.Tensor]], cls: torch.Tensor) -> None:
+    """Stage-1 ARI of every method per k-means seed, and its mean per method (random encoders
+    pooled under ``RANDOM``), on observed and on all known cells."""
+    def stage1(name: str, row: str, j: int) -> torch.Tensor:
+        """k-means seed ``j``'s stage-1 clusters of every sample of ``row``, flattened."""
+        maps = [result.labels[name][row][i][0] if j == 0 else more[name][row][i][j - 1] for i in range(n_samples)]
+        return torch.cat([upsample_labels(lab, 1, result.grid_shape).reshape(-1) for lab in maps])
+
+    result.ari_kmeans_seeds = {kind: {m.name: [_ari_rows({r: stage1(m.name, r, j) for r in ROWS}, cls, masks)
+                                               for j in range(1 + len(stage1_more[m.name]))] for m in methods}
+                               for kind, masks in scored.items()}
+    tables = {}
+    for kind, seeds in result.ari_kmeans_seeds.items():
+        table = {name: _mean_rows(per_seed) for name, per_seed in seeds.items()}
+        randoms = [v for name, v in table.items() if name.startswith(RANDOM + "/")]
+        if randoms:
+            result.ari_random_seeds[kind] = randoms
+            table = {name: v for name, v in table.items() if not name.startswith(RANDOM + "/")}
+            table[RANDOM] = _mean_rows(randoms)
+        tables[kind] = table
+    result.ari_stage1, result.ari_stage1_known = tables["observed"], tables["known"]
 
 
 def _mean_rows(values: Sequence[dict[str, float]]) -> dict[str, float]:

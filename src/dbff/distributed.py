@@ -303,11 +303,63 @@ def generate_distributed(
     ``summary.failures`` while the rest complete; the call raises only when no run can be opened
     or nothing can be sampled.
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from dbff.store import DatasetStore, StoreConfig
+    from dbff.store import StoreConfig
 
     t_start = time.perf_counter()
+    sources = _check_request(runs, workers, samples_per_task)
+    with ray_session(workers, address) as ray:
+        n_workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        # In-memory runs go to the object store once, not once per task.
+        shipped = [ray.put(s) if isinstance(s, Run) else s for s in sources]
+        joined = _plan_on_workers(ray, sources, shipped, fusion_cfg, grid)
+        store = _open_store(store_path, joined, grid, mapper_cfg, fusion_cfg, store_cfg or StoreConfig(), overwrite)
+        done = store.complete_mask()
+        todo = [p for p in joined.plan.samples if not done[p.slot]]
+        size = samples_per_task or min(SAMPLES_PER_TASK_MAX, max(1, math.ceil(len(todo) / (TASKS_PER_WORKER * n_workers))))
+        blocks = _blocks(todo, size)
+        summary = DistributedSummary(
+            planned=len(joined.plan.samples), skipped_existing=int(done.sum()), skipped_no_past=joined.plan.skipped_no_past,
+            skipped_no_future=joined.plan.skipped_no_future, workers=n_workers, tasks=len(blocks), runs=joined.names,
+            run_paths=[None if isinstance(sources[k], Run) else sources[k].path for k in joined.good],
+        )
+        log.info("%s: %d samples of %d runs planned (%d already complete), %d tasks on %d workers",
+                 store.path, summary.planned, len(joined.names), summary.skipped_existing, len(blocks), n_workers)
+        tally = _run_tasks(ray, blocks, shipped, joined, store, (grid, mapper_cfg, fusion_cfg), n_workers, summary, progress)
+        store.remove_partials()  # every worker has stopped
+    _finish(summary, tally, joined, store, fusion_cfg, t_start)
+    return summary
+
+
+@dataclass
+class _Joined:
+    """The runs planned on the workers, joined in the given order."""
+
+    plan: Plan
+    names: list[str]
+    """Names of the runs that could be opened (the store's run list)."""
+    good: list[int]
+    """Their indices in the given runs."""
+    failures: list[RunFailure]
+    """The runs that could not be opened or planned."""
+    with_truth: bool
+
+
+@dataclass
+class _Tally:
+    """What the tasks reported, per opened run (index into ``_Joined.names``)."""
+
+    skipped: list[set[tuple[int, int]]]
+    nonfinite: list[dict[tuple[int, int], int]]
+    reloads: list[int]
+    errors: dict[int, list[tuple[int, RunFailure]]] = field(default_factory=dict)
+    """Run index -> (first slot not written, failure) of each failed task."""
+
+    @classmethod
+    def for_runs(cls, n: int) -> _Tally:
+        return cls([set() for _ in range(n)], [{} for _ in range(n)], [0] * n)
+
+
+def _check_request(runs: Sequence[RunLike], workers: int | None, samples_per_task: int | None) -> list[Run | RunSpec]:
     if workers is not None and workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
     if samples_per_task is not None and samples_per_task < 1:
@@ -315,127 +367,123 @@ def generate_distributed(
     sources = [_as_source(r) for r in runs]
     if not sources:
         raise InputError("generate: no runs given")
-    store_cfg = store_cfg or StoreConfig()
+    return sources
 
-    with ray_session(workers, address) as ray:
-        n_workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        plan_remote = ray.remote(num_cpus=1)(_plan_task)
-        gen_remote = ray.remote(num_cpus=1, max_retries=2)(_generate_task)
-        # In-memory runs go to the object store once, not once per task.
-        shipped = [ray.put(s) if isinstance(s, Run) else s for s in sources]
 
-        # Plan every run on the workers; join in the given order (slots never depend on timing).
-        planned = [_get_plan(ray, ref) for ref in [plan_remote.remote(s, fusion_cfg) for s in shipped]]
-        failures = [
-            RunFailure(_label(s), "open", p.error, traceback=p.traceback)
-            for s, p in zip(sources, planned) if p.error is not None
-        ]
-        good = [k for k, p in enumerate(planned) if p.error is None]
-        if not good:
-            raise InputError("no run could be opened: " + "; ".join(f.describe() for f in failures))
-        names = [planned[k].name for k in good]
-        plan = join_plans(names, [planned[k].plan for k in good], fusion_cfg, grid)
-        if not plan.samples:
-            raise InputError(
-                f"{', '.join(names)}: no pose to sample: {plan.skipped_no_past} candidate poses lack "
-                f"fusion.past_s={fusion_cfg.past_s} s of history and {plan.skipped_no_future} lack "
-                f"fusion.future_m={fusion_cfg.future_m} m of path ahead; use longer runs or shorter windows"
-            )
-        store = DatasetStore.open_or_create(
-            store_path, plan=plan.samples, run_names=names, grid=grid, mapper_cfg=mapper_cfg,
-            fusion_cfg=fusion_cfg, store_cfg=store_cfg,
-            with_truth=all(planned[k].with_truth for k in good), overwrite=overwrite,
-        )  # (also removes temporary files of killed writers: no worker is running yet)
-        done = store.complete_mask()
-        todo = [p for p in plan.samples if not done[p.slot]]
-        size = samples_per_task or min(
-            SAMPLES_PER_TASK_MAX, max(1, math.ceil(len(todo) / (TASKS_PER_WORKER * n_workers)))
+def _plan_on_workers(ray: Any, sources: list[Run | RunSpec], shipped: list[Any], fusion_cfg: FusionConfig,
+                     grid: BevGrid) -> _Joined:
+    """Open and plan every run on the workers; join in the given order (slots never depend on timing)."""
+    plan_remote = ray.remote(num_cpus=1)(_plan_task)
+    planned = [_get_plan(ray, ref) for ref in [plan_remote.remote(s, fusion_cfg) for s in shipped]]
+    failures = [RunFailure(_label(s), "open", p.error, traceback=p.traceback)
+                for s, p in zip(sources, planned) if p.error is not None]
+    good = [k for k, p in enumerate(planned) if p.error is None]
+    if not good:
+        raise InputError("no run could be opened: " + "; ".join(f.describe() for f in failures))
+    names = [planned[k].name for k in good]
+    plan = join_plans(names, [planned[k].plan for k in good], fusion_cfg, grid)
+    if not plan.samples:
+        raise InputError(
+            f"{', '.join(names)}: no pose to sample: {plan.skipped_no_past} candidate poses lack "
+            f"fusion.past_s={fusion_cfg.past_s} s of history and {plan.skipped_no_future} lack "
+            f"fusion.future_m={fusion_cfg.future_m} m of path ahead; use longer runs or shorter windows"
         )
-        blocks = _blocks(todo, size)
-        summary = DistributedSummary(
-            planned=len(plan.samples), skipped_existing=int(done.sum()), skipped_no_past=plan.skipped_no_past,
-            skipped_no_future=plan.skipped_no_future, workers=n_workers, tasks=len(blocks), runs=names,
-            run_paths=[None if isinstance(sources[k], Run) else sources[k].path for k in good],
-        )
-        log.info(
-            "%s: %d samples of %d runs planned (%d already complete), %d tasks on %d workers",
-            store.path, len(plan.samples), len(names), summary.skipped_existing, len(blocks), n_workers,
-        )
+    return _Joined(plan, names, good, failures, all(planned[k].with_truth for k in good))
 
-        skipped: list[set[tuple[int, int]]] = [set() for _ in good]
-        nonfinite: list[dict[tuple[int, int], int]] = [{} for _ in good]
-        reloads = [0] * len(good)
-        errors: dict[int, list[tuple[int, RunFailure]]] = {}  # run index -> (first slot, failure)
-        queue = deque(blocks)
-        pending: dict[Any, list[SamplePlan]] = {}
-        columns = (TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-        try:
-            with Progress(*columns, disable=not progress) as bar:
-                task = bar.add_task("generate", total=len(todo))
-                while queue or pending:
-                    while queue and len(pending) < n_workers:
-                        block = queue.popleft()
-                        src = shipped[good[block[0].run_index]]
-                        ref = gen_remote.remote(src, block, store.path, grid, mapper_cfg, fusion_cfg)
-                        pending[ref] = block
-                    ready, _ = ray.wait(list(pending), num_returns=1)
-                    for ref in ready:
-                        block = pending.pop(ref)
-                        k = block[0].run_index
-                        try:
-                            res: _TaskResult = ray.get(ref)
-                        except ray.exceptions.RayError as exc:  # the worker died (after retries)
-                            errors.setdefault(k, []).append(
-                                (block[0].slot, RunFailure(names[k], "worker", _error(exc), block[0].sample_id)))
-                            bar.advance(task, len(block))
-                            continue
-                        summary.written += res.written
-                        summary.points_mapped += res.points_mapped
-                        summary.label_cells_observed += res.label_cells_observed
-                        skipped[k] |= res.frames_skipped
-                        nonfinite[k].update(res.nonfinite)
-                        reloads[k] += res.reloads
-                        if res.error is not None:
-                            slot = next(p.slot for p in block if p.sample_id == res.sample)
-                            errors.setdefault(k, []).append(
-                                (slot, RunFailure(names[k], "generate", res.error, res.sample, traceback=res.traceback)))
-                        bar.advance(task, len(block))
-        except BaseException:
-            # Interrupted: stop the workers; their temporary files go at the next start.
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            raise
-        store.remove_partials()  # every worker has stopped
 
+def _open_store(store_path: str | Path, joined: _Joined, grid: BevGrid, mapper_cfg: MapperConfig, fusion_cfg: FusionConfig,
+                store_cfg: StoreConfig, overwrite: bool):
+    """Create or resume the store (also removes temporary files of killed writers: no worker is running yet)."""
+    from dbff.store import DatasetStore
+
+    return DatasetStore.open_or_create(
+        store_path, plan=joined.plan.samples, run_names=joined.names, grid=grid, mapper_cfg=mapper_cfg,
+        fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=joined.with_truth, overwrite=overwrite,
+    )
+
+
+def _run_tasks(ray: Any, blocks: list[list[SamplePlan]], shipped: list[Any], joined: _Joined, store: Any,
+               configs: tuple[BevGrid, MapperConfig, FusionConfig], n_workers: int, summary: DistributedSummary,
+               progress: bool) -> _Tally:
+    """Keep ``n_workers`` generation tasks in flight until every block is done; add their counts
+    to ``summary`` and return what they skipped and where they failed."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    gen_remote = ray.remote(num_cpus=1, max_retries=2)(_generate_task)
+    tally = _Tally.for_runs(len(joined.names))
+    queue = deque(blocks)
+    pending: dict[Any, list[SamplePlan]] = {}
+    columns = (TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    try:
+        with Progress(*columns, disable=not progress) as bar:
+            task = bar.add_task("generate", total=sum(len(b) for b in blocks))
+            while queue or pending:
+                while queue and len(pending) < n_workers:
+                    block = queue.popleft()
+                    ref = gen_remote.remote(shipped[joined.good[block[0].run_index]], block, store.path, *configs)
+                    pending[ref] = block
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    block = pending.pop(ref)
+                    _collect(ray, ref, block, joined.names, summary, tally)
+                    bar.advance(task, len(block))
+    except BaseException:
+        # Interrupted: stop the workers; their temporary files go at the next start.
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+    return tally
+
+
+def _collect(ray: Any, ref: Any, block: list[SamplePlan], names: list[str], summary: DistributedSummary,
+             tally: _Tally) -> None:
+    """One finished task's counts into ``summary`` and ``tally`` (a lost worker is a failure of its block)."""
+    k = block[0].run_index
+    try:
+        res: _TaskResult = ray.get(ref)
+    except ray.exceptions.RayError as exc:  # the worker died (after retries)
+        tally.errors.setdefault(k, []).append((block[0].slot, RunFailure(names[k], "worker", _error(exc), block[0].sample_id)))
+        return
+    summary.written += res.written
+    summary.points_mapped += res.points_mapped
+    summary.label_cells_observed += res.label_cells_observed
+    tally.skipped[k] |= res.frames_skipped
+    tally.nonfinite[k].update(res.nonfinite)
+    tally.reloads[k] += res.reloads
+    if res.error is not None:
+        slot = next(p.slot for p in block if p.sample_id == res.sample)
+        tally.errors.setdefault(k, []).append(
+            (slot, RunFailure(names[k], "generate", res.error, res.sample, traceback=res.traceback)))
+
+
+def _finish(summary: DistributedSummary, tally: _Tally, joined: _Joined, store: Any, fusion_cfg: FusionConfig,
+            t_start: float) -> None:
+    """Failures (the earliest of each run, with its missing samples), totals, warnings and rates."""
     missing = ~store.complete_mask()
-    for k in sorted(errors):
-        first = min(errors[k], key=lambda e: e[0])[1]  # the earliest failure of the run, by slot
-        first.samples_missing = int(sum(missing[p.slot] for p in plan.samples if p.run_index == k))
+    failures = list(joined.failures)
+    for k in sorted(tally.errors):
+        first = min(tally.errors[k], key=lambda e: e[0])[1]  # the earliest failure of the run, by slot
+        first.samples_missing = int(sum(missing[p.slot] for p in joined.plan.samples if p.run_index == k))
         failures.append(first)
     summary.failures = failures
     summary.runs_failed = len(failures)
     summary.samples_missing = int(missing.sum())
-    summary.frames_skipped = sum(len(s) for s in skipped)
-    summary.points_nonfinite = sum(sum(d.values()) for d in nonfinite)
-    for k, n in enumerate(reloads):
+    summary.frames_skipped = sum(len(s) for s in tally.skipped)
+    summary.points_nonfinite = sum(sum(d.values()) for d in tally.nonfinite)
+    for k, n in enumerate(tally.reloads):
         if n:
-            log.warning(
-                "run %s: %d frames were registered more than once; raise fusion.cache_mb (now %g MiB) "
-                "above one sample's label window", names[k], n, fusion_cfg.cache_mb,
-            )
+            log.warning("run %s: %d frames were registered more than once; raise fusion.cache_mb (now %g MiB) "
+                        "above one sample's label window", joined.names[k], n, fusion_cfg.cache_mb)
     for f in failures:
         log.error("%s", f.describe())
     if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
         raise InputError(
-            f"{', '.join(names)}: every one of the {summary.written} samples is empty: no point landed in any map; "
+            f"{', '.join(joined.names)}: every one of the {summary.written} samples is empty: no point landed in any map; "
             "check that the clouds hold finite points and the extrinsics put them around the vehicle")
     summary.elapsed_s = time.perf_counter() - t_start
     if summary.elapsed_s > 0:
         summary.pairs_per_s = summary.written / summary.elapsed_s
         summary.points_per_s = summary.points_mapped / summary.elapsed_s
-    log.info(
-        "%s: wrote %d pairs in %.1f s on %d workers (%.2f pairs/s, %.2e points/s); %d runs failed",
-        store.path, summary.written, summary.elapsed_s, n_workers, summary.pairs_per_s,
-        summary.points_per_s, summary.runs_failed,
-    )
-    return summary
+    log.info("%s: wrote %d pairs in %.1f s on %d workers (%.2f pairs/s, %.2e points/s); %d runs failed",
+             store.path, summary.written, summary.elapsed_s, summary.workers, summary.pairs_per_s,
+             summary.points_per_s, summary.runs_failed)
