@@ -660,8 +660,63 @@ def evaluate_costmap(
     resolved = resolve_precision(precision, dev)
     cm = load_costmap(costmap_ckpt, dev)
     out.mkdir(parents=True, exist_ok=True)
-    enc, mlp = cm.encoder, cm.mlp
-    enc.bf16 = resolved.bf16
+    cm.encoder.bf16 = resolved.bf16
+    ctx = _Scoring(cm.encoder, cm.mlp, _generators(model_ckpts, dev), dev, resolved.bf16,
+                   float(cm.info["summary"]["train_mean_cost"]))
+    acc = _Acc()
+    t0 = time.perf_counter()
+    n_samples = 0
+    for path in [Path(p) for p in stores]:
+        store = DatasetStore.open(path)
+        slots, has_costs = _eval_slots(path, store, cm, costmap_ckpt)
+        ds = BevPairDataset(path, indices=_spread(slots, max_samples), with_truth=store.with_truth)
+        for k in track(range(len(ds)), description=f"costmap eval {path.name}", disable=not progress):
+            slot = int(ds.slots[k])
+            n_samples += _score_sample(ctx, ds[k], store if has_costs else None, slot, (str(path), slot), acc)
+    if n_samples == 0:
+        raise InputError(f"costmap evaluate: no sample with label-observed cells in {[str(p) for p in stores]}")
+    seconds = time.perf_counter() - t0
+    info = {
+        "costmap": str(costmap_ckpt), "encoder": cm.info["encoder"]["source"], "encoder_model": cm.info["encoder"]["name"],
+        "models": {n: src for n, _, src in ctx.models}, "stores": [str(p) for p in stores], "samples": n_samples,
+        "rows_window": cm.encoder.rows, "speed_bins_mps": [list(b) for b in SPEED_BINS_MPS], "seconds": seconds,
+        "seconds_per_sample": seconds / n_samples, "train_summary": {k: v for k, v in cm.info["summary"].items() if k != "loss_log"},
+        "paper_table2": PAPER_TABLE2, "cost_recipe": cm.info["cost_recipe"],
+    }
+    result = CostmapResult(
+        table2=acc.table("table2", ctx.rows),
+        vs_truth=acc.table("vs_truth", [LABEL_ROW, *ctx.rows]),
+        sparse=acc.table("sparse", [LABEL_ROW, *ctx.rows, "constant mean"]),
+        info=info,
+    )
+    atomic_write_text(out / "table2.json", json.dumps(_plain(to_json(result)), indent=1))
+    atomic_write_text(out / "table2.md", render_markdown(result))
+    write_config({"costmap": str(costmap_ckpt), "models": [src for _, _, src in ctx.models], "stores": [str(p) for p in stores],
+                  "max_samples": max_samples, "device": device, "precision": resolved.describe()}, out / "config.yaml",
+                 extra={"command": "dbff costmap evaluate", "dbff_version": __import__("dbff").__version__})
+    return result
+
+
+@dataclass
+class _Scoring:
+    """What scoring one sample needs: the frozen encoder and cost MLP, the generators (row name,
+    model, source), the device and whether to run them under bf16 autocast."""
+
+    enc: FrozenEncoder
+    mlp: CostMLP
+    models: list[tuple[str, nn.Module, str]]
+    dev: torch.device
+    bf16: bool
+    mean_cost: float
+    """The training labels' mean cost: the constant predictor of the sparse check."""
+
+    @property
+    def rows(self) -> list[str]:
+        return [RAW_ROW, *[n for n, _, _ in self.models]]
+
+
+def _generators(model_ckpts: Sequence[str | Path | nn.Module], dev: torch.device) -> list[tuple[str, nn.Module, str]]:
+    """(row name, generator in eval mode, source) per checkpoint; a repeated name gets its folder."""
     models: list[tuple[str, nn.Module, str]] = []
     for ck in model_ckpts:
         lm = _generator(ck, dev)
@@ -669,92 +724,68 @@ def evaluate_costmap(
         if any(n == name for n, _, _ in models):
             name = f"{name} ({Path(str(ck)).parent.name})"
         models.append((name, lm.model.eval(), f"{lm.source} (step {lm.step})"))
-    rows = [RAW_ROW, *[n for n, _, _ in models]]
-    acc = _Acc()
-    mean_cost = float(cm.info["summary"]["train_mean_cost"])
-    trained_runs = set(cm.info["summary"]["runs"])
-    t0 = time.perf_counter()
-    n_samples = 0
-    for path in [Path(p) for p in stores]:
-        store = DatasetStore.open(path)
-        has_costs = _has_costs(store)
-        if has_costs:
-            attrs = require_costs(store)
-            if attrs["recipe"] != cm.info["cost_recipe"] or _norm(attrs["stats"]) != _norm(cm.info["cost_stats"]):
-                raise InputError(f"{path}: its cost labels use another recipe or statistics than {costmap_ckpt}; "
-                                 f"label it with `dbff costmap label {path} --stats-from <training store>`")
-            overlap = trained_runs & {f"{path.name}:{n}" for n in store.run_names}
-            if overlap:
-                log.warning("%s: runs %s were used to train the costmap: its sparse MAE is not held out", path, sorted(overlap))
-            slots = labelled_slots(store)
-        else:
-            log.warning("%s: no cost labels; the sparse-label check is skipped for it", path)
-            slots = store.complete_indices()
-        slots = _spread(slots, max_samples)
-        ds = BevPairDataset(path, indices=slots, with_truth=store.with_truth)
-        for k in track(range(len(ds)), description=f"costmap eval {path.name}", disable=not progress):
-            pair = ds[k]
-            slot = int(ds.slots[k])
-            sample = (str(path), slot)
-            band = enc.band(pair.label.rgb.shape[-2])
-            lab, inp = _cut(pair.label, band), _cut(pair.input, band)
-            speed = float(pair.meta.speed)
-            b = int(speed_bin(np.array([speed]))[0])
-            E = observed(lab).to(dev)
-            if not E.any():
-                continue
-            n_samples += 1
-            x_in = model_input(inp).to(dev)
-            feats = {LABEL_ROW: enc(model_input(lab).to(dev))[0], RAW_ROW: enc(x_in)[0]}
-            with torch.no_grad():
-                for name, model, _ in models:
-                    # On the same window as the features (a band is a strip, what the models train on).
-                    with _autocast(dev, resolved.bf16):
-                        pred = model(x_in).float()
-                    feats[name] = enc(prediction_input(pred))[0]
-            dense = {r: mlp.cells(f, E, speed).cpu().numpy() for r, f in feats.items()}
-            for r in rows:
-                acc.add("table2", r, b, np.abs(dense[r] - dense[LABEL_ROW]), sample)
-            if pair.truth is not None:
-                xt, known = truth_input(pair.truth.rgb[:, band].unsqueeze(0), pair.truth.height_m[band].unsqueeze(0))
-                Et = E & known[0].to(dev)
-                if Et.any():
-                    ct = mlp.cells(enc(xt.to(dev))[0], Et, speed).cpu().numpy()
-                    for r in [LABEL_ROW, *rows]:
-                        acc.add("vs_truth", r, b, np.abs(mlp.cells(feats[r], Et, speed).cpu().numpy() - ct), sample)
-            if has_costs:
-                c = read_costs(store, slot, rows=band)
-                P = torch.from_numpy(np.isfinite(c.cost)).to(dev) & E
-                if P.any():
-                    pm = P.cpu().numpy()
-                    y, v = c.cost[pm].astype(np.float64), c.speed[pm]
-                    vb = speed_bin(v)
-                    vt = torch.from_numpy(v).to(dev)
-                    for r in [LABEL_ROW, *rows]:
-                        acc.add("sparse", r, vb, np.abs(mlp.cells(feats[r], P, vt).cpu().numpy() - y), sample)
-                    acc.add("sparse", "constant mean", vb, np.abs(mean_cost - y), sample)
-    if n_samples == 0:
-        raise InputError(f"costmap evaluate: no sample with label-observed cells in {[str(p) for p in stores]}")
-    seconds = time.perf_counter() - t0
-    info = {
-        "costmap": str(costmap_ckpt), "encoder": cm.info["encoder"]["source"], "encoder_model": cm.info["encoder"]["name"],
-        "models": {n: src for n, _, src in models}, "stores": [str(p) for p in stores], "samples": n_samples,
-        "rows_window": enc.rows, "speed_bins_mps": [list(b) for b in SPEED_BINS_MPS], "seconds": seconds,
-        "seconds_per_sample": seconds / n_samples, "train_summary": {k: v for k, v in cm.info["summary"].items() if k != "loss_log"},
-        "paper_table2": PAPER_TABLE2, "cost_recipe": cm.info["cost_recipe"],
-    }
-    result = CostmapResult(
-        table2=acc.table("table2", rows),
-        vs_truth=acc.table("vs_truth", [LABEL_ROW, *rows]),
-        sparse=acc.table("sparse", [LABEL_ROW, *rows, "constant mean"]),
-        info=info,
-    )
-    atomic_write_text(out / "table2.json", json.dumps(_plain(to_json(result)), indent=1))
-    atomic_write_text(out / "table2.md", render_markdown(result))
-    write_config({"costmap": str(costmap_ckpt), "models": [src for _, _, src in models], "stores": [str(p) for p in stores],
-                  "max_samples": max_samples, "device": device, "precision": resolved.describe()}, out / "config.yaml",
-                 extra={"command": "dbff costmap evaluate", "dbff_version": __import__("dbff").__version__})
-    return result
+    return models
+
+
+def _eval_slots(path: Path, store, cm: Costmap, costmap_ckpt: str | Path) -> tuple[list[int], bool]:
+    """The slots of ``store`` to score and whether it has cost labels (which must come from the
+    costmap's recipe and statistics; a store the costmap trained on is named in a warning)."""
+    if not _has_costs(store):
+        log.warning("%s: no cost labels; the sparse-label check is skipped for it", path)
+        return store.complete_indices(), False
+    attrs = require_costs(store)
+    if attrs["recipe"] != cm.info["cost_recipe"] or _norm(attrs["stats"]) != _norm(cm.info["cost_stats"]):
+        raise InputError(f"{path}: its cost labels use another recipe or statistics than {costmap_ckpt}; "
+                         f"label it with `dbff costmap label {path} --stats-from <training store>`")
+    overlap = set(cm.info["summary"]["runs"]) & {f"{path.name}:{n}" for n in store.run_names}
+    if overlap:
+        log.warning("%s: runs %s were used to train the costmap: its sparse MAE is not held out", path, sorted(overlap))
+    return labelled_slots(store), True
+
+
+def _score_sample(ctx: _Scoring, pair, store, slot: int, sample: tuple[str, int], acc: _Acc) -> int:
+    """One sample's errors into ``acc``: every row against the MLP on the label map (Table II), on
+    simulated stores against the MLP on the true terrain, and with cost labels (``store`` given)
+    against them. Returns 1 if scored, 0 when the label observed nothing in the band."""
+    enc, mlp, dev = ctx.enc, ctx.mlp, ctx.dev
+    band = enc.band(pair.label.rgb.shape[-2])
+    lab, inp = _cut(pair.label, band), _cut(pair.input, band)
+    speed = float(pair.meta.speed)
+    speed_bin_ = int(speed_bin(np.array([speed]))[0])
+    seen = observed(lab).to(dev)  # label-observed cells: where Table II is scored
+    if not seen.any():
+        return 0
+    x_in = model_input(inp).to(dev)
+    feats = {LABEL_ROW: enc(model_input(lab).to(dev))[0], RAW_ROW: enc(x_in)[0]}
+    with torch.no_grad():
+        for name, model, _ in ctx.models:
+            # On the same window as the features (a band is a strip, what the models train on).
+            with _autocast(dev, ctx.bf16):
+                pred = model(x_in).float()
+            feats[name] = enc(prediction_input(pred))[0]
+    dense = {r: mlp.cells(f, seen, speed).cpu().numpy() for r, f in feats.items()}
+    for r in ctx.rows:
+        acc.add("table2", r, speed_bin_, np.abs(dense[r] - dense[LABEL_ROW]), sample)
+    if pair.truth is not None:
+        xt, known = truth_input(pair.truth.rgb[:, band].unsqueeze(0), pair.truth.height_m[band].unsqueeze(0))
+        seen_known = seen & known[0].to(dev)
+        if seen_known.any():
+            cost_truth = mlp.cells(enc(xt.to(dev))[0], seen_known, speed).cpu().numpy()
+            for r in [LABEL_ROW, *ctx.rows]:
+                acc.add("vs_truth", r, speed_bin_, np.abs(mlp.cells(feats[r], seen_known, speed).cpu().numpy() - cost_truth),
+                        sample)
+    if store is not None:
+        c = read_costs(store, slot, rows=band)
+        labelled = torch.from_numpy(np.isfinite(c.cost)).to(dev) & seen
+        if labelled.any():
+            cells = labelled.cpu().numpy()
+            cost, cell_speed = c.cost[cells].astype(np.float64), c.speed[cells]
+            bins = speed_bin(cell_speed)
+            speed_t = torch.from_numpy(cell_speed).to(dev)
+            for r in [LABEL_ROW, *ctx.rows]:
+                acc.add("sparse", r, bins, np.abs(mlp.cells(feats[r], labelled, speed_t).cpu().numpy() - cost), sample)
+            acc.add("sparse", "constant mean", bins, np.abs(ctx.mean_cost - cost), sample)
+    return 1
 
 
 def _has_costs(store) -> bool:
