@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from dbff.errors import InputError, require
-from dbff.fusion import FusionConfig, GenerateSummary, Plan, SamplePlan, join_plans, plan_run
+from dbff.fusion import FusionConfig, GenerateSummary, Plan, SamplePlan, check_not_empty, check_plan, join_plans, plan_run
 from dbff.grid import BevGrid
 from dbff.sources.base import Run
 
@@ -382,12 +382,7 @@ def _plan_on_workers(ray: Any, sources: list[Run | RunSpec], shipped: list[Any],
         raise InputError("no run could be opened: " + "; ".join(f.describe() for f in failures))
     names = [planned[k].name for k in good]
     plan = join_plans(names, [planned[k].plan for k in good], fusion_cfg, grid)
-    if not plan.samples:
-        raise InputError(
-            f"{', '.join(names)}: no pose to sample: {plan.skipped_no_past} candidate poses lack "
-            f"fusion.past_s={fusion_cfg.past_s} s of history and {plan.skipped_no_future} lack "
-            f"fusion.future_m={fusion_cfg.future_m} m of path ahead; use longer runs or shorter windows"
-        )
+    check_plan(names, plan, fusion_cfg)
     return _Joined(plan, names, good, failures, all(planned[k].with_truth for k in good))
 
 
@@ -476,14 +471,8 @@ def _finish(summary: DistributedSummary, tally: _Tally, joined: _Joined, store: 
                         "above one sample's label window", joined.names[k], n, fusion_cfg.cache_mb)
     for f in failures:
         log.error("%s", f.describe())
-    if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
-        raise InputError(
-            f"{', '.join(joined.names)}: every one of the {summary.written} samples is empty: no point landed in any map; "
-            "check that the clouds hold finite points and the extrinsics put them around the vehicle")
-    summary.elapsed_s = time.perf_counter() - t_start
-    if summary.elapsed_s > 0:
-        summary.pairs_per_s = summary.written / summary.elapsed_s
-        summary.points_per_s = summary.points_mapped / summary.elapsed_s
+    check_not_empty(joined.names, summary)
+    summary.finish(time.perf_counter() - t_start)
     log.info("%s: wrote %d pairs in %.1f s on %d workers (%.2f pairs/s, %.2e points/s); %d runs failed",
              store.path, summary.written, summary.elapsed_s, summary.workers, summary.pairs_per_s,
              summary.points_per_s, summary.runs_failed)

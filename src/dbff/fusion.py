@@ -56,7 +56,7 @@ from dbff.sources.base import Run, SensorStream
 
 if TYPE_CHECKING:  # mapping imports torch; keep it out of module import for the CLI's --help
     from dbff.mapping import BevMap, LocalMapper, MapperConfig, PointCloud
-    from dbff.store import SampleRecord, StoreConfig
+    from dbff.store import DatasetStore, SampleRecord, StoreConfig
 
 log = logging.getLogger(__name__)
 
@@ -180,6 +180,13 @@ class GenerateSummary:
     """Written pairs per second of wall time."""
     points_per_s: float = 0.0
     """Mapped points per second of wall time."""
+
+    def finish(self, elapsed_s: float) -> None:
+        """Record the wall time and the rates it gives."""
+        self.elapsed_s = elapsed_s
+        if elapsed_s > 0:
+            self.pairs_per_s = self.written / elapsed_s
+            self.points_per_s = self.points_mapped / elapsed_s
 
     def to_dict(self) -> dict[str, float | int]:
         """Plain form, for logs and JSON."""
@@ -648,63 +655,66 @@ def generate(
     runs = [run] if isinstance(run, Run) else list(run)
     if not runs:
         raise InputError("generate: no runs given")
-    store_cfg = store_cfg or StoreConfig()
+    names = [r.name for r in runs]
     planned = plan_runs(runs, fusion_cfg, grid)
-    plan = planned.samples
-    if not plan:
-        raise InputError(
-            f"{', '.join(r.name for r in runs)}: no pose to sample: {planned.skipped_no_past} candidate "
-            f"poses lack fusion.past_s={fusion_cfg.past_s} s of history and {planned.skipped_no_future} "
-            f"lack fusion.future_m={fusion_cfg.future_m} m of path ahead (within fusion.future_s_max="
-            f"{fusion_cfg.future_s_max} s); use a longer run or shorter windows"
-        )
-    with_truth = all(r.truth is not None and r.true_poses is not None for r in runs)
+    check_plan(names, planned, fusion_cfg)
     store = DatasetStore.open_or_create(
-        store_path,
-        plan=plan,
-        run_names=[r.name for r in runs],
-        grid=grid,
-        mapper_cfg=mapper_cfg,
-        fusion_cfg=fusion_cfg,
-        store_cfg=store_cfg,
-        with_truth=with_truth,
+        store_path, plan=planned.samples, run_names=names, grid=grid, mapper_cfg=mapper_cfg, fusion_cfg=fusion_cfg,
+        store_cfg=store_cfg or StoreConfig(), with_truth=all(r.truth is not None and r.true_poses is not None for r in runs),
         overwrite=overwrite,
     )
     done = store.complete_mask()
-    summary = GenerateSummary(
-        planned=len(plan), skipped_no_past=planned.skipped_no_past, skipped_no_future=planned.skipped_no_future
-    )
-    summary.skipped_existing = int(done.sum())
-    todo = [p for p in plan if not done[p.slot]]
+    summary = GenerateSummary(planned=len(planned.samples), skipped_existing=int(done.sum()),
+                              skipped_no_past=planned.skipped_no_past, skipped_no_future=planned.skipped_no_future)
+    todo = [p for p in planned.samples if not done[p.slot]]
     log.info(
         "%s: %d samples planned (%d already complete; skipped %d poses without %.1f s of past and "
-        "%d without %.0f m of future path)", store_path, len(plan), summary.skipped_existing,
+        "%d without %.0f m of future path)", store_path, summary.planned, summary.skipped_existing,
         planned.skipped_no_past, fusion_cfg.past_s, planned.skipped_no_future, fusion_cfg.future_m,
     )
-    mapper = LocalMapper(grid, mapper_cfg, device=device)
+    _write_pairs(todo, runs, store, LocalMapper(grid, mapper_cfg, device=device), fusion_cfg, summary, progress)
+    check_not_empty(names, summary)
+    summary.finish(time.perf_counter() - t_start)
+    log.info(
+        "%s: wrote %d pairs in %.1f s (%.2f pairs/s, %.2e points/s); %d frames skipped (no pose)",
+        store_path, summary.written, summary.elapsed_s, summary.pairs_per_s, summary.points_per_s,
+        summary.frames_skipped,
+    )
+    return summary
 
+
+def check_plan(names: Sequence[str], planned: Plan, fusion_cfg: FusionConfig) -> None:
+    """Refuse a plan without samples, saying which window left the poses out."""
+    if not planned.samples:
+        raise InputError(
+            f"{', '.join(names)}: no pose to sample: {planned.skipped_no_past} candidate "
+            f"poses lack fusion.past_s={fusion_cfg.past_s} s of history and {planned.skipped_no_future} "
+            f"lack fusion.future_m={fusion_cfg.future_m} m of path ahead (within fusion.future_s_max="
+            f"{fusion_cfg.future_s_max} s); use longer runs or shorter windows"
+        )
+
+
+def check_not_empty(names: Sequence[str], summary: GenerateSummary) -> None:
+    """Refuse a generation whose every written sample is empty (no point landed in any map)."""
+    if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
+        raise InputError(
+            f"{', '.join(names)}: every one of the {summary.written} samples is empty: no point landed in "
+            f"any map ({summary.points_mapped} points mapped, {summary.points_nonfinite} of the frames' points NaN or "
+            "infinite); check that the clouds hold finite points and the extrinsics put them around the vehicle")
+
+
+def _write_pairs(todo: list[SamplePlan], runs: list[Run], store: DatasetStore, mapper: LocalMapper, fusion_cfg: FusionConfig,
+                 summary: GenerateSummary, progress: bool) -> None:
+    """Build and write every planned sample of ``todo`` (in run order, one run's frame cache at a time)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     builder: PairBuilder | None = None
-
-    def close(b: PairBuilder | None) -> None:
-        if b is not None:
-            summary.frames_skipped += len(b.cache.skipped)
-            summary.points_nonfinite += b.cache.points_nonfinite
-            if b.cache.reloads:
-                log.warning(
-                    "run %s: %d frames were registered more than once; raise fusion.cache_mb "
-                    "(now %g MiB) above one sample's label window", b.run.name, b.cache.reloads,
-                    fusion_cfg.cache_mb,
-                )
-
     columns = (TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar:
         task = bar.add_task("generate", total=len(todo))
         for sample in todo:
             if builder is None or builder.run is not runs[sample.run_index]:
-                # One run's frame cache at a time: the plan is in run order.
-                close(builder)
+                _close_builder(builder, summary, fusion_cfg)
                 builder = PairBuilder(runs[sample.run_index], mapper, fusion_cfg)
             maps = builder.build(sample)
             store.write_sample(sample_record(sample, maps, runs[sample.run_index]))
@@ -712,19 +722,17 @@ def generate(
             summary.points_mapped += maps.n_points
             summary.label_cells_observed += int((maps.label.mask_stereo | maps.label.mask_lidar).sum())
             bar.advance(task)
-    close(builder)
-    if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
-        raise InputError(
-            f"{', '.join(r.name for r in runs)}: every one of the {summary.written} samples is empty: no point landed in "
-            f"any map ({summary.points_mapped} points mapped, {summary.points_nonfinite} of the frames' points NaN or "
-            "infinite); check that the clouds hold finite points and the extrinsics put them around the vehicle")
-    summary.elapsed_s = time.perf_counter() - t_start
-    if summary.elapsed_s > 0:
-        summary.pairs_per_s = summary.written / summary.elapsed_s
-        summary.points_per_s = summary.points_mapped / summary.elapsed_s
-    log.info(
-        "%s: wrote %d pairs in %.1f s (%.2f pairs/s, %.2e points/s); %d frames skipped (no pose)",
-        store_path, summary.written, summary.elapsed_s, summary.pairs_per_s, summary.points_per_s,
-        summary.frames_skipped,
-    )
-    return summary
+    _close_builder(builder, summary, fusion_cfg)
+
+
+def _close_builder(b: PairBuilder | None, summary: GenerateSummary, fusion_cfg: FusionConfig) -> None:
+    """A finished run's frame-cache counts into ``summary``; a warning if frames were registered twice."""
+    if b is None:
+        return
+    summary.frames_skipped += len(b.cache.skipped)
+    summary.points_nonfinite += b.cache.points_nonfinite
+    if b.cache.reloads:
+        log.warning("run %s: %d frames were registered more than once; raise fusion.cache_mb (now %g MiB) above one "
+                    "sample's label window", b.run.name, b.cache.reloads, fusion_cfg.cache_mb)
+
+
