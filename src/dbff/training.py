@@ -541,9 +541,6 @@ def train(
     world (``devices * num_nodes``) has more than one process. ``callbacks``: extra Lightning
     callbacks (they see the :class:`DbffModule`).
     """
-    from lightning.pytorch.loggers import TensorBoardLogger
-    from lightning.pytorch.strategies import DDPStrategy
-
     from dbff.hardware import accelerator_device, resolve_precision
 
     _quiet_lightning()
@@ -560,23 +557,57 @@ def train(
     grid = _common_grid(stores)
     out_dir = Path(out_dir)
     last = out_dir / LAST_CKPT
-    ckpt_path = None
-    start_step = 0
-    if last.exists():
-        if not resume:
-            raise FileExistsError(f"{last} exists: pass --resume to continue it, or choose another --out")
-        ckpt_path, start_step = last, _check_resumable(last, cfg, grid, stores)
-        if start_step >= cfg.max_steps:
-            log.info("%s is at step %d >= train.max_steps=%d: nothing to do", last, start_step, cfg.max_steps)
-            return last
-        log.info("resuming %s at step %d", last, start_step)
+    start_step = _resume_step(last, resume, cfg, grid, stores)
+    if start_step >= cfg.max_steps:
+        log.info("%s is at step %d >= train.max_steps=%d: nothing to do", last, start_step, cfg.max_steps)
+        return last
 
     L.seed_everything(cfg.seed, workers=False, verbose=False)
     module = DbffModule(cfg, grid, stores)
     data = DbffDataModule(stores, cfg, start_step=start_step)
     out_dir.mkdir(parents=True, exist_ok=True)
+    trainer = _trainer(cfg, out_dir, data, devices, num_nodes, accelerator, callbacks)
+    if trainer.is_global_zero:
+        write_config(cfg.sections(), out_dir / "config.yaml", extra={
+            "dbff_version": dbff.__version__, "precision": precision.describe(),
+            "data": [str(p) for p in stores], "grid": to_dict(grid),
+            "world_size": trainer.world_size, "per_device_batch": cfg.batch_size // trainer.world_size,
+            "model_config": to_dict(module.model.config), "parameter_count": module.model.parameter_count(),
+            "loss_describe": module.loss.describe(),
+        })
+    if cfg.batch_size % trainer.world_size:
+        raise InputError(f"config train.batch_size={cfg.batch_size} does not divide by the world size {trainer.world_size}")
+    log.info("training %s (%d parameters) on %d samples (%d for validation), %d steps of %d, world size %d",
+             cfg.model, module.model.parameter_count(), len(data.train_set),
+             len(data.val_set) if data.val_set is not None else 0, cfg.max_steps, cfg.batch_size, trainer.world_size)
+    if num_nodes > 1:
+        log.info("waiting for all %d nodes at %s:%s (this is node %s)", num_nodes, os.environ.get("MASTER_ADDR"),
+                 os.environ.get("MASTER_PORT", "default port"), os.environ.get("NODE_RANK", "from the cluster"))
+    _fit(trainer, module, data, last if last.exists() else None)  # exists only when resuming (checked above)
+    return last
+
+
+def _resume_step(last: Path, resume: bool, cfg: TrainConfig, grid: BevGrid, stores: Sequence[Path]) -> int:
+    """The step to start from: 0 without ``last``; its step when resuming a run of the same
+    configuration on the same stores (checked); an error when ``last`` exists without ``resume``."""
+    if not last.exists():
+        return 0
+    if not resume:
+        raise FileExistsError(f"{last} exists: pass --resume to continue it, or choose another --out")
+    step = _check_resumable(last, cfg, grid, stores)
+    if step < cfg.max_steps:
+        log.info("resuming %s at step %d", last, step)
+    return step
+
+
+def _trainer(cfg: TrainConfig, out_dir: Path, data: DbffDataModule, devices: int, num_nodes: int, accelerator: str,
+             callbacks: Sequence[Callback]) -> L.Trainer:
+    """The Lightning trainer: step-counted validation and checkpoints, DDP over more than one process."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+    from lightning.pytorch.strategies import DDPStrategy
+
     multi = devices * num_nodes > 1
-    trainer = L.Trainer(
+    return L.Trainer(
         accelerator=accelerator,
         devices=devices,
         num_nodes=num_nodes,
@@ -599,22 +630,10 @@ def train(
         callbacks=[StepCheckpoint(out_dir, cfg.ckpt_every_steps, cfg.max_steps), *callbacks],
         default_root_dir=str(out_dir),
     )
-    if trainer.is_global_zero:
-        write_config(cfg.sections(), out_dir / "config.yaml", extra={
-            "dbff_version": dbff.__version__, "precision": precision.describe(),
-            "data": [str(p) for p in stores], "grid": to_dict(grid),
-            "world_size": trainer.world_size, "per_device_batch": cfg.batch_size // trainer.world_size,
-            "model_config": to_dict(module.model.config), "parameter_count": module.model.parameter_count(),
-            "loss_describe": module.loss.describe(),
-        })
-    if cfg.batch_size % trainer.world_size:
-        raise InputError(f"config train.batch_size={cfg.batch_size} does not divide by the world size {trainer.world_size}")
-    log.info("training %s (%d parameters) on %d samples (%d for validation), %d steps of %d, world size %d",
-             cfg.model, module.model.parameter_count(), len(data.train_set),
-             len(data.val_set) if data.val_set is not None else 0, cfg.max_steps, cfg.batch_size, trainer.world_size)
-    if num_nodes > 1:
-        log.info("waiting for all %d nodes at %s:%s (this is node %s)", num_nodes, os.environ.get("MASTER_ADDR"),
-                 os.environ.get("MASTER_PORT", "default port"), os.environ.get("NODE_RANK", "from the cluster"))
+
+
+def _fit(trainer: L.Trainer, module: DbffModule, data: DbffDataModule, ckpt_path: Path | None) -> None:
+    """``trainer.fit``; an interruption (Ctrl+C) is raised as KeyboardInterrupt."""
     try:
         trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None)
     except SystemExit:
@@ -628,7 +647,6 @@ def train(
         raise
     if trainer.interrupted:
         raise KeyboardInterrupt
-    return last
 
 
 _CLUSTER_ENV = ("SLURM_JOB_ID", "TORCHELASTIC_RUN_ID", "LSB_JOBID", "OMPI_COMM_WORLD_SIZE", "KUBERNETES_SERVICE_HOST")
