@@ -257,64 +257,79 @@ def score_methods(methods: Sequence[Method], stores: Sequence[str | Path], cfg: 
 
             extractor = fid_extractor(cfg.fid_weights, seed=cfg.seed, resize_to=cfg.fid_resize)
         net, extractor_name = extractor.net.to(device), extractor.name
-
-    datasets: list[tuple[str, BevPairDataset, list[int], Any]] = []
-    any_truth = False
-    for s in stores:
-        store = DatasetStore.open(s)
-        with_truth = cfg.truth and store.with_truth
-        any_truth |= with_truth
-        crop = ("strip", cfg.strip_rows) if cfg.strip_rows else None
-        if crop is not None and cfg.strip_rows > store.grid.n_rows:
-            raise InputError(f"evaluate.strip_rows={cfg.strip_rows}: more than the {store.grid.n_rows} rows of {s}")
-        ds = BevPairDataset(s, crop=crop, with_truth=with_truth, seed=cfg.seed)
-        if len(ds) == 0:
-            raise InputError(f"{s}: no complete samples to evaluate")
-        datasets.append((str(s), ds, sample_indices(len(ds), cfg.max_samples), store.grid))
-
+    datasets = [_eval_dataset(s, cfg) for s in stores]
     targets = {"label": _Target("label", methods, net, cfg, device)}
-    if any_truth:
+    if any(ds.with_truth for ds in datasets):
         targets["truth"] = _Target("truth", methods, net, cfg, device)
-    total = sum(len(idx) for _, _, idx, _ in datasets)
     t0 = time.perf_counter()
     columns = (TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar, torch.inference_mode():
-        task = bar.add_task("evaluate", total=total)
-        for _path, ds, idx, grid in datasets:
-            dist_all = torch.from_numpy(grid.col_distance_m())
-            for i in idx:
-                pair = collate_pairs([ds[i]])
-                x = model_input(pair.input).to(device)
-                y, mask = model_target(pair.label)
-                col0 = int(pair.meta.col0[0])
-                dist = dist_all[col0:col0 + x.shape[-1]].to(device)
-                inp_rgb, inp_h = x[:, 4] > 0.5, x[:, 5] > 0.5
-                targets["label"].begin(y.to(device), Scored(mask[:, 0].bool().to(device), mask[:, 3].bool().to(device),
-                                                            inp_rgb, inp_h, dist))
-                with_truth = pair.truth is not None
-                if with_truth:
-                    ty, known = truth_target(pair)
-                    known = known.to(device)
-                    targets["truth"].begin(ty.to(device), Scored(known, known, inp_rgb, inp_h, dist))
-                for m in methods:
-                    pred = m.predict(x).float()
-                    if pred.shape != y.shape:
-                        raise InputError(f"evaluate: {m.name} returned {tuple(pred.shape)} for input {tuple(x.shape)}, "
-                                         f"expected {tuple(y.shape)}")
-                    targets["label"].add(m.name, pred)
-                    if with_truth:
-                        targets["truth"].add(m.name, pred)
+        task = bar.add_task("evaluate", total=sum(len(ds.indices) for ds in datasets))
+        for ds in datasets:
+            for i in ds.indices:
+                _score_pair(collate_pairs([ds.dataset[i]]), ds.distance_m, methods, targets, device)
                 bar.advance(task)
     window = f"lateral strips of {cfg.strip_rows} rows (all columns)" if cfg.strip_rows else "full maps"
     return EvalResult(
         tables={k: t.result(methods) for k, t in targets.items()},
         fid_extractor=extractor_name,
-        stores=[p for p, *_ in datasets],
-        samples_per_store={p: len(idx) for p, _, idx, _ in datasets},
+        stores=[ds.path for ds in datasets],
+        samples_per_store={ds.path: len(ds.indices) for ds in datasets},
         methods={m.name: m.source for m in methods},
         window=window,
         seconds=time.perf_counter() - t0,
     )
+
+
+@dataclass
+class _EvalDataset:
+    """One store as scored: its samples, which of them, and the forward distance of every column."""
+
+    path: str
+    dataset: BevPairDataset
+    indices: list[int]
+    distance_m: torch.Tensor
+    with_truth: bool
+
+
+def _eval_dataset(store_path: str | Path, cfg: EvalConfig) -> _EvalDataset:
+    """Open ``store_path`` for scoring (strips if ``cfg.strip_rows``; truth where asked and stored),
+    checked before any sample is scored."""
+    store = DatasetStore.open(store_path)
+    with_truth = cfg.truth and store.with_truth
+    crop = ("strip", cfg.strip_rows) if cfg.strip_rows else None
+    if crop is not None and cfg.strip_rows > store.grid.n_rows:
+        raise InputError(f"evaluate.strip_rows={cfg.strip_rows}: more than the {store.grid.n_rows} rows of {store_path}")
+    ds = BevPairDataset(store_path, crop=crop, with_truth=with_truth, seed=cfg.seed)
+    if len(ds) == 0:
+        raise InputError(f"{store_path}: no complete samples to evaluate")
+    return _EvalDataset(str(store_path), ds, sample_indices(len(ds), cfg.max_samples),
+                        torch.from_numpy(store.grid.col_distance_m()), with_truth)
+
+
+def _score_pair(pair: Any, distance_m: torch.Tensor, methods: Sequence[Method], targets: dict[str, _Target],
+                device: torch.device) -> None:
+    """Every method's prediction of one (batched) pair against the label, and the truth where there is one."""
+    x = model_input(pair.input).to(device)
+    y, mask = model_target(pair.label)
+    col0 = int(pair.meta.col0[0])
+    dist = distance_m[col0:col0 + x.shape[-1]].to(device)
+    inp_rgb, inp_h = x[:, 4] > 0.5, x[:, 5] > 0.5
+    targets["label"].begin(y.to(device), Scored(mask[:, 0].bool().to(device), mask[:, 3].bool().to(device),
+                                                inp_rgb, inp_h, dist))
+    with_truth = pair.truth is not None
+    if with_truth:
+        ty, known = truth_target(pair)
+        known = known.to(device)
+        targets["truth"].begin(ty.to(device), Scored(known, known, inp_rgb, inp_h, dist))
+    for m in methods:
+        pred = m.predict(x).float()
+        if pred.shape != y.shape:
+            raise InputError(f"evaluate: {m.name} returned {tuple(pred.shape)} for input {tuple(x.shape)}, "
+                             f"expected {tuple(y.shape)}")
+        targets["label"].add(m.name, pred)
+        if with_truth:
+            targets["truth"].add(m.name, pred)
 
 
 def checkpoint_methods(ckpts: Sequence[str | Path], device: str = "cpu", grids: Sequence[dict] = (),
