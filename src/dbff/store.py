@@ -348,41 +348,11 @@ class DatasetStore:
 
         path = store_path(path)
         where = _where(path)
-        if where.exists():
-            if where.is_file():
-                raise InputError(f"{path}: exists and is a file, not a dataset store")
-            if not where.is_empty():
-                if not where.has("zarr.json"):
-                    raise InputError(f"{path}: exists and is not a zarr store; refusing to replace it")
-                if not (overwrite or _is_unfinished(path)):
-                    raise InputError(f"{path}: already exists; pass overwrite=True (--overwrite) to replace it")
-            where.remove()
+        _clear_for_create(path, where, overwrite)
         n = len(plan)
         H, W = grid.shape
-        rows = min(store_cfg.rows_per_chunk, H)
         root = zarr.open_group(str(path), mode="w", zarr_format=3)
-        # Chunks equal to the fill value are written too: a missing chunk file then always means a
-        # damaged store (see the module docstring); they compress to a few bytes.
-        cfg = {"write_empty_chunks": True}
-        # Flat chunk names ("c.12.0.0") rather than nested folders: one folder per array instead of
-        # one per sample and row block; creating and deleting them dominated small writes.
-        keys = {"name": "default", "separator": "."}
-        sections = {"input": MAP_LAYERS, "label": MAP_LAYERS}
-        if with_truth:
-            sections["truth"] = TRUTH_LAYERS
-        for section, layers in sections.items():
-            g = root.require_group(section)
-            for name, (dtype, ch) in layers.items():
-                shape = (n, ch, H, W) if ch else (n, H, W)
-                chunks = (1, ch, rows, W) if ch else (1, rows, W)
-                g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, chunk_key_encoding=keys,
-                               compressors=_codecs(store_cfg, dtype), fill_value=0, config=cfg)
-        meta = root.require_group("meta")
-        for name, (dtype, tail, fill) in META.items():
-            meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail, chunk_key_encoding=keys,
-                              compressors=None, fill_value=fill, config=cfg)
-        root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=keys,
-                          compressors=None, fill_value=False, config=cfg)
+        _create_arrays(root, n, grid, store_cfg, with_truth)
         attrs = {
             "format_version": FORMAT_VERSION,
             "dbff_version": dbff.__version__,
@@ -650,3 +620,46 @@ def _is_unfinished(path: Path | str) -> bool:
         return False
     return attrs.get("format_version") == FORMAT_VERSION and not attrs.get("initialized")
 
+
+def _clear_for_create(path: str, where: Any, overwrite: bool) -> None:
+    """Make room for a new store at ``path``: an empty or unfinished store goes, a finished one only
+    with ``overwrite``; a file or a folder that is not a zarr store is refused."""
+    if not where.exists():
+        return
+    if where.is_file():
+        raise InputError(f"{path}: exists and is a file, not a dataset store")
+    if not where.is_empty():
+        if not where.has("zarr.json"):
+            raise InputError(f"{path}: exists and is not a zarr store; refusing to replace it")
+        if not (overwrite or _is_unfinished(path)):
+            raise InputError(f"{path}: already exists; pass overwrite=True (--overwrite) to replace it")
+    where.remove()
+
+
+def _create_arrays(root: Any, n: int, grid: BevGrid, store_cfg: StoreConfig, with_truth: bool) -> None:
+    """Every array of a store of ``n`` samples: the map layers (one chunk per sample and row block),
+    the metadata and the ``complete`` flags (one chunk per sample)."""
+    H, W = grid.shape
+    rows = min(store_cfg.rows_per_chunk, H)
+    # Chunks equal to the fill value are written too: a missing chunk file then always means a
+    # damaged store (see the module docstring); they compress to a few bytes.
+    cfg = {"write_empty_chunks": True}
+    # Flat chunk names ("c.12.0.0") rather than nested folders: one folder per array instead of
+    # one per sample and row block; creating and deleting them dominated small writes.
+    keys = {"name": "default", "separator": "."}
+    sections = {"input": MAP_LAYERS, "label": MAP_LAYERS}
+    if with_truth:
+        sections["truth"] = TRUTH_LAYERS
+    for section, layers in sections.items():
+        g = root.require_group(section)
+        for name, (dtype, ch) in layers.items():
+            shape = (n, ch, H, W) if ch else (n, H, W)
+            chunks = (1, ch, rows, W) if ch else (1, rows, W)
+            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, chunk_key_encoding=keys,
+                           compressors=_codecs(store_cfg, dtype), fill_value=0, config=cfg)
+    meta = root.require_group("meta")
+    for name, (dtype, tail, fill) in META.items():
+        meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail, chunk_key_encoding=keys,
+                          compressors=None, fill_value=fill, config=cfg)
+    root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=keys,
+                      compressors=None, fill_value=False, config=cfg)
