@@ -286,6 +286,35 @@ def _cut(layers, band: slice):
     return BevLayers(layers.rgb[:, band], layers.height_m[band], layers.mask_stereo[band], layers.mask_lidar[band])
 
 
+def _cell_splits(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], cfg: CostmapConfig,
+                 margin_s: float) -> tuple[np.ndarray, ...]:
+    """Boolean masks over the gathered cells: training and held out (:func:`_split`), and the
+    training cells' fit and selection parts (:func:`_select_split`); without a selection slice
+    when it would leave almost nothing to fit."""
+    train, held = _split(t_abs, run_key, run_names, cfg, margin_s=margin_s)
+    fit, select = _select_split(t_abs, run_key, train, cfg.select_fraction, margin_s=margin_s)
+    if select.any() and fit.sum() < cfg.batch_cells // 4:
+        # A short single drive: the slice and its margins would leave almost nothing to fit.
+        log.warning("costmap: only %d cells would remain to fit after carving a selection slice; "
+                    "training without one (the last step is kept)", int(fit.sum()))
+        fit, select = train.copy(), np.zeros(train.shape, bool)
+    if fit.sum() < cfg.batch_cells // 4:
+        raise InputError(f"costmap: only {int(fit.sum())} training cells to fit on; label more samples or lower "
+                         "costmap.val_fraction / costmap.select_fraction")
+    return train, held, fit, select
+
+
+def _save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` through a temporary file in the same folder, renamed into place."""
+    fd, tmp = atomic_temp(path, suffix=".pt")
+    try:
+        with open(fd, "wb") as f:
+            torch.save(obj, f)
+        Path(tmp).replace(path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
 def _split(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], cfg: CostmapConfig,
            margin_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Boolean ``(train, held_out)`` over the gathered cells (see :class:`CostmapConfig`)."""
@@ -466,17 +495,7 @@ def train_costmap(
     encoder = FrozenEncoder(loaded.model, cfg.rows, bf16=precision.bf16)
     cells, run_names, info = _gather_cells(encoder, stores, cfg, dev, progress)
     X, V, Y, T, R = cells.cat()
-    window_s = float(info["recipe"]["window_s"])
-    train, held = _split(T, R, run_names, cfg, margin_s=window_s)
-    fit, select = _select_split(T, R, train, cfg.select_fraction, margin_s=window_s)
-    if select.any() and fit.sum() < cfg.batch_cells // 4:
-        # A short single drive: the slice and its margins would leave almost nothing to fit.
-        log.warning("costmap: only %d cells would remain to fit after carving a selection slice; "
-                    "training without one (the last step is kept)", int(fit.sum()))
-        fit, select = train.copy(), np.zeros(train.shape, bool)
-    if fit.sum() < cfg.batch_cells // 4:
-        raise InputError(f"costmap: only {int(fit.sum())} training cells to fit on; label more samples or lower "
-                         "costmap.val_fraction / costmap.select_fraction")
+    train, held, fit, select = _cell_splits(T, R, run_names, cfg, margin_s=float(info["recipe"]["window_s"]))
     t_feat = time.perf_counter() - t_start
 
     mlp, fl, t_train = fit_cost_mlp(X, V, Y, fit, select, cfg, dev)
@@ -498,21 +517,14 @@ def train_costmap(
             summary[f"{name}_mae_mlp"] = _mae(pred, Y[m])
             # The constant predictor gets every training cell's mean (fit and select).
             summary[f"{name}_mae_constant_mean"] = _mae(np.full(Y[m].shape, mean_cost), Y[m])
-    ckpt = {
+    path = out / COSTMAP_FILE
+    _save_atomic({
         "format": "dbff-costmap", "version": CHECKPOINT_VERSION,
         "mlp": {"state_dict": mlp.state_dict(), "in_channels": encoder.channels, "hidden": cfg.hidden},
         "encoder": {"name": loaded.name, "config": loaded.model.config, "state_dict": loaded.model.state_dict(),
                     "rows": cfg.rows, "source": loaded.source, "grid": loaded.grid},
         "cost_recipe": info["recipe"], "cost_stats": info["stats"], "config": to_dict(cfg), "summary": summary,
-    }
-    path = out / COSTMAP_FILE
-    fd, tmp = atomic_temp(path, suffix=".pt")
-    try:
-        with open(fd, "wb") as f:
-            torch.save(ckpt, f)
-        Path(tmp).replace(path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    }, path)
     write_config({"costmap": {**to_dict(cfg), "precision": precision.value}}, out / "config.yaml", extra={
         "precision": precision.describe(),
         "command": "dbff costmap train", "encoder": loaded.source, "stores": [str(p) for p in stores],

@@ -12,13 +12,17 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from dbff.config import atomic_temp, atomic_write_text, write_config
-from dbff.data import BevLayers
+from dbff.data import BevLayers, BevPairDataset
 from dbff.errors import InputError
+
+if TYPE_CHECKING:
+    from dbff.store import DatasetStore
 
 log = logging.getLogger(__name__)
 
@@ -119,10 +123,7 @@ def predict_store(
     are replaced (``out`` holds one prediction, the one its ``config.yaml`` names)."""
     from rich.progress import track
 
-    from dbff import figures
     from dbff.checkpoints import grid_mismatch
-    from dbff.data import BevPairDataset
-    from dbff.show import read_sample
     from dbff.store import DatasetStore
 
     if max_samples is not None and max_samples < 1:
@@ -143,24 +144,7 @@ def predict_store(
     (out / "maps").mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for k in track(order, description=f"predict {completer.name}", disable=not progress):
-        slot = int(ds.slots[k])
-        path = out / "maps" / f"{slot:06d}.npz"
-        if path.exists() and k >= panels:
-            written.append(path)
-            continue
-        pair = ds[k]
-        pred = completer(pair.input).numpy()
-        if not path.exists():
-            _save_npz(path, pred)
-        written.append(path)
-        if k < panels:
-            maps = read_sample(store, slot)
-            maps = {"input": maps["input"], "prediction": {"rgb_u8": pred["rgb_u8"], "height_m": pred["height_m"]},
-                    "label": maps["label"]}
-            written.append(figures.save_panels(
-                maps, store.grid, out / f"panels_{slot}.png", title=f"{completer.name} on {Path(store_path).name}, sample {slot}",
-                columns=("input", "prediction", "label"),
-            ))
+        written += _predict_one(completer, ds, k, store, Path(store_path).name, out, with_panel=k < panels)
     for stale in [*(out / "maps").glob("*.npz"), *out.glob("panels_*.png")]:
         if stale not in written:  # from an earlier call with other samples or panels
             stale.unlink()
@@ -173,6 +157,30 @@ def predict_store(
     atomic_write_text(out / "index.json", json.dumps(
         {"maps": [str(p.relative_to(out)) for p in written if p.suffix == ".npz"], "source": source}, indent=1))
     return written
+
+
+def _predict_one(completer: Completer, ds: BevPairDataset, k: int, store: DatasetStore, store_name: str, out: Path,
+                 with_panel: bool) -> list[Path]:
+    """Sample ``k``'s completed maps (``maps/<slot>.npz``, kept if already there) and, with
+    ``with_panel``, its input / prediction / label panels; returns the files it stands for."""
+    from dbff import figures
+    from dbff.show import read_sample
+
+    slot = int(ds.slots[k])
+    path = out / "maps" / f"{slot:06d}.npz"
+    if path.exists() and not with_panel:
+        return [path]
+    pred = completer(ds[k].input).numpy()
+    if not path.exists():
+        _save_npz(path, pred)
+    if not with_panel:
+        return [path]
+    maps = read_sample(store, slot)
+    maps = {"input": maps["input"], "prediction": {"rgb_u8": pred["rgb_u8"], "height_m": pred["height_m"]},
+            "label": maps["label"]}
+    panel = figures.save_panels(maps, store.grid, out / f"panels_{slot}.png",
+                                title=f"{completer.name} on {store_name}, sample {slot}", columns=("input", "prediction", "label"))
+    return [path, panel]
 
 
 def _clear_other_prediction(out: Path, source: dict) -> None:
