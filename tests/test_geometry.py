@@ -54,3 +54,25 @@ def test_arc_length_and_speed():
     tr = traj()
     np.testing.assert_allclose(tr.arc_length(), [0.0, 1.0, 3.0])
     assert tr.speed(np.array([1.0]))[0] == pytest.approx(np.linalg.norm([0.5, 1.0]))
+
+
+def test_time_at_arc_against_a_segment_scan():
+    """The earliest time the distance reaches s: found by walking the segments one by one (stops
+    included: a flat segment is passed at its end), t[0] before the start, NaN past the end."""
+    from dbff.geometry import time_at_arc
+
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.05, 0.2, 40))
+    steps = rng.uniform(0, 1, 39) * (rng.uniform(0, 1, 39) > 0.2)  # some stops
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    s = np.concatenate([rng.uniform(-1, arc[-1] + 1, 200), arc[[0, 5, 17, -1]]])
+
+    def slow(q: float) -> float:
+        if q <= arc[0]:
+            return t[0]
+        for k in range(1, len(arc)):
+            if arc[k] >= q:
+                return t[k - 1] + (q - arc[k - 1]) / (arc[k] - arc[k - 1]) * (t[k] - t[k - 1])
+        return np.nan
+
+    np.testing.assert_allclose(time_at_arc(t, arc, s), [slow(q) for q in s], rtol=0, atol=1e-12)

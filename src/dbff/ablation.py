@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from dbff.errors import InputError
+from dbff.markdown import md_table
 
 if TYPE_CHECKING:
     from dbff.settings import EvalConfig
@@ -123,7 +124,8 @@ def _zero_distal_skips(proximal_px: int):
 def ablation_methods(ckpt: str | Path, device: str = "cpu", precision: str = "auto") -> tuple[list, str]:
     """``Method`` rows for ``ckpt``: the intact model, then one per applicable ablation; and the
     model's name."""
-    from dbff.evaluate import DISPLAY_NAMES, Method, checkpoint_methods
+    from dbff.evaluate import Method, checkpoint_methods
+    from dbff.models import DISPLAY_NAMES
 
     (intact,) = checkpoint_methods([ckpt], device, precision=precision)
     model = intact.predict.model if hasattr(intact.predict, "model") else intact.predict
@@ -195,11 +197,9 @@ def render_markdown(data: dict[str, Any]) -> str:
         first = next(iter(table["mae"].values()))
         groups = [g for g in first["rgb"] if g not in ("input_observed", "input_unobserved")]
         header = ["row", *[f"RGB {g}" for g in groups], *[f"height {g}" for g in groups]]
-        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for name, r in table["mae"].items():
-            cells = [_fmt(r["rgb"].get(g)) for g in groups] + [_fmt(r["height"].get(g)) for g in groups]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        parts += ["", f"## Against the {target} ({table['samples']} samples)", "", *lines]
+        rows = [[name, *[_fmt(r["rgb"].get(g)) for g in groups], *[_fmt(r["height"].get(g)) for g in groups]]
+                for name, r in table["mae"].items()]
+        parts += ["", f"## Against the {target} ({table['samples']} samples)", "", md_table(header, rows)]
         cols = sorted({c for v in table["vs_intact"].values() for c in v}, key=_column_order)
         if cols:
             lines = ["| ablation - intact | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]

@@ -68,8 +68,6 @@ log = logging.getLogger(__name__)
 
 ROWS: tuple[str, ...] = ("input", "label", "reconstruction")
 """The three kinds of map whose features are clustered, in the figure's order."""
-OUTSIDE_CLS = 255
-"""Truth class of cells outside the simulated corridor (see :mod:`dbff.sources.sim.reader`)."""
 RANDOM = "random-init"
 """Name of the randomly initialised encoders' row (each seed's method is ``random-init/<seed>``)."""
 ASSIGN_CHUNK = 1 << 18
@@ -453,6 +451,8 @@ def _scored_cells(assigned: _Assigned, result: ClusterResult,
                   ) -> tuple[dict[str, dict[str, torch.Tensor]] | None, torch.Tensor | None]:
     """Where the ARI is scored (``observed``: cells of known class the row observed; ``known``: all
     cells of known class) and the true classes, flattened over samples; (None, None) without truth."""
+    from dbff.sources.sim.reader import OUTSIDE_CLS
+
     if not all(t is not None for t in assigned.truth):
         return None, None
     cls = torch.cat([t.reshape(-1) for t in assigned.truth])

@@ -57,6 +57,8 @@ from torch import nn
 from dbff.config import atomic_temp, atomic_write_text, to_dict, write_config
 from dbff.costs import SPEED_BINS_MPS, labelled_slots, read_costs, require_costs, speed_bin, speed_bin_names
 from dbff.errors import InputError
+from dbff.markdown import md_table
+from dbff.models import DISPLAY_NAMES
 from dbff.settings import CostmapConfig  # noqa: F401  (the costmap config section)
 from dbff.tensors import HEIGHT_SCALE_M, model_input
 
@@ -69,7 +71,6 @@ SPEED_FEATURES = 1 + 2 * N_FOURIER
 COSTMAP_FILE = "costmap.pt"
 CHECKPOINT_VERSION = 2
 """2: the MLP carries its feature standardisation (version 1 had none: identity)."""
-DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
 RAW_ROW = "Raw (input)"
 LABEL_ROW = "Label (future fusion)"
 PAPER_TABLE2 = {
@@ -202,12 +203,6 @@ def observed(layers) -> torch.Tensor:
     return layers.mask_stereo.bool() & layers.mask_lidar.bool()
 
 
-def _spread(slots: np.ndarray, k: int | None) -> np.ndarray:
-    if k is None or len(slots) <= k:
-        return slots
-    return slots[np.unique(np.round(np.linspace(0, len(slots) - 1, k)).astype(int))]
-
-
 @dataclass
 class _Cells:
     """Sparse labelled cells gathered for the MLP."""
@@ -230,7 +225,7 @@ def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapCo
     """Label-map features at (up to ``cells_per_sample``) labelled, label-observed cells of each sample."""
     from rich.progress import track
 
-    from dbff.data import BevPairDataset
+    from dbff.data import BevPairDataset, spread_evenly
     from dbff.store import DatasetStore
 
     cells = _Cells()
@@ -245,7 +240,7 @@ def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapCo
         if _norm(attrs["stats"]) != _norm(recipes[0]["stats"]) or attrs["recipe"] != recipes[0]["recipe"]:
             raise InputError(f"{path}: its cost labels use another recipe or statistics than {stores[0]}; "
                              f"label it with `dbff costmap label {path} --stats-from {stores[0]}`")
-        slots = _spread(labelled_slots(store), cfg.max_samples)
+        slots = spread_evenly(labelled_slots(store), cfg.max_samples)
         ds = BevPairDataset(path, indices=slots)
         meta = store.read_meta()
         for k in track(range(len(ds)), description=f"costmap features {Path(path).name}", disable=not progress):
@@ -663,7 +658,7 @@ def evaluate_costmap(
     encoder and the generators (resolved for ``device``)."""
     from rich.progress import track
 
-    from dbff.data import BevPairDataset
+    from dbff.data import BevPairDataset, spread_evenly
     from dbff.hardware import resolve_precision
     from dbff.store import DatasetStore
 
@@ -681,7 +676,7 @@ def evaluate_costmap(
     for path in [Path(p) for p in stores]:
         store = DatasetStore.open(path)
         slots, has_costs = _eval_slots(path, store, cm, costmap_ckpt)
-        ds = BevPairDataset(path, indices=_spread(slots, max_samples), with_truth=store.with_truth)
+        ds = BevPairDataset(path, indices=spread_evenly(slots, max_samples), with_truth=store.with_truth)
         for k in track(range(len(ds)), description=f"costmap eval {path.name}", disable=not progress):
             slot = int(ds.slots[k])
             n_samples += _score_sample(ctx, ds[k], store if has_costs else None, slot, (str(path), slot), acc)
@@ -827,12 +822,6 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def _md(header: Sequence[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 def _cells(entry: dict[str, Any], bins: Sequence[str]) -> list[str]:
     return [f"{_fmt(entry[b]['mae'])} ({entry[b]['samples']})" if entry[b]["mae"] is not None else "–" for b in bins]
 
@@ -849,13 +838,13 @@ def render_markdown(result: CostmapResult) -> str:
         "(RGB and height); MAE pooled over cells, (n) = samples per stratum of the sample's speed (m/s). "
         "Dense evaluation labels: the MLP on the label map's features at the sample's speed.",
         "",
-        _md(["input features", *[f"{b} m/s" for b in bins], *[f"paper {b}" for b in bins]],
+        md_table(["input features", *[f"{b} m/s" for b in bins], *[f"paper {b}" for b in bins]],
             [[r, *_cells(e, bins), *[_fmt(v) for v in PAPER_TABLE2.get(r, (None,) * 3)]] for r, e in result.table2.items()]),
     ]
     if result.vs_truth:
         parts += ["", "## Against the true terrain (simulated runs)", "",
                   "The same MLP on the true terrain maps at the sample's speed, where the truth is known and the label observed.", "",
-                  _md(["features", *[f"{b} m/s" for b in bins], "all"],
+                  md_table(["features", *[f"{b} m/s" for b in bins], "all"],
                       [[r, *_cells(e, bins), _fmt(e["all"]["mae"])] for r, e in result.vs_truth.items()])]
     if result.sparse:
         ts = info["train_summary"]
@@ -863,7 +852,7 @@ def render_markdown(result: CostmapResult) -> str:
                   "Each row's MLP cost at the labelled cells (at the speed each was driven over) vs the IMU cost; "
                   f"constant mean = the training labels' mean ({ts['train_mean_cost']:.4f}). Strata by driven speed; "
                   "(n) = samples.", "",
-                  _md(["features", *[f"{b} m/s" for b in bins], "all (cells)"],
+                  md_table(["features", *[f"{b} m/s" for b in bins], "all (cells)"],
                       [[r, *_cells(e, bins), f"{_fmt(e['all']['mae'])} ({e['all']['cells']})"] for r, e in result.sparse.items()])]
     ts = info["train_summary"]
     if ts.get("held_out_mae_mlp") is not None:

@@ -68,7 +68,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from dbff.errors import InputError
-from dbff.geometry import EgoFrame, yaw_of
+from dbff.geometry import EgoFrame, time_at_arc, yaw_of
 from dbff.grid import BevGrid
 
 if TYPE_CHECKING:
@@ -403,14 +403,6 @@ def footprint_hits(grid: BevGrid, centre_xy: np.ndarray, yaw: np.ndarray, length
     return np.concatenate(idx_out), np.concatenate(cell_out)
 
 
-def _time_at_arc(t: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """First time (s) at which the cumulative distance ``arc`` reaches each ``s`` (m)."""
-    i = np.clip(np.searchsorted(arc, s, side="left"), 1, len(arc) - 1)
-    seg = arc[i] - arc[i - 1]
-    frac = np.where(seg > 0, (s - arc[i - 1]) / np.where(seg > 0, seg, 1.0), 1.0)
-    return t[i - 1] + np.clip(frac, 0.0, 1.0) * (t[i] - t[i - 1])
-
-
 @dataclass
 class SampleCosts:
     """One sample's cost layers, ``(H, W)`` float32 each, NaN where not driven over."""
@@ -438,7 +430,7 @@ def sample_costs(run: Run, series: CostSeries, cost: np.ndarray, grid: BevGrid, 
     if s1 <= s0:
         return out
     s_q = s0 + np.arange(0.0, s1 - s0, float(grid.res_m))
-    tau = np.maximum(_time_at_arc(poses.t, arc, s_q), t)
+    tau = np.maximum(np.nan_to_num(time_at_arc(poses.t, arc, s_q), nan=poses.t[-1]), t)  # past the end: the last pose
     # Cost and speed at each stamp (linear between grid times; invalid if either neighbour is).
     c_tau = np.interp(tau, series.t, np.nan_to_num(cost, nan=-1.0))
     j = np.clip(np.searchsorted(series.t, tau), 1, len(series.t) - 1)

@@ -81,6 +81,14 @@ class BevPair:
     truth: TruthLayers | None = None
 
 
+def spread_evenly(items: Sequence, k: int | None) -> list:
+    """At most ``k`` of ``items``, evenly spread, first and last included (all when ``k`` is None)."""
+    if k is None or len(items) <= k:
+        return list(items)
+    idx = np.unique(np.round(np.linspace(0, len(items) - 1, k)).astype(int))
+    return [items[i] for i in idx]
+
+
 def collate_pairs(items: Sequence[BevPair]) -> BevPair:
     """Stack :class:`BevPair` items into one batched :class:`BevPair` (for ``DataLoader``)."""
 

@@ -29,8 +29,9 @@ import numpy as np
 import torch
 
 from dbff.config import atomic_write_text, to_dict, write_config
-from dbff.data import BevPair, BevPairDataset, collate_pairs
+from dbff.data import BevPair, BevPairDataset, collate_pairs, spread_evenly
 from dbff.errors import InputError
+from dbff.markdown import md_table
 from dbff.metrics import (
     FILL,
     MODALITIES,
@@ -46,6 +47,7 @@ from dbff.metrics import (
     update_mae,
     update_ssim,
 )
+from dbff.models import DISPLAY_NAMES
 from dbff.settings import EvalConfig  # noqa: F401  (the evaluate config section)
 from dbff.store import DatasetStore
 from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, model_input, model_target
@@ -61,8 +63,6 @@ Predictor = Callable[[torch.Tensor], torch.Tensor]
 
 INPUT_ROW = "Baseline (input)"
 FILL_ROW = "Baseline (NN fill)"
-DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
-"""Row names of the registered models, as the paper writes them."""
 
 
 @dataclass
@@ -170,7 +170,7 @@ class _Target:
             return
         for mod in MODALITIES:
             tiles = self.spec.select(scored.target(mod))
-            self.tiles[mod] = _spread(tiles, self.cfg.fid_max_tiles_per_map)
+            self.tiles[mod] = spread_evenly(tiles, self.cfg.fid_max_tiles_per_map)
             self.fid[mod].update_real(cut_tiles(image01(target, mod), scored.target(mod), self.tiles[mod]))
 
     def add(self, name: str, pred: torch.Tensor) -> None:
@@ -209,19 +209,9 @@ class _Target:
         return table
 
 
-def _spread(items: list, k: int | None) -> list:
-    """At most ``k`` of ``items``, evenly spread (all when ``k`` is None)."""
-    if k is None or len(items) <= k:
-        return items
-    idx = np.unique(np.round(np.linspace(0, len(items) - 1, k)).astype(int))
-    return [items[i] for i in idx]
-
-
 def sample_indices(n: int, max_samples: int | None) -> list[int]:
     """Dataset positions used: all, or ``max_samples`` evenly spread over ``n`` (first and last included)."""
-    if max_samples is None or n <= max_samples:
-        return list(range(n))
-    return np.unique(np.round(np.linspace(0, n - 1, max_samples)).astype(int)).tolist()
+    return spread_evenly(range(n), max_samples)
 
 
 def truth_target(pair: BevPair) -> tuple[torch.Tensor, torch.Tensor]:
@@ -439,7 +429,7 @@ def headline(data: dict[str, Any], target: str = "label") -> str:
     wins = sum(1 for name in models for key, _ in HEADLINE if (iv := intervals[name].get(key)) is not None and iv.high < 0)
     total = sum(1 for name in models for key, _ in HEADLINE if intervals[name].get(key) is not None)
     lines.append(f"- Against the NN fill: {wins} of {total} model x MAE comparisons are won with the interval excluding 0.")
-    return "\n".join([*lines, "", _md_table(header, rows)])
+    return "\n".join([*lines, "", md_table(header, rows)])
 
 
 def plot_mae_by_range(data: dict[str, Any], path: Path, target: str = "label") -> Path | None:
@@ -622,12 +612,6 @@ def paired_rows(table: TableRows, reference: str) -> tuple[list[str], list[list[
     return header, rows
 
 
-def _md_table(header: Sequence[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 _TARGET_TITLE = {"label": "against the future-fusion label", "truth": "against the true terrain (simulated runs)"}
 
 
@@ -654,15 +638,15 @@ def render_markdown(result: EvalResult) -> str:
         tiles = ", ".join(f"{v} {k}" for k, v in table.tiles.items()) or "none"
         note = fid_note(table)
         parts += ["", f"## Scored {_TARGET_TITLE[key]} ({table.samples} samples; FID / KID tiles: {tiles})", "",
-                  _md_table(MAIN_COLUMNS, main_rows(table)), *(["", note] if note else []), "",
+                  md_table(MAIN_COLUMNS, main_rows(table)), *(["", note] if note else []), "",
                   "MAE splits (RGB in [0, 1] units, height in m):", "",
-                  _md_table(split_columns(table), split_rows(table))]
+                  md_table(split_columns(table), split_rows(table))]
         if FILL_ROW in table.rows and len(table.rows) > 1 and table.samples >= 2:
             header, rows = paired_rows(table, FILL_ROW)
             parts += ["", f"Each method against the NN fill, paired over the {table.samples} samples: the "
                           "difference of the pooled means and its 95 % bootstrap interval (2000 draws; one "
                           "training seed per checkpoint). **(better)** / (worse): the interval excludes 0.", "",
-                      _md_table(header, rows)]
+                      md_table(header, rows)]
     return "\n".join(parts) + "\n"
 
 

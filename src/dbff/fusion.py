@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from dbff.errors import InputError
-from dbff.geometry import EgoFrame, Trajectory
+from dbff.geometry import EgoFrame, Trajectory, time_at_arc
 from dbff.grid import BevGrid
 from dbff.sources.base import Run, SensorStream
 
@@ -211,22 +211,6 @@ def _arc_length_at(traj: Trajectory, times: np.ndarray) -> np.ndarray:
     return np.interp(times, traj.t, traj.arc_length())
 
 
-def _time_at_arc(traj: Trajectory, s_m: np.ndarray) -> np.ndarray:
-    """Earliest time (s) at which the trajectory's arc length reaches ``s_m``; NaN past its end."""
-    s = traj.arc_length()
-    s_m = np.asarray(s_m, dtype=np.float64)
-    i = np.searchsorted(s, s_m, side="left")
-    out = np.full(s_m.shape, np.nan)
-    ok = i < len(s)
-    i0 = np.clip(i - 1, 0, len(s) - 1)
-    i1 = np.clip(i, 0, len(s) - 1)
-    seg = s[i1] - s[i0]
-    frac = np.where(seg > 0, (s_m - s[i0]) / np.where(seg > 0, seg, 1.0), 1.0)
-    t = traj.t[i0] + frac * (traj.t[i1] - traj.t[i0])
-    out[ok] = np.where(i[ok] == 0, traj.t[0], t[ok])
-    return out
-
-
 @dataclass
 class Plan:
     """The sample axis of a store, and how many candidate poses were left out and why."""
@@ -257,7 +241,7 @@ def _plan_one(run: Run, run_index: int, cfg: FusionConfig, slot0: int) -> Plan:
     t = clock[candidates]
     has_past = (t - cfg.past_s >= traj.t[0] - 1e-9) if cfg.require_full_past else np.ones(t.shape, bool)
     # max(): with future_m = 0 a vehicle standing still would otherwise map to the stop's start.
-    t_end = np.maximum(_time_at_arc(traj, s_clock[candidates] + cfg.future_m), t)
+    t_end = np.maximum(time_at_arc(traj.t, traj.arc_length(), s_clock[candidates] + cfg.future_m), t)  # NaN: no future
     has_future = np.isfinite(t_end) & (t_end - t <= cfg.future_s_max)
     ok = has_past & has_future
     samples = [

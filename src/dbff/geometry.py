@@ -208,3 +208,20 @@ class Trajectory:
         if times is None:
             return s
         return np.interp(np.asarray(times, dtype=np.float64), self.t, s)
+
+
+def time_at_arc(t: np.ndarray, arc: np.ndarray, s_m: np.ndarray) -> np.ndarray:
+    """Earliest time (s) at which the cumulative distance ``arc`` (m, non-decreasing, sampled at
+    times ``t``) reaches each ``s_m``, interpolated linearly within a segment; ``t[0]`` at or
+    before the start and NaN past the end."""
+    s_m = np.asarray(s_m, dtype=np.float64)
+    i = np.searchsorted(arc, s_m, side="left")
+    out = np.full(s_m.shape, np.nan)
+    ok = i < len(arc)
+    i0 = np.clip(i - 1, 0, len(arc) - 1)
+    i1 = np.clip(i, 0, len(arc) - 1)
+    seg = arc[i1] - arc[i0]
+    frac = np.where(seg > 0, (s_m - arc[i0]) / np.where(seg > 0, seg, 1.0), 1.0)
+    at = t[i0] + frac * (t[i1] - t[i0])
+    out[ok] = np.where(i[ok] == 0, t[0], at[ok])
+    return out

@@ -19,6 +19,9 @@ from dbff.models.bayes import BayesUNetE2, proximal_px_for
 from dbff.models.blocks import N_STAGES, STRIDE, BevModel
 from dbff.models.unet import UNet, UNetE2
 
+DISPLAY_NAMES = {"unet": "UNet", "unet-e2": "UNet/e2", "bayes-unet-e2": "Bayes-UNet/e2"}
+"""The paper's names of the registered generators (table rows, figure titles)."""
+
 _REGISTRY: dict[str, Callable[..., BevModel]] = {
     UNet.name: UNet,
     UNetE2.name: UNetE2,
