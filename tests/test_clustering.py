@@ -18,7 +18,7 @@ from dbff.clustering import (
     RANDOM,
     ROWS,
     ClusterConfig,
-    Method,
+    FeatureSource,
     Sample,
     _cut_pair,
     adjusted_rand_index,
@@ -181,7 +181,7 @@ def _two_class_sample(slot: int, H: int = 32, W: int = 64, hole: bool = True) ->
 
 def test_pipeline_noisy_share_and_ari_on_a_known_case():
     samples = [_two_class_sample(0), _two_class_sample(1)]
-    raw = Method("raw-channels", lambda x: [x], 1)
+    raw = FeatureSource("raw-channels", lambda x: [x], 1)
     # Four kinds of cell over the three rows: class 0, class 1, input holes (masks 0) and the
     # reconstruction's copy of the holes (zeros with masks 1): k = 4 gives one cluster each.
     cfg = ClusterConfig(k=4, fit_cells=4000, n_init=4, kmeans_seeds=1)
@@ -221,7 +221,7 @@ def test_pipeline_noisy_share_and_ari_on_a_known_case():
 
 def test_ari_is_the_mean_over_kmeans_seeds_and_random_encoders():
     samples = [_two_class_sample(0)]
-    noise = [Method(f"{RANDOM}/{s}", lambda x, s=s: [x + torch.randn(x.shape, generator=torch.Generator().manual_seed(s))],
+    noise = [FeatureSource(f"{RANDOM}/{s}", lambda x, s=s: [x + torch.randn(x.shape, generator=torch.Generator().manual_seed(s))],
                     1) for s in range(3)]
     res = cluster_samples(PoolEncoder(), samples, ClusterConfig(k=3, fit_cells=1000, n_init=1, kmeans_seeds=2),
                           baselines=noise)

@@ -218,7 +218,7 @@ FeatureFn = Callable[[torch.Tensor], list[torch.Tensor]]
 
 
 @dataclass
-class Method:
+class FeatureSource:
     """Something whose features are clustered: the trained encoder, a random one, raw channels."""
 
     name: str
@@ -312,7 +312,7 @@ def cluster_samples(
     model: torch.nn.Module,
     samples: Sequence[Sample],
     cfg: ClusterConfig,
-    baselines: Sequence[Method] = (),
+    baselines: Sequence[FeatureSource] = (),
     progress: bool = False,
 ) -> ClusterResult:
     """Fit and assign the per-stage k-means of ``model``'s encoder (and stage 1 of each baseline)
@@ -322,7 +322,7 @@ def cluster_samples(
     if len(samples) == 0:
         raise InputError("cluster: no samples to cluster")
     # fp32 features even under bf16 autocast (k-means runs on them in fp32).
-    methods = [Method("trained", lambda x: [f.float() for f in model.encode(x)], len(model.stage_channels)), *baselines]
+    methods = [FeatureSource("trained", lambda x: [f.float() for f in model.encode(x)], len(model.stage_channels)), *baselines]
     rows = _Rows(model)
     fitted = _fit_pass(samples, methods, rows, cfg, progress)
     k_models, stage1_more, fit_s = _fit_kmeans_models(fitted, methods, cfg)
@@ -363,7 +363,7 @@ class _Fitted:
     """(sample, row, method) -> features kept for pass 2 while they fit in ``cfg.cache_mb``."""
 
 
-def _fit_pass(samples: Sequence[Sample], methods: list[Method], rows: _Rows, cfg: ClusterConfig,
+def _fit_pass(samples: Sequence[Sample], methods: list[FeatureSource], rows: _Rows, cfg: ClusterConfig,
               progress: bool) -> _Fitted:
     from rich.progress import track
 
@@ -387,7 +387,7 @@ def _fit_pass(samples: Sequence[Sample], methods: list[Method], rows: _Rows, cfg
     return out
 
 
-def _fit_kmeans_models(fitted: _Fitted, methods: list[Method], cfg: ClusterConfig,
+def _fit_kmeans_models(fitted: _Fitted, methods: list[FeatureSource], cfg: ClusterConfig,
                        ) -> tuple[dict[str, list[KMeansModel]], dict[str, list[KMeansModel]], list[float]]:
     """Per method, one k-means per stage; more k-means seeds of stage 1 for the ARI (samples with
     truth only); the fitting time of each stage of the trained encoder."""
@@ -422,7 +422,7 @@ class _Assigned:
     assign_s: list[float]
 
 
-def _assign_pass(samples: Sequence[Sample], methods: list[Method], rows: _Rows, fitted: _Fitted,
+def _assign_pass(samples: Sequence[Sample], methods: list[FeatureSource], rows: _Rows, fitted: _Fitted,
                  k_models: dict[str, list[KMeansModel]], stage1_more: dict[str, list[KMeansModel]], n_stages: int,
                  progress: bool) -> _Assigned:
     from rich.progress import track
@@ -483,7 +483,7 @@ def _stage_results(result: ClusterResult, stage_channels: Sequence[int], n_sampl
     return stages
 
 
-def _ari_tables(result: ClusterResult, methods: list[Method], more: dict, stage1_more: dict[str, list[KMeansModel]],
+def _ari_tables(result: ClusterResult, methods: list[FeatureSource], more: dict, stage1_more: dict[str, list[KMeansModel]],
                 n_samples: int, scored: dict[str, dict[str, torch.Tensor]], cls: torch.Tensor) -> None:
     """Stage-1 ARI of every method per k-means seed, and its mean per method (random encoders
     pooled under ``RANDOM``), on observed and on all known cells."""
@@ -518,7 +518,7 @@ def _ari_rows(up: dict[str, torch.Tensor], cls: torch.Tensor, masks: dict[str, t
     return {r: round(adjusted_rand_index(v[masks[r]], cls[masks[r]]), 4) + 0.0 for r, v in up.items()}  # no "-0.0"
 
 
-def baseline_methods(model, seed: int, n_random: int = 1) -> list[Method]:
+def baseline_methods(model, seed: int, n_random: int = 1) -> list[FeatureSource]:
     """k-means inputs to compare with: stage 1 of ``n_random`` randomly initialised encoders of the
     same architecture (``random-init/<seed>``, weights seeded ``seed, seed + 1, ...``), and the raw
     six model-input channels (``raw-channels``)."""
@@ -532,8 +532,8 @@ def baseline_methods(model, seed: int, n_random: int = 1) -> list[Method]:
             torch.manual_seed(s)
             fresh = create_model(model.name, **model.config)
         encoder = FrozenEncoder(fresh.to(param.device if param is not None else "cpu"))
-        methods.append(Method(f"{RANDOM}/{s}", lambda x, e=encoder: [e(x)], 1))
-    return [*methods, Method("raw-channels", lambda x: [x], 1)]
+        methods.append(FeatureSource(f"{RANDOM}/{s}", lambda x, e=encoder: [e(x)], 1))
+    return [*methods, FeatureSource("raw-channels", lambda x: [x], 1)]
 
 
 # ------------------------------------------------------------------------------------ store level
