@@ -59,7 +59,7 @@ from dbff.mapping import SOURCE_LIDAR, SOURCE_STEREO, LocalMapper, MapperConfig,
 
 BENCH = "mapper"
 
-# Sensor constants (REFERENCE.md s.2: TartanDrive 2.0's stereo camera and VLP-32C).
+# Sensor constants (TartanDrive 2.0's MultiSense S21 stereo camera and VLP-32C).
 F_PX, BASELINE_M, SIGMA_D_PX = 477.6, 0.21, 0.25
 IMG_W, IMG_H = 640, 400
 CAM_XYZ, CAM_PITCH = np.array([0.6, 0.0, 1.6]), math.radians(12.0)

@@ -46,3 +46,12 @@ def test_the_readme_layout_names_every_module():
     assert not missing, f"README layout leaves out {missing}"
     for folder in sorted({f.parent for f in files if f.parent != Path(".")}):
         assert f"{folder.name}/" in layout, folder
+
+
+def test_the_package_cites_no_file_it_does_not_ship():
+    from pathlib import Path
+
+    root = Path(dbff.__file__).parent
+    cites = [str(p.relative_to(root)) for p in sorted(root.rglob("*")) if p.suffix in (".py", ".yaml")
+             if "REFERENCE.md" in p.read_text() or "shared/" in p.read_text()]
+    assert not cites, cites

@@ -125,7 +125,7 @@ def test_tartandrive_round_trip_drops_repeated_frames(tmp_path, synth):
 
 
 def test_tartandrive_default_extrinsics_and_a_missing_one_fails(tmp_path, synth):
-    # Stereo points written in TartanDrive's camera optical frame (REFERENCE's T_camera_vehicle):
+    # Stereo points written in TartanDrive's camera optical frame (its published T_camera_vehicle):
     # the default must read them back. (The LiDAR keeps its own frame, given as an option: its
     # identity default also moves the sensor origin, hence the IDW range weights.)
     run, expected = synth

@@ -78,7 +78,7 @@ PAPER_TABLE2 = {
     "UNet/e2": (0.0974, 0.1236, 0.1227),
     "Bayes-UNet/e2": (0.0864, 0.0943, 0.0986),
 }
-"""The paper's Table II (MAE by speed 0-4, 4-8, > 8 m/s; ``shared/REFERENCE.md`` section 1)."""
+"""Table II of Aich et al., "Deep Bayesian Future Fusion" (MAE by speed 0-4, 4-8, > 8 m/s)."""
 
 
 def speed_features(speed_mps: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,7 @@
 """HDIF-style traversal cost labels: how rough the ground felt, attached to the BEV cells driven over.
 
-Recipe (Castro et al., "How Does It Feel?"; ``shared/REFERENCE.md`` section 4), per run:
+Recipe (Castro et al., "How Does It Feel? Self-Supervised Costmap Learning for Off-Road Vehicle
+Traversability", HDIF), per run:
 
 1. **Signal.** ``Run.imu`` specific force ``az`` (m/s^2). Readers already rotate the IMU into the
    vehicle frame (x forward, y left, z up; see :class:`dbff.sources.base.Run`), so ``az`` is the
@@ -103,8 +104,8 @@ class BandStats:
 
 
 HDIF_IMU_STATS = BandStats(lo=1.42586, hi=15.10279, mean=4.971, std=2.971, n=0)
-"""HDIF's published statistics of the 1-30 Hz vertical-acceleration bandpower (castacks/
-learned_cost_map; ``shared/REFERENCE.md`` section 4)."""
+"""HDIF's published statistics of the 1-30 Hz vertical-acceleration bandpower (the
+castacks/learned_cost_map release)."""
 
 
 @dataclass(frozen=True)

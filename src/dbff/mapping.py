@@ -21,7 +21,7 @@ Strategies, per cell, over the points that fall in it:
     mean weighted by ``1 / max(d, d_min)``, ``d`` the capture range. ``d_min``
     (``MapperConfig.idw_d_min_m``, default 1 m) stops points captured very close to a sensor from
     taking all the weight (the weight of ``d -> 0`` is unbounded): below about 1 m a VLP-32C return
-    is invalid or hits the vehicle itself, and stereo depth error (``z^2`` law, REFERENCE.md s.2) is
+    is invalid or hits the vehicle itself, and stereo depth error (``z^2 sigma_d / (f B)``, MultiSense S21 constants) is
     already under 1 cm, so there is nothing left to rank. It also bounds how far one very close
     capture can outweigh the others in its cell: weights differ at most by ``d / d_min`` (about
     34 for the far corner of a 30 m x 30 m map, 33.5 m out).

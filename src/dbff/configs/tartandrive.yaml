@@ -1,7 +1,7 @@
 # TartanDrive 2.0 processed runs (kitti/all_topics/<run>/) at the paper's setting: 30 m x 30 m at
 # 2 cm, samples on the stereo stamps. Section `tartandrive` = dbff.sources.tartandrive.TartanDriveConfig
 # (these values are its defaults, written out to edit): extrinsics are T_vehicle_sensor unless
-# `inverse: true` (then T_sensor_vehicle). The camera's are REFERENCE.md's vehicle-to-camera numbers
+# `inverse: true` (then T_sensor_vehicle). The camera's are TartanDrive 2.0's published vehicle-to-camera numbers
 # (optical frame); the LiDAR and IMU identities are assumptions, not published calibration.
 grid:
   length_m: 30.0

@@ -17,7 +17,7 @@ Layout (``x`` padded to the stride 16; ``P = proximal_px``; latent = stage 5, 1/
     stage-5 latent = [f_p[5] | distal latent] along the forward axis                      | |
     decoder (UNet/e2's) with skips [f_p[k] | f_d[k]], k = 1..4  <--------------------------+-+
 
-Design choices (the paper leaves these open; REFERENCE.md section 8):
+Design choices (the paper leaves these open):
 
 - Proximal split: ``proximal_px`` columns, snapped UP to a multiple of the stride (a latent column
   boundary): the paper's 6 m at 2 cm is 300 px -> 304 (the default; 6.08 m). For other grids pass

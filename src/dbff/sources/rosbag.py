@@ -5,7 +5,7 @@ Accepted paths: one ``.bag``; a folder of ``.bag`` files (TartanDrive splits a r
 ``<name>_<i>.bag``; they are read as one log, messages merged by time); a ROS2 bag folder (holding
 ``metadata.yaml``); one ROS2 storage file (``.mcap`` or ``.db3``).
 
-Topics (defaults: TartanDrive 2.0, REFERENCE.md section 2; every one overridable in
+Topics (defaults: TartanDrive 2.0's bag topics; every one overridable in
 :class:`RosbagConfig`, an empty string switches one off):
 
     /deep_cloud                    sensor_msgs/PointCloud2 x y z rgb   -> stream "stereo"

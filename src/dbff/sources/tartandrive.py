@@ -19,8 +19,8 @@ counted in ``run.meta["dropped_repeated_frames"]``; a stamp that goes backwards 
 the file and row. Clouds carry no per-point time, so each is registered at its frame stamp.
 
 Extrinsics come from :class:`TartanDriveConfig` (preset ``configs/tartandrive.yaml``). The stereo
-cloud is in the left camera's *optical* frame (z forward, x right, y down). REFERENCE's "vehicle-to-
-camera" numbers p, q are taken as ``T_camera_vehicle`` (vehicle coordinates -> optical
+cloud is in the left camera's *optical* frame (z forward, x right, y down). TartanDrive 2.0's published
+"vehicle-to-camera" numbers p, q are taken as ``T_camera_vehicle`` (vehicle coordinates -> optical
 coordinates): only in that direction does the rotation map vehicle +x (forward) to the optical +z
 axis (pitched 13 deg down), vehicle +y to optical -x and vehicle +z to optical -y. The translation
 is read in the same direction (an assumption: it puts the camera at about (-0.09, 0.17, -0.14) m in
@@ -63,7 +63,7 @@ CLOUD_FOLDERS: dict[str, tuple[str, str, int]] = {
 CAMERA_T_CAMERA_VEHICLE = Extrinsic(
     xyz_m=(0.17265, -0.15227, 0.05708), quat_xyzw=(0.55940, -0.54718, 0.44603, 0.43442), inverse=True
 )
-"""MultiSense S21 left optical frame on the ATV (REFERENCE.md section 2), given as T_camera_vehicle."""
+"""MultiSense S21 left optical frame on the ATV (TartanDrive 2.0's calibration), given as T_camera_vehicle."""
 
 
 @dataclass(frozen=True)

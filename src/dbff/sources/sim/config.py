@@ -2,7 +2,7 @@
 
 Units are in the field names or docstrings: metres, seconds, m/s, degrees for mount angles.
 Sensor constants follow TartanDrive 2.0's rig (MultiSense S21 stereo, two Velodyne VLP-32C, a Livox
-Mid-70; see ``shared/REFERENCE.md`` section 2). Mounts are ``(x, y, z)`` metres and
+Mid-70, as TartanDrive 2.0 describes it). Mounts are ``(x, y, z)`` metres and
 ``(roll, pitch, yaw)`` degrees in the vehicle frame (x forward, y left, z up, origin on the ground
 under the vehicle centre at static ride height), rotations applied as intrinsic z-y-x
 (yaw, then pitch, then roll); positive pitch tilts the sensor's x axis downwards.
