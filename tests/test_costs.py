@@ -280,8 +280,8 @@ def test_cli_label_on_the_tiny_store(tmp_path, tiny_store):
 
 def test_cli_fit_all_fits_on_every_store_and_refuses_mixed_sources(tmp_path, tiny_store):
     from dbff.costs import run_costs
-    from dbff.show import RUN_PATHS_ATTR
     from dbff.sources import open_run
+    from dbff.store import RUN_PATHS_ATTR
 
     a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
     shutil.copytree(tiny_store, a)

@@ -217,13 +217,9 @@ def _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_addres
 
 def _record_run_paths(store_path: Path | str, runs: list[Path]) -> None:
     """Remember where each run came from, so `dbff show` can redraw from the raw points."""
-    import zarr
+    from dbff.store import DatasetStore
 
-    from dbff.show import RUN_PATHS_ATTR
-    from dbff.store import store_path as normalised
-
-    group = zarr.open_group(str(normalised(store_path)), mode="r+")
-    group.attrs[RUN_PATHS_ATTR] = [str(p.resolve()) for p in runs]
+    DatasetStore.open(store_path, mode="r+").record_run_paths(runs)
 
 
 def _print_summary(summary) -> None:
@@ -508,13 +504,12 @@ def costmap_label(
         raise InputError("--fit-all reads the run paths each store recorded: drop --run")
     fitted = None
     if fit_all:
-        from dbff.show import RUN_PATHS_ATTR
         from dbff.sources import open_run
-        from dbff.store import DatasetStore
+        from dbff.store import RUN_PATHS_ATTR, DatasetStore
 
         opened = []
         for store in stores:
-            paths = DatasetStore.open(store).attrs.get(RUN_PATHS_ATTR, [])
+            paths = DatasetStore.open(store).run_paths
             if not paths:
                 raise InputError(f"{store}: records no run paths ({RUN_PATHS_ATTR!r}); label it on its own with --run")
             opened += [open_run(Path(p)) for p in paths]

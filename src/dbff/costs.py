@@ -552,13 +552,12 @@ def label_store(
     """
     from rich.progress import track
 
-    from dbff.show import RUN_PATHS_ATTR
     from dbff.sources import open_run
-    from dbff.store import DatasetStore
+    from dbff.store import RUN_PATHS_ATTR, DatasetStore
 
     cfg = cfg or CostConfig()
     store = DatasetStore.open(store_path, mode="r+")
-    paths = [Path(p) for p in runs] if runs is not None else [Path(p) for p in store.attrs.get(RUN_PATHS_ATTR, [])]
+    paths = [Path(p) for p in runs] if runs is not None else [Path(p) for p in store.run_paths]
     if len(paths) != len(store.run_names):
         raise InputError(
             f"{store_path}: {len(store.run_names)} runs ({', '.join(store.run_names)}) but {len(paths)} run paths "

@@ -24,10 +24,6 @@ from dbff.errors import InputError
 
 log = logging.getLogger(__name__)
 
-RUN_PATHS_ATTR = "run_paths"
-"""Store attribute listing the source path of each run (written by ``dbff generate``)."""
-
-
 def _as_map(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Store layer names -> the names the figures use."""
     out = {"rgb_u8": layers["rgb"], "height_m": layers["height"]}
@@ -92,7 +88,7 @@ def show_store(
     atomic_write_text(out / "range_profile.json", json.dumps({"summary": summary, "per_bin": profile.to_dict()}, indent=1))
     written.append(out / "range_profile.json")
 
-    run_paths = list(store.attrs.get(RUN_PATHS_ATTR, []))
+    run_paths = store.run_paths
     src = run_path or (Path(run_paths[int(meta["run_index"])]) if run_paths else None)
     if src is not None and Path(src).exists():
         written.append(_attribution(store, index, Path(src), maps.get("truth"), out, device))

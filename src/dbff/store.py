@@ -297,6 +297,10 @@ def _where(path: Path | str) -> _LocalDir | _RemoteDir:
     return _RemoteDir(path) if isinstance(path, str) else _LocalDir(path)
 
 
+RUN_PATHS_ATTR = "run_paths"
+"""Root attribute listing the source path of each run (written by ``dbff generate``)."""
+
+
 class DatasetStore:
     """A zarr v3 group of (input, label) pairs; see the module docstring for the layout."""
 
@@ -311,6 +315,20 @@ class DatasetStore:
         self.n = int(attrs["n_samples"])
         self.with_truth = bool(attrs["with_truth"])
         self._arrays: dict[str, zarr.Array] = {}
+
+    @property
+    def run_paths(self) -> list[str]:
+        """Where each run was read from (``dbff generate`` records it; empty when not recorded)."""
+        return list(self.attrs.get(RUN_PATHS_ATTR, []))
+
+    def record_run_paths(self, paths: Sequence[str | Path]) -> None:
+        """Record where each run came from (one per run, in store order), so figures and cost
+        labels can go back to the raw points. The store must be open for writing."""
+        if len(paths) != len(self.run_names):
+            raise InputError(f"{self.path}: {len(paths)} run paths for {len(self.run_names)} runs")
+        value = [str(Path(p).resolve()) for p in paths]
+        self.group.attrs[RUN_PATHS_ATTR] = value
+        self.attrs[RUN_PATHS_ATTR] = value
 
     def array(self, name: str) -> zarr.Array:
         """One array by path (e.g. ``input/rgb``), opened once per store object."""
