@@ -44,7 +44,7 @@ MODEL_ARGS: dict[str, dict[str, type]] = {
     "unet-e2": {"base_channels": int, "fill_prior": bool, "input_blend": bool},
     "bayes-unet-e2": {"base_channels": int, "proximal_px": int, "attn_window_rows": int, "latent_dim": int,
                       "gru_kernel": int, "fill_prior": bool, "input_blend": bool, "update": str,
-                      "distal_skip_dropout": float},
+                      "distal_skip_dropout": float, "distal_skip_gate": bool},
 }
 """Registered generators (the paper's order) and the keyword arguments of each constructor, so
 the ``model:`` section is checked without building a model (a test keeps this table equal to the
