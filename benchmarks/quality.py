@@ -7,8 +7,11 @@ Scales (``--scale``):
   ``dbff/configs/science.yaml`` for why), 4 training worlds, 3 held-out worlds, 3 training seeds
   per model (the two Bayes candidates one each); measured on 2 cores in fp32: about 140 minutes on an
   AMD EPYC (Zen 3; data 9, training 75, evaluation about 45, most of it FID's Inception, ablation
-  9), training about 3x slower on a 2.0 GHz Xeon (Skylake);
-* ``paper``: the paper's 2 cm grid, 1 training seed per model and fewer steps (a shorter run);
+  9), training about 3x slower on a 2.0 GHz Xeon (Skylake); the gated candidate added later took
+  45 min more (training 19, evaluation of its checkpoint alone 25, both beside other work);
+* ``paper``: the paper's 2 cm grid, 1 training seed per model and fewer steps (a shorter run;
+  UNet/e2 and Bayes-UNet/e2 took 95 min on the same CPU, 26 of them the Bayes ablation on full
+  maps);
 * ``--smoke``: a tiny pipeline check (CI).
 
 Stages (each resumable; outputs under ``--work``, default ``bench_out/quality_<scale>``):

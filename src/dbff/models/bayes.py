@@ -77,8 +77,12 @@ Design choices (the paper leaves these open):
   is not used: ``psi=0``, ``chi=0`` and ``distal-latent=0`` each change the MAE by at most 0.4 %,
   while ``distal-skips=0`` doubles the height MAE. The residual update with skip dropout (one
   seed) leans less on the skips (x1.14 instead of x2.2) but its ``psi=0`` moves the far height
-  MAE by 0.2 %, and it is worse than the paper's design on height. So the default stays the
-  paper's design; both candidates are options so the comparison can be rerun.
+  MAE by 0.2 %, and it is worse than the paper's design on height. Adding the gated distal skips
+  (one seed) makes the decoder read the filter's output (``distal-latent=0`` now raises the
+  MAE by 4.5 % RGB and 5 % height, 6.5 % RGB at 20-30 m) but still not the prediction
+  (``psi=0``: 1.000), and it is worse than UNet/e2 on height at 20-30 m (+0.009 m [+0.004,
+  +0.014]). So the default stays the paper's design; the candidates are options so the
+  comparison can be rerun.
 - Cost: the two encoder passes cover the same padded area as UNet/e2's single pass; the
   recurrence, the attention and the fusion run at 1/16 resolution (1-3 % of a full-map
   forward on the CPU), so full-map inference costs about 1.0-1.1x UNet/e2
