@@ -4,8 +4,8 @@ What ``dbff cluster`` does per stage, on one sample's three rows (input, label, 
 ``--rows x --cols`` cells (default the paper's full 1500 x 1500 at 2 cm), with the encoder of
 ``--model`` (default Bayes-UNet/e2 at ``base_channels=16``, randomly initialised: weights do not
 change the cost): the k-means fit (scikit-learn ``KMeans``, ``n_init=3``, k = 10, on ``--fit-cells``
-random cells per row, standardised; :func:`dbff.clustering.fit_kmeans`) and the assignment of every
-cell of the three rows to its nearest centre (:meth:`dbff.clustering.KMeansModel.assign`, torch).
+random cells per row, standardised; :func:`dbff.downstream.kmeans.fit_kmeans`) and the assignment of every
+cell of the three rows to its nearest centre (:meth:`dbff.downstream.clustering.KMeansModel.assign`, torch).
 Timed regions: ``fit`` (subsample already drawn) and ``assign`` (features already computed), each
 the median of ``--repeats`` calls after one warm-up; the encoder's forward is reported once for
 context. Inputs are random model-unit maps with the input's far half unobserved.
@@ -14,7 +14,7 @@ context. Inputs are random model-unit maps with the input's far half unobserved.
     python benchmarks/bench_cluster.py --smoke    # 64 x 320, a few seconds
 
 With ``--ckpt`` (repeatable) and ``--data`` (repeatable, simulated stores with truth layers) it
-also prints the issue's clustering bar: for every checkpoint and store, :func:`dbff.clustering.cluster_store`
+also prints the issue's clustering bar: for every checkpoint and store, :func:`dbff.downstream.cluster_store.cluster_store`
 on ``--ari-samples`` samples cut to a central band of ``--ari-rows`` rows, and one line per
 method (``trained``, ``random-init`` (mean over ``--random-seeds`` encoders), ``raw-channels``), row
 and scored-cell set (``observed``: the row's observed cells of known class; ``known``: every
@@ -37,8 +37,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, median_time, parser  # noqa: E402
-from dbff.clustering import ROWS, ClusterConfig, KMeansModel, cells_of, cluster_store, fit_kmeans  # noqa: E402
+from dbff.downstream.cluster_store import cluster_store
+from dbff.downstream.clustering import ROWS
+from dbff.downstream.kmeans import KMeansModel, cells_of, fit_kmeans
 from dbff.models import create_model  # noqa: E402
+from dbff.settings import ClusterConfig
 
 BENCH = "cluster"
 

@@ -10,7 +10,7 @@ capped at ``--slow-mps`` (same ground, same normalisation statistics), mean cost
 
 Timings (``timing``), on random-weight generators at ``base_channels`` 16 and random maps of the
 demo grid (400 x 1500) and the paper grid (1500 x 1500): stage-1 features
-(:class:`dbff.costmap.FrozenEncoder`, Bayes-UNet/e2), a model forward, the MLP on every cell, MLP training steps
+(:class:`dbff.downstream.costnet.FrozenEncoder`, Bayes-UNet/e2), a model forward, the MLP on every cell, MLP training steps
 per second, and the labelling time per sample. One evaluation sample costs about
 ``(3 + n_models) x stage-1 features + n_models x forward`` plus the MLP; training costs one encode per
 sample plus the steps. With ``--store`` (labelled) and ``--encoder`` (a checkpoint) the real
@@ -33,7 +33,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median_time, parser  # noqa: E402
-from dbff.costs import CostConfig, fit_stats, run_costs, sample_costs, speed_bin, speed_bin_names  # noqa: E402
+from dbff.downstream.bandpower import CostConfig, fit_stats, run_costs
+from dbff.downstream.costs import sample_costs, speed_bin, speed_bin_names
 from dbff.geometry import Trajectory  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
 from dbff.sources.base import Run, TimeSeries  # noqa: E402
@@ -114,8 +115,9 @@ def labels(seeds: list[int], length_m: float, slow_mps: float) -> None:
 
 
 def timing(smoke: bool) -> None:
-    from dbff.costmap import CostmapConfig, CostMLP, FrozenEncoder, _fit
+    from dbff.downstream.costnet import CostMLP, FrozenEncoder, _fit
     from dbff.models import create_model, proximal_px_for
+    from dbff.settings import CostmapConfig
 
     torch.set_num_threads(2)
     shapes = [(64, 400)] if smoke else [(400, 1500), (1500, 1500)]
@@ -150,7 +152,9 @@ def timing(smoke: bool) -> None:
 
 
 def real(store: Path, encoder: Path, models: list[Path], max_samples: int | None) -> None:
-    from dbff.costmap import CostmapConfig, evaluate_costmap, train_costmap
+    from dbff.downstream.costmap import train_costmap
+    from dbff.downstream.table2 import evaluate_costmap
+    from dbff.settings import CostmapConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

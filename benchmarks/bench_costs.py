@@ -2,7 +2,7 @@
 
 For each store (``--stores``, labelled by ``dbff costmap label``; default: a small one built here
 through the command line: ``dbff simulate`` of an 80 m drive, ``dbff generate`` on a 20 m x 6 m,
-4 cm grid, then :func:`dbff.costs.label_store`) :func:`dbff.costs.cost_by_class` gives the mean
+4 cm grid, then :func:`dbff.downstream.costs.label_store`) :func:`dbff.downstream.costs.cost_by_class` gives the mean
 cost of the labelled cells by true class (``truth/cls``) and speed stratum (0-4, 4-8, > 8 m/s);
 several stores are pooled by summing each class's cost and cell counts. Printed as JSON lines:
 
@@ -33,7 +33,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, parser  # noqa: E402
-from dbff.costs import cost_by_class, speed_bin_names  # noqa: E402
+from dbff.downstream.costs import cost_by_class, speed_bin_names  # noqa: E402
 
 BENCH = "costs"
 ROUGH = ("rocks", "bushes")
@@ -58,7 +58,7 @@ def _dbff(*args: object) -> None:
 
 def build_store(folder: Path, seed: int, length_m: float) -> Path:
     """Simulate, generate and label a small store; returns its path."""
-    from dbff.costs import label_store
+    from dbff.downstream.costs import label_store
 
     preset = folder / "bench.yaml"
     preset.write_text(PRESET.format(seed=seed, length=length_m))

@@ -49,10 +49,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RssPeak, emit, load_average, parser  # noqa: E402
-from dbff.fusion import FusionConfig, generate  # noqa: E402
+from dbff.dataset.store import StoreConfig  # noqa: E402
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import MapperConfig  # noqa: E402
+from dbff.fusion.plan import FusionConfig
 from dbff.grid import BevGrid  # noqa: E402
-from dbff.mapping import MapperConfig  # noqa: E402
-from dbff.store import StoreConfig  # noqa: E402
 
 BENCH = "generate"
 
@@ -103,7 +104,7 @@ def _serial(paths: list[Path], grid, fusion, store: Path, device: str):
 
 def _distributed(paths: list[Path], grid, fusion, store: Path, workers: int):
     """One ``generate_distributed()`` into a fresh store, in the running Ray session: (wall s, summary)."""
-    from dbff.distributed import generate_distributed
+    from dbff.fusion.distributed import generate_distributed
 
     t0 = time.perf_counter()
     summary = generate_distributed([str(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(),
@@ -129,18 +130,18 @@ def _start_ray(impl: str):
 
 def _warm_up() -> int:
     import torch
-    import zarr  # noqa: F401  (dbff.store imports it lazily)
+    import zarr  # noqa: F401  (dbff.dataset.store imports it lazily)
 
-    import dbff.fusion  # noqa: F401
-    import dbff.mapping  # noqa: F401
+    import dbff.dataset.store  # noqa: F401
+    import dbff.fusion.mapping  # noqa: F401
+    import dbff.fusion.pairs  # noqa: F401
     import dbff.sources.folder  # noqa: F401
-    import dbff.store  # noqa: F401
 
     return torch.get_num_threads()
 
 
 def _arrays(path: Path) -> dict[str, bytes]:
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
 
     store = DatasetStore.open(path)
     return {name: bytes(store.group[name][:].tobytes()) for name in store.array_names()}

@@ -53,9 +53,9 @@ from scipy.stats import binned_statistic_2d, binned_statistic_dd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RssPeak, emit, load_average, median_time, parser  # noqa: E402
+from dbff.fusion.mapping import SOURCE_LIDAR, SOURCE_STEREO, LocalMapper, MapperConfig, PointCloud  # noqa: E402
 from dbff.geometry import EgoFrame  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
-from dbff.mapping import SOURCE_LIDAR, SOURCE_STEREO, LocalMapper, MapperConfig, PointCloud  # noqa: E402
 
 BENCH = "mapper"
 

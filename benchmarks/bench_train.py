@@ -1,6 +1,6 @@
 """Training speed per model: seconds per step and samples per second, fp32 and bf16-mixed.
 
-The timed loop is the real one: :class:`dbff.training.DbffModule` in a Lightning ``Trainer`` (manual
+The timed loop is the real one: :class:`dbff.training.module.DbffModule` in a Lightning ``Trainer`` (manual
 optimisation: generator forward, ``GanLoss.generator_loss``, backward, Adam step, then the
 discriminator's loss, backward and step), with the GAN terms on from the first step
 (``loss.warmup_steps=0``, ``l_adv`` and ``l_perp`` at their defaults). The perceptual term is
@@ -37,11 +37,12 @@ import lightning as L  # noqa: E402
 from lightning.pytorch.callbacks import Callback  # noqa: E402
 
 from _common import emit, load_average, parser  # noqa: E402
+from dbff.dataset.tensors import ModelBatch  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
 from dbff.hardware import resolve_precision  # noqa: E402
 from dbff.models import model_names  # noqa: E402
-from dbff.tensors import ModelBatch  # noqa: E402
-from dbff.training import DbffModule, TrainConfig  # noqa: E402
+from dbff.settings import TrainConfig  # noqa: E402
+from dbff.training.module import DbffModule  # noqa: E402
 
 BENCH = "train"
 
@@ -72,7 +73,7 @@ class _StepTimer(Callback):
 
 
 def synthetic_batch(batch: int, rows: int, cols: int, seed: int = 0) -> ModelBatch:
-    """A batch in model units (see :mod:`dbff.tensors`) with partly observed input and label."""
+    """A batch in model units (see :mod:`dbff.dataset.tensors`) with partly observed input and label."""
     g = torch.Generator().manual_seed(seed)
     obs_in = (torch.rand(batch, 1, rows, cols, generator=g) < 0.6).float()
     obs_lab = (torch.rand(batch, 1, rows, cols, generator=g) < 0.8).float()

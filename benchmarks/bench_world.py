@@ -27,14 +27,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, parser  # noqa: E402
 from dbff.config import from_dict  # noqa: E402
-from dbff.fusion import FusionConfig, generate  # noqa: E402
+from dbff.dataset.store import DatasetStore  # noqa: E402
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import MapperConfig  # noqa: E402
+from dbff.fusion.plan import FusionConfig
 from dbff.grid import BevGrid  # noqa: E402
-from dbff.mapping import MapperConfig  # noqa: E402
-from dbff.profile import paper_problem_summary, range_profile  # noqa: E402
-from dbff.show import read_sample  # noqa: E402
 from dbff.sources import open_run  # noqa: E402
 from dbff.sources.sim import SimConfig, simulate  # noqa: E402
-from dbff.store import DatasetStore  # noqa: E402
+from dbff.viz.profile import paper_problem_summary, range_profile  # noqa: E402
+from dbff.viz.show import read_sample  # noqa: E402
 
 BENCH = "world"
 

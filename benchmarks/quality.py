@@ -152,7 +152,7 @@ def _make_world(args: tuple[str, int, float, str, str, list[str]]) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from dbff.fusion import generate
+    from dbff.fusion.generate import generate
     from dbff.settings import load_settings
     from dbff.sources import open_run
     from dbff.sources.sim import simulate
@@ -199,7 +199,7 @@ def stage_data(scale: Scale, work: Path, workers: int) -> tuple[list[Path], list
 def stage_train(scale: Scale, work: Path, stores: list[Path]) -> dict[tuple[str, int], Path]:
     """Every variant x seed (seed by seed, so a partial run has every variant once): the same
     data, batch, strips and optimiser steps; returns (variant label, seed) -> checkpoint."""
-    from dbff.training import train
+    from dbff.training.loop import train
 
     base = settings(scale).train
     if scale.val_worlds:
@@ -213,7 +213,7 @@ def stage_train(scale: Scale, work: Path, stores: list[Path]) -> dict[tuple[str,
             t0 = time.perf_counter()
             ckpts[(v.label, seed)] = train(cfg, stores, work / "train" / f"{v.folder}-s{seed}", devices=1,
                                            accelerator="cpu", resume=True)
-            emit(BENCH, v.label, "train_wall", round(time.perf_counter() - t0, 1), "s", "dbff.training.train (resumed part)",
+            emit(BENCH, v.label, "train_wall", round(time.perf_counter() - t0, 1), "s", "dbff.training.loop.train (resumed part)",
                  cfg.max_steps, seed=seed, batch=cfg.batch_size, crop=list(cfg.crop or []), precision=cfg.precision)
     return ckpts
 
@@ -269,7 +269,8 @@ def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path],
     scored, if it is newer than each of them, and only the others are scored, together, into
     ``<world>/`` (when nothing there is usable) or ``<world>/<variant folders joined by +>/``. So
     adding a candidate variant does not rescore the others (FID's Inception is most of the cost)."""
-    from dbff.evaluate import FILL_ROW, INPUT_ROW, checkpoint_methods, evaluate
+    from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW, checkpoint_methods
+    from dbff.evaluation.table1 import evaluate
 
     cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples)
     order = [v.label for v in scale.variants]
@@ -311,7 +312,7 @@ def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path],
                     merged["tables"][target]["rows"].update({n: r for n, r in table["rows"].items() if n in names})
         merged["parts"] = [str(folder) for folder, _ in parts]
         per_world[store.stem] = merged
-        emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluate.evaluate", 1,
+        emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluation.table1.evaluate", 1,
              world=store.stem, checkpoints=len(keys), scored_now=len(missing))
     return per_world
 
@@ -319,7 +320,7 @@ def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path],
 def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path]) -> dict[int, dict]:
     """Every checkpoint with each part removed, on the held-out worlds (without FID: the ablations
     are read by their MAE); (variant label, seed) -> the ``ablation.json`` data."""
-    from dbff.ablation import ablate
+    from dbff.evaluation.ablation import ablate
 
     cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples, fid=False)
     out = {}
@@ -330,7 +331,7 @@ def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], s
             ablate(ck, stores, folder, cfg, progress=False)
             _made_from(folder, [ck], "ablation.json")
         out[(label, seed)] = json.loads((folder / "ablation.json").read_text())
-        emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.ablation.ablate", 1,
+        emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluation.ablation.ablate", 1,
              variant=label, seed=seed)
     return out
 
@@ -380,8 +381,8 @@ def gather(per_world: dict[str, dict], target: str = "label") -> Records:
 
 def verdicts(per_world: dict[str, dict], ablations: dict[tuple[str, int], dict], scale: Scale, command: str) -> list[dict]:
     """The bars, each with its value, 95 % interval and what is behind it."""
-    from dbff.evaluate import FILL_ROW, INPUT_ROW
-    from dbff.stats import paired_difference, paired_ratio
+    from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW
+    from dbff.evaluation.stats import paired_difference, paired_ratio
 
     rec = gather(per_world)
     bins = [g for g in rec.counts["rgb_mae"] if g.endswith("m") and "-" in g and rec.counts["rgb_mae"][g].sum() > 0]
@@ -421,7 +422,7 @@ def verdicts(per_world: dict[str, dict], ablations: dict[tuple[str, int], dict],
 def _psi_verdicts(label: str, ablations: dict[int, dict], far: str, common: dict) -> list[dict]:
     """Zeroing psi raises the far-bin MAE of the Bayes variant ``label`` by at least 5 % (ratio
     interval above 1.05 for RGB or height), pooled over seeds and worlds."""
-    from dbff.stats import paired_ratio
+    from dbff.evaluation.stats import paired_ratio
 
     out = []
     name = label
@@ -442,7 +443,7 @@ def _psi_verdicts(label: str, ablations: dict[int, dict], far: str, common: dict
 def ablation_rows(ablations: dict[tuple[str, int], dict], far: str) -> list[str]:
     """Markdown rows: per variant and ablation, ablated / intact MAE against the label (overall,
     the far bin, input-observed cells) with 95 % intervals pooled over seeds and samples."""
-    from dbff.stats import paired_ratio
+    from dbff.evaluation.stats import paired_ratio
 
     rows = []
     for label in dict.fromkeys(k[0] for k in ablations):

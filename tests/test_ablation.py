@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dbff.ablation import ablated, ablations_for
 from dbff.errors import InputError
+from dbff.evaluation.ablation import ablated, ablations_for
 from dbff.models import create_model
 from dbff.models.blocks import fill_prior, pad_to_stride
 
@@ -88,10 +88,11 @@ def test_unknown_ablation_lists_the_ones_that_apply():
 def test_ablate_scores_every_part_on_a_store_and_pairs_it_with_the_intact_model(tiny_store, tmp_path):
     """A random Bayes-UNet/e2 as a checkpoint, on the tiny store: one row per ablation, each the
     same score as the removal run as its own predictor, and its paired change."""
-    from dbff.ablation import ablate
-    from dbff.checkpoints import CKPT_KEY
-    from dbff.evaluate import EvalConfig, Method, score_methods
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
+    from dbff.evaluation.ablation import ablate
+    from dbff.evaluation.scoring import Method, score_methods
+    from dbff.inference.checkpoints import CKPT_KEY
+    from dbff.settings import EvalConfig
 
     grid = DatasetStore.open(tiny_store).grid
     torch.manual_seed(0)
@@ -140,7 +141,7 @@ def test_a_part_matters_only_where_removing_it_costs_at_least_one_percent():
     """Hand-built ablation data on an intact RGB MAE of 0.1 (two samples of 100 cells): +0.0005
     (0.5 %) with a tight interval is not marked, +0.002 (2 %) is, and +0.002 with an interval
     reaching 0 is not."""
-    from dbff.ablation import MIN_EFFECT, render_markdown
+    from dbff.evaluation.ablation import MIN_EFFECT, render_markdown
 
     assert MIN_EFFECT == 0.01
     groups = {"all": 0.1}

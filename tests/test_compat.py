@@ -27,8 +27,8 @@ def old_store(tmp_path) -> Path:
 
 
 def test_an_old_store_reads_what_it_held(old_store, expected):
-    from dbff.costs import labelled_slots, read_costs
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
+    from dbff.downstream.costs import labelled_slots, read_costs
 
     store = DatasetStore.open(old_store)
     np.testing.assert_array_equal(store.complete_indices(), expected["complete"])
@@ -51,8 +51,8 @@ def test_an_old_store_reads_what_it_held(old_store, expected):
 
 @pytest.mark.parametrize("name", ["unet", "bayes-unet-e2"])
 def test_an_old_checkpoint_predicts_what_it_did(old_store, expected, name):
-    from dbff.data import BevPairDataset
-    from dbff.predict import Completer
+    from dbff.dataset.torch_dataset import BevPairDataset
+    from dbff.inference.predict import Completer
 
     completer = Completer.from_checkpoint(FIXTURES / "ck" / name / "last.ckpt", precision="32")
     assert completer.grid == {"length_m": 4.0, "width_m": 2.0, "res_m": 0.1, "proximal_m": 0.8}

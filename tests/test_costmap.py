@@ -12,27 +12,15 @@ import pytest
 import torch
 
 from conftest import run_dbff
-from dbff.costmap import (
-    RAW_ROW,
-    CostmapConfig,
-    CostMLP,
-    FrozenEncoder,
-    _fit,
-    _predict,
-    _select_split,
-    _split,
-    evaluate_costmap,
-    load_costmap,
-    prediction_input,
-    speed_features,
-    train_costmap,
-    truth_input,
-)
-from dbff.costs import label_store, labelled_slots, read_costs, speed_bin
-from dbff.data import BevPairDataset
+from dbff.dataset.store import DatasetStore
+from dbff.dataset.tensors import model_input
+from dbff.dataset.torch_dataset import BevPairDataset
+from dbff.downstream.costmap import _select_split, _split, load_costmap, train_costmap
+from dbff.downstream.costnet import CostMLP, FrozenEncoder, _fit, predict_costs, prediction_input, speed_features, truth_input
+from dbff.downstream.costs import label_store, labelled_slots, read_costs, speed_bin
+from dbff.downstream.table2 import RAW_ROW, evaluate_costmap
 from dbff.models import create_model, proximal_px_for
-from dbff.store import DatasetStore
-from dbff.tensors import model_input
+from dbff.settings import CostmapConfig
 
 torch.set_num_threads(2)
 TINY_CFG = CostmapConfig(steps=60, batch_cells=1024, cells_per_sample=512)
@@ -146,7 +134,7 @@ def test_early_stopping_keeps_the_best_selection_step():
     assert fl.steps_run < cfg.steps and fl.steps_run == steps[-1]
     assert len(steps) == list(steps).index(fl.best_step) + 1 + cfg.patience
     # The weights kept are the best step's: their selection MAE is the logged minimum.
-    got = float((_predict(mlp, Xs, Vs) - Ys).abs().mean())
+    got = float((predict_costs(mlp, Xs, Vs) - Ys).abs().mean())
     assert got == pytest.approx(min(maes), abs=1e-6) and not mlp.training
     # Without a selection slice: every step runs and the last one is kept.
     mlp2 = CostMLP(4, hidden=16)
@@ -245,8 +233,8 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
 
 
 def _fake_checkpoint(path: Path, model: torch.nn.Module, grid) -> Path:
-    """A checkpoint with the fields :func:`dbff.checkpoints.load_checkpoint` reads (no training)."""
-    from dbff.checkpoints import CKPT_KEY
+    """A checkpoint with the fields :func:`dbff.inference.checkpoints.load_checkpoint` reads (no training)."""
+    from dbff.inference.checkpoints import CKPT_KEY
 
     torch.save({CKPT_KEY: {"step": 0}, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
                 "hyper_parameters": {"model": model.name, "model_config": model.config, "train": {}, "grid": grid.to_dict()}},

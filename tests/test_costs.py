@@ -17,29 +17,14 @@ from scipy.signal import welch
 from scipy.spatial.transform import Rotation
 
 from conftest import run_dbff
-from dbff.costs import (
-    HDIF_IMU_STATS,
-    BandStats,
-    CostConfig,
-    CostStats,
-    bandpower,
-    cost_attrs,
-    fit_stats,
-    footprint_hits,
-    label_store,
-    labelled_slots,
-    read_costs,
-    resample_series,
-    run_costs,
-    sample_costs,
-    speed_bin,
-)
-from dbff.data import BevPairDataset
+from dbff.dataset.store import DatasetStore
+from dbff.dataset.torch_dataset import BevPairDataset
+from dbff.downstream.bandpower import HDIF_IMU_STATS, BandStats, CostConfig, CostStats, bandpower, fit_stats, resample_series, run_costs
+from dbff.downstream.costs import cost_attrs, footprint_hits, label_store, labelled_slots, read_costs, sample_costs, speed_bin
 from dbff.errors import InputError
 from dbff.geometry import Trajectory
 from dbff.grid import BevGrid
 from dbff.sources.base import Run, TimeSeries
-from dbff.store import DatasetStore
 
 FS = 100.0
 
@@ -279,9 +264,9 @@ def test_cli_label_on_the_tiny_store(tmp_path, tiny_store):
 
 
 def test_cli_fit_all_fits_on_every_store_and_refuses_mixed_sources(tmp_path, tiny_store):
-    from dbff.costs import run_costs
+    from dbff.dataset.store import RUN_PATHS_ATTR
+    from dbff.downstream.bandpower import run_costs
     from dbff.sources import open_run
-    from dbff.store import RUN_PATHS_ATTR
 
     a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
     shutil.copytree(tiny_store, a)

@@ -9,11 +9,12 @@ import torch
 from torch.utils.data import DataLoader
 
 from _synthetic import SMALL_GRID, make_run
-from dbff.data import BevPair, BevPairDataset, collate_pairs
+from dbff.dataset.store import DatasetStore, StoreConfig
+from dbff.dataset.torch_dataset import BevPair, BevPairDataset, collate_pairs
 from dbff.errors import InputError
-from dbff.fusion import FusionConfig, generate
-from dbff.mapping import MapperConfig
-from dbff.store import DatasetStore, StoreConfig
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import MapperConfig
+from dbff.fusion.plan import FusionConfig
 
 torch.set_num_threads(2)
 

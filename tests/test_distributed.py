@@ -17,10 +17,11 @@ import torch
 from _formats import write_folder
 from _synthetic import SMALL_GRID, make_run
 from conftest import run_dbff
-from dbff.fusion import FusionConfig, generate
-from dbff.mapping import MapperConfig
+from dbff.dataset.store import DatasetStore, StoreConfig, store_path
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import MapperConfig
+from dbff.fusion.plan import FusionConfig
 from dbff.sources import open_run
-from dbff.store import DatasetStore, StoreConfig, store_path
 
 torch.set_num_threads(2)
 
@@ -133,8 +134,8 @@ def test_serial_generation_through_an_fsspec_url_matches_a_local_store(tmp_path)
 def test_missing_ray_gives_the_install_hint(monkeypatch):
     import builtins
 
-    from dbff.distributed import ray_session as session
     from dbff.errors import MissingDependencyError
+    from dbff.fusion.distributed import ray_session as session
 
     real_import = builtins.__import__
 
@@ -157,7 +158,7 @@ def test_missing_ray_gives_the_install_hint(monkeypatch):
 def test_ray_store_is_byte_identical_to_the_serial_one(ray_session, serial_store, run_dirs, tmp_path):
     """THE BAR: 3 runs, 2 workers, tasks of 2 samples (so tasks of one run finish in any order
     and start with a cold frame cache): every array, the complete flags and the attributes equal."""
-    from dbff.distributed import generate_distributed
+    from dbff.fusion.distributed import generate_distributed
 
     ref, ref_summary = serial_store
     out = tmp_path / "ray.zarr"
@@ -183,7 +184,7 @@ def test_ray_store_is_byte_identical_to_the_serial_one(ray_session, serial_store
 def test_in_memory_runs_with_truth_and_a_file_url(ray_session, tmp_path):
     """Run objects are shipped to the workers; truth layers are written too; the store is a
     file:// URL."""
-    from dbff.distributed import generate_distributed
+    from dbff.fusion.distributed import generate_distributed
 
     runs = [_synthetic(k) for k in range(N_RUNS)]
     ref = tmp_path / "serial.zarr"
@@ -203,7 +204,7 @@ def test_failed_runs_are_reported_the_rest_complete_and_a_rerun_resumes(ray_sess
     writes only the missing samples and the store equals the serial one."""
     import shutil
 
-    from dbff.distributed import generate_distributed
+    from dbff.fusion.distributed import generate_distributed
 
     corrupt = tmp_path / "corrupt"
     shutil.copytree(run_dirs[0], corrupt)

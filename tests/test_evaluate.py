@@ -12,10 +12,12 @@ import torch
 import yaml
 
 from conftest import run_dbff
-from dbff.data import BevPairDataset, collate_pairs
-from dbff.evaluate import FILL_ROW, INPUT_ROW, EvalConfig, Method, evaluate, nearest_fill, nn_fill, paired_intervals, sample_indices
-from dbff.inception import FidExtractor, fid_extractor
-from dbff.tensors import model_input, model_target
+from dbff.dataset.tensors import model_input, model_target
+from dbff.dataset.torch_dataset import BevPairDataset, collate_pairs
+from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW, Method, nearest_fill, nn_fill, sample_indices
+from dbff.evaluation.table1 import evaluate, paired_intervals
+from dbff.models.inception import FidExtractor, fid_extractor
+from dbff.settings import EvalConfig
 
 torch.set_num_threads(2)
 

@@ -11,9 +11,11 @@ from scipy.spatial.transform import Rotation
 
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run, to_sensor, trajectory
 from dbff.errors import InputError
-from dbff.fusion import FusionConfig, PairBuilder, SamplePlan, generate, plan_runs, plan_samples, register_frame
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import LocalMapper, MapperConfig
+from dbff.fusion.pairs import PairBuilder, register_frame
+from dbff.fusion.plan import FusionConfig, SamplePlan, plan_runs, plan_samples
 from dbff.geometry import Trajectory, make_T
-from dbff.mapping import LocalMapper, MapperConfig
 from dbff.sources.base import PointFrame, Run, SensorStream
 
 torch.set_num_threads(2)

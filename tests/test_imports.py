@@ -13,7 +13,8 @@ import pytest
 import dbff
 
 MODULES = sorted(m.name for m in pkgutil.walk_packages(dbff.__path__, "dbff.") if m.name != "dbff.__main__")
-INFERENCE = ("dbff.checkpoints", "dbff.predict", "dbff.evaluate", "dbff.ablation", "dbff.costmap", "dbff.clustering")
+INFERENCE = ("dbff.inference.checkpoints", "dbff.inference.predict", "dbff.evaluation.scoring", "dbff.evaluation.ablation",
+             "dbff.downstream.costmap", "dbff.downstream.clustering")
 """Modules that load trained checkpoints to run them: none may pull in the trainer (Lightning)."""
 
 
@@ -32,7 +33,7 @@ def test_every_module_imports_alone_and_inference_without_lightning():
     assert not failed, failed
     with_lightning = {m for m, rc, _ in results if rc == 3}
     assert not with_lightning & set(INFERENCE), sorted(with_lightning & set(INFERENCE))
-    assert "dbff.training" in with_lightning  # the check itself can see Lightning
+    assert "dbff.training.loop" in with_lightning and "dbff.training" not in with_lightning  # the check itself can see Lightning
 
 
 def test_the_readme_layout_names_every_module():

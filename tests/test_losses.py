@@ -12,11 +12,11 @@ from torch import nn
 from torch.nn.utils import parametrize
 
 from dbff.config import from_dict
+from dbff.dataset.tensors import ModelBatch
 from dbff.errors import InputError
-from dbff.losses import GanLoss, LossConfig, cutmix_box, masked_l1
 from dbff.models.discriminator import DiscriminatorOutput, UNetDiscriminator
-from dbff.perceptual import VGG16_FILE, VGGPerceptual, feature_matching
-from dbff.tensors import ModelBatch
+from dbff.models.perceptual import VGG16_FILE, VGGPerceptual, feature_matching
+from dbff.training.losses import GanLoss, LossConfig, cutmix_box, masked_l1
 from test_weights import write_published_vgg16
 
 torch.set_num_threads(2)
@@ -214,7 +214,7 @@ def test_feature_matching_hand_computed():
 
 
 def test_auto_without_weights_falls_back_loudly(torch_home, caplog):
-    with caplog.at_level(logging.WARNING, logger="dbff.losses"):
+    with caplog.at_level(logging.WARNING, logger="dbff.training.losses"):
         loss_fn = GanLoss(LossConfig(perceptual="auto", d_base_channels=4))
     assert loss_fn.perceptual_kind == "feature-matching"
     assert "no VGG16 weights found" in loss_fn.describe()["perceptual"]

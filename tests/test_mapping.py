@@ -11,9 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dbff.errors import InputError
-from dbff.geometry import EgoFrame, transform_points
-from dbff.grid import BevGrid
-from dbff.mapping import (
+from dbff.fusion.mapping import (
     SOURCE_LIDAR,
     SOURCE_STEREO,
     BevMap,
@@ -21,6 +19,8 @@ from dbff.mapping import (
     MapperConfig,
     PointCloud,
 )
+from dbff.geometry import EgoFrame, transform_points
+from dbff.grid import BevGrid
 
 STRATEGIES = ("avg", "idw", "closest")
 SOURCES = ("stereo", "lidar", "all")

@@ -12,9 +12,9 @@ import scipy.linalg
 import torch
 from skimage.metrics import structural_similarity
 
+from dbff.dataset.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M
 from dbff.errors import InputError
-from dbff.inception import WEIGHT_FILES, FidInceptionV3, fid_extractor, random_init_
-from dbff.metrics import (
+from dbff.evaluation.metrics import (
     FILL,
     SSIM_BORDER,
     FidSet,
@@ -29,7 +29,7 @@ from dbff.metrics import (
     update_mae,
     update_ssim,
 )
-from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M
+from dbff.models.inception import WEIGHT_FILES, FidInceptionV3, fid_extractor, random_init_
 
 torch.set_num_threads(2)
 
@@ -185,7 +185,7 @@ def _frechet(f1: np.ndarray, f2: np.ndarray) -> float:
 def test_frechet_distance_matches_the_matrix_square_root(n1, n2, d):
     """Both branches (nuclear norm of A B^T with fewer samples than dimensions, eigenvalues of
     S1 S2 with more) against scipy's sqrtm of the covariance product."""
-    from dbff.metrics import frechet_distance
+    from dbff.evaluation.metrics import frechet_distance
 
     g = np.random.default_rng(n1 + d)
     f1 = g.normal(size=(n1, d)) * g.uniform(0.1, 2.0, d)
@@ -388,7 +388,7 @@ def _kid_by_loops(x: np.ndarray, y: np.ndarray) -> float:
 def test_kid_against_torchmetrics_and_a_loop_over_pairs():
     from torchmetrics.image.kid import poly_mmd
 
-    from dbff.metrics import kernel_inception_distance
+    from dbff.evaluation.metrics import kernel_inception_distance
 
     rng = np.random.default_rng(0)
     x, y = rng.normal(size=(12, 40)), rng.normal(0.3, 1.2, size=(12, 40))
@@ -404,7 +404,8 @@ def test_kid_against_torchmetrics_and_a_loop_over_pairs():
 
 
 def test_a_fid_from_fewer_tiles_than_dimensions_is_marked():
-    from dbff.evaluate import RANK_DEFICIENT, TableRows, fid_note, main_rows
+    from dbff.evaluation.scoring import TableRows
+    from dbff.evaluation.table1 import RANK_DEFICIENT, fid_note, main_rows
 
     row = {"parameters": None, "rgb_mae": 0.1, "rgb_fid": 12.5, "rgb_kid": 0.01, "rgb_ssim": 0.5, "height_mae_m": 0.05,
            "height_fid": 3.25, "height_kid": -0.002, "height_ssim": 0.6}

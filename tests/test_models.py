@@ -321,7 +321,7 @@ def test_distal_skip_dropout_drops_whole_samples_in_training_only():
     """In training, a dropped sample's forward equals the forward with its distal skips zeroed (the
     ablation, itself checked against a removal by hand in test_ablation); a kept sample's equals
     the intact forward; in eval the option changes nothing. (GroupNorm: no mode-dependent layers.)"""
-    from dbff.ablation import ablated
+    from dbff.evaluation.ablation import ablated
 
     x = _sparse_input(shape=(1, 6, 40, 200))
     ref = _small("bayes-unet-e2").eval()
@@ -351,7 +351,7 @@ def test_distal_skip_gate_against_a_gate_computed_by_hand():
     conv of the fused latent upsampled bilinearly to each skip (computed here in the other order:
     upsample first, then the conv). Gates forced open give the ungated model's forward; forced
     shut, the forward with the distal skips zeroed."""
-    from dbff.ablation import ablated
+    from dbff.evaluation.ablation import ablated
 
     x = _sparse_input()
     model = _small("bayes-unet-e2", distal_skip_gate=True, latent_dim=8).eval()

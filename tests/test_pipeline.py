@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 def test_simulate_generate_show(tiny_store, tiny_run, tmp_path):
     import matplotlib.image as mpimg
 
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
 
     store = DatasetStore.open(tiny_store)
     assert store.n >= 4 and store.complete_mask().all()
@@ -71,13 +71,14 @@ def test_bad_run_folder_is_a_clear_error(tiny_run, tiny_preset, tmp_path, corrup
 def test_world_makes_the_papers_problem(tmp_path):
     """Issue 2's bar at the paper's grid (30 m x 30 m at 2 cm) and default fusion settings:
     input dense near / sparse far, label dense far, label closer to the truth far out."""
-    from dbff.fusion import FusionConfig, generate
+    from dbff.dataset.store import DatasetStore
+    from dbff.fusion.generate import generate
+    from dbff.fusion.mapping import MapperConfig
+    from dbff.fusion.plan import FusionConfig
     from dbff.grid import BevGrid
-    from dbff.mapping import MapperConfig
-    from dbff.profile import paper_problem_summary, range_profile
-    from dbff.show import read_sample
     from dbff.sources import open_run
-    from dbff.store import DatasetStore
+    from dbff.viz.profile import paper_problem_summary, range_profile
+    from dbff.viz.show import read_sample
 
     res = run_dbff("simulate", "--seed", 1, "--length", 60, "--out", tmp_path / "run")
     assert res.returncode == 0, res.stderr

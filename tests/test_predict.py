@@ -8,14 +8,14 @@ import numpy as np
 import torch
 
 from conftest import run_dbff
-from dbff.data import BevPairDataset
-from dbff.mapping import BevMap
-from dbff.tensors import HEIGHT_SCALE_M, model_input
+from dbff.dataset.tensors import HEIGHT_SCALE_M, model_input
+from dbff.dataset.torch_dataset import BevPairDataset
+from dbff.fusion.mapping import BevMap
 
 
 def test_completer_matches_the_model(tiny_ckpt, tiny_store):
-    from dbff.checkpoints import load_checkpoint
-    from dbff.predict import Completer
+    from dbff.inference.checkpoints import load_checkpoint
+    from dbff.inference.predict import Completer
 
     completer = Completer.from_checkpoint(tiny_ckpt)
     model = load_checkpoint(tiny_ckpt).model

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dbff.grid import BevGrid
-from dbff.profile import paper_problem_summary, range_profile
+from dbff.viz.profile import paper_problem_summary, range_profile
 
 
 def layers(mask_s, mask_l, height, rgb_value):

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-import dbff.evaluate as ev
+import dbff.evaluation.scoring as ev
+import dbff.evaluation.table1 as table1
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "quality.py"
 
@@ -48,7 +49,7 @@ def recorder(monkeypatch):
         calls.append((out.name, [m.name for m in methods]))
 
     monkeypatch.setattr(ev, "checkpoint_methods", methods)
-    monkeypatch.setattr(ev, "evaluate", evaluate)
+    monkeypatch.setattr(table1, "evaluate", evaluate)
     return calls
 
 

@@ -178,7 +178,7 @@ def test_a_full_disk_during_generate_keeps_the_finished_samples(tmp_path, tiny_p
     stay complete, the failing one is not marked complete, and the rerun finishes the rest."""
     from zarr.storage import LocalStore
 
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
 
     out = tmp_path / "x.zarr"
     real_set, flags = LocalStore.set, {"n": 0}
@@ -221,7 +221,7 @@ def test_a_full_disk_during_a_checkpoint_leaves_no_truncated_checkpoint(tmp_path
     res = invoke("train", "--model", "unet", "--data", tiny_store, "--out", out, "--preset", tiny_train_preset,
                  "--set", "train.max_steps=2", "--set", "train.ckpt_every_steps=1")
     assert_one_line_error(res, "No space left on device")
-    from dbff.checkpoints import load_checkpoint
+    from dbff.inference.checkpoints import load_checkpoint
 
     ckpts = sorted(p.name for p in out.iterdir() if p.suffix == ".ckpt" or ".ckpt" in p.name)
     assert ckpts == ["last.ckpt", "step-000001.ckpt"], ckpts  # no partial file under any name

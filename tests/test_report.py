@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from conftest import run_dbff
-from dbff.report import markdown_to_html, write_report
+from dbff.viz.report import markdown_to_html, write_report
 
 TABLE1 = """# Table I: map completion
 
@@ -212,7 +212,7 @@ def test_report_renders_in_headless_chromium(tmp_path):
 
 
 def test_headline_says_who_beats_the_fill_with_intervals():
-    from dbff.evaluate import headline
+    from dbff.evaluation.table1 import headline
 
     better = headline(table1_json(-0.01))
     # A constant per-cell shift: the paired interval is exactly the shift.
@@ -225,7 +225,7 @@ def test_headline_says_who_beats_the_fill_with_intervals():
 
 
 def test_the_mae_by_range_plot_is_written(tmp_path):
-    from dbff.evaluate import plot_mae_by_range
+    from dbff.evaluation.table1 import plot_mae_by_range
 
     path = plot_mae_by_range(table1_json(), tmp_path / "mae.png")
     with Image.open(path) as im:

@@ -16,8 +16,9 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from _bags import CLOUD_TOPICS, bag_messages, messages, write_bag, write_messages  # noqa: E402
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run  # noqa: E402
 from dbff.errors import InputError, MissingDependencyError  # noqa: E402
-from dbff.fusion import FusionConfig, PairBuilder, plan_samples  # noqa: E402
-from dbff.mapping import LocalMapper, MapperConfig  # noqa: E402
+from dbff.fusion.mapping import LocalMapper, MapperConfig  # noqa: E402
+from dbff.fusion.pairs import PairBuilder
+from dbff.fusion.plan import FusionConfig, plan_samples
 from dbff.sources import guess_source, open_run  # noqa: E402
 from dbff.sources.rosbag import RosbagConfig, decode_pointcloud2  # noqa: E402
 from test_sources import assert_same_generation, assert_same_maps  # noqa: E402

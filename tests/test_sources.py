@@ -29,15 +29,17 @@ from _formats import (
     write_tartandrive,
 )
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run
+from dbff.dataset.store import DatasetStore
 from dbff.errors import InputError
-from dbff.fusion import FusionConfig, PairBuilder, generate, plan_samples
-from dbff.mapping import LocalMapper, MapperConfig
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import LocalMapper, MapperConfig
+from dbff.fusion.pairs import PairBuilder
+from dbff.fusion.plan import FusionConfig, plan_samples
 from dbff.sources import get_source, guess_source, open_run, sources
 from dbff.sources._common import Extrinsic, decode_packed_rgb
 from dbff.sources.folder import read_cloud
 from dbff.sources.kitti import colour_points
 from dbff.sources.tartandrive import CAMERA_T_CAMERA_VEHICLE, TartanDriveConfig
-from dbff.store import DatasetStore
 
 torch.set_num_threads(2)
 

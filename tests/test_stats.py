@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from dbff.stats import paired_difference, paired_ratio
+from dbff.evaluation.stats import paired_difference, paired_ratio
 
 
 def _case(n: int = 40, seed: int = 0):

@@ -17,11 +17,13 @@ import pytest
 import torch
 
 from _synthetic import SMALL_GRID, make_run
+from dbff.dataset.store import COUNT_MAX, DatasetStore, StoreConfig
 from dbff.errors import InputError
-from dbff.fusion import FusionConfig, PairBuilder, generate, plan_samples
+from dbff.fusion.generate import generate
+from dbff.fusion.mapping import LocalMapper, MapperConfig
+from dbff.fusion.pairs import PairBuilder
+from dbff.fusion.plan import FusionConfig, plan_samples
 from dbff.grid import BevGrid
-from dbff.mapping import LocalMapper, MapperConfig
-from dbff.store import COUNT_MAX, DatasetStore, StoreConfig
 
 torch.set_num_threads(2)
 
@@ -145,7 +147,7 @@ def test_interrupted_creation_is_recreated(tmp_path):
 
 
 def test_counts_saturate_and_several_runs_share_one_store(tmp_path):
-    from dbff.store import _as_layer
+    from dbff.dataset.store import _as_layer
 
     counts = np.array([[0, 5, 70000, 2**31 - 1]], dtype=np.int32)
     assert _as_layer(counts, np.uint16, 0, 1, 4, "x").tolist() == [[0, 5, COUNT_MAX, COUNT_MAX]]
@@ -181,9 +183,10 @@ sys.path.insert(0, {tests!r})
 import torch
 torch.set_num_threads(1)
 from _synthetic import SMALL_GRID, make_run
-from dbff.fusion import FusionConfig, generate
-from dbff.mapping import MapperConfig
-from dbff.store import StoreConfig
+from dbff.fusion.generate import generate
+from dbff.fusion.plan import FusionConfig
+from dbff.fusion.mapping import MapperConfig
+from dbff.dataset.store import StoreConfig
 run = make_run(duration_s=12.0, n_stereo=300, n_lidar=300, loader_delay_s=0.01)  # slow frames: a kill lands mid-run
 generate(run, {out!r}, SMALL_GRID, MapperConfig(), FusionConfig(sample_every_frames=5, future_m=6.0),
          StoreConfig(rows_per_chunk=64), progress=False)

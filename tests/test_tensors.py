@@ -2,8 +2,8 @@
 
 import torch
 
-from dbff.data import BevLayers
-from dbff.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, height_unit, model_batch, model_input, model_target, to_height_m, to_rgb
+from dbff.dataset.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, height_unit, model_batch, model_input, model_target, to_height_m, to_rgb
+from dbff.dataset.torch_dataset import BevLayers
 
 
 def _layers() -> BevLayers:

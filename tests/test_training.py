@@ -16,21 +16,16 @@ import pytest
 import torch
 
 from conftest import run_dbff
-from dbff.data import BevPairDataset
+from dbff.dataset.store import DatasetStore
+from dbff.dataset.torch_dataset import BevPairDataset
 from dbff.errors import InputError
 from dbff.grid import BevGrid
-from dbff.store import DatasetStore
-from dbff.training import (
-    LAST_CKPT,
-    StreamSampler,
-    TrainConfig,
-    build_model,
-    collate_batch,
-    footprint_overlap,
-    load_checkpoint,
-    split_stores,
-    train,
-)
+from dbff.inference.checkpoints import load_checkpoint
+from dbff.settings import TrainConfig
+from dbff.training.loop import train
+from dbff.training.module import build_model, collate_batch
+from dbff.training.resume import LAST_CKPT
+from dbff.training.sampler import StreamSampler, footprint_overlap, split_stores
 
 MODEL = {"name": "bayes-unet-e2", "base_channels": 4, "latent_dim": 8}
 LOSS = {"warmup_steps": 2, "perceptual": "feature-matching", "d_base_channels": 4, "cutmix": True}
@@ -247,7 +242,7 @@ import sys, torch
 from lightning.pytorch.callbacks import Callback
 sys.path.insert(0, {tests!r})
 from test_training import tiny_cfg
-from dbff.training import train
+from dbff.training.loop import train
 
 class SaveRankWeights(Callback):
     def on_train_end(self, trainer, module):

@@ -9,8 +9,8 @@ import torch
 from torch import nn
 
 from dbff.errors import InputError
-from dbff.perceptual import VGG16_FILE, VGG16_RELU, VGG16Features, load_vgg16
-from dbff.weights import find_weights, load_checked
+from dbff.models.perceptual import VGG16_FILE, VGG16_RELU, VGG16Features, load_vgg16
+from dbff.models.weights import find_weights, load_checked
 
 # The keys and shapes of torchvision's vgg16-397923af.pth, written out by hand from the VGG16
 # architecture (configuration D: 13 3x3 convs in 5 blocks of 2, 2, 3, 3, 3, max pools between, then

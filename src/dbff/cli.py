@@ -164,7 +164,7 @@ def generate(
     if ray or workers is not None or ray_address:
         _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_address)
         return
-    from dbff.fusion import generate as run_generate
+    from dbff.fusion.generate import generate as run_generate
     from dbff.sources import get_source, guess_source, open_run
 
     device = _device(device)
@@ -189,8 +189,8 @@ def generate(
 
 def _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_address) -> None:
     """`dbff generate` on Ray workers (each opens its runs itself, with the preset's reader options)."""
-    from dbff.distributed import RunSpec, generate_distributed
     from dbff.errors import InputError
+    from dbff.fusion.distributed import RunSpec, generate_distributed
     from dbff.sources import get_source, sources
 
     if device != "cpu":
@@ -217,7 +217,7 @@ def _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_addres
 
 def _record_run_paths(store_path: Path | str, runs: list[Path]) -> None:
     """Remember where each run came from, so `dbff show` can redraw from the raw points."""
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
 
     DatasetStore.open(store_path, mode="r+").record_run_paths(runs)
 
@@ -250,7 +250,7 @@ def show(
 ) -> None:
     """Draw a sample's input / label / truth panels, the range profile and the attribution comparison."""
     device = _device(device)
-    from dbff.show import show_store
+    from dbff.viz.show import show_store
 
     written = show_store(store, out, index=index, max_samples=max_samples, run_path=run, device=device)
     for p in written:
@@ -280,7 +280,7 @@ def predict(
         raise InputError(f"--panels {panels}: must be >= 0")
     device = _device(device)
     resolved = resolve_precision(precision, device)
-    from dbff.predict import predict_store
+    from dbff.inference.predict import predict_store
 
     written = predict_store(checkpoint, data, out, max_samples=max_samples, panels=panels, device=device,
                             precision=resolved.value)
@@ -344,7 +344,7 @@ def train(
         raise InputError(f"--accelerator {accelerator}: expected cpu, gpu or auto")
     if accelerator in ("gpu", "cuda"):
         _device("cuda")
-    from dbff.training import train as run_train
+    from dbff.training.loop import train as run_train
 
     last = run_train(cfg, paths, out, devices=devices, num_nodes=num_nodes, accelerator=accelerator, resume=resume)
     log.info("wrote [bold]%s[/bold]", last, extra={"markup": True})
@@ -384,7 +384,7 @@ def cluster(
     from rich.console import Console
     from rich.markdown import Markdown
 
-    from dbff.clustering import cluster_store
+    from dbff.downstream.cluster_store import cluster_store
 
     result = cluster_store(checkpoint, data, out, cfg=cfg)
     Console().print(Markdown((out / "clusters.md").read_text()))
@@ -398,7 +398,7 @@ def report(
 ) -> None:
     """One static page (HTML + Markdown, opens offline) with the tables, pictures, configs,
     timings and versions of a run folder; parts that were not run are named as such."""
-    from dbff.report import write_report
+    from dbff.viz.report import write_report
 
     page = write_report(run_dir, out)
     log.info("wrote [bold]%s[/bold] and %s", page, page.with_name("report.md"), extra={"markup": True})
@@ -429,7 +429,7 @@ def evaluate(
                "precision": precision}
     cfg = from_dict(type(base), {**to_dict(base), **{k: v for k, v in options.items() if v is not None}}, "evaluate")
     cfg = dataclasses.replace(cfg, device=_device(cfg.device))
-    from dbff.evaluate import evaluate as run_evaluate
+    from dbff.evaluation.table1 import evaluate as run_evaluate
 
     run_evaluate(ckpts or [], data, out, cfg, progress=True)
 
@@ -458,7 +458,7 @@ def ablate(
     from rich.console import Console
     from rich.markdown import Markdown
 
-    from dbff.ablation import ablate as run_ablate
+    from dbff.evaluation.ablation import ablate as run_ablate
 
     run_ablate(checkpoint, data, out, cfg, progress=True)
     Console().print(Markdown((out / "ablation.md").read_text()))
@@ -496,7 +496,8 @@ def costmap_label(
     from dbff.errors import InputError
 
     cfg = _settings(preset, set_, *(["costs.normalisation=hdif"] if hdif else [])).costs
-    from dbff.costs import fit_stats, label_store, run_costs
+    from dbff.downstream.bandpower import fit_stats, run_costs
+    from dbff.downstream.costs import label_store
 
     if fit_all and (stats_from is not None or hdif):
         raise InputError("--fit-all fits the statistics itself: drop --stats-from / --hdif")
@@ -504,8 +505,8 @@ def costmap_label(
         raise InputError("--fit-all reads the run paths each store recorded: drop --run")
     fitted = None
     if fit_all:
+        from dbff.dataset.store import RUN_PATHS_ATTR, DatasetStore
         from dbff.sources import open_run
-        from dbff.store import RUN_PATHS_ATTR, DatasetStore
 
         opened = []
         for store in stores:
@@ -536,7 +537,7 @@ def costmap_train(
 
     cfg = _settings(preset, set_).costmap
     device = _device(device)
-    from dbff.costmap import train_costmap
+    from dbff.downstream.costmap import train_costmap
 
     path = train_costmap(encoder, data, out, cfg, device=device)
     summary = json.loads((path.parent / "train_summary.json").read_text())
@@ -558,7 +559,7 @@ def costmap_evaluate(
 ) -> None:
     """Table II: costmap MAE by speed (0-4, 4-8, > 8 m/s) for Raw and each model, plus its checks."""
     device = _device(device)
-    from dbff.costmap import evaluate_costmap, print_tables
+    from dbff.downstream.table2 import evaluate_costmap, print_tables
 
     result = evaluate_costmap(costmap, model or [], data, out, max_samples=max_samples, device=device)
     print_tables(result)

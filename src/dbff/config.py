@@ -2,13 +2,14 @@
 and written next to every output so a result can be reproduced from what sits beside it.
 
 Each stage owns its config dataclass next to its code (``SimConfig`` in ``dbff.sources.sim``,
-``FusionConfig`` in ``dbff.fusion``...). Constructors take explicit arguments; configs stop at the
+``FusionConfig`` in ``dbff.fusion.pairs``...). Constructors take explicit arguments; configs stop at the
 edge of each module (a small factory maps a section to constructor arguments).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tempfile
 import types
@@ -23,6 +24,20 @@ from dbff.errors import InputError
 T = TypeVar("T")
 
 PRESET_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def json_safe(x: Any) -> Any:
+    """``x`` (nested dicts, lists, numbers, numpy scalars) as strict JSON data: string keys, plain
+    numbers, every non-finite float as None."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if hasattr(x, "item") and getattr(x, "ndim", None) == 0:  # numpy / torch scalars
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
 
 
 def to_dict(cfg: Any) -> Any:

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dbff.config import atomic_write_text, from_dict, to_dict, write_config
-from dbff.settings import DbffConfig, DemoConfig, check_model_args  # noqa: F401  (DemoConfig: the demo section)
+from dbff.settings import DbffConfig, check_model_args
 
 log = logging.getLogger(__name__)
 
@@ -100,12 +100,12 @@ def _fresh(outputs: list[Path], inputs: list[Path]) -> bool:
 def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
     """Run every stage into ``out``; ``cfg`` is the loaded preset (with overrides applied), checked
     whole before anything runs."""
-    from dbff.evaluate import evaluate
-    from dbff.fusion import generate
+    from dbff.evaluation.table1 import evaluate
+    from dbff.fusion.generate import generate
     from dbff.hardware import resolve_precision
-    from dbff.predict import predict_store
+    from dbff.inference.predict import predict_store
     from dbff.sources import open_run
-    from dbff.training import train
+    from dbff.training.loop import train
 
     demo = cfg.demo
     for name in demo.models:  # every model must take the model: section's arguments
@@ -158,7 +158,7 @@ def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
     with stages("show") as st:
         st.skipped = (out / "show" / "range_profile.json").is_file()
         if not st.skipped:
-            from dbff.show import show_store
+            from dbff.viz.show import show_store
 
             show_store(stores["test"], out / "show", max_samples=demo.show_samples, run_path=run_dirs["test"])
 
@@ -169,7 +169,7 @@ def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
     if stages.did_work or not report.is_file():
         write_timings(stages, out)
         with stages("report"):
-            from dbff.report import write_report
+            from dbff.viz.report import write_report
 
             write_report(out)
         write_timings(stages, out)
@@ -196,9 +196,10 @@ def _downstream(cfg: DbffConfig, stages: Stages, out: Path, stores: dict[str, Pa
                 ckpts: dict[str, Path], progress: bool) -> None:
     """Cost labels on both drives -> the cost MLP on the training drive -> Table II and the
     clustering on the held-out drive, with ``demo.encoder``'s frozen encoder."""
-    from dbff.clustering import cluster_store
-    from dbff.costmap import COSTMAP_FILE, evaluate_costmap, train_costmap
-    from dbff.costs import label_store
+    from dbff.downstream.cluster_store import cluster_store
+    from dbff.downstream.costmap import COSTMAP_FILE, train_costmap
+    from dbff.downstream.costs import label_store
+    from dbff.downstream.table2 import evaluate_costmap
 
     demo = cfg.demo
     encoder = ckpts[demo.encoder]

@@ -12,8 +12,8 @@ This module and everything it imports are free of torch, so checking a config ta
 of a second. That is why the sections of the torch-heavy stages (mapper, loss, training,
 evaluation, costmap, clustering, demo) are defined here; their modules re-export them. The
 sections of light modules stay beside their code (:class:`~dbff.grid.BevGrid`,
-:class:`~dbff.fusion.FusionConfig`, :class:`~dbff.store.StoreConfig`,
-:class:`~dbff.costs.CostConfig`, :class:`~dbff.sources.sim.SimConfig`, the readers' configs).
+:class:`~dbff.fusion.plan.FusionConfig`, :class:`~dbff.dataset.store.StoreConfig`,
+:class:`~dbff.downstream.bandpower.CostConfig`, :class:`~dbff.sources.sim.SimConfig`, the readers' configs).
 """
 
 from __future__ import annotations
@@ -26,12 +26,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dbff.config import apply_overrides, coerce, from_dict, load_yaml, to_dict
-from dbff.costs import CostConfig
+from dbff.dataset.store import StoreConfig
+from dbff.downstream.bandpower import CostConfig
 from dbff.errors import InputError
-from dbff.fusion import FusionConfig
+from dbff.fusion.plan import FusionConfig
 from dbff.grid import BevGrid
 from dbff.sources.sim.config import SimConfig
-from dbff.store import StoreConfig
 
 Precision = Literal["auto", "32", "bf16-mixed"]
 """``auto``: bf16 autocast where the device runs bf16 natively, else fp32
@@ -86,7 +86,7 @@ class MapperConfig:
     height_strategy: Strategy = "idw"
     height_source: SourceSel = "lidar"
     idw_d_min_m: float = 1.0
-    """IDW weight is ``1 / max(range_m, idw_d_min_m)`` (m); see :mod:`dbff.mapping` for why."""
+    """IDW weight is ``1 / max(range_m, idw_d_min_m)`` (m); see :mod:`dbff.fusion.mapping` for why."""
     voxel_downsample: bool = False
     """Keep only the minimum-range point per 3-D voxel of ``res_m`` (per source) before mapping."""
 
@@ -324,7 +324,7 @@ class CostmapConfig:
     select_fraction: float = 0.25
     """Share of the training data kept out of fitting to select the training step (early
     stopping): of the training runs (two or more), else of the run's longest stretch of
-    training drive time (see :mod:`dbff.costmap`); 0: no selection, the last step is kept."""
+    training drive time (see :mod:`dbff.downstream.costmap`); 0: no selection, the last step is kept."""
     eval_every: int = 50
     """Steps between evaluations on the selection slice."""
     patience: int = 6
@@ -361,7 +361,7 @@ class CostmapConfig:
 
 @dataclass
 class ClusterConfig:
-    """Options of :func:`dbff.clustering.cluster_store` / ``dbff cluster``."""
+    """Options of :func:`dbff.downstream.cluster_store.cluster_store` / ``dbff cluster``."""
 
     k: int = 10
     """Clusters per stage (the paper: 10)."""

@@ -1,7 +1,7 @@
 """Generators behind one registry: ``create_model("unet" | "unet-e2" | "bayes-unet-e2", **kwargs)``.
 
 Every model is a :class:`BevModel`: ``forward(x (B, 6, H, W)) -> (B, 4, H, W)`` in the units of
-:mod:`dbff.tensors`, for any ``H, W`` (padded to the stride 16 inside, output cropped);
+:mod:`dbff.dataset.tensors`, for any ``H, W`` (padded to the stride 16 inside, output cropped);
 ``encode(x)`` gives the five encoder stage features (stage 1 at full resolution);
 ``.config`` rebuilds it: ``create_model(m.name, **m.config)``.
 

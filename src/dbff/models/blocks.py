@@ -1,7 +1,7 @@
 """Building blocks shared by the generators: conv blocks, the 5-stage encoder, the UNet decoder,
 stride padding and the registry's base class.
 
-Conventions (see :mod:`dbff.tensors`): input ``(B, 6, H, W)``, output ``(B, 4, H, W)``, maps are
+Conventions (see :mod:`dbff.dataset.tensors`): input ``(B, 6, H, W)``, output ``(B, 4, H, W)``, maps are
 ``(rows, cols)`` = ``(lateral, forward)``. Every generator has five encoder stages; stage ``k``
 (1-based) works at ``1 / 2**(k - 1)`` of the input resolution, so the network stride is
 :data:`STRIDE` = 16 and inputs are zero-padded on the bottom and right to a multiple of it (zero
@@ -249,7 +249,7 @@ class BevModel(nn.Module):
         if x.dim() != 4 or x.shape[1] != self.in_channels:
             raise ValueError(
                 f"{self.name}: expected input (B, {self.in_channels}, H, W) "
-                f"(see dbff.tensors.model_input), got {tuple(x.shape)}"
+                f"(see dbff.dataset.tensors.model_input), got {tuple(x.shape)}"
             )
 
     def _forward_padded(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract

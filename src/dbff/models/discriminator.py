@@ -1,7 +1,7 @@
 """UNet discriminator (Schonfeld et al., CVPR 2020): an encoder that judges the whole map and a
 decoder with skips that judges every cell.
 
-What it sees is chosen by :class:`dbff.losses.GanLoss`: the label-masked map (``[r, g, b, h]`` in
+What it sees is chosen by :class:`dbff.training.losses.GanLoss`: the label-masked map (``[r, g, b, h]`` in
 model units, 0 where the label has a hole) followed by the label's two mask channels, for the real
 label and the masked prediction alike, so holes look the same on both sides and carry no real/fake
 signal. This module only needs ``in_channels``.

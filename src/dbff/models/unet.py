@@ -14,7 +14,7 @@ import torch
 from dbff.models.blocks import BevModel, Decoder, Encoder, stage_widths
 
 RGB_CHANNELS = (0, 1, 2, 4)
-"""Input channels of the RGB half: ``r, g, b, mask_stereo`` (see :mod:`dbff.tensors`)."""
+"""Input channels of the RGB half: ``r, g, b, mask_stereo`` (see :mod:`dbff.dataset.tensors`)."""
 HEIGHT_CHANNELS = (3, 5)
 """Input channels of the height half: ``h, mask_lidar``."""
 

@@ -3,7 +3,7 @@
 A :class:`Run` holds an estimated trajectory (what the mapper uses: odometry, with its drift), one
 :class:`SensorStream` per point sensor with points in that sensor's own frame, and optional
 proprioception (IMU, shock travel, wheel speed). Points are registered into the world by
-:mod:`dbff.fusion` with the trajectory, per point when a sweep carries per-point time offsets, so
+:mod:`dbff.fusion.pairs` with the trajectory, per point when a sweep carries per-point time offsets, so
 readers never do their own registration. Frames load lazily: a reader can wrap a large log without
 reading it all into memory.
 """

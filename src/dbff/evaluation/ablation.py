@@ -26,7 +26,7 @@ code stay as they are, and ``ablated(model, name)`` undoes itself on exit:
 
 A part "carries information" when removing it raises the error by at least ``MIN_EFFECT`` (1 %)
 of the intact value, with a paired interval over held-out samples that excludes 0
-(:func:`dbff.stats.paired_difference`).
+(:func:`dbff.evaluation.stats.paired_difference`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from dbff.errors import InputError
-from dbff.markdown import md_table
+from dbff.viz.markdown import md_table
 
 if TYPE_CHECKING:
     from dbff.settings import EvalConfig
@@ -124,7 +124,7 @@ def _zero_distal_skips(proximal_px: int):
 def ablation_methods(ckpt: str | Path, device: str = "cpu", precision: str = "auto") -> tuple[list, str]:
     """``Method`` rows for ``ckpt``: the intact model, then one per applicable ablation; and the
     model's name."""
-    from dbff.evaluate import Method, checkpoint_methods
+    from dbff.evaluation.scoring import Method, checkpoint_methods
     from dbff.models import DISPLAY_NAMES
 
     (intact,) = checkpoint_methods([ckpt], device, precision=precision)
@@ -154,9 +154,11 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
     ``config.yaml`` into ``out_dir`` and returns the JSON data."""
     import dataclasses
 
-    from dbff.config import atomic_write_text, to_dict, write_config
-    from dbff.evaluate import EvalConfig, finite_json, paired_intervals, score_methods
+    from dbff.config import atomic_write_text, json_safe, to_dict, write_config
+    from dbff.evaluation.scoring import score_methods
+    from dbff.evaluation.table1 import paired_intervals
     from dbff.hardware import resolve_precision
+    from dbff.settings import EvalConfig
 
     cfg = dataclasses.replace(cfg or EvalConfig(), fid=False)
     precision = resolve_precision(cfg.precision, cfg.device)
@@ -177,7 +179,7 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
         data["per_sample"][target] = {name: r["per_sample"] for name, r in table.rows.items()}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "ablation.json", json.dumps(finite_json(data), indent=1))
+    atomic_write_text(out / "ablation.json", json.dumps(json_safe(data), indent=1))
     atomic_write_text(out / "ablation.md", render_markdown(data))
     write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "checkpoint": str(ckpt),
                   "stores": [str(s) for s in stores]}, out / "config.yaml",
@@ -191,7 +193,7 @@ def render_markdown(data: dict[str, Any]) -> str:
     n = sum(data["samples"].values())
     parts = [f"# Ablations of {data['model']}", "",
              f"Checkpoint `{data['checkpoint']}`; {n} samples of {', '.join(f'`{s}`' for s in data['stores'])}; "
-             f"precision {data['precision']}. Each row removes one part at inference (see `dbff.ablation`). "
+             f"precision {data['precision']}. Each row removes one part at inference (see `dbff.evaluation.ablation`). "
              "RGB MAE in [0, 1] units, height in m; lower is better."]
     for target, table in data["tables"].items():
         first = next(iter(table["mae"].values()))
@@ -223,12 +225,12 @@ def render_markdown(data: dict[str, Any]) -> str:
 
 def _intact_value(per_sample: dict | None, title: str) -> float | None:
     """The intact model's pooled value of the paired column ``title`` (None where unknown)."""
-    from dbff.evaluate import PAIRED, _group_key
+    from dbff.evaluation.table1 import PAIRED, group_key
 
     spec = next(((rec, grp) for t, rec, grp, _ in PAIRED if t == title), None)
     if per_sample is None or spec is None or spec[0] not in per_sample:
         return None
-    key = _group_key(per_sample[spec[0]], spec[1])
+    key = group_key(per_sample[spec[0]], spec[1])
     if key is None:
         return None
     arr = [row for row in per_sample[spec[0]][key] if row[0] is not None]
@@ -241,7 +243,7 @@ def _fmt(v: Any) -> str:
 
 
 def _column_order(c: str) -> int:
-    from dbff.evaluate import PAIRED
+    from dbff.evaluation.table1 import PAIRED
 
     titles = [t for t, *_ in PAIRED]
     return titles.index(c) if c in titles else len(titles)

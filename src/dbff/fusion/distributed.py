@@ -1,17 +1,17 @@
 """Dataset generation over many runs in parallel with Ray: one store, byte-identical to a serial run.
 
-:func:`generate_distributed` is :func:`dbff.fusion.generate` spread over Ray workers, on a local
+:func:`generate_distributed` is :func:`dbff.fusion.generate.generate` spread over Ray workers, on a local
 cluster started for the call (``ray.init`` with ``num_cpus=workers``) or on an existing cluster
 (``address``, e.g. ``ray://head:10001`` or ``auto``). How it stays identical to the serial path,
 conflict-free and resumable:
 
-* **Slots.** Each run is opened and planned by a worker (:func:`dbff.fusion.plan_run`), and the
-  driver joins the per-run plans *in the order the runs were given* (:func:`dbff.fusion.join_plans`,
-  the same function the serial :func:`~dbff.fusion.plan_runs` uses), so every sample's slot follows
+* **Slots.** Each run is opened and planned by a worker (:func:`dbff.fusion.plan.plan_run`), and the
+  driver joins the per-run plans *in the order the runs were given* (:func:`dbff.fusion.plan.join_plans`,
+  the same function the serial :func:`~dbff.fusion.plan.plan_runs` uses), so every sample's slot follows
   from its id ``(run, clock index)`` and never from which worker finished first.
 * **Writes.** The driver creates (or resumes) the store before any worker starts. Each task then
   builds a run of consecutive samples of one run with its own
-  :class:`~dbff.fusion.PairBuilder` and writes them into the shared store, which it opens itself
+  :class:`~dbff.fusion.pairs.PairBuilder` and writes them into the shared store, which it opens itself
   (an open zarr store is never shipped to another process). Every array of a sample, metadata and
   ``complete`` flag included, has one chunk per sample along the sample axis, and each slot
   belongs to exactly one task, so no two writers ever touch the same chunk. A sample's maps depend
@@ -19,7 +19,7 @@ conflict-free and resumable:
   run into tasks changes nothing in the output.
 * **Temporary files.** Workers never delete anything; the driver removes ``*.partial`` files left
   by killed writers before the first task starts and after the last one has stopped
-  (:meth:`dbff.store.DatasetStore.remove_partials`). One ``generate`` per store at a time.
+  (:meth:`dbff.dataset.store.DatasetStore.remove_partials`). One ``generate`` per store at a time.
 * **Failures.** A run that cannot be opened or planned is reported (stage ``open``) and left out of
   the store's run list; an error while generating (stage ``generate``) or a lost worker (stage
   ``worker``) leaves that task's remaining samples incomplete and is reported with the first
@@ -50,13 +50,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from dbff.errors import InputError, require
-from dbff.fusion import FusionConfig, GenerateSummary, Plan, SamplePlan, check_not_empty, check_plan, join_plans, plan_run
+from dbff.fusion.generate import GenerateSummary, check_not_empty
+from dbff.fusion.plan import FusionConfig, Plan, SamplePlan, check_plan, join_plans, plan_run
 from dbff.grid import BevGrid
 from dbff.sources.base import Run
 
 if TYPE_CHECKING:
-    from dbff.mapping import MapperConfig
-    from dbff.store import StoreConfig
+    from dbff.dataset.store import StoreConfig
+    from dbff.fusion.mapping import MapperConfig
 
 log = logging.getLogger(__name__)
 
@@ -194,9 +195,9 @@ def _generate_task(
     """
     import torch
 
-    from dbff.fusion import PairBuilder, sample_record
-    from dbff.mapping import LocalMapper
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
+    from dbff.fusion.mapping import LocalMapper
+    from dbff.fusion.pairs import PairBuilder, sample_record
 
     torch.set_num_threads(1)
     res = _TaskResult()
@@ -293,7 +294,7 @@ def generate_distributed(
 ) -> DistributedSummary:
     """Write the (input, label) pairs of several runs to one zarr store with Ray workers; resumable.
 
-    The same store, byte for byte, as :func:`dbff.fusion.generate` on the same runs (see the module
+    The same store, byte for byte, as :func:`dbff.fusion.generate.generate` on the same runs (see the module
     docstring for how). ``runs``: run paths or :class:`RunSpec` (opened by the workers) or
     in-memory :class:`Run` objects, in store order. ``store_path``: a local folder or an fsspec
     URL. ``workers``: most tasks at once (a local cluster gets that many CPUs; default: all
@@ -303,7 +304,7 @@ def generate_distributed(
     ``summary.failures`` while the rest complete; the call raises only when no run can be opened
     or nothing can be sampled.
     """
-    from dbff.store import StoreConfig
+    from dbff.dataset.store import StoreConfig
 
     t_start = time.perf_counter()
     sources = _check_request(runs, workers, samples_per_task)
@@ -389,7 +390,7 @@ def _plan_on_workers(ray: Any, sources: list[Run | RunSpec], shipped: list[Any],
 def _open_store(store_path: str | Path, joined: _Joined, grid: BevGrid, mapper_cfg: MapperConfig, fusion_cfg: FusionConfig,
                 store_cfg: StoreConfig, overwrite: bool):
     """Create or resume the store (also removes temporary files of killed writers: no worker is running yet)."""
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
 
     return DatasetStore.open_or_create(
         store_path, plan=joined.plan.samples, run_names=joined.names, grid=grid, mapper_cfg=mapper_cfg,

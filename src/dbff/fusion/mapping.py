@@ -57,7 +57,7 @@ import torch
 from dbff.errors import InputError
 from dbff.geometry import EgoFrame
 from dbff.grid import BevGrid
-from dbff.settings import MapperConfig  # noqa: F401  (the mapper's config section)
+from dbff.settings import MapperConfig
 
 SOURCE_STEREO = 0
 SOURCE_LIDAR = 1

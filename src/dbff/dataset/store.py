@@ -44,7 +44,7 @@ processes writing distinct slots never touch the same file. zarr's local store w
 writer leaves its ``*.partial`` files behind, and :meth:`DatasetStore.remove_partials` deletes
 them. It must only run while no writer is active (it cannot tell a live writer's temporary file
 from a dead one's): :meth:`DatasetStore.open_or_create` calls it before generation starts, and the
-Ray driver (:mod:`dbff.distributed`) calls it again after every worker has stopped; workers open
+Ray driver (:mod:`dbff.fusion.distributed`) calls it again after every worker has stopped; workers open
 the store with :meth:`DatasetStore.open`, which never deletes anything.
 """
 
@@ -75,8 +75,8 @@ from dbff.grid import BevGrid
 if TYPE_CHECKING:
     import zarr
 
-    from dbff.fusion import FusionConfig, SamplePlan
-    from dbff.mapping import MapperConfig
+    from dbff.fusion.mapping import MapperConfig
+    from dbff.fusion.plan import FusionConfig, SamplePlan
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 
 VGG16 is defined here (no torchvision) with its ``features`` layers at the indices of the published
 torchvision file :data:`VGG16_FILE`, so that file's ``features.*`` keys load as they are (its
-``classifier.*`` keys are not used). Nothing is downloaded: see :mod:`dbff.weights` for where the
+``classifier.*`` keys are not used). Nothing is downloaded: see :mod:`dbff.models.weights` for where the
 file is looked for.
 
 Both terms compare the masked prediction with the masked label and count only label-observed cells:
@@ -20,8 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dbff.models.weights import load_checked
 from dbff.settings import PERCEPTUAL_LAYERS
-from dbff.weights import load_checked
 
 VGG16_FILE = "vgg16-397923af.pth"
 """torchvision's published ImageNet VGG16 weights (the name torch.hub saves them under)."""

@@ -59,9 +59,9 @@ def show_store(
     """Draw sample ``index`` and the store-wide range profile; see the module docstring."""
     from rich.progress import track
 
-    from dbff import figures
-    from dbff.profile import paper_problem_summary, range_profile
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
+    from dbff.viz import figures
+    from dbff.viz.profile import paper_problem_summary, range_profile
 
     store = DatasetStore.open(store_path)
     grid = store.grid
@@ -116,8 +116,9 @@ def attribution_maps(
     import dataclasses
 
     from dbff.config import from_dict
-    from dbff.fusion import FusionConfig, PairBuilder, plan_samples
-    from dbff.mapping import LocalMapper, MapperConfig
+    from dbff.fusion.mapping import LocalMapper, MapperConfig
+    from dbff.fusion.pairs import PairBuilder
+    from dbff.fusion.plan import FusionConfig, plan_samples
     from dbff.sources import open_run
 
     run = open_run(run_path)
@@ -140,7 +141,7 @@ def attribution_maps(
 
 
 def _attribution(store, index: int, run_path: Path, truth, out: Path, device: str) -> Path:
-    from dbff import figures
+    from dbff.viz import figures
 
     maps = attribution_maps(store, index, run_path, device)
     notes = {}

@@ -1,7 +1,7 @@
 """The generator's and the discriminator's losses: masked L1, UNet-discriminator adversarial terms
 and a perceptual term, with an L1-only warm-up.
 
-All terms count only label-observed cells (:mod:`dbff.tensors`: ``batch.mask``). The prediction is
+All terms count only label-observed cells (:mod:`dbff.dataset.tensors`: ``batch.mask``). The prediction is
 multiplied by the label mask before the discriminator and the perceptual net, exactly as the label
 is (its holes are already 0), so both sides show the same holes and "has holes" says nothing about
 real or fake.
@@ -14,9 +14,9 @@ Terms (``u`` = union of the label's stereo and LiDAR masks, per cell):
 - adversarial (Schonfeld et al.): ``D = (BCE_img(real, 1) + BCE_img(fake, 0) + BCE_pix(real, 1) +
   BCE_pix(fake, 0)) / 2`` and ``L_adv = (BCE_img(fake, 1) + BCE_pix(fake, 1)) / 2`` where the pixel
   terms average over cells with ``u = 1``;
-- perceptual: VGG16 LPIPS-style distance (:class:`dbff.perceptual.VGGPerceptual`) on RGB plus the
-  same on height mapped to [0, 1] (:func:`dbff.tensors.height_unit`) replicated to 3 channels; or
-  discriminator feature matching (:func:`dbff.perceptual.feature_matching`);
+- perceptual: VGG16 LPIPS-style distance (:class:`dbff.models.perceptual.VGGPerceptual`) on RGB plus the
+  same on height mapped to [0, 1] (:func:`dbff.dataset.tensors.height_unit`) replicated to 3 channels; or
+  discriminator feature matching (:func:`dbff.models.perceptual.feature_matching`);
 - ``G = l_rec L_rec + l_adv L_adv + l_perp L_perp``; before ``warmup_steps`` only ``l_rec L_rec``
   (the perceptual term too waits: feature matching needs a trained discriminator, and one rule for
   every perceptual choice keeps runs comparable).
@@ -32,21 +32,28 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dbff.dataset.tensors import OUT_CHANNELS, ModelBatch, image_units
 from dbff.errors import InputError
 from dbff.models.discriminator import UNetDiscriminator
-from dbff.perceptual import VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
+from dbff.models.perceptual import VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
+from dbff.models.weights import describe_search, find_weights
 from dbff.settings import LossConfig
-from dbff.tensors import OUT_CHANNELS, ModelBatch, image_units
-from dbff.weights import describe_search, find_weights
 
 log = logging.getLogger(__name__)
 
 
+def masked_l1_sums(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                   dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(sum |pred - target| * mask, sum mask)`` as ``dtype`` scalars, so batches and devices
+    combine into one exact mean (validation sums them in float64); units: :mod:`dbff.dataset.tensors`."""
+    m = mask.to(dtype)  # never bf16 sums: a bf16 count of a million cells is off by a few per mille
+    return ((pred.to(dtype) - target.to(dtype)).abs() * m).sum(), m.sum()
+
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean ``|pred - target|`` over entries with ``mask = 1`` (0 when none is observed)."""
-    m = mask.float()  # float32 sums: a bf16 count of a million cells is off by a few per mille
-    return ((pred.float() - target.float()).abs() * m).sum() / m.sum().clamp_min(1.0)
+    err, count = masked_l1_sums(pred, target, mask)
+    return err / count.clamp_min(1.0)
 
 
 def bce_logits(logit: torch.Tensor, target: float | torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:

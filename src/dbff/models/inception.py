@@ -12,7 +12,7 @@ not count the padding; max pool in the last block's pool branch), so either file
 Features (``num_features`` = 2048) are the final average pool: images ``(B, 3, H, W)`` in [0, 1]
 are resized bilinearly to 299 x 299 and mapped to [-1, 1], as pytorch-fid does.
 
-Weights are looked up by :func:`dbff.weights.find_weights` (an explicit path, else the torch hub
+Weights are looked up by :func:`dbff.models.weights.find_weights` (an explicit path, else the torch hub
 cache); nothing is downloaded. Without them :func:`fid_extractor` falls back to the same
 architecture with a seeded random initialisation (He-normal convolutions, identity batch norms):
 its FIDs rank predictions against the same real set but are not comparable with published FIDs.
@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.errors import InputError
-from dbff.weights import describe_search, find_weights, load_checked
+from dbff.models.weights import describe_search, find_weights, load_checked
 
 log = logging.getLogger(__name__)
 

@@ -21,9 +21,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from dbff.dataset.store import DatasetStore
+from dbff.dataset.store import store_path as store_path_of
 from dbff.errors import InputError
-from dbff.store import DatasetStore
-from dbff.store import store_path as store_path_of
 
 Crop = None | tuple[str, int] | tuple[str, int, int]
 """``None`` (full map), ``("strip", width_rows)`` or ``("crop", h, w)``."""
@@ -104,7 +104,7 @@ def collate_pairs(items: Sequence[BevPair]) -> BevPair:
 
 
 class BevPairDataset(Dataset):
-    """(input, label) pairs from a store written by :func:`dbff.fusion.generate`.
+    """(input, label) pairs from a store written by :func:`dbff.fusion.generate.generate`.
 
     ``crop``: None, ``("strip", width_rows)`` or ``("crop", h, w)``; ``indices``: store slots to
     use (e.g. a split; default all); ``runs``: keep only samples of these run names;

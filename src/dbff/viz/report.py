@@ -7,7 +7,7 @@ Reads the folder layout of ``dbff demo`` (see :mod:`dbff.demo`) and of the comma
 * ``costmap/table2.md`` or ``costmap/<folder>/table2.md``: Table II (downstream costmap), when
   the costmap stage ran;
 * ``cluster/clusters.{json,md,png}`` or ``cluster/<model>/clusters.*``: stage-wise clustering
-  (:mod:`dbff.clustering`);
+  (:mod:`dbff.downstream.clustering`);
 * ``show/``: the data pictures of ``dbff show`` (panels with the truth, native-resolution zooms,
   the density-vs-range profile and its summary, the attribution comparison);
 * ``timings.json`` / ``timings.md``: seconds per stage;
@@ -112,7 +112,7 @@ class _Gather:
 
     def verdict(self) -> Section:
         """The headline: which model is best, and whether each beats the NN fill (with intervals)."""
-        from dbff.evaluate import headline
+        from dbff.evaluation.table1 import headline
 
         s = Section("Verdict", anchor="verdict")
         path = self.run / "eval" / "table1.json"
@@ -228,7 +228,7 @@ def _fmt(v) -> str:
 def _ari_verdict(data: dict) -> str:
     """One sentence per row on the issue's bar: stage-1 clusters of the trained encoder agree with
     the true classes better than raw channels and a random encoder. Scores are on each row's
-    observed cells (``dbff.clustering``), averaged over k-means seeds and random encoders."""
+    observed cells (``dbff.downstream.clustering``), averaged over k-means seeds and random encoders."""
     ari = data.get("ari_stage1") or {}
     if not {"trained", "raw-channels", "random-init"} <= set(ari):
         return ""

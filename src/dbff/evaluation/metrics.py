@@ -1,6 +1,6 @@
 """Masked map metrics: MAE (with splits), SSIM and FID, for predictions in model units.
 
-All inputs follow :mod:`dbff.tensors`: predictions and targets ``y`` are ``(B, 4, H, W)`` =
+All inputs follow :mod:`dbff.dataset.tensors`: predictions and targets ``y`` are ``(B, 4, H, W)`` =
 ``[r, g, b, h]`` in normalised units, masks are per-cell booleans ``(B, H, W)``. Only cells the
 target observed are scored (the label's stereo mask for RGB, its LiDAR mask for height; for the
 true terrain of simulated runs, cells with a finite true height).
@@ -11,13 +11,13 @@ true terrain of simulated runs, cells with a finite true height).
   cells the *input* observed (its own mask for the same modality) vs not, and forward distance
   bins by the column's centre distance from the ego vehicle (0-6, 6-20, 20-30 m by default).
 - SSIM: the full SSIM map (:func:`ssim_map`; gaussian window, sigma 1.5, 11 x 11, data range 1, K1 0.01,
-  K2 0.03) on images in [0, 1]; height through :func:`dbff.tensors.height_unit` (the fixed
-  :data:`dbff.tensors.HEIGHT_RANGE_M`). Before filtering, cells the target did not observe are set
+  K2 0.03) on images in [0, 1]; height through :func:`dbff.dataset.tensors.height_unit` (the fixed
+  :data:`dbff.dataset.tensors.HEIGHT_RANGE_M`). Before filtering, cells the target did not observe are set
   to :data:`FILL` (0.5, i.e. 0 in model units: mid-grey, ego ground level) in BOTH images, so they
   enter every local window with the same value on both sides. The map is averaged over channels,
   then over scored cells at least :data:`SSIM_BORDER` cells from the map edge (as scikit-image
   crops its mean, so an unmasked map gives exactly skimage's number), pooled over the dataset.
-- FID: :func:`frechet_distance` of :class:`dbff.inception.FidInceptionV3` features on
+- FID: :func:`frechet_distance` of :class:`dbff.models.inception.FidInceptionV3` features on
   square tiles (:func:`tile_origins`: the fewest ``tile`` x ``tile`` windows covering the map,
   evenly spaced) whose target-observed fraction is at least ``min_observed``; the same tiles are
   cut from the target (real) and the prediction (fake), both with the target's unobserved cells
@@ -36,8 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dbff.dataset.tensors import HEIGHT_SCALE_M, height_unit, to_rgb
 from dbff.settings import DISTANCE_BINS_M, SSIM_BORDER, SSIM_KERNEL  # noqa: F401  (the evaluate section's too)
-from dbff.tensors import HEIGHT_SCALE_M, height_unit, to_rgb
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def split_masks(scored: Scored, modality: str, bins: Sequence[tuple[float, float
 class MeanAccumulator:
     """Cell-weighted means of named groups over a dataset: float64 sums and counts, and each
     :meth:`add`'s own ``(sum, count)`` (one per sample when samples come one at a time), for
-    paired intervals over samples (:func:`dbff.stats.paired_difference`)."""
+    paired intervals over samples (:func:`dbff.evaluation.stats.paired_difference`)."""
 
     sums: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
@@ -129,7 +129,7 @@ def update_mae(acc: dict[str, MeanAccumulator], pred: torch.Tensor, target: torc
 
 def image01(y: torch.Tensor, modality: str) -> torch.Tensor:
     """``(B, C, H, W)`` image in [0, 1] of one modality from model units: RGB (C = 3) or height
-    through :data:`dbff.tensors.HEIGHT_RANGE_M` (C = 1)."""
+    through :data:`dbff.dataset.tensors.HEIGHT_RANGE_M` (C = 1)."""
     if modality == "rgb":
         return to_rgb(y)
     return height_unit(y[:, 3:4] * HEIGHT_SCALE_M)

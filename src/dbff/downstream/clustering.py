@@ -48,21 +48,28 @@ Writes ``clusters.png`` (one row per kind, a map column and one column per stage
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import logging
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from dbff.config import atomic_write_text, to_dict, write_config
+from dbff.config import to_dict
+from dbff.downstream.kmeans import (
+    KMeansModel,
+    adjusted_rand_index,
+    cells_of,
+    cluster_fractions,
+    fit_kmeans,
+    noisy_share,
+    observed_cells,
+    upsample_labels,
+)
 from dbff.errors import InputError
-from dbff.settings import ClusterConfig  # noqa: F401  (the cluster config section)
+from dbff.settings import ClusterConfig
 
 log = logging.getLogger(__name__)
 
@@ -70,134 +77,9 @@ ROWS: tuple[str, ...] = ("input", "label", "reconstruction")
 """The three kinds of map whose features are clustered, in the figure's order."""
 RANDOM = "random-init"
 """Name of the randomly initialised encoders' row (each seed's method is ``random-init/<seed>``)."""
-ASSIGN_CHUNK = 1 << 18
-"""Cells per chunk of the nearest-centre assignment (bounds the (chunk, k) distance matrix)."""
 
 
 # ------------------------------------------------------------------------------ building blocks
-
-
-@dataclass
-class KMeansModel:
-    """Fitted centres in standardised units: ``centres`` (k, C); features are first mapped
-    through ``(f - mean) / std`` (both (C,))."""
-
-    centres: torch.Tensor
-    mean: torch.Tensor
-    std: torch.Tensor
-    inertia: float = 0.0
-    """Sum of squared distances of the fitting cells to their centres (standardised units)."""
-
-    @property
-    def k(self) -> int:
-        return int(self.centres.shape[0])
-
-    def assign(self, cells: torch.Tensor) -> torch.Tensor:
-        """Nearest centre of every row of ``cells`` (N, C) -> (N,) int64, on ``cells``' device."""
-        dev = cells.device
-        c = self.centres.to(dev)
-        mean, std = self.mean.to(dev), self.std.to(dev)
-        c_sq = (c * c).sum(1)
-        out = torch.empty(cells.shape[0], dtype=torch.int64, device=dev)
-        for i in range(0, cells.shape[0], ASSIGN_CHUNK):
-            z = (cells[i:i + ASSIGN_CHUNK].float() - mean) / std
-            # |z - c|^2 = |z|^2 - 2 z.c + |c|^2; |z|^2 is the same for every centre.
-            out[i:i + ASSIGN_CHUNK] = (c_sq - 2.0 * z @ c.T).argmin(1)
-        return out
-
-    def assign_map(self, feat: torch.Tensor) -> torch.Tensor:
-        """Cluster map ``(h, w)`` int64 of one feature map ``(C, h, w)``."""
-        return self.assign(cells_of(feat)).reshape(feat.shape[-2:])
-
-
-def cells_of(feat: torch.Tensor) -> torch.Tensor:
-    """``(C, h, w)`` feature map -> ``(h * w, C)`` cells (row-major over the map)."""
-    return feat.reshape(feat.shape[0], -1).T
-
-
-def observed_cells(x: torch.Tensor) -> torch.Tensor:
-    """``(H, W)`` bool: cells a model input ``x`` (1, 6, H, W) observed in both RGB (stereo mask,
-    channel 4) and height (LiDAR mask, channel 5)."""
-    return (x[0, 4] > 0.5) & (x[0, 5] > 0.5)
-
-
-def fit_kmeans(cells: np.ndarray | torch.Tensor, k: int, seed: int = 0, n_init: int = 3,
-               standardise: bool = True, threads: int | None = 1) -> KMeansModel:
-    """k-means (scikit-learn ``KMeans``, Lloyd) on ``cells`` (N, C), after a per-channel z-score
-    over these cells when ``standardise`` (constant channels keep unit scale); ``threads``: OpenMP
-    threads (None: scikit-learn's default)."""
-    from sklearn.cluster import KMeans
-    from threadpoolctl import threadpool_limits
-
-    x = torch.as_tensor(cells).detach().to("cpu", torch.float64)
-    if x.dim() != 2 or x.shape[0] < k:
-        raise InputError(f"k-means: need at least k={k} cells of shape (N, C), got {tuple(x.shape)}")
-    if standardise:
-        mean, std = x.mean(0), x.std(0)
-        std = torch.where(std > 1e-8, std, torch.ones_like(std))
-    else:
-        mean, std = torch.zeros(x.shape[1], dtype=x.dtype), torch.ones(x.shape[1], dtype=x.dtype)
-    z = ((x - mean) / std).numpy()
-    with threadpool_limits(limits=threads):
-        km = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(z)
-    return KMeansModel(centres=torch.from_numpy(km.cluster_centers_).float(), mean=mean.float(), std=std.float(),
-                       inertia=float(km.inertia_))
-
-
-def upsample_labels(labels: torch.Tensor, factor: int, shape: tuple[int, int]) -> torch.Tensor:
-    """Cluster map ``(h, w)`` at ``1 / factor`` of the grid -> ``shape`` ``(H, W)``: each feature
-    cell covers ``factor x factor`` grid cells (nearest), cropped to the grid (the encoder's
-    stage ``s`` map is ``ceil(H / factor)`` cells tall, ``factor = 2**(s-1)``)."""
-    H, W = shape
-    h, w = labels.shape[-2:]
-    if h * factor < H or w * factor < W:
-        raise ValueError(f"labels {tuple(labels.shape)} x {factor} do not cover the grid {shape}")
-    up = labels.repeat_interleave(factor, dim=-2).repeat_interleave(factor, dim=-1)
-    return up[..., :H, :W]
-
-
-def cluster_fractions(labels: torch.Tensor, k: int) -> torch.Tensor:
-    """Fraction of cells in each of ``k`` clusters, ``(k,)`` float64."""
-    counts = torch.bincount(labels.reshape(-1), minlength=k).double()
-    return counts / counts.sum().clamp_min(1.0)
-
-
-def noisy_share(input_labels: torch.Tensor, label_labels: torch.Tensor, k: int,
-                threshold: float = 0.05) -> tuple[float, list[int]]:
-    """``(share, noisy)``: the clusters holding under ``threshold`` of the label row's cells
-    (``noisy``, sorted ids) and the fraction of the input row's cells that fall in them."""
-    frac_label = cluster_fractions(label_labels, k)
-    noisy = torch.nonzero(frac_label < threshold).reshape(-1)
-    share = float(cluster_fractions(input_labels, k)[noisy].sum())
-    return share, [int(c) for c in noisy]
-
-
-def adjusted_rand_index(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Adjusted Rand index of two labelings of the same cells (any integer ids, any shape), from
-    their contingency table (Hubert and Arabie 1985); 1.0 when both put every cell in one group."""
-    a = a.reshape(-1)
-    b = b.reshape(-1)
-    if a.shape != b.shape:
-        raise ValueError(f"labelings differ in size: {a.numel()} vs {b.numel()}")
-    n = a.numel()
-    if n < 2:
-        return 1.0
-    _, ia = torch.unique(a, return_inverse=True)
-    _, ib = torch.unique(b, return_inverse=True)
-    nb = int(ib.max()) + 1
-    table = torch.bincount(ia * nb + ib, minlength=(int(ia.max()) + 1) * nb).double()
-
-    def pairs(x: torch.Tensor) -> float:
-        return float((x * (x - 1.0) / 2.0).sum())
-
-    index = pairs(table)
-    sum_a = pairs(table.reshape(-1, nb).sum(1))
-    sum_b = pairs(table.reshape(-1, nb).sum(0))
-    expected = sum_a * sum_b / (n * (n - 1) / 2.0)
-    maximum = (sum_a + sum_b) / 2.0
-    if maximum == expected:  # both labelings trivial (one group, or every cell alone)
-        return 1.0
-    return (index - expected) / (maximum - expected)
 
 
 # ------------------------------------------------------------------------------------ pipeline
@@ -290,8 +172,8 @@ class ClusterResult:
 def reconstruction_input(model: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
     """The model's prediction of ``x`` (B, 6, H, W) as a dense model input (masks all 1), so it
     goes back through the encoder exactly like a fully observed map would."""
-    from dbff.data import BevLayers
-    from dbff.tensors import model_input, to_height_m, to_rgb
+    from dbff.dataset.tensors import model_input, to_height_m, to_rgb
+    from dbff.dataset.torch_dataset import BevLayers
 
     y = model(x).float()
     ones = torch.ones(y.shape[0], *y.shape[-2:], dtype=torch.bool, device=y.device)
@@ -522,7 +404,7 @@ def baseline_methods(model, seed: int, n_random: int = 1) -> list[FeatureSource]
     """k-means inputs to compare with: stage 1 of ``n_random`` randomly initialised encoders of the
     same architecture (``random-init/<seed>``, weights seeded ``seed, seed + 1, ...``), and the raw
     six model-input channels (``raw-channels``)."""
-    from dbff.costmap import FrozenEncoder  # stage 1 alone, without the cost of stages 2-5
+    from dbff.downstream.costnet import FrozenEncoder  # stage 1 alone, without the cost of stages 2-5
     from dbff.models import create_model
 
     param = next(model.parameters(), None)
@@ -539,206 +421,3 @@ def baseline_methods(model, seed: int, n_random: int = 1) -> list[FeatureSource]
 # ------------------------------------------------------------------------------------ store level
 
 
-def cluster_store(
-    ckpt: str | Path,
-    store_path: str | Path,
-    out: str | Path,
-    cfg: ClusterConfig | None = None,
-    progress: bool = True,
-) -> ClusterResult:
-    """Cluster a ``dbff train`` checkpoint's encoder stages on samples of a store; writes
-    ``clusters.png``, ``clusters.json``, ``clusters.md`` and ``config.yaml`` into ``out``."""
-    from dbff.checkpoints import grid_mismatch, load_checkpoint
-    from dbff.config import to_dict as _plain
-    from dbff.data import BevPairDataset
-    from dbff.hardware import resolve_precision
-    from dbff.store import DatasetStore
-    from dbff.tensors import model_input
-
-    cfg = cfg or ClusterConfig()
-    device = torch.device(cfg.device)
-    precision = resolve_precision(cfg.precision, device)
-    log.info("precision of the encoders: %s", precision.describe())
-    loaded = load_checkpoint(ckpt, map_location=device)
-    store = DatasetStore.open(store_path)
-    mismatch = grid_mismatch(loaded.grid, _plain(store.grid)) if loaded.grid else None
-    if mismatch:
-        log.warning("%s: %s (clustering %s)", ckpt, mismatch, store_path)
-    ds = BevPairDataset(store_path, with_truth=store.with_truth)
-    if len(ds) == 0:
-        raise InputError(f"{store_path}: no complete samples to cluster")
-    pick = sorted(set(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int).tolist()))
-    if cfg.index is not None:
-        where = np.nonzero(ds.slots == cfg.index)[0]
-        if not where.size:
-            raise InputError(f"{store_path}: sample {cfg.index} is not a complete sample of the store")
-        pick = [int(where[0]), *(p for p in pick if p != int(where[0]))]
-
-    baselines = (baseline_methods(loaded.model, cfg.seed, cfg.random_seeds) if cfg.baselines and store.with_truth
-                 else [])
-    band = band_rows(store.grid.shape[0], cfg.rows)
-    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision.bf16):
-        result = cluster_samples(loaded.model, _StoreSamples(ds, pick, device, band), cfg, baselines=baselines,
-                                 progress=progress)
-        first = _cut_pair(ds[pick[0]], band)
-        with torch.no_grad():
-            recon = reconstruction_input(loaded.model, model_input(first.input).to(device))[0].cpu()
-    result.model = loaded.name
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    shown = dataclasses.replace(store.grid, width_m=(band.stop - band.start) * store.grid.res_m)  # centred band
-    result.paths.append(save_cluster_figure(
-        result, _row_pictures(first, recon), shown, out / "clusters.png",
-        title=f"{loaded.name} (step {loaded.step}) on {Path(store_path).name}, sample {result.slots[0]}: "
-              f"k-means (k={cfg.k}) per encoder stage",
-    ))
-    data = {**result.to_json(), "checkpoint": str(ckpt), "store": str(store_path), "step": loaded.step,
-            "config": {**to_dict(cfg), "precision": precision.value}, "precision": precision.describe()}
-    atomic_write_text(out / "clusters.json", json.dumps(data, indent=1))
-    atomic_write_text(out / "clusters.md", render_markdown(result))
-    write_config({"cluster": {**to_dict(cfg), "precision": precision.value}, "checkpoint": str(ckpt),
-                  "store": str(store_path)}, out / "config.yaml",
-                 extra={"command": "dbff cluster", "precision": precision.describe()})
-    result.paths += [out / "clusters.json", out / "clusters.md", out / "config.yaml"]
-    log.info("clustered %d samples in %.1f s; wrote %s", len(result.slots), result.seconds, out)
-    return result
-
-
-def band_rows(H: int, rows: int | None) -> slice:
-    """The lateral rows used of an ``H``-row map: all, or ``rows`` centred on the ego row."""
-    if rows is None or rows >= H:
-        return slice(0, H)
-    r0 = (H - rows) // 2
-    return slice(r0, r0 + rows)
-
-
-def _cut_pair(pair, band: slice):
-    """``pair`` (a :class:`dbff.data.BevPair`) with its maps cut to the lateral rows ``band``
-    (every map tensor has its rows in dimension -2)."""
-
-    def cut(layers):
-        if layers is None:
-            return None
-        return dataclasses.replace(layers, **{f.name: getattr(layers, f.name)[..., band, :]
-                                              for f in dataclasses.fields(layers)})
-
-    return dataclasses.replace(pair, input=cut(pair.input), label=cut(pair.label), truth=cut(pair.truth))
-
-
-class _StoreSamples:
-    """Samples ``pick`` of a dataset cut to the rows ``band``, read afresh on every iteration (one
-    map in memory at a time)."""
-
-    def __init__(self, ds, pick: Sequence[int], device: torch.device, band: slice = slice(None)) -> None:
-        self.ds, self.pick, self.device, self.band = ds, list(pick), device, band
-
-    def __len__(self) -> int:
-        return len(self.pick)
-
-    def __iter__(self) -> Iterator[Sample]:
-        from dbff.tensors import model_input
-
-        for k in self.pick:
-            pair = _cut_pair(self.ds[k], self.band)
-            x = {"input": model_input(pair.input).to(self.device), "label": model_input(pair.label).to(self.device)}
-            yield Sample(slot=int(self.ds.slots[k]), x=x, cls=pair.truth.cls if pair.truth is not None else None)
-
-
-def _row_pictures(pair, recon_x: torch.Tensor) -> dict[str, np.ndarray]:
-    """``(H, W, 3)`` RGB picture per row (holes grey) for the figure's first column."""
-    from dbff.figures import rgb_image
-    from dbff.tensors import to_rgb
-
-    def pic(layers) -> np.ndarray:
-        rgb_u8 = (layers.rgb.clamp(0, 1) * 255).round().to(torch.uint8).numpy()
-        return rgb_image(rgb_u8, layers.mask_stereo.numpy())
-
-    rec = (to_rgb(recon_x[None, :4])[0] * 255).round().to(torch.uint8).numpy()
-    return {"input": pic(pair.input), "label": pic(pair.label), "reconstruction": rgb_image(rec, None)}
-
-
-def save_cluster_figure(result: ClusterResult, pictures: dict[str, np.ndarray], grid, path: Path,
-                        title: str = "") -> Path:
-    """The paper's figure for the first sample: one row per kind (input, label, reconstruction),
-    the RGB map, then one column per encoder stage with its cluster map upsampled to the grid
-    (one colour per cluster id, the same in every row)."""
-    from dbff.figures import _extent, _plt, _save
-
-    plt = _plt()
-    n_st = len(result.stages)
-    cmap = plt.get_cmap("tab10" if result.k <= 10 else "tab20", result.k)
-    fig, axes = plt.subplots(len(ROWS), n_st + 1, figsize=(2.9 * (n_st + 1), 1.0 + 2.6 * len(ROWS) * max(
-        grid.width_m / grid.length_m, 0.35)), squeeze=False, constrained_layout=True)
-    for i, row in enumerate(ROWS):
-        ax = axes[i, 0]
-        ax.imshow(pictures[row], extent=_extent(grid), interpolation="nearest", aspect="auto")
-        ax.set_title(f"{row} (RGB)", fontsize=9)
-        ax.set_ylabel("lateral (m)", fontsize=8)
-        for j, st in enumerate(result.stages):
-            ax = axes[i, j + 1]
-            lab = result.upsampled("trained", row, 0, st.stage).numpy()
-            ax.imshow(lab, extent=_extent(grid), cmap=cmap, vmin=-0.5, vmax=result.k - 0.5, interpolation="nearest",
-                      aspect="auto")
-            note = ""
-            if row == "input":
-                note = f"\nnoisy clusters: {st.noisy_share_input:.0%} of cells"
-            elif row == "reconstruction":
-                note = f"\nin noisy clusters: {st.noisy_share_reconstruction:.0%}"
-            ax.set_title(f"stage {st.stage} ({st.channels} ch, 1/{st.factor}){note}", fontsize=8)
-        for ax in axes[i]:
-            ax.tick_params(labelsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel("forward (m)", fontsize=8)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
-
-
-def render_markdown(result: ClusterResult) -> str:
-    """``clusters.md``: the noisy-cluster shares per stage and the stage-1 ARI comparison."""
-    lines = [
-        f"# Stage-wise clustering: {result.model}, k = {result.k}, samples {result.slots}",
-        "",
-        "Noisy clusters: clusters holding under 5 % of the label row's cells; the share of each row's "
-        "cells in them (grid cells, clusters upsampled to the grid).",
-        "",
-        "| stage | channels | resolution | noisy clusters | input cells in them | reconstruction cells in them |"
-        + (" ARI input | ARI label | ARI reconstruction |" if result.stages and result.stages[0].ari else ""),
-        "|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if result.stages and result.stages[0].ari else ""),
-    ]
-    for s in result.stages:
-        line = (f"| {s.stage} | {s.channels} | 1/{s.factor} | {len(s.noisy_clusters)} | {s.noisy_share_input:.1%} "
-                f"| {s.noisy_share_reconstruction:.1%} |")
-        if s.ari:
-            line += "".join(f" {s.ari[r]:.3f} |" for r in ROWS)
-        lines.append(line)
-    if result.ari_stage1:
-        n_rand = len(result.ari_random_seeds.get("observed", []))
-        n_km = len(result.ari_kmeans_seeds.get("observed", {}).get("trained", []))
-        lines += [
-            "",
-            "Stage-1 clusters against the true terrain classes (adjusted Rand index; 0 = chance, 1 = the same "
-            "partition). Scored per row: the cells of known class that the row's map observed in RGB and height "
-            "(the dense reconstruction: every known cell), the same cells for every method; beside it, every cell "
-            f"of known class (holes included). Every value is the mean over {n_km} k-means seeds; {RANDOM}: also "
-            f"over {n_rand} randomly initialised encoders.",
-            "",
-            "| features clustered | " + " | ".join(f"{r} (observed)" for r in ROWS) + " | "
-            + " | ".join(f"{r} (all known)" for r in ROWS) + " |",
-            "|---|" + "---:|" * (2 * len(ROWS)),
-            *(f"| {m} | " + " | ".join(f"{v[r]:.3f}" for r in ROWS) + " | "
-              + " | ".join(f"{result.ari_stage1_known[m][r]:.3f}" for r in ROWS) + " |"
-              for m, v in result.ari_stage1.items()),
-        ]
-        if n_km > 1:
-            lines.append("| trained, per k-means seed | " + " | ".join(
-                " / ".join(f"{v[r]:.3f}" for v in result.ari_kmeans_seeds[kind]["trained"]) for kind in ("observed", "known")
-                for r in ROWS) + " |")
-        if n_rand > 1:
-            lines.append(f"| {RANDOM}, per encoder | " + " | ".join(
-                " / ".join(f"{v[r]:.3f}" for v in result.ari_random_seeds[kind]) for kind in ("observed", "known")
-                for r in ROWS) + " |")
-        if result.ari_cells:
-            lines.append("| cells scored | " + " | ".join(f"{result.ari_cells[kind][r]:,}" for kind in ("observed", "known")
-                                                         for r in ROWS) + " |")
-    return "\n".join(lines) + "\n"

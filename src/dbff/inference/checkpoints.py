@@ -1,7 +1,7 @@
 """Trained checkpoints without the trainer: what ``dbff train`` writes, read back for inference.
 
 Predict, evaluate, the costmap and the clustering load generators from here, so they do not import
-Lightning (only :mod:`dbff.training` does). A checkpoint is a Lightning checkpoint file read with
+Lightning (only :mod:`dbff.training.loop` does). A checkpoint is a Lightning checkpoint file read with
 ``torch.load(weights_only=True)``: ``state_dict`` (the generator under ``model.``),
 ``hyper_parameters`` (``model``, ``model_config``, ``train`` sections, ``grid``, ``data``) and
 dbff's own ``CKPT_KEY`` entry (the step and the RNG states for an exact resume).

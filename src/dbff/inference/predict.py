@@ -18,11 +18,11 @@ import numpy as np
 import torch
 
 from dbff.config import atomic_temp, atomic_write_text, write_config
-from dbff.data import BevLayers, BevPairDataset
+from dbff.dataset.torch_dataset import BevLayers, BevPairDataset
 from dbff.errors import InputError
 
 if TYPE_CHECKING:
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
 
 log = logging.getLogger(__name__)
 
@@ -44,12 +44,12 @@ class Completer:
     """Complete sparse BEV maps with a trained model.
 
     ``Completer.from_checkpoint("runs/train/bayes/last.ckpt")(bev_map)`` takes a
-    :class:`dbff.mapping.BevMap` (what :class:`dbff.mapping.LocalMapper` returns on the robot) or
-    :class:`dbff.data.BevLayers` (one map or a batch) on the model's grid and returns a
+    :class:`dbff.fusion.mapping.BevMap` (what :class:`dbff.fusion.mapping.LocalMapper` returns on the robot) or
+    :class:`dbff.dataset.torch_dataset.BevLayers` (one map or a batch) on the model's grid and returns a
     :class:`CompletedMap` on the same device as the model. ``precision``: ``auto`` (bf16 autocast
     where the device computes bf16 natively, else fp32; :func:`dbff.hardware.resolve_precision`),
     ``32`` or ``bf16-mixed``; :attr:`precision` is the resolved value. The model sees exactly
-    what training fed it (:mod:`dbff.tensors`).
+    what training fed it (:mod:`dbff.dataset.tensors`).
     """
 
     def __init__(
@@ -67,7 +67,7 @@ class Completer:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto") -> Completer:
         """Load the generator of a ``dbff train`` checkpoint."""
-        from dbff.checkpoints import load_checkpoint
+        from dbff.inference.checkpoints import load_checkpoint
 
         loaded = load_checkpoint(path, map_location="cpu")
         completer = cls(loaded.model, device=device, precision=precision, name=loaded.name)
@@ -76,7 +76,7 @@ class Completer:
 
     @torch.no_grad()
     def __call__(self, input_map) -> CompletedMap:
-        from dbff.tensors import model_input, to_height_m, to_rgb
+        from dbff.dataset.tensors import model_input, to_height_m, to_rgb
 
         layers = _as_layers(input_map)
         batched = layers.rgb.dim() == 4
@@ -94,7 +94,7 @@ class Completer:
 def _as_layers(m) -> BevLayers:
     if isinstance(m, BevLayers):
         return m
-    if hasattr(m, "rgb_u8") and hasattr(m, "mask_lidar"):  # dbff.mapping.BevMap
+    if hasattr(m, "rgb_u8") and hasattr(m, "mask_lidar"):  # dbff.fusion.mapping.BevMap
         return BevLayers(
             rgb=m.rgb_u8.float() / 255.0, height_m=m.height_m.float(), mask_stereo=m.mask_stereo, mask_lidar=m.mask_lidar
         )
@@ -123,8 +123,8 @@ def predict_store(
     are replaced (``out`` holds one prediction, the one its ``config.yaml`` names)."""
     from rich.progress import track
 
-    from dbff.checkpoints import grid_mismatch
-    from dbff.store import DatasetStore
+    from dbff.dataset.store import DatasetStore
+    from dbff.inference.checkpoints import grid_mismatch
 
     if max_samples is not None and max_samples < 1:
         raise InputError(f"max_samples={max_samples}: must be >= 1 (None predicts every sample)")
@@ -163,8 +163,8 @@ def _predict_one(completer: Completer, ds: BevPairDataset, k: int, store: Datase
                  with_panel: bool) -> list[Path]:
     """Sample ``k``'s completed maps (``maps/<slot>.npz``, kept if already there) and, with
     ``with_panel``, its input / prediction / label panels; returns the files it stands for."""
-    from dbff import figures
-    from dbff.show import read_sample
+    from dbff.viz import figures
+    from dbff.viz.show import read_sample
 
     slot = int(ds.slots[k])
     path = out / "maps" / f"{slot:06d}.npz"

@@ -1,0 +1,1 @@
+"""The dataset on disk and in torch: the zarr store, the torch Dataset, the model-facing tensor convention."""

@@ -1,0 +1,168 @@
+"""Serial generation: plan the runs, preallocate the store, build and write the missing pairs (resumable).
+
+:func:`dbff.fusion.distributed.generate_distributed` does the same on Ray workers; both write
+byte-identical stores."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from dbff.errors import InputError
+from dbff.fusion.pairs import PairBuilder, sample_record
+from dbff.fusion.plan import FusionConfig, SamplePlan, check_plan, plan_runs
+from dbff.grid import BevGrid
+from dbff.sources.base import Run
+
+if TYPE_CHECKING:  # mapping imports torch; keep it out of module import for the CLI's --help
+    from dbff.dataset.store import DatasetStore, StoreConfig
+    from dbff.fusion.mapping import LocalMapper, MapperConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class GenerateSummary:
+    """What :func:`generate` did."""
+
+    planned: int = 0
+    """Samples in the plan (the store's sample axis)."""
+    written: int = 0
+    skipped_existing: int = 0
+    """Samples already complete in the store (resume)."""
+    skipped_no_past: int = 0
+    """Candidate poses dropped at planning: less than ``past_s`` after the trajectory start (with
+    ``require_full_past``)."""
+    skipped_no_future: int = 0
+    """Candidate poses dropped at planning (among the rest): not ``future_m`` of path ahead within
+    ``future_s_max``."""
+    frames_skipped: int = 0
+    """Distinct frames, within some sample's window, that could not be registered: their capture
+    time is outside the trajectory or in a pose gap."""
+    points_nonfinite: int = 0
+    """NaN/inf points in the registered frames (passed to the mapper, which drops them)."""
+    points_mapped: int = 0
+    """Points handed to the mapper, input and label maps together."""
+    label_cells_observed: int = 0
+    """Cells of the written label maps that some point landed in (0 for every sample: the clouds
+    are empty, non-finite or outside every map, which :func:`generate` reports as an error)."""
+    elapsed_s: float = 0.0
+    """Wall time (s) of the whole call (planning, mapping, writing)."""
+    pairs_per_s: float = 0.0
+    """Written pairs per second of wall time."""
+    points_per_s: float = 0.0
+    """Mapped points per second of wall time."""
+
+    def finish(self, elapsed_s: float) -> None:
+        """Record the wall time and the rates it gives."""
+        self.elapsed_s = elapsed_s
+        if elapsed_s > 0:
+            self.pairs_per_s = self.written / elapsed_s
+            self.points_per_s = self.points_mapped / elapsed_s
+
+    def to_dict(self) -> dict[str, float | int]:
+        """Plain form, for logs and JSON."""
+        return dataclasses.asdict(self)
+
+
+def generate(
+    run: Run | Sequence[Run],
+    store_path: str | Path,
+    grid: BevGrid,
+    mapper_cfg: MapperConfig,
+    fusion_cfg: FusionConfig,
+    store_cfg: StoreConfig | None = None,
+    progress: bool = True,
+    *,
+    overwrite: bool = False,
+    device: str = "cpu",
+) -> GenerateSummary:
+    """Write the (input, label) pairs of one or several runs to a zarr store; resumable.
+
+    ``store_path``: a local folder or an fsspec URL (``s3://...``; see :mod:`dbff.dataset.store`). For
+    many runs in parallel, see :func:`dbff.fusion.distributed.generate_distributed`.
+    Samples already marked complete in an existing store with the same plan and configs are
+    skipped; any other sample is rewritten in full before its complete flag is set. A store with a
+    different grid, configs or plan is refused unless ``overwrite``. The effective config is
+    written to ``<store>/config.yaml``.
+    """
+    from dbff.dataset.store import DatasetStore, StoreConfig
+    from dbff.fusion.mapping import LocalMapper
+
+    t_start = time.perf_counter()
+    runs = [run] if isinstance(run, Run) else list(run)
+    if not runs:
+        raise InputError("generate: no runs given")
+    names = [r.name for r in runs]
+    planned = plan_runs(runs, fusion_cfg, grid)
+    check_plan(names, planned, fusion_cfg)
+    store = DatasetStore.open_or_create(
+        store_path, plan=planned.samples, run_names=names, grid=grid, mapper_cfg=mapper_cfg, fusion_cfg=fusion_cfg,
+        store_cfg=store_cfg or StoreConfig(), with_truth=all(r.truth is not None and r.true_poses is not None for r in runs),
+        overwrite=overwrite,
+    )
+    done = store.complete_mask()
+    summary = GenerateSummary(planned=len(planned.samples), skipped_existing=int(done.sum()),
+                              skipped_no_past=planned.skipped_no_past, skipped_no_future=planned.skipped_no_future)
+    todo = [p for p in planned.samples if not done[p.slot]]
+    log.info(
+        "%s: %d samples planned (%d already complete; skipped %d poses without %.1f s of past and "
+        "%d without %.0f m of future path)", store_path, summary.planned, summary.skipped_existing,
+        planned.skipped_no_past, fusion_cfg.past_s, planned.skipped_no_future, fusion_cfg.future_m,
+    )
+    _write_pairs(todo, runs, store, LocalMapper(grid, mapper_cfg, device=device), fusion_cfg, summary, progress)
+    check_not_empty(names, summary)
+    summary.finish(time.perf_counter() - t_start)
+    log.info(
+        "%s: wrote %d pairs in %.1f s (%.2f pairs/s, %.2e points/s); %d frames skipped (no pose)",
+        store_path, summary.written, summary.elapsed_s, summary.pairs_per_s, summary.points_per_s,
+        summary.frames_skipped,
+    )
+    return summary
+
+
+def check_not_empty(names: Sequence[str], summary: GenerateSummary) -> None:
+    """Refuse a generation whose every written sample is empty (no point landed in any map)."""
+    if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
+        raise InputError(
+            f"{', '.join(names)}: every one of the {summary.written} samples is empty: no point landed in "
+            f"any map ({summary.points_mapped} points mapped, {summary.points_nonfinite} of the frames' points NaN or "
+            "infinite); check that the clouds hold finite points and the extrinsics put them around the vehicle")
+
+
+def _write_pairs(todo: list[SamplePlan], runs: list[Run], store: DatasetStore, mapper: LocalMapper, fusion_cfg: FusionConfig,
+                 summary: GenerateSummary, progress: bool) -> None:
+    """Build and write every planned sample of ``todo`` (in run order, one run's frame cache at a time)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    builder: PairBuilder | None = None
+    columns = (TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, disable=not progress) as bar:
+        task = bar.add_task("generate", total=len(todo))
+        for sample in todo:
+            if builder is None or builder.run is not runs[sample.run_index]:
+                _close_builder(builder, summary, fusion_cfg)
+                builder = PairBuilder(runs[sample.run_index], mapper, fusion_cfg)
+            maps = builder.build(sample)
+            store.write_sample(sample_record(sample, maps, runs[sample.run_index]))
+            summary.written += 1
+            summary.points_mapped += maps.n_points
+            summary.label_cells_observed += int((maps.label.mask_stereo | maps.label.mask_lidar).sum())
+            bar.advance(task)
+    _close_builder(builder, summary, fusion_cfg)
+
+
+def _close_builder(b: PairBuilder | None, summary: GenerateSummary, fusion_cfg: FusionConfig) -> None:
+    """A finished run's frame-cache counts into ``summary``; a warning if frames were registered twice."""
+    if b is None:
+        return
+    summary.frames_skipped += len(b.cache.skipped)
+    summary.points_nonfinite += b.cache.points_nonfinite
+    if b.cache.reloads:
+        log.warning("run %s: %d frames were registered more than once; raise fusion.cache_mb (now %g MiB) above one "
+                    "sample's label window", b.run.name, b.cache.reloads, fusion_cfg.cache_mb)

@@ -1,0 +1,381 @@
+"""Future fusion: a :class:`~dbff.sources.base.Run` -> (input, label) BEV pairs.
+
+For each sampled pose time ``t`` (every ``k`` clock ticks or every ``d`` metres driven):
+
+* **input** = points of the frames captured within ``[t - past_s, t]``;
+* **label** = points of the frames captured within ``[t - past_s, t_end]``, where ``t_end`` is the
+  time at which the vehicle has driven ``future_m`` past its position at ``t`` (capped at
+  ``t + future_s_max``); poses without that much future path are skipped and counted, and so
+  are poses less than ``past_s`` after the trajectory start (``require_full_past``);
+
+both rasterised by :class:`~dbff.fusion.mapping.LocalMapper` in the ego frame of the *estimated* pose at
+``t``. Truth layers (simulated runs) are sampled at the *true* ego frame at ``t``.
+
+A frame belongs to a window when its whole capture span lies inside it: the span is the frame stamp
+plus the range of its per-point offsets ``dt_s`` (a spinning LiDAR sweep), so no input point was
+captured after ``t``. Frames are registered into the world with the Run's estimated trajectory, each
+point at its own capture time when ``dt_s`` is given (a sweep from a moving vehicle then lands
+without smear), else at the frame stamp. Frames whose capture times the trajectory does not cover
+(outside it, or inside a pose gap) are skipped and counted, not fatal. NaN/inf points pass through;
+the mapper drops and counts them.
+
+Registered frames are kept in an LRU cache because consecutive samples share most of their frames,
+and whole frames whose bounding box misses a sample's map footprint are dropped before
+concatenation. Cached points are float32 in a *run-local* world frame (world minus a whole-metre
+run origin): this halves memory and keeps millimetre precision for kilometre-scale logs; the ego
+frame handed to the mapper is shifted by the same origin, so the maps are unchanged.
+
+Sample identity is ``(run name, clock index)`` and each sample's slot in the store comes from the
+plan, so samples can be generated in any order or by separate workers: :func:`~dbff.fusion.plan.plan_runs` fixes the
+sample axis (:mod:`dbff.fusion.plan`: ``plan_run`` per run, wherever it is opened, then ``join_plans`` in run
+order), :meth:`DatasetStore.open_or_create <dbff.dataset.store.DatasetStore.open_or_create>` preallocates
+it, and a worker builds its slots with :class:`PairBuilder` and writes them with
+:func:`sample_record` + ``DatasetStore.write_sample``. A sample's maps depend only on its run and
+plan entry (not on the frame cache's state), so :func:`dbff.fusion.generate.generate` (one process) and
+:func:`dbff.fusion.distributed.generate_distributed` (Ray workers) write byte-identical stores.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dbff.errors import InputError
+from dbff.fusion.plan import FusionConfig, SamplePlan
+from dbff.geometry import EgoFrame, Trajectory
+from dbff.grid import BevGrid
+from dbff.sources.base import Run, SensorStream
+
+if TYPE_CHECKING:  # mapping imports torch; keep it out of module import for the CLI's --help
+    from dbff.dataset.store import SampleRecord
+    from dbff.fusion.mapping import BevMap, LocalMapper, PointCloud
+
+log = logging.getLogger(__name__)
+
+# Per-point offsets dt_s are assumed to stay within this much of the frame stamp (one sweep of a
+# LiDAR spinning at >= 4 Hz); frames are looked up by stamp with this slack, then kept or dropped
+# by their exact capture span.
+SWEEP_SLACK_S = 0.25
+
+# Per-point capture times: the pose is evaluated at knots at most KNOT_S apart across the sweep
+# and each point's transform is interpolated linearly between its two knots. Against an exact
+# per-point slerp the error is about r * (omega * KNOT_S)^2 / 8: 15 um at 30 m range for a yaw rate
+# of 2 rad/s; evaluating scipy's slerp at every point's own time costs 10x more.
+KNOT_S = 0.001
+
+# Frames whose bounding box lies farther than this from the map footprint are not concatenated:
+# their points could not land in the map anyway (the margin absorbs nothing but float rounding).
+PRUNE_MARGIN_M = 0.5
+
+
+# ------------------------------------------------------------------------------------ registration
+
+
+@dataclass
+class RegisteredFrame:
+    """One frame's points in the run-local world frame (world minus the run origin)."""
+
+    xyz: np.ndarray
+    """``(P, 3)`` float32 (m), run-local world frame."""
+    range_m: np.ndarray
+    """``(P,)`` float32 distance (m) to the sensor origin at capture (``|p_sensor|``)."""
+    rgb_u8: np.ndarray | None
+    source: int
+    """``SOURCE_STEREO`` or ``SOURCE_LIDAR``."""
+    t_min: float
+    """Capture span (s): earliest and latest point time."""
+    t_max: float
+    bbox: np.ndarray
+    """``(4,)`` xmin, ymin, xmax, ymax (m) of the finite points, run-local; NaN if none."""
+    n_nonfinite: int
+
+    @property
+    def nbytes(self) -> int:
+        return self.xyz.nbytes + self.range_m.nbytes + (0 if self.rgb_u8 is None else self.rgb_u8.nbytes)
+
+
+def register_frame(
+    traj: Trajectory, stream: SensorStream, i: int, origin: np.ndarray
+) -> RegisteredFrame | None:
+    """Register frame ``i`` of ``stream`` into the run-local world frame (world minus ``origin``).
+
+    ``p_world = T_world_vehicle(t + dt_s) @ T_vehicle_sensor @ p_sensor`` per point (frame stamp
+    when the frame has no ``dt_s``). Returns None when the trajectory does not cover the capture
+    times (outside it or inside a pose gap).
+    """
+    from dbff.fusion.mapping import SOURCE_LIDAR, SOURCE_STEREO
+
+    frame = stream.frame(i)
+    xyz_s = np.asarray(frame.xyz)
+    if xyz_s.ndim != 2 or xyz_s.shape[1] != 3:
+        raise InputError(f"stream {stream.name!r} frame {i}: expected xyz of shape (P, 3), got {xyz_s.shape}")
+    P = xyz_s.shape[0]
+    # float32 throughout: sensor-frame points are float32 already and the result is run-local
+    # (metres to kilometres), where float32 resolves 0.1 mm.
+    p = xyz_s.astype(np.float32, copy=False)
+    T_vs = np.asarray(stream.T_vehicle_sensor, dtype=np.float64)
+    times = None
+    t_min = t_max = float(frame.t)
+    if frame.dt_s is not None:
+        dt = np.asarray(frame.dt_s, dtype=np.float64).reshape(-1)
+        if dt.shape[0] != P:
+            raise InputError(f"stream {stream.name!r} frame {i}: dt_s has {dt.shape[0]} values for {P} points")
+        # A NaN offset carries no timing information: use the frame stamp for that point.
+        times = float(frame.t) + np.nan_to_num(dt, nan=0.0, posinf=0.0, neginf=0.0)
+        if P:
+            t_min, t_max = float(times.min()), float(times.max())
+    if t_max > t_min:
+        knots = np.linspace(t_min, t_max, max(2, math.ceil((t_max - t_min) / KNOT_S) + 1))
+    else:
+        knots = np.array([t_min])
+    if not traj.covers(knots).all():
+        return None
+    T = traj.T_world_vehicle(knots) @ T_vs
+    T[:, :3, 3] -= origin
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf points stay NaN/inf, by design
+        if len(knots) == 1:
+            world = p @ T[0, :3, :3].T.astype(np.float32)
+            world += T[0, :3, 3].astype(np.float32)
+        else:
+            k = np.clip(np.searchsorted(knots, times, side="right") - 1, 0, len(knots) - 2)
+            w = ((times - knots[k]) / (knots[k + 1] - knots[k])).astype(np.float32)[:, None, None]
+            T32 = T[:, :3, :].astype(np.float32)
+            M = T32[k] * (1.0 - w) + T32[k + 1] * w
+            world = np.einsum("pij,pj->pi", M[:, :, :3], p) + M[:, :, 3]
+        range_m = np.sqrt(np.einsum("ij,ij->i", p, p))
+        lo, hi = world.min(axis=0, initial=np.inf), world.max(axis=0, initial=-np.inf)
+    if np.isfinite(lo).all() and np.isfinite(hi).all():
+        n_nonfinite = 0
+        bbox = np.array([lo[0], lo[1], hi[0], hi[1]], dtype=np.float64)
+    else:  # some NaN/inf points (or none at all): bound the finite ones
+        finite = np.isfinite(world).all(axis=1)
+        n_nonfinite = int(P - finite.sum())
+        f = world[finite]
+        bbox = (np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
+                if len(f) else np.full(4, np.nan))
+    rgb = None
+    if stream.kind == "stereo":
+        if frame.rgb_u8 is None:
+            rgb = np.zeros((P, 3), dtype=np.uint8)
+            log.debug("stream %s frame %d has no colours; using black", stream.name, i)
+        else:
+            rgb = np.ascontiguousarray(frame.rgb_u8, dtype=np.uint8)
+            if rgb.shape != (P, 3):
+                raise InputError(f"stream {stream.name!r} frame {i}: rgb_u8 has shape {rgb.shape}, expected ({P}, 3)")
+    return RegisteredFrame(
+        xyz=world,
+        range_m=range_m,
+        rgb_u8=rgb,
+        source=SOURCE_STEREO if stream.kind == "stereo" else SOURCE_LIDAR,
+        t_min=t_min,
+        t_max=t_max,
+        bbox=bbox,
+        n_nonfinite=n_nonfinite,
+    )
+
+
+class FrameCache:
+    """LRU cache of registered frames keyed by ``(stream index, frame index)``, bounded in bytes.
+
+    Also remembers which frames could not be registered, so each is counted once.
+    """
+
+    def __init__(self, run: Run, origin: np.ndarray, budget_bytes: int) -> None:
+        self.run = run
+        self.origin = origin
+        self.budget = int(budget_bytes)
+        self._lru: OrderedDict[tuple[int, int], RegisteredFrame] = OrderedDict()
+        self._bytes = 0
+        self.skipped: set[tuple[int, int]] = set()
+        self.seen: set[tuple[int, int]] = set()
+        self.nonfinite: dict[tuple[int, int], int] = {}
+        """NaN/inf points per registered frame that has any (workers' counts merge by key)."""
+        self.reloads = 0
+        """Frames registered again after eviction (the budget is smaller than one sample's window)."""
+
+    @property
+    def points_nonfinite(self) -> int:
+        """NaN/inf points in the frames registered so far (each frame counted once)."""
+        return sum(self.nonfinite.values())
+
+    def get(self, s: int, i: int) -> RegisteredFrame | None:
+        """The registered frame, or None if it cannot be registered."""
+        key = (s, i)
+        if key in self.skipped:
+            return None
+        hit = self._lru.get(key)
+        if hit is not None:
+            self._lru.move_to_end(key)
+            return hit
+        reg = register_frame(self.run.poses, self.run.streams[s], i, self.origin)
+        if reg is None:
+            self.skipped.add(key)
+            log.debug("skipping %s frame %d: capture time not covered by the trajectory", self.run.streams[s].name, i)
+            return None
+        if key in self.seen:
+            self.reloads += 1
+        else:
+            self.seen.add(key)
+            if reg.n_nonfinite:
+                self.nonfinite[key] = reg.n_nonfinite
+        self._lru[key] = reg
+        self._bytes += reg.nbytes
+        while self._bytes > self.budget and len(self._lru) > 1:
+            _, old = self._lru.popitem(last=False)
+            self._bytes -= old.nbytes
+        return reg
+
+
+def _footprint_bbox(grid: BevGrid, ego: EgoFrame) -> np.ndarray:
+    """Axis-aligned bbox (xmin, ymin, xmax, ymax) of the map footprint, in ego.xyz's frame."""
+    corners = np.array(
+        [[0.0, -grid.width_m / 2], [0.0, grid.width_m / 2], [grid.length_m, -grid.width_m / 2], [grid.length_m, grid.width_m / 2]]
+    )
+    c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+    xy = corners @ np.array([[c, s], [-s, c]]) + ego.xyz[:2]
+    return np.array([xy[:, 0].min(), xy[:, 1].min(), xy[:, 0].max(), xy[:, 1].max()]) + np.array(
+        [-PRUNE_MARGIN_M, -PRUNE_MARGIN_M, PRUNE_MARGIN_M, PRUNE_MARGIN_M]
+    )
+
+
+def _overlaps(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3])
+
+
+def _cloud(frames: list[RegisteredFrame]) -> PointCloud:
+    """Concatenate frames (already in capture order) into one mapper cloud."""
+    import torch
+
+    from dbff.fusion.mapping import PointCloud
+
+    if not frames:
+        return PointCloud.empty()
+    xyz = np.concatenate([f.xyz for f in frames])
+    rng = np.concatenate([f.range_m for f in frames])
+    rgb = np.concatenate(
+        [f.rgb_u8 if f.rgb_u8 is not None else np.zeros((len(f.range_m), 3), np.uint8) for f in frames]
+    )
+    src = np.concatenate([np.full(len(f.range_m), f.source, dtype=np.uint8) for f in frames])
+    return PointCloud(
+        xyz=torch.from_numpy(xyz),
+        range_m=torch.from_numpy(rng),
+        rgb_u8=torch.from_numpy(rgb),
+        source=torch.from_numpy(src),
+    )
+
+
+@dataclass
+class PairClouds:
+    """The clouds of one sample, in the run-local world frame (world minus the run origin)."""
+
+    input: PointCloud
+    label: PointCloud
+    ego: EgoFrame
+    """Estimated ego frame at ``t``, run-local (its xyz minus the run origin)."""
+
+
+@dataclass
+class PairMaps:
+    """The maps of one sample: input, label, and truth (dict of arrays) for simulated runs."""
+
+    input: BevMap
+    label: BevMap
+    truth: dict[str, np.ndarray] | None
+    ego: EgoFrame
+    """Estimated ego frame at ``t`` (world frame)."""
+    n_points: int
+    """Points handed to the mapper (input + label)."""
+
+
+class PairBuilder:
+    """Builds the (input, label) maps of planned samples of one run, sharing a frame cache."""
+
+    def __init__(self, run: Run, mapper: LocalMapper, cfg: FusionConfig) -> None:
+        self.run = run
+        self.mapper = mapper
+        self.grid = mapper.grid
+        self.cfg = cfg
+        self.origin = np.round(run.poses.xyz[0])
+        self.cache = FrameCache(run, self.origin, int(cfg.cache_mb * 2**20))
+
+    def _frames(self, t0: float, t1: float, footprint: np.ndarray) -> list[RegisteredFrame]:
+        """Registered frames whose capture span lies in ``[t0, t1]`` and whose bbox meets the map,
+        sorted by capture start (then stream, frame) so point order is capture order."""
+        picked: list[tuple[float, int, int, RegisteredFrame]] = []
+        for s, stream in enumerate(self.run.streams):
+            times = np.asarray(stream.times, dtype=np.float64)
+            lo = int(np.searchsorted(times, t0 - SWEEP_SLACK_S, side="left"))
+            hi = int(np.searchsorted(times, t1 + SWEEP_SLACK_S, side="right"))
+            for i in range(lo, hi):
+                reg = self.cache.get(s, i)
+                if reg is None or reg.t_min < t0 or reg.t_max > t1:
+                    continue
+                # A frame without finite points (NaN bbox) still goes in: the mapper counts them.
+                if np.isfinite(reg.bbox).all() and not _overlaps(reg.bbox, footprint):
+                    continue
+                picked.append((reg.t_min, s, i, reg))
+        picked.sort(key=lambda x: x[:3])
+        return [p[3] for p in picked]
+
+    def clouds(self, sample: SamplePlan) -> PairClouds:
+        """The input and label clouds of one planned sample, with the ego frame to map them in
+        (all in the run-local world frame): e.g. to map them again with other strategies."""
+        ego = self.run.poses.ego_frame(sample.t)
+        ego_local = EgoFrame(ego.xyz - self.origin, ego.yaw)
+        footprint = _footprint_bbox(self.grid, ego_local)
+        inp = _cloud(self._frames(sample.t_start, sample.t, footprint))
+        lab = _cloud(self._frames(sample.t_start, sample.t_end, footprint))
+        return PairClouds(inp, lab, ego_local)
+
+    def build(self, sample: SamplePlan) -> PairMaps:
+        """Input, label (and truth) maps of one planned sample."""
+        clouds = self.clouds(sample)
+        inp = self.mapper(clouds.input, clouds.ego)
+        lab = self.mapper(clouds.label, clouds.ego)
+        truth = None
+        if self.run.truth is not None and self.run.true_poses is not None:
+            truth = self.run.truth.sample_bev(self.grid, self.run.true_poses.ego_frame(sample.t))
+        ego = EgoFrame(clouds.ego.xyz + self.origin, clouds.ego.yaw)
+        return PairMaps(inp, lab, truth, ego, len(clouds.input) + len(clouds.label))
+
+
+def _layers(m: BevMap) -> dict[str, np.ndarray]:
+    m = m.to("cpu")
+    return {
+        "rgb": m.rgb_u8.numpy(),
+        "height": m.height_m.numpy(),
+        "mask_stereo": m.mask_stereo.numpy(),
+        "mask_lidar": m.mask_lidar.numpy(),
+        "count_stereo": m.count_stereo.numpy(),
+        "count_lidar": m.count_lidar.numpy(),
+    }
+
+
+def _pose7(traj: Trajectory, t: float) -> np.ndarray:
+    rot, xyz = traj.interpolate(np.array([t]))
+    return np.concatenate([xyz[0], rot.as_quat()[0]])
+
+
+def sample_record(sample: SamplePlan, maps: PairMaps, run: Run) -> SampleRecord:
+    """The store record of one built sample (layers as numpy arrays plus metadata)."""
+    from dbff.dataset.store import SampleMeta, SampleRecord
+
+    truth = None
+    if maps.truth is not None:
+        truth = {"rgb": maps.truth["rgb_u8"], "height": maps.truth["height_m"], "cls": maps.truth["cls"]}
+    pose_true = _pose7(run.true_poses, sample.t) if run.true_poses is not None else np.full(7, np.nan)
+    meta = SampleMeta(
+        run_index=sample.run_index,
+        frame_index=sample.index,
+        time=sample.t,
+        pose=_pose7(run.poses, sample.t),
+        yaw=maps.ego.yaw,
+        speed=float(run.poses.speed(np.array([sample.t]))[0]),
+        pose_true=pose_true,
+    )
+    return SampleRecord(sample.slot, _layers(maps.input), _layers(maps.label), truth, meta)

@@ -1,0 +1,1 @@
+"""Running trained models: checkpoints read without the trainer, the Completer, predictions over stores."""

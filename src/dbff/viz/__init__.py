@@ -1,0 +1,1 @@
+"""Looking at things: figures, ``dbff show``, the range profile, the run report."""
