@@ -41,7 +41,7 @@ from dbff.downstream.cluster_store import cluster_store
 from dbff.downstream.clustering import ROWS
 from dbff.downstream.kmeans import KMeansModel, cells_of, fit_kmeans
 from dbff.models import create_model  # noqa: E402
-from dbff.settings import ClusterConfig
+from dbff.sections import ClusterConfig
 
 BENCH = "cluster"
 

@@ -52,8 +52,8 @@ from _common import RssPeak, emit, load_average, parser  # noqa: E402
 from dbff.dataset.store import StoreConfig  # noqa: E402
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import MapperConfig  # noqa: E402
-from dbff.fusion.plan import FusionConfig
 from dbff.grid import BevGrid  # noqa: E402
+from dbff.sections import FusionConfig
 
 BENCH = "generate"
 

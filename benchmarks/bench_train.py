@@ -41,7 +41,7 @@ from dbff.dataset.tensors import ModelBatch  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
 from dbff.hardware import resolve_precision  # noqa: E402
 from dbff.models import model_names  # noqa: E402
-from dbff.settings import TrainConfig  # noqa: E402
+from dbff.sections import TrainConfig
 from dbff.training.module import DbffModule  # noqa: E402
 
 BENCH = "train"

@@ -30,8 +30,8 @@ from dbff.config import from_dict  # noqa: E402
 from dbff.dataset.store import DatasetStore  # noqa: E402
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import MapperConfig  # noqa: E402
-from dbff.fusion.plan import FusionConfig
 from dbff.grid import BevGrid  # noqa: E402
+from dbff.sections import FusionConfig
 from dbff.sources import open_run  # noqa: E402
 from dbff.sources.sim import SimConfig, simulate  # noqa: E402
 from dbff.viz.profile import paper_problem_summary, range_profile  # noqa: E402

@@ -92,7 +92,7 @@ def test_ablate_scores_every_part_on_a_store_and_pairs_it_with_the_intact_model(
     from dbff.evaluation.ablation import ablate
     from dbff.evaluation.scoring import Method, score_methods
     from dbff.inference.checkpoints import CKPT_KEY
-    from dbff.settings import EvalConfig
+    from dbff.sections import EvalConfig
 
     grid = DatasetStore.open(tiny_store).grid
     torch.manual_seed(0)

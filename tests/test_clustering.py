@@ -14,12 +14,13 @@ import torch.nn.functional as F
 from sklearn.metrics import adjusted_rand_score
 
 from conftest import run_dbff
-from dbff.dataset.torch_dataset import BevLayers, BevPair, TruthLayers
+from dbff.dataset.torch_dataset import BevPair
 from dbff.downstream.cluster_store import _cut_pair, band_rows
 from dbff.downstream.clustering import RANDOM, ROWS, FeatureSource, Sample, baseline_methods, cluster_samples
 from dbff.downstream.kmeans import adjusted_rand_index, fit_kmeans, noisy_share, observed_cells, upsample_labels
+from dbff.layers import BevLayers, TruthLayers
 from dbff.models import create_model
-from dbff.settings import ClusterConfig
+from dbff.sections import ClusterConfig
 
 
 def test_noisy_share_hand_case():

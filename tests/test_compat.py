@@ -29,6 +29,7 @@ def old_store(tmp_path) -> Path:
 def test_an_old_store_reads_what_it_held(old_store, expected):
     from dbff.dataset.store import DatasetStore
     from dbff.downstream.costs import labelled_slots, read_costs
+    from dbff.layers import MAP_LAYERS, TRUTH_LAYERS
 
     store = DatasetStore.open(old_store)
     np.testing.assert_array_equal(store.complete_indices(), expected["complete"])
@@ -38,13 +39,17 @@ def test_an_old_store_reads_what_it_held(old_store, expected):
         np.testing.assert_array_equal(meta[key.split("/", 1)[1]], expected[key], err_msg=key)
     checked = 0
     for slot in expected["complete"]:
-        for section in ("input", "label", "truth"):
-            for name, value in store.read_layers(section, int(slot)).items():
-                np.testing.assert_array_equal(value, expected[f"{section}/{name}/{slot}"], err_msg=f"{section}/{name}/{slot}")
+        for section, layers in (("input", MAP_LAYERS), ("label", MAP_LAYERS), ("truth", TRUTH_LAYERS)):
+            got = store.read_layers(section, int(slot))
+            assert set(got) == {la.name for la in layers}
+            for la in layers:  # the old code keyed them by their stored names
+                old = f"{section}/{la.stored_as}/{slot}"
+                np.testing.assert_array_equal(got[la.name], expected[old], err_msg=old)
+                assert got[la.name].dtype == expected[old].dtype
                 checked += 1
         costs = read_costs(store, int(slot))
         np.testing.assert_array_equal(costs.cost, expected[f"costs/cost/{slot}"])
-        np.testing.assert_array_equal(costs.speed, expected[f"costs/speed/{slot}"])
+        np.testing.assert_array_equal(costs.speed_mps, expected[f"costs/speed/{slot}"])
     n_recorded = sum(k.split("/")[0] in ("input", "label", "truth") for k in expected)
     assert checked == n_recorded > 0
 

@@ -20,7 +20,7 @@ from dbff.downstream.costnet import CostMLP, FrozenEncoder, _fit, predict_costs,
 from dbff.downstream.costs import label_store, labelled_slots, read_costs, speed_bin
 from dbff.downstream.table2 import RAW_ROW, evaluate_costmap
 from dbff.models import create_model, proximal_px_for
-from dbff.settings import CostmapConfig
+from dbff.sections import CostmapConfig
 
 torch.set_num_threads(2)
 TINY_CFG = CostmapConfig(steps=60, batch_cells=1024, cells_per_sample=512)
@@ -223,7 +223,7 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
         lab = store.read_layers("label", int(slot))
         m = np.isfinite(c.cost) & lab["mask_stereo"] & lab["mask_lidar"]
         err.append(np.abs(mean - c.cost[m].astype(np.float64)))
-        bins.append(speed_bin(c.speed[m]))
+        bins.append(speed_bin(c.speed_mps[m]))
     err, bins = np.concatenate(err), np.concatenate(bins)
     for b, name in enumerate(("0-4", "4-8", ">8")):
         got = res.sparse["constant mean"][name]

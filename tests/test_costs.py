@@ -133,7 +133,7 @@ def test_straight_drive_labels_the_two_tyre_tracks():
         want |= np.abs(y - side * cfg.track_m / 2) <= cfg.tyre_width_m / 2
     assert (np.isfinite(layers.cost) == want).all()
     np.testing.assert_allclose(layers.cost[want], 0.5, atol=2e-3)
-    np.testing.assert_allclose(layers.speed[want], 5.0, atol=1e-3)
+    np.testing.assert_allclose(layers.speed_mps[want], 5.0, atol=1e-3)
     # Time ahead: the mean over the stamps covering the cell of (distance ahead of each tyre / speed).
     col = grid.n_cols - 1
     row = int(np.flatnonzero(want[:, col])[0])
@@ -141,7 +141,7 @@ def test_straight_drive_labels_the_two_tyre_tracks():
     lo, hi = xc - cfg.tyre_length_m / 2, xc + cfg.tyre_length_m / 2
     front = (np.mean([lo, hi]) - cfg.wheelbase_m / 2) / 5.0
     rear = (np.mean([lo, hi]) + cfg.wheelbase_m / 2) / 5.0
-    assert layers.dt[row, col] == pytest.approx((front + rear) / 2, abs=0.02)
+    assert layers.dt_s[row, col] == pytest.approx((front + rear) / 2, abs=0.02)
 
 
 def test_body_footprint_covers_the_body_width():
@@ -222,8 +222,8 @@ def test_labelled_store_reads_as_before_plus_costs(labelled, tiny_store):
     assert slots.tolist() == new.complete_indices().tolist()
     c = read_costs(new, int(slots[0]))
     m = np.isfinite(c.cost)
-    assert m.any() and (m == np.isfinite(c.speed)).all() and (m == np.isfinite(c.dt)).all()
-    assert (c.cost[m] >= 0).all() and (c.cost[m] <= 1).all() and (c.dt[m] >= 0).all()
+    assert m.any() and (m == np.isfinite(c.speed_mps)).all() and (m == np.isfinite(c.dt_s)).all()
+    assert (c.cost[m] >= 0).all() and (c.cost[m] <= 1).all() and (c.dt_s[m] >= 0).all()
 
 
 def test_stored_stats_are_the_runs_stats(labelled):

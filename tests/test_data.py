@@ -14,7 +14,7 @@ from dbff.dataset.torch_dataset import BevPair, BevPairDataset, collate_pairs
 from dbff.errors import InputError
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import MapperConfig
-from dbff.fusion.plan import FusionConfig
+from dbff.sections import FusionConfig
 
 torch.set_num_threads(2)
 
@@ -41,8 +41,8 @@ def test_reads_only_complete_samples_full_maps(store_path):
     assert item.label.height_m.shape == (H, W) and item.label.mask_lidar.dtype == torch.bool
     slot = int(item.meta.slot)
     raw = store.read_layers("label", slot)
-    np.testing.assert_array_equal(item.label.rgb.numpy(), raw["rgb"] / np.float32(255.0))
-    np.testing.assert_array_equal(item.label.height_m.numpy(), raw["height"])
+    np.testing.assert_array_equal(item.label.rgb.numpy(), raw["rgb_u8"] / np.float32(255.0))
+    np.testing.assert_array_equal(item.label.height_m.numpy(), raw["height_m"])
     assert int(item.meta.frame_index) == int(store.read_meta(slot)["frame_index"])
     assert item.truth is None
 

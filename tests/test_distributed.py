@@ -17,10 +17,11 @@ import torch
 from _formats import write_folder
 from _synthetic import SMALL_GRID, make_run
 from conftest import run_dbff
-from dbff.dataset.store import DatasetStore, StoreConfig, store_path
+from dbff.dataset.location import store_path
+from dbff.dataset.store import DatasetStore, StoreConfig
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import MapperConfig
-from dbff.fusion.plan import FusionConfig
+from dbff.sections import FusionConfig
 from dbff.sources import open_run
 
 torch.set_num_threads(2)

@@ -17,7 +17,7 @@ from dbff.dataset.torch_dataset import BevPairDataset, collate_pairs
 from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW, Method, nearest_fill, nn_fill, sample_indices
 from dbff.evaluation.table1 import evaluate, paired_intervals
 from dbff.models.inception import FidExtractor, fid_extractor
-from dbff.settings import EvalConfig
+from dbff.sections import EvalConfig
 
 torch.set_num_threads(2)
 

@@ -14,8 +14,9 @@ from dbff.errors import InputError
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import LocalMapper, MapperConfig
 from dbff.fusion.pairs import PairBuilder, register_frame
-from dbff.fusion.plan import FusionConfig, SamplePlan, plan_runs, plan_samples
+from dbff.fusion.plan import SamplePlan, plan_runs, plan_samples
 from dbff.geometry import Trajectory, make_T
+from dbff.sections import FusionConfig
 from dbff.sources.base import PointFrame, Run, SensorStream
 
 torch.set_num_threads(2)

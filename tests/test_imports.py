@@ -56,3 +56,30 @@ def test_the_package_cites_no_file_it_does_not_ship():
     cites = [str(p.relative_to(root)) for p in sorted(root.rglob("*")) if p.suffix in (".py", ".yaml")
              if "REFERENCE.md" in p.read_text() or "shared/" in p.read_text()]
     assert not cites, cites
+
+
+def _dbff_imports(path) -> set[str]:
+    """Every dbff module a source file imports, at any level (TYPE_CHECKING and function bodies too)."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    names = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    names |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    return {n for n in names if n.startswith("dbff")}
+
+
+@pytest.mark.parametrize("module, forbidden", [
+    ("dataset/store.py", ("dbff.fusion", "dbff.training", "dbff.models")),
+    ("dataset/location.py", ("dbff.fusion", "dbff.dataset.store")),
+    ("layers.py", ("dbff.",)),
+    ("settings.py", ("dbff.fusion", "dbff.training", "dbff.models", "dbff.dataset.torch_dataset")),
+    ("sections.py", ("dbff.fusion", "dbff.training", "dbff.models", "dbff.dataset")),
+])
+def test_lower_layers_do_not_import_the_stages_above_them(module, forbidden):
+    from pathlib import Path
+
+    imports = _dbff_imports(Path(dbff.__file__).parent / module)
+    bad = sorted(n for n in imports if n.startswith(forbidden))
+    assert not bad, f"{module} imports {bad}"
+    if module == "dataset/store.py":
+        assert "dbff.layers" in imports  # the check reads the imports it claims to (its schema comes from there)

@@ -11,16 +11,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dbff.errors import InputError
-from dbff.fusion.mapping import (
-    SOURCE_LIDAR,
-    SOURCE_STEREO,
-    BevMap,
-    LocalMapper,
-    MapperConfig,
-    PointCloud,
-)
+from dbff.fusion.mapping import SOURCE_LIDAR, SOURCE_STEREO, LocalMapper, MapperConfig, PointCloud
 from dbff.geometry import EgoFrame, transform_points
 from dbff.grid import BevGrid
+from dbff.layers import BevMap
 
 STRATEGIES = ("avg", "idw", "closest")
 SOURCES = ("stereo", "lidar", "all")

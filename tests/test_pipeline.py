@@ -74,8 +74,8 @@ def test_world_makes_the_papers_problem(tmp_path):
     from dbff.dataset.store import DatasetStore
     from dbff.fusion.generate import generate
     from dbff.fusion.mapping import MapperConfig
-    from dbff.fusion.plan import FusionConfig
     from dbff.grid import BevGrid
+    from dbff.sections import FusionConfig
     from dbff.sources import open_run
     from dbff.viz.profile import paper_problem_summary, range_profile
     from dbff.viz.show import read_sample

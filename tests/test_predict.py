@@ -10,7 +10,7 @@ import torch
 from conftest import run_dbff
 from dbff.dataset.tensors import HEIGHT_SCALE_M, model_input
 from dbff.dataset.torch_dataset import BevPairDataset
-from dbff.fusion.mapping import BevMap
+from dbff.layers import BevMap
 
 
 def test_completer_matches_the_model(tiny_ckpt, tiny_store):

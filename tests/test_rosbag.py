@@ -18,7 +18,8 @@ from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run  # noqa: 
 from dbff.errors import InputError, MissingDependencyError  # noqa: E402
 from dbff.fusion.mapping import LocalMapper, MapperConfig  # noqa: E402
 from dbff.fusion.pairs import PairBuilder
-from dbff.fusion.plan import FusionConfig, plan_samples
+from dbff.fusion.plan import plan_samples
+from dbff.sections import FusionConfig
 from dbff.sources import guess_source, open_run  # noqa: E402
 from dbff.sources.rosbag import RosbagConfig, decode_pointcloud2  # noqa: E402
 from test_sources import assert_same_generation, assert_same_maps  # noqa: E402

@@ -12,7 +12,8 @@ import pytest
 
 from dbff.config import preset_names
 from dbff.errors import InputError
-from dbff.settings import MODEL_ARGS, DbffConfig, load_settings
+from dbff.sections import MODEL_ARGS
+from dbff.settings import DbffConfig, load_settings
 
 
 def test_the_model_table_matches_the_constructors():

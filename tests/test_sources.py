@@ -34,7 +34,8 @@ from dbff.errors import InputError
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import LocalMapper, MapperConfig
 from dbff.fusion.pairs import PairBuilder
-from dbff.fusion.plan import FusionConfig, plan_samples
+from dbff.fusion.plan import plan_samples
+from dbff.sections import FusionConfig
 from dbff.sources import get_source, guess_source, open_run, sources
 from dbff.sources._common import Extrinsic, decode_packed_rgb
 from dbff.sources.folder import read_cloud

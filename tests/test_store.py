@@ -17,13 +17,14 @@ import pytest
 import torch
 
 from _synthetic import SMALL_GRID, make_run
-from dbff.dataset.store import COUNT_MAX, DatasetStore, StoreConfig
+from dbff.dataset.store import DatasetStore, StoreConfig
 from dbff.errors import InputError
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import LocalMapper, MapperConfig
 from dbff.fusion.pairs import PairBuilder
-from dbff.fusion.plan import FusionConfig, plan_samples
+from dbff.fusion.plan import plan_samples
 from dbff.grid import BevGrid
+from dbff.sections import FusionConfig
 
 torch.set_num_threads(2)
 
@@ -70,13 +71,13 @@ def test_round_trip_matches_the_maps_and_metadata(reference):
     maps = PairBuilder(run, LocalMapper(SMALL_GRID, MAPPER), FUSION).build(plan[k])
     for section, m in (("input", maps.input), ("label", maps.label)):
         got = store.read_layers(section, k)
-        np.testing.assert_array_equal(got["rgb"], m.rgb_u8.numpy())
-        np.testing.assert_array_equal(got["height"], m.height_m.numpy())
+        np.testing.assert_array_equal(got["rgb_u8"], m.rgb_u8.numpy())
+        np.testing.assert_array_equal(got["height_m"], m.height_m.numpy())
         np.testing.assert_array_equal(got["mask_stereo"], m.mask_stereo.numpy())
         np.testing.assert_array_equal(got["mask_lidar"], m.mask_lidar.numpy())
         np.testing.assert_array_equal(got["count_lidar"], m.count_lidar.numpy())
     truth = run.truth.sample_bev(SMALL_GRID, run.true_poses.ego_frame(plan[k].t))
-    np.testing.assert_array_equal(store.read_layers("truth", k)["height"], truth["height_m"])
+    np.testing.assert_array_equal(store.read_layers("truth", k)["height_m"], truth["height_m"])
     meta = store.read_meta(k)
     assert meta["frame_index"] == plan[k].index and meta["time"] == plan[k].t and meta["run_index"] == 0
     rot, xyz = run.poses.interpolate(np.array([plan[k].t]))
@@ -147,10 +148,13 @@ def test_interrupted_creation_is_recreated(tmp_path):
 
 
 def test_counts_saturate_and_several_runs_share_one_store(tmp_path):
-    from dbff.dataset.store import _as_layer
+    from dbff.layers import MAP_LAYERS
 
     counts = np.array([[0, 5, 70000, 2**31 - 1]], dtype=np.int32)
-    assert _as_layer(counts, np.uint16, 0, 1, 4, "x").tolist() == [[0, 5, COUNT_MAX, COUNT_MAX]]
+    (count_lidar,) = [la for la in MAP_LAYERS if la.name == "count_lidar"]
+    assert count_lidar.check(counts, 1, 4, "x").tolist() == [[0, 5, 65535, 65535]]
+    with pytest.raises(ValueError, match="x: layer count_lidar has shape"):
+        count_lidar.check(counts, 4, 1, "x")
     runs = [make_run("a", duration_s=8.0, **SPARSE), make_run("b", duration_s=9.0, curve_radius=12.0, seed=3, **SPARSE)]
     path = tmp_path / "two.zarr"
     summary = generate(runs, path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)
@@ -184,7 +188,7 @@ import torch
 torch.set_num_threads(1)
 from _synthetic import SMALL_GRID, make_run
 from dbff.fusion.generate import generate
-from dbff.fusion.plan import FusionConfig
+from dbff.sections import FusionConfig
 from dbff.fusion.mapping import MapperConfig
 from dbff.dataset.store import StoreConfig
 run = make_run(duration_s=12.0, n_stereo=300, n_lidar=300, loader_delay_s=0.01)  # slow frames: a kill lands mid-run
@@ -255,5 +259,20 @@ def test_generate_at_the_full_default_grid(tmp_path):
     store = DatasetStore.open(tmp_path / "full.zarr")
     far = grid.cols_between(24.0, 30.0)
     inp, lab = store.read_layers("input", 0), store.read_layers("label", 0)
-    assert inp["rgb"].shape == (3, 1500, 1500) and lab["height"].shape == (1500, 1500)
+    assert inp["rgb_u8"].shape == (3, 1500, 1500) and lab["height_m"].shape == (1500, 1500)
     assert lab["mask_lidar"][:, far].mean() > 2 * inp["mask_lidar"][:, far].mean()
+
+
+def test_the_stored_names_are_those_of_format_1_and_every_field_has_its_unit():
+    """The schema may rename fields, never the arrays on disk (stores written before must open:
+    ``test_compat.py`` opens one); every float field but the unitless cost names its unit."""
+    from dbff.layers import COST_LAYERS, MAP_LAYERS, TRUTH_LAYERS
+
+    assert [la.stored_as for la in MAP_LAYERS] == ["rgb", "height", "mask_stereo", "mask_lidar", "count_stereo", "count_lidar"]
+    assert [la.stored_as for la in TRUTH_LAYERS] == ["rgb", "height", "cls"]
+    assert [la.stored_as for la in COST_LAYERS] == ["cost", "speed", "dt"]
+    for la in (*MAP_LAYERS, *TRUTH_LAYERS, *COST_LAYERS):
+        if np.dtype(la.dtype).kind == "f" and la.name != "cost":
+            assert la.name.rsplit("_", 1)[-1] in ("m", "mps", "s"), la.name
+        if la.name.startswith("rgb"):
+            assert la.name == "rgb_u8" and la.dtype is np.uint8

@@ -3,7 +3,7 @@
 import torch
 
 from dbff.dataset.tensors import HEIGHT_RANGE_M, HEIGHT_SCALE_M, height_unit, model_batch, model_input, model_target, to_height_m, to_rgb
-from dbff.dataset.torch_dataset import BevLayers
+from dbff.layers import BevLayers
 
 
 def _layers() -> BevLayers:

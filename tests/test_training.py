@@ -21,7 +21,7 @@ from dbff.dataset.torch_dataset import BevPairDataset
 from dbff.errors import InputError
 from dbff.grid import BevGrid
 from dbff.inference.checkpoints import load_checkpoint
-from dbff.settings import TrainConfig
+from dbff.sections import TrainConfig
 from dbff.training.loop import train
 from dbff.training.module import build_model, collate_batch
 from dbff.training.resume import LAST_CKPT

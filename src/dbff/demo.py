@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dbff.config import atomic_write_text, from_dict, to_dict, write_config
-from dbff.settings import DbffConfig, check_model_args
+from dbff.sections import check_model_args
+from dbff.settings import DbffConfig
 
 log = logging.getLogger(__name__)
 

@@ -1,9 +1,10 @@
 """The dataset store: (input, label) BEV pairs in a zarr v3 group, idempotent and resumable.
 
-Layout (``N`` samples, maps ``H x W`` = ``(lateral rows, forward cols)``, see :mod:`dbff.grid`)::
+Layout (``N`` samples, maps ``H x W`` = ``(lateral rows, forward cols)``, see :mod:`dbff.grid`;
+the layers, their units and their stored names are the schema of :mod:`dbff.layers`)::
 
-    input/rgb           (N, 3, H, W) uint8
-    input/height        (N, H, W)    float32  metres relative to the ego z; 0 where unobserved
+    input/rgb           (N, 3, H, W) uint8    field rgb_u8
+    input/height        (N, H, W)    float32  field height_m: metres relative to the ego z; 0 where unobserved
     input/mask_stereo   (N, H, W)    bool     a stereo point landed in the cell
     input/mask_lidar    (N, H, W)    bool     a LiDAR point landed in the cell
     input/count_stereo  (N, H, W)    uint16   points per cell, saturated at 65535
@@ -55,45 +56,33 @@ import hashlib
 import json
 import logging
 import os
-import re
 import shutil
-import urllib.parse
-import urllib.request
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 import yaml
 
 import dbff
-from dbff.config import atomic_write_text, to_dict
-from dbff.errors import InputError, MissingDependencyError
+from dbff.config import to_dict
+from dbff.dataset.location import store_path, where_of
+from dbff.errors import InputError
 from dbff.grid import BevGrid
+from dbff.layers import MAP_LAYERS, TRUTH_LAYERS, Layer, check_layers
 
 if TYPE_CHECKING:
     import zarr
 
-    from dbff.fusion.mapping import MapperConfig
-    from dbff.fusion.plan import FusionConfig, SamplePlan
+    from dbff.sections import FusionConfig, MapperConfig
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
-COUNT_MAX = np.iinfo(np.uint16).max
-"""Per-cell point counts are stored as uint16 and saturate here."""
-
-MAP_LAYERS: dict[str, tuple[type, int]] = {
-    "rgb": (np.uint8, 3),
-    "height": (np.float32, 0),
-    "mask_stereo": (np.bool_, 0),
-    "mask_lidar": (np.bool_, 0),
-    "count_stereo": (np.uint16, 0),
-    "count_lidar": (np.uint16, 0),
-}
-"""Layers of ``input/`` and ``label/``: dtype and channels (0 = a plain (H, W) layer)."""
-TRUTH_LAYERS: dict[str, tuple[type, int]] = {"rgb": (np.uint8, 3), "height": (np.float32, 0), "cls": (np.uint8, 0)}
+CHUNK_KEYS = {"name": "default", "separator": "."}
+"""Flat chunk names (``c.12.0.0``) rather than nested folders: one folder per array instead of one
+per sample and row block; creating and deleting them dominated small writes."""
 META: dict[str, tuple[type, tuple[int, ...], Any]] = {
     "time": (np.float64, (), np.nan),
     "pose": (np.float64, (7,), np.nan),
@@ -146,7 +135,8 @@ class SampleMeta:
 
 @dataclass
 class SampleRecord:
-    """Everything written for one sample: layers as numpy arrays keyed by layer name."""
+    """Everything written for one sample: layers as numpy arrays keyed by field name
+    (:data:`dbff.layers.MAP_LAYERS`, :data:`~dbff.layers.TRUTH_LAYERS`)."""
 
     slot: int
     input: dict[str, np.ndarray]
@@ -155,7 +145,20 @@ class SampleRecord:
     meta: SampleMeta
 
 
-def plan_fingerprint(plan: Sequence[SamplePlan]) -> str:
+class PlannedSample(Protocol):
+    """What the store needs of a planned sample (:class:`dbff.fusion.plan.SamplePlan` is one): its
+    slot and identity, for the plan's fingerprint."""
+
+    slot: int
+    run_name: str
+    index: int
+    """Clock index in its run."""
+    t: float
+    t_start: float
+    t_end: float
+
+
+def plan_fingerprint(plan: Sequence[PlannedSample]) -> str:
     """sha256 of the plan's sample ids and windows: a rerun must plan exactly the same samples."""
     rows = [[p.slot, p.run_name, p.index, repr(p.t), repr(p.t_start), repr(p.t_end)] for p in plan]
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
@@ -176,125 +179,6 @@ def _codecs(cfg: StoreConfig, dtype: type) -> Any:
 def _jsonable(x: Any) -> Any:
     """Config data as plain JSON (tuples to lists), for comparing with stored attributes."""
     return json.loads(json.dumps(to_dict(x)))
-
-
-_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
-
-
-def is_url(path: str | Path) -> bool:
-    """True for ``scheme://...`` strings (a :class:`~pathlib.Path` is always local)."""
-    return isinstance(path, str) and bool(_URL.match(path))
-
-
-def store_path(path: str | Path) -> Path | str:
-    """A store path as the store uses it: a local :class:`~pathlib.Path`, or an fsspec URL string.
-
-    ``file://`` URLs become local paths, so they get zarr's local store (atomic chunk writes) and
-    need no fsspec; any other ``scheme://`` string stays a URL. Trailing slashes are dropped.
-    """
-    if not is_url(path):
-        return Path(path)
-    url = str(path).rstrip("/")
-    parts = urllib.parse.urlsplit(url)
-    if parts.scheme.lower() == "file":
-        if parts.netloc not in ("", "localhost"):
-            raise InputError(f"{url}: a file:// URL must name a local path (file:///abs/path), got host {parts.netloc!r}")
-        return Path(urllib.request.url2pathname(parts.path))
-    return url
-
-
-class _LocalDir:
-    """File operations on a local store folder."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-
-    def exists(self) -> bool:
-        return self.path.exists()
-
-    def is_file(self) -> bool:
-        return self.path.exists() and not self.path.is_dir()
-
-    def is_empty(self) -> bool:
-        return self.path.is_dir() and not any(self.path.iterdir())
-
-    def has(self, name: str) -> bool:
-        return (self.path / name).exists()
-
-    def read_text(self, name: str) -> str:
-        return (self.path / name).read_text()
-
-    def write_text(self, name: str, text: str) -> None:
-        atomic_write_text(self.path / name, text)
-
-    def remove(self) -> None:
-        # Move it aside first (atomic), so a kill during the deletion never leaves a
-        # half-deleted store at ``path`` that looks initialised.
-        trash = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
-        os.replace(self.path, trash)
-        shutil.rmtree(trash)
-
-    def remove_partials(self) -> int:
-        n = 0
-        for p in self.path.rglob("*.partial"):
-            p.unlink(missing_ok=True)
-            n += 1
-        return n
-
-
-class _RemoteDir:
-    """File operations on a store behind an fsspec URL (object storage, memory://, ...)."""
-
-    def __init__(self, url: str) -> None:
-        try:
-            import fsspec
-        except ImportError as exc:
-            raise MissingDependencyError(
-                f"{url}: a store URL needs fsspec and the backend for its protocol "
-                "(pip install fsspec s3fs for s3://, gcsfs for gs://, adlfs for az://)"
-            ) from exc
-        self.url = url
-        try:
-            self.fs, self.root = fsspec.core.url_to_fs(url)
-        except (ImportError, ValueError) as exc:  # fsspec names the missing backend package
-            raise MissingDependencyError(f"{url}: {exc}") from exc
-
-    def _key(self, name: str) -> str:
-        return f"{self.root}/{name}"
-
-    def exists(self) -> bool:
-        return bool(self.fs.exists(self.root))
-
-    def is_file(self) -> bool:
-        return bool(self.fs.isfile(self.root))
-
-    def is_empty(self) -> bool:
-        return self.fs.isdir(self.root) and not self.fs.ls(self.root, detail=False)
-
-    def has(self, name: str) -> bool:
-        return bool(self.fs.exists(self._key(name)))
-
-    def read_text(self, name: str) -> str:
-        return self.fs.cat_file(self._key(name)).decode()
-
-    def write_text(self, name: str, text: str) -> None:
-        self.fs.pipe_file(self._key(name), text.encode())  # one PUT: atomic on object stores
-
-    def remove(self) -> None:
-        # No atomic rename on object stores: first mark the store unfinished (so a kill during
-        # the deletion leaves a store that the next run recreates), then delete everything.
-        if self.has("zarr.json"):
-            meta = json.loads(self.read_text("zarr.json"))
-            meta.get("attributes", {}).pop("initialized", None)
-            self.write_text("zarr.json", json.dumps(meta))
-        self.fs.rm(self.root, recursive=True)
-
-    def remove_partials(self) -> int:
-        return 0  # fsspec writes each object whole: no temporary files
-
-
-def _where(path: Path | str) -> _LocalDir | _RemoteDir:
-    return _RemoteDir(path) if isinstance(path, str) else _LocalDir(path)
 
 
 RUN_PATHS_ATTR = "run_paths"
@@ -348,7 +232,7 @@ class DatasetStore:
         cls,
         path: str | Path,
         *,
-        plan: Sequence[SamplePlan],
+        plan: Sequence[PlannedSample],
         run_names: Sequence[str],
         grid: BevGrid,
         mapper_cfg: MapperConfig,
@@ -365,7 +249,7 @@ class DatasetStore:
         import zarr
 
         path = store_path(path)
-        where = _where(path)
+        where = where_of(path)
         _clear_for_create(path, where, overwrite)
         n = len(plan)
         H, W = grid.shape
@@ -400,7 +284,7 @@ class DatasetStore:
         import zarr
 
         path = store_path(path)
-        if not _where(path).has("zarr.json"):
+        if not where_of(path).has("zarr.json"):
             raise InputError(f"{path}: not a dataset store (no zarr.json)")
         try:
             group = zarr.open_group(str(path), mode=mode)
@@ -413,7 +297,7 @@ class DatasetStore:
                 f"{attrs.get('format_version')!r}, expected {FORMAT_VERSION})"
             )
         store = cls(path, group)
-        where = _where(path)
+        where = where_of(path)
         missing = [n for n in store.array_names() if not where.has(f"{n}/zarr.json")]
         if missing:
             raise InputError(f"{path}: damaged store: array {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''} "
@@ -425,7 +309,7 @@ class DatasetStore:
         cls,
         path: str | Path,
         *,
-        plan: Sequence[SamplePlan],
+        plan: Sequence[PlannedSample],
         run_names: Sequence[str],
         grid: BevGrid,
         mapper_cfg: MapperConfig,
@@ -442,7 +326,7 @@ class DatasetStore:
         path = store_path(path)
         kwargs = dict(plan=plan, run_names=run_names, grid=grid, mapper_cfg=mapper_cfg,
                       fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=with_truth)
-        if overwrite or not _where(path).exists() or _is_unfinished(path):
+        if overwrite or not where_of(path).exists() or _is_unfinished(path):
             return cls.create(path, overwrite=True, **kwargs)
         store = cls.open(path, mode="r+")
         want = {
@@ -473,7 +357,7 @@ class DatasetStore:
         """Delete the temporary chunk files (``*.partial``) that killed writers left behind;
         returns how many. Only while no writer is active: a live writer's temporary file would be
         deleted under it (its rename then fails). See the module docstring."""
-        n = _where(self.path).remove_partials()
+        n = where_of(self.path).remove_partials()
         if n:
             log.info("%s: removed %d temporary files left by an interrupted writer", self.path, n)
         return n
@@ -496,14 +380,14 @@ class DatasetStore:
             raise IndexError(f"{self.path}: slot {rec.slot} out of range [0, {self.n})")
         H, W = self.grid.shape
         values: dict[str, Any] = {}
-        for section, layers in (("input", rec.input), ("label", rec.label)):
-            for name, (dtype, ch) in MAP_LAYERS.items():
-                values[f"{section}/{name}"] = _as_layer(layers[name], dtype, ch, H, W, f"{section}/{name}")
+        sections = [("input", rec.input, MAP_LAYERS), ("label", rec.label, MAP_LAYERS)]
         if self.with_truth:
             if rec.truth is None:
                 raise ValueError(f"{self.path}: store has truth layers but sample {rec.slot} has none")
-            for name, (dtype, ch) in TRUTH_LAYERS.items():
-                values[f"truth/{name}"] = _as_layer(rec.truth[name], dtype, ch, H, W, f"truth/{name}")
+            sections.append(("truth", rec.truth, TRUTH_LAYERS))
+        for section, arrays, layers in sections:
+            checked = check_layers(arrays, layers, H, W, section)
+            values.update({f"{section}/{la.stored_as}": checked[la.name] for la in layers})
         m = rec.meta
         meta = {
             "time": m.time, "pose": np.asarray(m.pose, np.float64), "pose_true": np.asarray(m.pose_true, np.float64),
@@ -521,12 +405,11 @@ class DatasetStore:
         self.array("complete")[rec.slot] = True
 
     def read_layers(self, section: str, slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> dict[str, np.ndarray]:
-        """The layers of ``section`` (``input``, ``label``, ``truth``) of one sample, cropped."""
+        """The layers of ``section`` (``input``, ``label``, ``truth``) of one sample, cropped, keyed by
+        field name (:mod:`dbff.layers`)."""
         layers = TRUTH_LAYERS if section == "truth" else MAP_LAYERS
-        out = {}
-        for name, (_, ch) in layers.items():
-            out[name] = self._read(f"{section}/{name}", (slot, slice(None), rows, cols) if ch else (slot, rows, cols), slot)
-        return out
+        return {la.name: self._read(f"{section}/{la.stored_as}", (slot, slice(None), rows, cols) if la.channels
+                                    else (slot, rows, cols), slot) for la in layers}
 
     def read_meta(self, slot: int | slice | np.ndarray = slice(None)) -> dict[str, np.ndarray]:
         """Metadata arrays (all samples by default)."""
@@ -589,23 +472,37 @@ class DatasetStore:
                 complete[slot] = False
         return bad
 
+    def create_sample_group(self, name: str, layers: Sequence[Layer], attrs: dict[str, Any], fill_value: float = 0,
+                            write_empty_chunks: bool = True) -> zarr.Group:
+        """A group of per-sample map layers beside the store's own (e.g. ``costs/``), laid out like
+        them: one sample and ``rows_per_chunk`` rows per chunk, the store's codec, flat chunk names;
+        plus its own ``complete`` flags. ``attrs`` are set, then ``initialized`` (last: a group
+        killed while being created is recognisably unfinished). ``write_empty_chunks=False`` for
+        sparse layers (a missing chunk then means the fill value, not damage)."""
+        g = self.group.require_group(name)
+        _layer_arrays(g, layers, self.n, self.grid, StoreConfig(**self.attrs.get("store", {})), fill_value, write_empty_chunks,
+                      flags=True)
+        g.attrs.update(attrs)
+        g.attrs["initialized"] = True
+        return self.group[name]
+
+    def remove_group(self, name: str) -> None:
+        """Delete an extra group (:meth:`create_sample_group`); a local folder is moved aside first,
+        so a kill never leaves half of it."""
+        if isinstance(self.path, Path):
+            trash = self.path / f".{name}.old-{os.getpid()}"
+            os.replace(self.path / name, trash)
+            shutil.rmtree(trash)
+        else:
+            del self.group[name]
+
     def array_names(self) -> list[str]:
         """Paths of every array in the store (e.g. ``input/rgb``), sorted."""
-        names = [f"{s}/{n}" for s in ("input", "label") for n in MAP_LAYERS]
+        names = [f"{s}/{la.stored_as}" for s in ("input", "label") for la in MAP_LAYERS]
         if self.with_truth:
-            names += [f"truth/{n}" for n in TRUTH_LAYERS]
+            names += [f"truth/{la.stored_as}" for la in TRUTH_LAYERS]
         names += [f"meta/{n}" for n in META] + ["complete"]
         return sorted(names)
-
-
-def _as_layer(a: np.ndarray, dtype: type, ch: int, H: int, W: int, where: str) -> np.ndarray:
-    a = np.asarray(a)
-    want = (ch, H, W) if ch else (H, W)
-    if a.shape != want:
-        raise ValueError(f"{where}: layer has shape {a.shape}, expected {want}")
-    if np.dtype(dtype) == np.uint16 and a.dtype != np.uint16:
-        a = np.minimum(a, COUNT_MAX)
-    return a.astype(dtype, copy=False)
 
 
 def _what(keys: list[str]) -> list[str]:
@@ -627,7 +524,7 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def _is_unfinished(path: Path | str) -> bool:
     """A store whose creation was interrupted (no ``initialized`` attribute) or an empty folder."""
-    where = _where(path)
+    where = where_of(path)
     if where.is_empty():
         return True
     if not where.has("zarr.json"):
@@ -654,30 +551,34 @@ def _clear_for_create(path: str, where: Any, overwrite: bool) -> None:
     where.remove()
 
 
+def _layer_arrays(g: Any, layers: Sequence[Layer], n: int, grid: BevGrid, store_cfg: StoreConfig, fill_value: float,
+                  write_empty_chunks: bool, flags: bool = False) -> None:
+    """``n`` samples of ``layers`` in group ``g``: one chunk per sample and ``rows_per_chunk`` rows;
+    ``flags``: plus the group's own ``complete`` flags."""
+    H, W = grid.shape
+    rows = min(store_cfg.rows_per_chunk, H)
+    for la in layers:
+        g.create_array(la.stored_as, shape=(n, *la.shape(H, W)), dtype=la.dtype, chunks=(1, *la.shape(rows, W)),
+                       chunk_key_encoding=CHUNK_KEYS, compressors=_codecs(store_cfg, la.dtype), fill_value=fill_value,
+                       config={"write_empty_chunks": write_empty_chunks})
+    if flags:
+        g.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=CHUNK_KEYS,
+                       compressors=None, fill_value=False, config={"write_empty_chunks": write_empty_chunks})
+
+
 def _create_arrays(root: Any, n: int, grid: BevGrid, store_cfg: StoreConfig, with_truth: bool) -> None:
     """Every array of a store of ``n`` samples: the map layers (one chunk per sample and row block),
     the metadata and the ``complete`` flags (one chunk per sample)."""
-    H, W = grid.shape
-    rows = min(store_cfg.rows_per_chunk, H)
     # Chunks equal to the fill value are written too: a missing chunk file then always means a
     # damaged store (see the module docstring); they compress to a few bytes.
     cfg = {"write_empty_chunks": True}
-    # Flat chunk names ("c.12.0.0") rather than nested folders: one folder per array instead of
-    # one per sample and row block; creating and deleting them dominated small writes.
-    keys = {"name": "default", "separator": "."}
-    sections = {"input": MAP_LAYERS, "label": MAP_LAYERS}
+    _layer_arrays(root.require_group("input"), MAP_LAYERS, n, grid, store_cfg, 0, True)
+    _layer_arrays(root.require_group("label"), MAP_LAYERS, n, grid, store_cfg, 0, True)
     if with_truth:
-        sections["truth"] = TRUTH_LAYERS
-    for section, layers in sections.items():
-        g = root.require_group(section)
-        for name, (dtype, ch) in layers.items():
-            shape = (n, ch, H, W) if ch else (n, H, W)
-            chunks = (1, ch, rows, W) if ch else (1, rows, W)
-            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, chunk_key_encoding=keys,
-                           compressors=_codecs(store_cfg, dtype), fill_value=0, config=cfg)
+        _layer_arrays(root.require_group("truth"), TRUTH_LAYERS, n, grid, store_cfg, 0, True)
     meta = root.require_group("meta")
     for name, (dtype, tail, fill) in META.items():
-        meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail, chunk_key_encoding=keys,
+        meta.create_array(name, shape=(n,) + tail, dtype=dtype, chunks=(1,) + tail, chunk_key_encoding=CHUNK_KEYS,
                           compressors=None, fill_value=fill, config=cfg)
-    root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=keys,
+    root.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=CHUNK_KEYS,
                       compressors=None, fill_value=False, config=cfg)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from dbff.dataset.torch_dataset import BevLayers
+from dbff.layers import BevLayers
 
 IN_CHANNELS = 6
 """``r, g, b, h, mask_stereo, mask_lidar``."""

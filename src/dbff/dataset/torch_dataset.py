@@ -21,35 +21,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from dbff.dataset.location import store_path as store_path_of
 from dbff.dataset.store import DatasetStore
-from dbff.dataset.store import store_path as store_path_of
 from dbff.errors import InputError
+from dbff.layers import BevLayers, TruthLayers
 
 Crop = None | tuple[str, int] | tuple[str, int, int]
 """``None`` (full map), ``("strip", width_rows)`` or ``("crop", h, w)``."""
-
-
-@dataclass
-class BevLayers:
-    """One map's layers as tensors; a leading batch dimension after :func:`collate_pairs`."""
-
-    rgb: torch.Tensor
-    """``(3, h, w)`` float32 in [0, 1] (0 where unobserved)."""
-    height_m: torch.Tensor
-    """``(h, w)`` float32 metres relative to the ego z (0 where unobserved)."""
-    mask_stereo: torch.Tensor
-    """``(h, w)`` bool."""
-    mask_lidar: torch.Tensor
-    """``(h, w)`` bool."""
-
-
-@dataclass
-class TruthLayers:
-    """True terrain (simulated runs): rgb ``(3, h, w)`` float [0, 1], height_m, cls int64."""
-
-    rgb: torch.Tensor
-    height_m: torch.Tensor
-    cls: torch.Tensor
 
 
 @dataclass
@@ -183,16 +161,9 @@ class BevPairDataset(Dataset):
         row0, col0 = self.window_of(i)
         h, w = self.window
         rows, cols = slice(row0, row0 + h), slice(col0, col0 + w)
-        inp = _layers(store.read_layers("input", slot, rows, cols))
-        lab = _layers(store.read_layers("label", slot, rows, cols))
-        truth = None
-        if self.with_truth:
-            t = store.read_layers("truth", slot, rows, cols)
-            truth = TruthLayers(
-                rgb=torch.from_numpy(t["rgb"]).float().div_(255.0),
-                height_m=torch.from_numpy(np.ascontiguousarray(t["height"])),
-                cls=torch.from_numpy(t["cls"].astype(np.int64)),
-            )
+        inp = BevLayers.from_arrays(store.read_layers("input", slot, rows, cols))
+        lab = BevLayers.from_arrays(store.read_layers("label", slot, rows, cols))
+        truth = TruthLayers.from_arrays(store.read_layers("truth", slot, rows, cols)) if self.with_truth else None
         m = store.read_meta(slot)
         meta = PairMeta(
             slot=torch.tensor(slot),
@@ -232,10 +203,3 @@ def _window_shape(crop: Crop, H: int, W: int) -> tuple[int, int]:
     return h, w
 
 
-def _layers(d: dict[str, np.ndarray]) -> BevLayers:
-    return BevLayers(
-        rgb=torch.from_numpy(np.ascontiguousarray(d["rgb"])).float().div_(255.0),
-        height_m=torch.from_numpy(np.ascontiguousarray(d["height"])),
-        mask_stereo=torch.from_numpy(np.ascontiguousarray(d["mask_stereo"])),
-        mask_lidar=torch.from_numpy(np.ascontiguousarray(d["mask_lidar"])),
-    )

@@ -15,7 +15,7 @@ import torch
 from dbff.config import atomic_write_text, to_dict, write_config
 from dbff.downstream.clustering import RANDOM, ROWS, ClusterResult, Sample, baseline_methods, cluster_samples, reconstruction_input
 from dbff.errors import InputError
-from dbff.settings import ClusterConfig
+from dbff.sections import ClusterConfig
 
 log = logging.getLogger(__name__)
 

@@ -69,7 +69,7 @@ from dbff.downstream.kmeans import (
     upsample_labels,
 )
 from dbff.errors import InputError
-from dbff.settings import ClusterConfig
+from dbff.sections import ClusterConfig
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +173,7 @@ def reconstruction_input(model: torch.nn.Module, x: torch.Tensor) -> torch.Tenso
     """The model's prediction of ``x`` (B, 6, H, W) as a dense model input (masks all 1), so it
     goes back through the encoder exactly like a fully observed map would."""
     from dbff.dataset.tensors import model_input, to_height_m, to_rgb
-    from dbff.dataset.torch_dataset import BevLayers
+    from dbff.layers import BevLayers
 
     y = model(x).float()
     ones = torch.ones(y.shape[0], *y.shape[-2:], dtype=torch.bool, device=y.device)

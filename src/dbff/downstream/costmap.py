@@ -57,7 +57,7 @@ from dbff.dataset.tensors import model_input
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, fit_cost_mlp, mae_or_none, observed, predict_costs
 from dbff.downstream.costs import labelled_slots, read_costs, require_costs
 from dbff.errors import InputError
-from dbff.settings import CostmapConfig
+from dbff.sections import CostmapConfig
 
 log = logging.getLogger(__name__)
 
@@ -123,9 +123,9 @@ def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapCo
             f = encoder(model_input(lab).to(device))[0]
             f = f.reshape(f.shape[0], -1)[:, torch.as_tensor(idx, device=device)].T.float().cpu()
             cells.feats.append(f)
-            cells.speed.append(c.speed.reshape(-1)[idx].astype(np.float32))
+            cells.speed.append(c.speed_mps.reshape(-1)[idx].astype(np.float32))
             cells.cost.append(c.cost.reshape(-1)[idx].astype(np.float32))
-            cells.t_abs.append(float(meta["time"][slot]) + c.dt.reshape(-1)[idx].astype(np.float64))
+            cells.t_abs.append(float(meta["time"][slot]) + c.dt_s.reshape(-1)[idx].astype(np.float64))
             r = int(meta["run_index"][slot])
             cells.run_key.append(np.full(idx.size, len(run_names) + r, np.int64))
         run_names += [f"{Path(path).name}:{n}" for n in store.run_names]
@@ -139,7 +139,7 @@ def cost_norm(stats: dict[str, Any]) -> tuple:
 
 
 def cut_band(layers, band: slice):
-    from dbff.dataset.torch_dataset import BevLayers
+    from dbff.layers import BevLayers
 
     return BevLayers(layers.rgb[:, band], layers.height_m[band], layers.mask_stereo[band], layers.mask_lidar[band])
 

@@ -59,8 +59,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,6 +70,7 @@ from dbff.downstream.bandpower import CostConfig, CostSeries, CostStats, fit_sta
 from dbff.errors import InputError
 from dbff.geometry import EgoFrame, time_at_arc, yaw_of
 from dbff.grid import BevGrid
+from dbff.layers import COST_LAYERS
 
 if TYPE_CHECKING:
     from dbff.dataset.store import DatasetStore
@@ -81,8 +80,6 @@ log = logging.getLogger(__name__)
 
 COSTS_GROUP = "costs"
 COSTS_FORMAT_VERSION = 1
-COST_LAYERS = ("cost", "speed", "dt")
-"""Per-sample ``(H, W)`` float32 layers of the ``costs/`` group (NaN where not driven over)."""
 SPEED_BINS_MPS = ((0.0, 4.0), (4.0, 8.0), (8.0, math.inf))
 """Speed strata of the paper's Table II (m/s)."""
 
@@ -134,13 +131,12 @@ def footprint_hits(grid: BevGrid, centre_xy: np.ndarray, yaw: np.ndarray, length
 
 @dataclass
 class SampleCosts:
-    """One sample's cost layers, ``(H, W)`` float32 each, NaN where not driven over."""
+    """One sample's cost layers (:data:`dbff.layers.COST_LAYERS`), ``(H, W)`` float32 each, NaN
+    where not driven over."""
 
     cost: np.ndarray
-    speed: np.ndarray
-    """m/s."""
-    dt: np.ndarray
-    """s after the sample time."""
+    speed_mps: np.ndarray
+    dt_s: np.ndarray
 
 
 def sample_costs(run: Run, series: CostSeries, cost: np.ndarray, grid: BevGrid, t: float, cfg: CostConfig) -> SampleCosts:
@@ -182,7 +178,7 @@ def sample_costs(run: Run, series: CostSeries, cost: np.ndarray, grid: BevGrid, 
     stamp //= R
     n = np.bincount(cell, minlength=H * W)
     hit = n > 0
-    for name, values in (("cost", c_tau), ("speed", v_tau), ("dt", tau - t)):
+    for name, values in (("cost", c_tau), ("speed_mps", v_tau), ("dt_s", tau - t)):
         acc = np.bincount(cell, weights=values[stamp], minlength=H * W)
         layer = getattr(out, name).reshape(-1)
         layer[hit] = (acc[hit] / n[hit]).astype(np.float32)
@@ -223,7 +219,8 @@ def read_costs(store: DatasetStore, slot: int, rows: slice = slice(None), cols: 
     require_costs(store)
     if not store.group[f"{COSTS_GROUP}/complete"][slot]:
         raise InputError(f"{store.path}: sample {slot} has no complete cost labels; rerun `dbff costmap label`")
-    return SampleCosts(*(np.asarray(store.group[f"{COSTS_GROUP}/{k}"][slot, rows, cols]) for k in COST_LAYERS))
+    return SampleCosts(**{la.name: np.asarray(store.group[f"{COSTS_GROUP}/{la.stored_as}"][slot, rows, cols])
+                          for la in COST_LAYERS})
 
 
 def stats_of(source: str | Path | CostStats | None, cfg: CostConfig) -> CostStats | None:
@@ -311,7 +308,7 @@ def label_store(
     meta = store.read_meta()
     todo = [int(i) for i in store.complete_indices()]
     done = np.asarray(group["complete"][:], dtype=bool)
-    arrays = {k: group[k] for k in COST_LAYERS}
+    arrays = {la.name: group[la.stored_as] for la in COST_LAYERS}
     written = skipped = cells = 0
     for slot in track(todo, description="cost labels", disable=not progress):
         if done[slot]:
@@ -324,7 +321,7 @@ def label_store(
             raise InputError(f"{paths[r]}: pose at t={t:.3f} s differs from the store's sample {slot}; "
                              "is this the run the store was generated from?")
         layers = sample_costs(run, series[r], costs[r], store.grid, t, cfg)
-        for k in COST_LAYERS:
+        for k in arrays:
             arrays[k][slot] = getattr(layers, k)
         group["complete"][slot] = True  # last: a killed labeller leaves this sample to redo
         written += 1
@@ -335,8 +332,6 @@ def label_store(
 
 def _open_costs_group(store: DatasetStore, attrs: dict[str, Any], overwrite: bool):
     """The ``costs/`` group for ``attrs``: resumed when it matches, (re)created otherwise."""
-    from zarr.codecs import ZstdCodec
-
     root = store.group
     if COSTS_GROUP in root:
         old = dict(root[COSTS_GROUP].attrs)
@@ -347,30 +342,11 @@ def _open_costs_group(store: DatasetStore, attrs: dict[str, Any], overwrite: boo
             diff = [k for k in ("recipe", "stats", "grid", "n_samples") if old.get(k) != attrs[k]]
             raise InputError(f"{store.path}: already has cost labels with a different {', '.join(diff)}; "
                              "pass overwrite=True (--overwrite) to replace them")
-        _remove_group(store, root)
-    H, W = store.grid.shape
-    rows = min(int(store.attrs.get("store", {}).get("rows_per_chunk", 250)), H)
-    keys = {"name": "default", "separator": "."}
-    g = root.require_group(COSTS_GROUP)
-    for k in COST_LAYERS:
-        g.create_array(k, shape=(store.n, H, W), dtype=np.float32, chunks=(1, rows, W), chunk_key_encoding=keys,
-                       compressors=[ZstdCodec(level=1)], fill_value=np.nan, config={"write_empty_chunks": False})
-    g.create_array("complete", shape=(store.n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=keys,
-                   compressors=None, fill_value=False, config={"write_empty_chunks": False})
-    g.attrs.update(attrs)
-    g.attrs["initialized"] = True  # last: a group killed while being created is recreated
-    return root[COSTS_GROUP]
+        store.remove_group(COSTS_GROUP)
+    # Mostly NaN (only the cells driven over are labelled): empty chunks are not written; each
+    # sample's own ``complete`` flag says what was labelled.
+    return store.create_sample_group(COSTS_GROUP, COST_LAYERS, attrs, fill_value=np.nan, write_empty_chunks=False)
 
-
-def _remove_group(store: DatasetStore, root) -> None:
-    """Delete the ``costs/`` group (a local folder is moved aside first, so a kill never leaves half)."""
-    if isinstance(store.path, Path):
-        folder = store.path / COSTS_GROUP
-        trash = store.path / f".{COSTS_GROUP}.old-{os.getpid()}"
-        os.replace(folder, trash)
-        shutil.rmtree(trash)
-    else:
-        del root[COSTS_GROUP]
 
 
 # ------------------------------------------------------------------------------------------ summary
@@ -413,7 +389,7 @@ def cost_by_class(store_path: str | Path, max_samples: int | None = None) -> dic
         c = read_costs(store, int(slot))
         cls = np.asarray(store.array("truth/cls")[int(slot)]).astype(np.int64)
         m = np.isfinite(c.cost)
-        k, cost, b = cls[m], c.cost[m].astype(np.float64), speed_bin(c.speed[m])
+        k, cost, b = cls[m], c.cost[m].astype(np.float64), speed_bin(c.speed_mps[m])
         for col, sel in [(nb, np.ones(k.shape, bool))] + [(i, b == i) for i in range(nb)]:
             sums[:, col] += np.bincount(k[sel], weights=cost[sel], minlength=256)
             counts[:, col] += np.bincount(k[sel], minlength=256)

@@ -232,7 +232,7 @@ def _score_sample(ctx: _Scoring, pair, store, slot: int, sample: tuple[str, int]
         labelled = torch.from_numpy(np.isfinite(c.cost)).to(dev) & seen
         if labelled.any():
             cells = labelled.cpu().numpy()
-            cost, cell_speed = c.cost[cells].astype(np.float64), c.speed[cells]
+            cost, cell_speed = c.cost[cells].astype(np.float64), c.speed_mps[cells]
             bins = speed_bin(cell_speed)
             speed_t = torch.from_numpy(cell_speed).to(dev)
             for r in [LABEL_ROW, *ctx.rows]:

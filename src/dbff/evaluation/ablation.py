@@ -44,7 +44,7 @@ from dbff.errors import InputError
 from dbff.viz.markdown import md_table
 
 if TYPE_CHECKING:
-    from dbff.settings import EvalConfig
+    from dbff.sections import EvalConfig
 
 COMMON = ("prior-only", "no-fill-prior")
 BAYES = ("psi=0", "psi=mean", "chi=0", "distal-latent=0", "distal-skips=0")
@@ -158,7 +158,7 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
     from dbff.evaluation.scoring import score_methods
     from dbff.evaluation.table1 import paired_intervals
     from dbff.hardware import resolve_precision
-    from dbff.settings import EvalConfig
+    from dbff.sections import EvalConfig
 
     cfg = dataclasses.replace(cfg or EvalConfig(), fid=False)
     precision = resolve_precision(cfg.precision, cfg.device)

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.dataset.tensors import HEIGHT_SCALE_M, height_unit, to_rgb
-from dbff.settings import DISTANCE_BINS_M, SSIM_BORDER, SSIM_KERNEL  # noqa: F401  (the evaluate section's too)
+from dbff.sections import DISTANCE_BINS_M, SSIM_BORDER, SSIM_KERNEL
 
 log = logging.getLogger(__name__)
 

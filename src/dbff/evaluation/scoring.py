@@ -42,7 +42,7 @@ from dbff.evaluation.metrics import (
     update_ssim,
 )
 from dbff.models import DISPLAY_NAMES
-from dbff.settings import EvalConfig
+from dbff.sections import EvalConfig
 
 if TYPE_CHECKING:
     from dbff.models.inception import FidExtractor

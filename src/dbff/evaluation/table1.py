@@ -24,7 +24,7 @@ from dbff.evaluation.metrics import (
     SSIM_SIGMA,
 )
 from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW, EvalResult, Method, TableRows, baselines, checkpoint_methods, score_methods
-from dbff.settings import EvalConfig
+from dbff.sections import EvalConfig
 from dbff.viz.markdown import md_table
 
 if TYPE_CHECKING:

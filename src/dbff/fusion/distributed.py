@@ -51,8 +51,9 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from dbff.errors import InputError, require
 from dbff.fusion.generate import GenerateSummary, check_not_empty
-from dbff.fusion.plan import FusionConfig, Plan, SamplePlan, check_plan, join_plans, plan_run
+from dbff.fusion.plan import Plan, SamplePlan, check_plan, join_plans, plan_run
 from dbff.grid import BevGrid
+from dbff.sections import FusionConfig
 from dbff.sources.base import Run
 
 if TYPE_CHECKING:

@@ -15,8 +15,9 @@ from typing import TYPE_CHECKING
 
 from dbff.errors import InputError
 from dbff.fusion.pairs import PairBuilder, sample_record
-from dbff.fusion.plan import FusionConfig, SamplePlan, check_plan, plan_runs
+from dbff.fusion.plan import SamplePlan, check_plan, plan_runs
 from dbff.grid import BevGrid
+from dbff.sections import FusionConfig
 from dbff.sources.base import Run
 
 if TYPE_CHECKING:  # mapping imports torch; keep it out of module import for the CLI's --help

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -57,7 +57,8 @@ import torch
 from dbff.errors import InputError
 from dbff.geometry import EgoFrame
 from dbff.grid import BevGrid
-from dbff.settings import MapperConfig
+from dbff.layers import BevMap
+from dbff.sections import MapperConfig
 
 SOURCE_STEREO = 0
 SOURCE_LIDAR = 1
@@ -179,52 +180,6 @@ class PointCloud:
             None if self.rgb_u8 is None else self.rgb_u8.to(device),
             self.source.to(device),
         )
-
-
-@dataclass
-class BevMap:
-    """BEV layers on one grid in one ego frame; arrays are ``(rows, cols)`` = (lateral, forward).
-
-    ``rgb_u8`` is defined where the rgb source's mask is set, ``height_m`` where the height source's
-    mask is set (both 0 elsewhere).
-    """
-
-    rgb_u8: torch.Tensor
-    """``(3, H, W)`` uint8."""
-    height_m: torch.Tensor
-    """``(H, W)`` float32 (m) relative to the ego position's z; 0 where unobserved."""
-    mask_stereo: torch.Tensor
-    """``(H, W)`` bool: at least one stereo point in the cell."""
-    mask_lidar: torch.Tensor
-    """``(H, W)`` bool: at least one LiDAR point in the cell."""
-    count_stereo: torch.Tensor
-    """``(H, W)`` int32 stereo points per cell (after voxel downsampling if enabled)."""
-    count_lidar: torch.Tensor
-    """``(H, W)`` int32 LiDAR points per cell (after voxel downsampling if enabled)."""
-    stats: dict[str, int] = field(default_factory=dict)
-    """``n_in`` (points given), ``n_nonfinite`` (dropped: NaN/inf xyz or range), ``n_outside``
-    (finite but off the grid), ``n_voxel_dropped`` (removed by voxel downsampling), ``n_used``."""
-
-    def to(self, device: str | torch.device) -> BevMap:
-        """The same map on ``device``."""
-        return BevMap(
-            self.rgb_u8.to(device),
-            self.height_m.to(device),
-            self.mask_stereo.to(device),
-            self.mask_lidar.to(device),
-            self.count_stereo.to(device),
-            self.count_lidar.to(device),
-            dict(self.stats),
-        )
-
-    def numpy(self) -> dict[str, np.ndarray | dict[str, int]]:
-        """Layers as numpy arrays (on the CPU), keyed by field name, plus ``stats``."""
-        out: dict[str, np.ndarray | dict[str, int]] = {
-            name: getattr(self, name).cpu().numpy()
-            for name in ("rgb_u8", "height_m", "mask_stereo", "mask_lidar", "count_stereo", "count_lidar")
-        }
-        out["stats"] = dict(self.stats)
-        return out
 
 
 class LocalMapper:

@@ -46,14 +46,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dbff.errors import InputError
-from dbff.fusion.plan import FusionConfig, SamplePlan
+from dbff.fusion.plan import SamplePlan
 from dbff.geometry import EgoFrame, Trajectory
 from dbff.grid import BevGrid
+from dbff.sections import FusionConfig
 from dbff.sources.base import Run, SensorStream
 
 if TYPE_CHECKING:  # mapping imports torch; keep it out of module import for the CLI's --help
     from dbff.dataset.store import SampleRecord
-    from dbff.fusion.mapping import BevMap, LocalMapper, PointCloud
+    from dbff.fusion.mapping import LocalMapper, PointCloud
+    from dbff.layers import BevMap
 
 log = logging.getLogger(__name__)
 
@@ -344,17 +346,6 @@ class PairBuilder:
         return PairMaps(inp, lab, truth, ego, len(clouds.input) + len(clouds.label))
 
 
-def _layers(m: BevMap) -> dict[str, np.ndarray]:
-    m = m.to("cpu")
-    return {
-        "rgb": m.rgb_u8.numpy(),
-        "height": m.height_m.numpy(),
-        "mask_stereo": m.mask_stereo.numpy(),
-        "mask_lidar": m.mask_lidar.numpy(),
-        "count_stereo": m.count_stereo.numpy(),
-        "count_lidar": m.count_lidar.numpy(),
-    }
-
 
 def _pose7(traj: Trajectory, t: float) -> np.ndarray:
     rot, xyz = traj.interpolate(np.array([t]))
@@ -365,9 +356,6 @@ def sample_record(sample: SamplePlan, maps: PairMaps, run: Run) -> SampleRecord:
     """The store record of one built sample (layers as numpy arrays plus metadata)."""
     from dbff.dataset.store import SampleMeta, SampleRecord
 
-    truth = None
-    if maps.truth is not None:
-        truth = {"rgb": maps.truth["rgb_u8"], "height": maps.truth["height_m"], "cls": maps.truth["cls"]}
     pose_true = _pose7(run.true_poses, sample.t) if run.true_poses is not None else np.full(7, np.nan)
     meta = SampleMeta(
         run_index=sample.run_index,
@@ -378,4 +366,4 @@ def sample_record(sample: SamplePlan, maps: PairMaps, run: Run) -> SampleRecord:
         speed=float(run.poses.speed(np.array([sample.t]))[0]),
         pose_true=pose_true,
     )
-    return SampleRecord(sample.slot, _layers(maps.input), _layers(maps.label), truth, meta)
+    return SampleRecord(sample.slot, maps.input.arrays(), maps.label.arrays(), maps.truth, meta)

@@ -11,64 +11,16 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
 from dbff.errors import InputError
 from dbff.geometry import Trajectory, time_at_arc
 from dbff.grid import BevGrid
+from dbff.sections import FusionConfig
 from dbff.sources.base import Run
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class FusionConfig:
-    """How poses are sampled and which frames feed the input and label maps."""
-
-    sample_every_frames: int | None = 5
-    """Sample every k-th clock tick (with 10 Hz poses, 5 = every 0.5 s). Ignored when
-    ``sample_every_m`` is set."""
-    sample_every_m: float | None = None
-    """Sample each time the vehicle has driven this many metres (m); takes precedence over
-    ``sample_every_frames`` when set (a stopped vehicle then yields no duplicate samples)."""
-    past_s: float = 4.0
-    """Past window (s) for the input and the label. 4 s: at 3-6 m/s the vehicle was 12-24 m back
-    and saw the proximal 6 m from close up (the dense, reliable input the paper describes), while
-    older frames only add points behind the vehicle (outside the forward map) and odometry drift."""
-    require_full_past: bool = True
-    """Skip (and count) poses less than ``past_s`` after the trajectory's start: their input would
-    lack history that every later sample has (the very first pose has none at all)."""
-    future_m: float = 32.0
-    """Distance (m) the vehicle must drive after ``t`` for the label: at least the grid's 30 m
-    length, so the label's far end has been seen from close by; 2 m more covers the vehicle's
-    own length past the map edge."""
-    future_s_max: float = 30.0
-    """Cap (s) on the future window: poses whose ``future_m`` takes longer (a long stop) are
-    skipped, so a label never mixes in frames from minutes later."""
-    clock: Literal["poses", "stereo"] = "poses"
-    """Which timestamps are sampled: the Run's (estimated) pose stamps, or the stamps of its first
-    stereo stream (then every sample has a camera frame exactly at ``t``). The clock index is the
-    sample's frame index."""
-    cache_mb: float = 2048.0
-    """Memory budget (MiB) of the LRU cache of registered frames."""
-
-    def __post_init__(self) -> None:
-        if self.sample_every_m is None:
-            if self.sample_every_frames is None or self.sample_every_frames < 1:
-                raise InputError(
-                    "fusion.sample_every_frames must be an integer >= 1 when fusion.sample_every_m "
-                    f"is not set, got {self.sample_every_frames!r}"
-                )
-        elif not (math.isfinite(self.sample_every_m) and self.sample_every_m > 0):
-            raise InputError(f"fusion.sample_every_m must be > 0 m, got {self.sample_every_m!r}")
-        for name in ("past_s", "future_m", "future_s_max"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise InputError(f"fusion.{name} must be a finite number >= 0, got {value!r}")
-        if self.cache_mb <= 0:
-            raise InputError(f"fusion.cache_mb must be > 0, got {self.cache_mb!r}")
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,9 @@ import numpy as np
 import torch
 
 from dbff.config import atomic_temp, atomic_write_text, write_config
-from dbff.dataset.torch_dataset import BevLayers, BevPairDataset
+from dbff.dataset.torch_dataset import BevPairDataset
 from dbff.errors import InputError
+from dbff.layers import BevLayers, BevMap
 
 if TYPE_CHECKING:
     from dbff.dataset.store import DatasetStore
@@ -44,8 +45,8 @@ class Completer:
     """Complete sparse BEV maps with a trained model.
 
     ``Completer.from_checkpoint("runs/train/bayes/last.ckpt")(bev_map)`` takes a
-    :class:`dbff.fusion.mapping.BevMap` (what :class:`dbff.fusion.mapping.LocalMapper` returns on the robot) or
-    :class:`dbff.dataset.torch_dataset.BevLayers` (one map or a batch) on the model's grid and returns a
+    :class:`dbff.layers.BevMap` (what :class:`dbff.fusion.mapping.LocalMapper` returns on the robot) or
+    :class:`dbff.layers.BevLayers` (one map or a batch) on the model's grid and returns a
     :class:`CompletedMap` on the same device as the model. ``precision``: ``auto`` (bf16 autocast
     where the device computes bf16 natively, else fp32; :func:`dbff.hardware.resolve_precision`),
     ``32`` or ``bf16-mixed``; :attr:`precision` is the resolved value. The model sees exactly
@@ -80,7 +81,7 @@ class Completer:
 
         layers = _as_layers(input_map)
         batched = layers.rgb.dim() == 4
-        x = model_input(_to(layers, self.device))
+        x = model_input(layers.to(self.device))
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16-mixed"):
             y = self.model(x)
         y = y.float()
@@ -94,15 +95,9 @@ class Completer:
 def _as_layers(m) -> BevLayers:
     if isinstance(m, BevLayers):
         return m
-    if hasattr(m, "rgb_u8") and hasattr(m, "mask_lidar"):  # dbff.fusion.mapping.BevMap
-        return BevLayers(
-            rgb=m.rgb_u8.float() / 255.0, height_m=m.height_m.float(), mask_stereo=m.mask_stereo, mask_lidar=m.mask_lidar
-        )
+    if isinstance(m, BevMap):
+        return BevLayers.from_map(m)
     raise InputError(f"Completer: expected a BevMap or BevLayers, got {type(m).__name__}")
-
-
-def _to(layers: BevLayers, device: torch.device) -> BevLayers:
-    return BevLayers(*(t.to(device) for t in (layers.rgb, layers.height_m, layers.mask_stereo, layers.mask_lidar)))
 
 
 def predict_store(

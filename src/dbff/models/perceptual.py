@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.models.weights import load_checked
-from dbff.settings import PERCEPTUAL_LAYERS
+from dbff.sections import PERCEPTUAL_LAYERS
 
 VGG16_FILE = "vgg16-397923af.pth"
 """torchvision's published ImageNet VGG16 weights (the name torch.hub saves them under)."""
@@ -29,7 +29,7 @@ _VGG16_CFG = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M"
 VGG16_RELU = {"relu1_2": 3, "relu2_2": 8, "relu3_3": 15, "relu4_3": 22, "relu5_3": 29}
 """Index in ``features`` of each named ReLU (block_conv, 1-based as in the VGG paper)."""
 DEFAULT_LAYERS = PERCEPTUAL_LAYERS
-"""LPIPS's VGG layers without relu5_3 (see :data:`dbff.settings.PERCEPTUAL_LAYERS`)."""
+"""LPIPS's VGG layers without relu5_3 (see :data:`dbff.sections.PERCEPTUAL_LAYERS`)."""
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

@@ -53,7 +53,7 @@ from dbff.config import to_dict, write_config
 from dbff.dataset.store import DatasetStore
 from dbff.errors import InputError
 from dbff.grid import BevGrid
-from dbff.settings import TrainConfig
+from dbff.sections import TrainConfig
 from dbff.training.module import DbffDataModule, DbffModule
 from dbff.training.resume import LAST_CKPT, StepCheckpoint, resume_step
 

@@ -37,7 +37,7 @@ from dbff.errors import InputError
 from dbff.models.discriminator import UNetDiscriminator
 from dbff.models.perceptual import VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
 from dbff.models.weights import describe_search, find_weights
-from dbff.settings import LossConfig
+from dbff.sections import LossConfig
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ from dbff.errors import InputError
 from dbff.grid import BevGrid
 from dbff.inference.checkpoints import CKPT_KEY
 from dbff.models import BevModel, create_model, proximal_px_for
-from dbff.settings import TrainConfig
+from dbff.sections import TrainConfig
 from dbff.training.losses import GanLoss, masked_l1_sums
 from dbff.training.resume import rng_state, set_rng_state
 from dbff.training.sampler import EpochConcatDataset, StreamSampler, split_stores

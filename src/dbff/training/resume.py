@@ -20,7 +20,7 @@ from dbff.config import atomic_temp, to_dict
 from dbff.errors import InputError
 from dbff.grid import BevGrid
 from dbff.inference.checkpoints import CKPT_KEY, read_checkpoint
-from dbff.settings import TrainConfig
+from dbff.sections import TrainConfig
 
 if TYPE_CHECKING:
     from dbff.training.module import DbffModule

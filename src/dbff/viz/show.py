@@ -24,17 +24,9 @@ from dbff.errors import InputError
 
 log = logging.getLogger(__name__)
 
-def _as_map(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Store layer names -> the names the figures use."""
-    out = {"rgb_u8": layers["rgb"], "height_m": layers["height"]}
-    for k in ("mask_stereo", "mask_lidar", "cls"):
-        if k in layers:
-            out[k] = layers[k]
-    return out
-
 
 def read_sample(store, slot: int) -> dict[str, dict[str, np.ndarray]]:
-    """Input, label (and truth) layers of one complete sample, with the figures' names."""
+    """Input, label (and truth) layers of one complete sample, keyed by field name (:mod:`dbff.layers`)."""
     if not 0 <= slot < store.n:
         raise InputError(f"{store.path}: sample index {slot} out of range [0, {store.n})")
     if not store.complete_mask()[slot]:
@@ -42,9 +34,9 @@ def read_sample(store, slot: int) -> dict[str, dict[str, np.ndarray]]:
         hint = f"complete samples: {done[:10].tolist()}{' ...' if len(done) > 10 else ''}" if len(done) else "none is complete yet"
         raise InputError(f"{store.path}: sample {slot} is not complete ({hint}); rerun `dbff generate` to finish it")
     store.check_chunks([slot])
-    maps = {s: _as_map(store.read_layers(s, slot)) for s in ("input", "label")}
+    maps = {s: store.read_layers(s, slot) for s in ("input", "label")}
     if store.with_truth:
-        maps["truth"] = _as_map(store.read_layers("truth", slot))
+        maps["truth"] = store.read_layers("truth", slot)
     return maps
 
 
@@ -118,7 +110,8 @@ def attribution_maps(
     from dbff.config import from_dict
     from dbff.fusion.mapping import LocalMapper, MapperConfig
     from dbff.fusion.pairs import PairBuilder
-    from dbff.fusion.plan import FusionConfig, plan_samples
+    from dbff.fusion.plan import plan_samples
+    from dbff.sections import FusionConfig
     from dbff.sources import open_run
 
     run = open_run(run_path)
