@@ -12,7 +12,7 @@ Layers, all three implementations: RGB Closest from stereo (minimum capture rang
 earliest point), height IDW-Avg from LiDAR (weight 1 / max(range, d_min)), mask and count per
 source. What each timed region computes, from the same world-frame float64 arrays:
 
-``dbff.LocalMapper``
+``dbff.fusion.mapping.LocalMapper``
     ``LocalMapper(grid)(cloud, ego)`` with the paper defaults -> ``BevMap`` (on ``--device``).
 ``scipy.binned_statistic_2d``
     numpy world -> ego transform and finite / on-grid filter (scipy's last bin is closed, so the far

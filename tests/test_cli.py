@@ -55,3 +55,19 @@ def test_bad_override_and_unknown_preset(tmp_path):
     assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--preset", "nope"), "--preset nope: unknown preset")
     assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--set", "sim.nope=1"), "unknown key sim.nope")
     assert_user_error(dbff("simulate", "--out", tmp_path / "r", "--set", "grid"), "expected KEY=VALUE")
+
+
+def test_commands_record_the_whole_root_config_next_to_their_outputs(tiny_preset, tiny_run, tiny_store,
+                                                                      tiny_train_preset, tiny_ckpt):
+    """`settings.yaml` holds every section the command ran with (its own options applied) and
+    loads back as a preset to the same config."""
+    from dbff.settings import load_settings
+
+    cases = [(tiny_run, "simulate", load_settings(tiny_preset)), (tiny_store, "generate", load_settings(tiny_preset)),
+             (tiny_ckpt.parent, "train", load_settings(tiny_train_preset, ["model.name=unet"]))]
+    for folder, command, want in cases:
+        text = (folder / "settings.yaml").read_text()
+        assert text.startswith(f"# written by `dbff {command}`"), text[:80]
+        got = load_settings(folder / "settings.yaml")
+        assert got == want, command
+        assert {"grid", "mapper", "fusion", "model", "train", "evaluate", "costmap"} <= set(got.sections())

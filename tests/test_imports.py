@@ -83,3 +83,39 @@ def test_lower_layers_do_not_import_the_stages_above_them(module, forbidden):
     assert not bad, f"{module} imports {bad}"
     if module == "dataset/store.py":
         assert "dbff.layers" in imports  # the check reads the imports it claims to (its schema comes from there)
+
+
+def _resolves(ref: str) -> bool:
+    """``dbff.a.b.Name`` names a module and, below it, attributes that exist."""
+    import importlib
+
+    parts = ref.split(".")
+    for k in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:k]))
+        except ImportError:
+            continue
+        try:
+            for name in parts[k:]:
+                obj = getattr(obj, name)
+        except AttributeError:
+            return False
+        return True
+    return False
+
+
+@pytest.mark.slow
+def test_every_dotted_name_in_the_readme_and_the_docstrings_exists():
+    """After the move into subpackages, no text may point at a module or class that is not there."""
+    import re
+    from pathlib import Path
+
+    root = Path(dbff.__file__).parent
+    texts = {"README.md": (root.parents[1] / "README.md").read_text()}
+    texts.update({str(p.relative_to(root)): p.read_text() for p in root.rglob("*.py")})
+    refs = {(where, m.group(1).rstrip(".")) for where, text in texts.items()
+            for m in re.finditer(r"(?<![\w/.])(dbff(?:\.[A-Za-z_]\w*)+)", text)}
+    assert len(refs) > 100
+    missing = sorted((where, ref) for where, ref in refs if not _resolves(ref))
+    assert not missing, missing
+    assert not _resolves("dbff.fusion.pairs.generate")  # the check can fail: that function moved

@@ -140,12 +140,16 @@ def test_report_command_errors_on_a_missing_folder(tmp_path):
     assert res.returncode == 2 and "not a folder" in res.stderr
 
 
-def test_markdown_subset():
-    out = markdown_to_html("# T\n\nsome `a<b` **bold**\ntext\n\n- one\n- two\n\n| x | y |\n|---|---:|\n| a | 1.5 |\n")
+def test_markdown_to_html_escapes_and_marks_number_cells():
+    out = markdown_to_html("# T\n\nsome `a<b` **bold**\ntext <b>raw</b>\n\n- one\n- two\n\n"
+                           "| x | y | z |\n|---|---:|---|\n| 7 | 1.5 | 2 s |\n| a | b | c |\n")
     assert "<h1>T</h1>" in out
-    assert "<p>some <code>a&lt;b</code> <strong>bold</strong> text</p>" in out
-    assert "<ul><li>one</li><li>two</li></ul>" in out
-    assert '<th>x</th><th>y</th>' in out and '<td>a</td><td class="num">1.5</td>' in out
+    assert "<code>a&lt;b</code> <strong>bold</strong>" in out
+    assert "&lt;b&gt;raw&lt;/b&gt;" in out and "<b>" not in out  # raw HTML in a .md file is shown, not run
+    assert re.search(r"<ul>\s*<li>one</li>\s*<li>two</li>\s*</ul>", out)
+    cells = re.findall(r"<td( class=\"num\")?>([^<]*)</td>", out)
+    # The first column is text even when it looks like a number; a right-aligned column is num throughout.
+    assert cells == [("", "7"), (' class="num"', "1.5"), (' class="num"', "2 s"), ("", "a"), (' class="num"', "b"), ("", "c")]
 
 
 def _chromium() -> str | None:

@@ -21,7 +21,8 @@ from dbff.fusion.pairs import PairBuilder
 from dbff.fusion.plan import plan_samples
 from dbff.sections import FusionConfig
 from dbff.sources import guess_source, open_run  # noqa: E402
-from dbff.sources.rosbag import RosbagConfig, decode_pointcloud2  # noqa: E402
+from dbff.sources.pointcloud2 import decode_pointcloud2
+from dbff.sources.rosbag import RosbagConfig
 from test_sources import assert_same_generation, assert_same_maps  # noqa: E402
 
 # As test_sources' FUSION, with a past window that does not end on a frame stamp: bag stamps are

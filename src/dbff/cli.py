@@ -115,6 +115,38 @@ def _settings(preset: str | None, overrides: list[str] | None, *extra: str):
     return load_settings(preset, [*(overrides or []), *extra])
 
 
+def _with_options(cfg, section: str, options: dict):
+    """``cfg`` with the command's own options (those given) applied to one section, checked like
+    the preset's values; the device is checked too."""
+    import dataclasses
+
+    from dbff.config import from_dict, to_dict
+
+    base = getattr(cfg, section)
+    merged = from_dict(type(base), {**to_dict(base), **{k: v for k, v in options.items() if v is not None}}, section)
+    if hasattr(merged, "device"):
+        merged = dataclasses.replace(merged, device=_device(merged.device))
+    return dataclasses.replace(cfg, **{section: merged})
+
+
+def _record(cfg, out: Path | str, command: str) -> None:
+    """``settings.yaml`` next to a finished command's outputs: the whole root config it ran with,
+    every section (``--preset OUT/settings.yaml`` gives it back), with the command line and the
+    versions as comments. The stage's own ``config.yaml`` beside it holds only the sections that
+    stage reads, and what it resolved (precision, grid, versions)."""
+    import platform
+    import shlex
+
+    import yaml
+
+    import dbff
+    from dbff.dataset.location import store_path, where_of
+
+    head = (f"# written by `dbff {command}` (dbff {dbff.__version__}, Python {platform.python_version()})\n"
+            f"# command line: dbff {shlex.join(sys.argv[1:])}\n")
+    where_of(store_path(out)).write_text("settings.yaml", head + yaml.safe_dump(cfg.sections(), sort_keys=False))
+
+
 def _device(device: str) -> str:
     from dbff.hardware import check_device
 
@@ -136,6 +168,7 @@ def simulate(
     from dbff.sources.sim import simulate as run_sim
 
     run_sim(cfg.sim, out, overwrite=overwrite, progress=True)
+    _record(cfg, out, "simulate")
     log.info("wrote run [bold]%s[/bold]", out, extra={"markup": True})
 
 
@@ -184,6 +217,7 @@ def generate(
         progress=True,
     )
     _record_run_paths(out, runs)
+    _record(cfg, out, "generate")
     _print_summary(summary)
 
 
@@ -204,6 +238,7 @@ def _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_addres
         workers=workers, address=ray_address, overwrite=overwrite, progress=True,
     )
     _record_run_paths(out, [Path(p) for p in summary.run_paths])
+    _record(cfg, out, "generate")
     _print_summary({k: v for k, v in summary.to_dict().items() if not isinstance(v, list)})
     if summary.failures:
         for f in summary.failures:
@@ -336,7 +371,8 @@ def train(
     """
     from dbff.errors import InputError
 
-    cfg = _settings(preset, set_, *([f"model.name={model}"] if model is not None else [])).train
+    root = _settings(preset, set_, *([f"model.name={model}"] if model is not None else []))
+    cfg = root.train
     paths = [*(data or []), *(stores or [])]
     if not paths:
         raise InputError("train: give at least one dataset store with --data")
@@ -347,6 +383,7 @@ def train(
     from dbff.training.loop import train as run_train
 
     last = run_train(cfg, paths, out, devices=devices, num_nodes=num_nodes, accelerator=accelerator, resume=resume)
+    _record(root, out, "train")
     log.info("wrote [bold]%s[/bold]", last, extra={"markup": True})
 
 
@@ -371,22 +408,19 @@ def cluster(
 ) -> None:
     """Cluster each encoder stage's features (k-means) of input, label and reconstruction: the
     paper's cluster figure, noisy-cluster shares and (simulated stores) ARI with the true terrain."""
-    import dataclasses
 
     options = {"k": k, "max_samples": samples, "index": index, "fit_cells": fit_cells, "baselines": baselines,
                "seed": seed, "rows": rows, "random_seeds": random_seeds, "kmeans_seeds": kmeans_seeds,
                "device": device, "precision": precision}
-    base = _settings(preset, set_).cluster
-    from dbff.config import from_dict, to_dict
-
-    cfg = from_dict(type(base), {**to_dict(base), **{k_: v for k_, v in options.items() if v is not None}}, "cluster")
-    cfg = dataclasses.replace(cfg, device=_device(cfg.device))
+    root = _with_options(_settings(preset, set_), "cluster", options)
+    cfg = root.cluster
     from rich.console import Console
     from rich.markdown import Markdown
 
     from dbff.downstream.cluster_store import cluster_store
 
     result = cluster_store(checkpoint, data, out, cfg=cfg)
+    _record(root, out, "cluster")
     Console().print(Markdown((out / "clusters.md").read_text()))
     log.info("wrote %s", ", ".join(str(p) for p in result.paths))
 
@@ -420,18 +454,13 @@ def evaluate(
     set_: SetOpt = None,
 ) -> None:
     """Table I: MAE, FID and SSIM of RGB and height for the baselines and each checkpoint."""
-    import dataclasses
-
-    from dbff.config import from_dict, to_dict
-
-    base = _settings(preset, set_).evaluate
     options = {"max_samples": max_samples, "fid_weights": fid_weights, "strip_rows": strip_rows, "device": device,
                "precision": precision}
-    cfg = from_dict(type(base), {**to_dict(base), **{k: v for k, v in options.items() if v is not None}}, "evaluate")
-    cfg = dataclasses.replace(cfg, device=_device(cfg.device))
+    root = _with_options(_settings(preset, set_), "evaluate", options)
     from dbff.evaluation.table1 import evaluate as run_evaluate
 
-    run_evaluate(ckpts or [], data, out, cfg, progress=True)
+    run_evaluate(ckpts or [], data, out, root.evaluate, progress=True)
+    _record(root, out, "evaluate")
 
 
 @command()
@@ -447,20 +476,14 @@ def ablate(
     """What each part of a trained model contributes: MAE by distance bin with the part removed
     (Bayes-UNet/e2: psi, chi, the distal skips; every model: the fill prior), each compared with
     the intact model, paired over the held-out samples with a 95 % interval."""
-    import dataclasses
-
-    from dbff.config import from_dict, to_dict
-
-    base = _settings(preset, set_).evaluate
-    options = {"max_samples": max_samples, "device": device}
-    cfg = from_dict(type(base), {**to_dict(base), **{k: v for k, v in options.items() if v is not None}}, "evaluate")
-    cfg = dataclasses.replace(cfg, device=_device(cfg.device))
+    root = _with_options(_settings(preset, set_), "evaluate", {"max_samples": max_samples, "device": device})
     from rich.console import Console
     from rich.markdown import Markdown
 
     from dbff.evaluation.ablation import ablate as run_ablate
 
-    run_ablate(checkpoint, data, out, cfg, progress=True)
+    run_ablate(checkpoint, data, out, root.evaluate, progress=True)
+    _record(root, out, "ablate")
     Console().print(Markdown((out / "ablation.md").read_text()))
     log.info("wrote %s", out / "ablation.md")
 
@@ -535,11 +558,12 @@ def costmap_train(
     """Train the pixel-wise cost MLP on sparse IMU labels, from label-map features of the frozen encoder."""
     import json
 
-    cfg = _settings(preset, set_).costmap
+    root = _settings(preset, set_)
     device = _device(device)
     from dbff.downstream.costmap import train_costmap
 
-    path = train_costmap(encoder, data, out, cfg, device=device)
+    path = train_costmap(encoder, data, out, root.costmap, device=device)
+    _record(root, out, "costmap train")
     summary = json.loads((path.parent / "train_summary.json").read_text())
     log.info("wrote [bold]%s[/bold]: held-out MAE %s vs constant mean %s", path, summary.get("held_out_mae_mlp"),
              summary.get("held_out_mae_constant_mean"), extra={"markup": True})

@@ -59,72 +59,94 @@ def coerce(tp: Any, value: Any, where: str) -> Any:
     string or Literal field is ``"32"``; ``1e-3`` (a string to YAML 1.1) for a float field is 0.001."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise InputError(f"config {where}: expected a mapping, got {value!r}")
-        return from_dict(tp, value, where)
+        return from_dict(tp, _mapping(value, where), where)
     if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return coerce(arg, value, where)
-            except InputError as exc:
-                errors.append(str(exc))
-        raise InputError(errors[0] if errors else f"config {where}: bad value {value!r}")
+        return _coerce_union(typing.get_args(tp), value, where)
     if origin is typing.Literal:
-        allowed = typing.get_args(tp)
-        if value not in allowed:
-            text = _scalar_text(value)
-            if text is not None and text in allowed:
-                return text
-            raise InputError(f"config {where}: {value!r} is not one of {list(allowed)}")
-        return value
+        return _coerce_literal(typing.get_args(tp), value, where)
     if origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise InputError(f"config {where}: expected a list, got {value!r}")
-        args = typing.get_args(tp)
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(args) != len(value):
-                raise InputError(f"config {where}: expected {len(args)} values, got {len(value)}")
-            return tuple(coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-        inner = args[0] if args else Any
-        seq = [coerce(inner, v, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(seq) if origin is tuple else seq
+        return _coerce_sequence(origin, typing.get_args(tp), value, where)
     if origin is dict:
-        if not isinstance(value, dict):
-            raise InputError(f"config {where}: expected a mapping, got {value!r}")
-        return dict(value)
-    if tp is float:
-        if isinstance(value, str):
-            try:
-                return float(value)  # YAML 1.1 reads 1e-3 (no dot) as a string
-            except ValueError:
-                pass
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(f"config {where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
-            raise InputError(f"config {where}: expected an integer, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise InputError(f"config {where}: expected true or false, got {value!r}")
-        return value
-    if tp is str:
-        text = value if isinstance(value, str) else _scalar_text(value)
-        if text is None:
-            raise InputError(f"config {where}: expected a string, got {value!r}")
-        return text
-    if tp is Path:
-        return Path(value)
+        return dict(_mapping(value, where))
+    scalar = _SCALARS.get(tp)
+    return scalar(value, where) if scalar is not None else value
+
+
+def _mapping(value: Any, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise InputError(f"config {where}: expected a mapping, got {value!r}")
     return value
+
+
+def _coerce_union(args: tuple, value: Any, where: str) -> Any:
+    if value is None and type(None) in args:
+        return None
+    errors = []
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return coerce(arg, value, where)
+        except InputError as exc:
+            errors.append(str(exc))
+    raise InputError(errors[0] if errors else f"config {where}: bad value {value!r}")
+
+
+def _coerce_literal(allowed: tuple, value: Any, where: str) -> Any:
+    if value in allowed:
+        return value
+    text = _scalar_text(value)
+    if text is not None and text in allowed:
+        return text
+    raise InputError(f"config {where}: {value!r} is not one of {list(allowed)}")
+
+
+def _coerce_sequence(origin: type, args: tuple, value: Any, where: str) -> tuple | list:
+    if not isinstance(value, (list, tuple)):
+        raise InputError(f"config {where}: expected a list, got {value!r}")
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(args) != len(value):
+            raise InputError(f"config {where}: expected {len(args)} values, got {len(value)}")
+        return tuple(coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    inner = args[0] if args else Any
+    seq = [coerce(inner, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return tuple(seq) if origin is tuple else seq
+
+
+def _to_float(value: Any, where: str) -> float:
+    if isinstance(value, str):
+        try:
+            return float(value)  # YAML 1.1 reads 1e-3 (no dot) as a string
+        except ValueError:
+            pass
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"config {where}: expected a number, got {value!r}")
+    return float(value)
+
+
+def _to_int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise InputError(f"config {where}: expected an integer, got {value!r}")
+    return value
+
+
+def _to_bool(value: Any, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise InputError(f"config {where}: expected true or false, got {value!r}")
+    return value
+
+
+def _to_str(value: Any, where: str) -> str:
+    text = value if isinstance(value, str) else _scalar_text(value)
+    if text is None:
+        raise InputError(f"config {where}: expected a string, got {value!r}")
+    return text
+
+
+_SCALARS = {float: _to_float, int: _to_int, bool: _to_bool, str: _to_str, Path: lambda value, where: Path(value)}
+"""How a YAML value becomes each scalar field type."""
 
 
 def _scalar_text(value: Any) -> str | None:

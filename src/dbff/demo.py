@@ -101,83 +101,120 @@ def _fresh(outputs: list[Path], inputs: list[Path]) -> bool:
 def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
     """Run every stage into ``out``; ``cfg`` is the loaded preset (with overrides applied), checked
     whole before anything runs."""
-    from dbff.evaluation.table1 import evaluate
-    from dbff.fusion.generate import generate
-    from dbff.hardware import resolve_precision
-    from dbff.inference.predict import predict_store
-    from dbff.sources import open_run
-    from dbff.training.loop import train
+    run = _DemoRun(cfg, Path(out), progress)
+    run.start()
+    run.simulate()
+    run.generate()
+    ckpts = run.train()
+    run.evaluate(ckpts)
+    run.predict(ckpts)
+    run.show()
+    if cfg.demo.downstream:
+        _downstream(cfg, run.stages, run.out, run.stores, run.run_dirs, dict(zip(cfg.demo.models, ckpts)), progress)
+    run.report()
+    return run.stages
 
-    demo = cfg.demo
-    for name in demo.models:  # every model must take the model: section's arguments
-        check_model_args(name, cfg.train.model_kwargs)
-    precision = resolve_precision(cfg.train.precision, "cpu")
-    log.info("precision: %s", precision.describe())
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _write_if_changed(out / "config.yaml", cfg.sections(), {"command": "dbff demo", "precision": precision.describe()})
-    stages = Stages()
 
-    drives = {"train": (demo.train_seed, demo.train_length_m), "test": (demo.test_seed, demo.test_length_m)}
-    run_dirs = {k: out / "runs" / f"sim{seed}" for k, (seed, _) in drives.items()}
-    with stages("simulate") as st:
-        sim = to_dict(cfg.sim)
-        todo = [({**sim, "seed": seed, "length_m": length, "name": f"sim{seed}"}, str(run_dirs[k]))
-                for k, (seed, length) in drives.items() if not (run_dirs[k] / "config.yaml").exists()]
-        if todo:
-            with ProcessPoolExecutor(len(todo), mp_context=mp.get_context("spawn")) as ex:
-                list(ex.map(_simulate, todo))
-        st.skipped = not todo
+@dataclass
+class _DemoRun:
+    """The folders of one demo run and its stage clock; one method per stage."""
 
-    stores = {k: out / "data" / f"{k}.zarr" for k in drives}
-    with stages("generate") as st:
-        written = [generate(open_run(run_dirs[k]), stores[k], grid=cfg.grid, mapper_cfg=cfg.mapper,
-                            fusion_cfg=cfg.fusion, store_cfg=cfg.store, progress=progress).written for k in drives]
-        st.skipped = not any(written)
+    cfg: DbffConfig
+    out: Path
+    progress: bool
+    stages: Stages = field(default_factory=Stages)
 
-    ckpts = []
-    for name in demo.models:
-        last = out / "train" / name / "last.ckpt"
-        with stages(f"train {name}") as st:
-            before = last.stat().st_mtime_ns if last.exists() else None
-            ckpts.append(train(dataclasses.replace(cfg.train, model=name), [stores["train"]], last.parent, devices=1,
-                               accelerator="cpu", resume=True))
-            st.skipped = before is not None and last.stat().st_mtime_ns == before
+    def __post_init__(self) -> None:
+        demo = self.cfg.demo
+        self.drives = {"train": (demo.train_seed, demo.train_length_m), "test": (demo.test_seed, demo.test_length_m)}
+        self.run_dirs = {k: self.out / "runs" / f"sim{seed}" for k, (seed, _) in self.drives.items()}
+        self.stores = {k: self.out / "data" / f"{k}.zarr" for k in self.drives}
 
-    with stages("evaluate") as st:
-        st.skipped = _fresh([out / "eval" / "table1.json"], ckpts)
-        if not st.skipped:
-            evaluate(ckpts, [stores["test"]], out / "eval", cfg=cfg.evaluate, progress=progress)
+    def start(self) -> None:
+        from dbff.hardware import resolve_precision
 
-    with stages("predict") as st:
-        todo = [(name, ck) for name, ck in zip(demo.models, ckpts) if not _fresh([out / "pred" / name / "index.json"], [ck])]
-        for name, ck in todo:
-            predict_store(ck, stores["test"], out / "pred" / name, max_samples=demo.panels, panels=demo.panels,
-                          precision=cfg.evaluate.precision, progress=progress)
-        st.skipped = not todo
+        for name in self.cfg.demo.models:  # every model must take the model: section's arguments
+            check_model_args(name, self.cfg.train.model_kwargs)
+        precision = resolve_precision(self.cfg.train.precision, "cpu")
+        log.info("precision: %s", precision.describe())
+        self.out.mkdir(parents=True, exist_ok=True)
+        _write_if_changed(self.out / "config.yaml", self.cfg.sections(),
+                          {"command": "dbff demo", "precision": precision.describe()})
 
-    with stages("show") as st:
-        st.skipped = (out / "show" / "range_profile.json").is_file()
-        if not st.skipped:
-            from dbff.viz.show import show_store
+    def simulate(self) -> None:
+        with self.stages("simulate") as st:
+            sim = to_dict(self.cfg.sim)
+            todo = [({**sim, "seed": seed, "length_m": length, "name": f"sim{seed}"}, str(self.run_dirs[k]))
+                    for k, (seed, length) in self.drives.items() if not (self.run_dirs[k] / "config.yaml").exists()]
+            if todo:
+                with ProcessPoolExecutor(len(todo), mp_context=mp.get_context("spawn")) as ex:
+                    list(ex.map(_simulate, todo))
+            st.skipped = not todo
 
-            show_store(stores["test"], out / "show", max_samples=demo.show_samples, run_path=run_dirs["test"])
+    def generate(self) -> None:
+        from dbff.fusion.generate import generate
+        from dbff.sources import open_run
 
-    if demo.downstream:
-        _downstream(cfg, stages, out, stores, run_dirs, dict(zip(demo.models, ckpts)), progress)
+        cfg = self.cfg
+        with self.stages("generate") as st:
+            written = [generate(open_run(self.run_dirs[k]), self.stores[k], grid=cfg.grid, mapper_cfg=cfg.mapper,
+                                fusion_cfg=cfg.fusion, store_cfg=cfg.store, progress=self.progress).written
+                       for k in self.drives]
+            st.skipped = not any(written)
 
-    report = out / "report" / "index.html"
-    if stages.did_work or not report.is_file():
-        write_timings(stages, out)
-        with stages("report"):
-            from dbff.viz.report import write_report
+    def train(self) -> list[Path]:
+        from dbff.training.loop import train
 
-            write_report(out)
-        write_timings(stages, out)
-    else:
-        with stages("report") as st:
-            st.skipped = True
-    return stages
+        ckpts = []
+        for name in self.cfg.demo.models:
+            last = self.out / "train" / name / "last.ckpt"
+            with self.stages(f"train {name}") as st:
+                before = last.stat().st_mtime_ns if last.exists() else None
+                ckpts.append(train(dataclasses.replace(self.cfg.train, model=name), [self.stores["train"]], last.parent,
+                                   devices=1, accelerator="cpu", resume=True))
+                st.skipped = before is not None and last.stat().st_mtime_ns == before
+        return ckpts
+
+    def evaluate(self, ckpts: list[Path]) -> None:
+        from dbff.evaluation.table1 import evaluate
+
+        with self.stages("evaluate") as st:
+            st.skipped = _fresh([self.out / "eval" / "table1.json"], ckpts)
+            if not st.skipped:
+                evaluate(ckpts, [self.stores["test"]], self.out / "eval", cfg=self.cfg.evaluate, progress=self.progress)
+
+    def predict(self, ckpts: list[Path]) -> None:
+        from dbff.inference.predict import predict_store
+
+        demo, pred = self.cfg.demo, self.out / "pred"
+        with self.stages("predict") as st:
+            todo = [(name, ck) for name, ck in zip(demo.models, ckpts) if not _fresh([pred / name / "index.json"], [ck])]
+            for name, ck in todo:
+                predict_store(ck, self.stores["test"], pred / name, max_samples=demo.panels, panels=demo.panels,
+                              precision=self.cfg.evaluate.precision, progress=self.progress)
+            st.skipped = not todo
+
+    def show(self) -> None:
+        with self.stages("show") as st:
+            st.skipped = (self.out / "show" / "range_profile.json").is_file()
+            if not st.skipped:
+                from dbff.viz.show import show_store
+
+                show_store(self.stores["test"], self.out / "show", max_samples=self.cfg.demo.show_samples,
+                           run_path=self.run_dirs["test"])
+
+    def report(self) -> None:
+        """The report, rewritten only when a stage did work (a finished demo rewrites nothing)."""
+        if self.stages.did_work or not (self.out / "report" / "index.html").is_file():
+            write_timings(self.stages, self.out)
+            with self.stages("report"):
+                from dbff.viz.report import write_report
+
+                write_report(self.out)
+            write_timings(self.stages, self.out)
+        else:
+            with self.stages("report") as st:
+                st.skipped = True
 
 
 def _write_if_changed(path: Path, data: dict, extra: dict) -> None:

@@ -47,13 +47,7 @@ def cluster_store(
     ds = BevPairDataset(store_path, with_truth=store.with_truth)
     if len(ds) == 0:
         raise InputError(f"{store_path}: no complete samples to cluster")
-    pick = sorted(set(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int).tolist()))
-    if cfg.index is not None:
-        where = np.nonzero(ds.slots == cfg.index)[0]
-        if not where.size:
-            raise InputError(f"{store_path}: sample {cfg.index} is not a complete sample of the store")
-        pick = [int(where[0]), *(p for p in pick if p != int(where[0]))]
-
+    pick = _pick_samples(ds, cfg, store_path)
     baselines = (baseline_methods(loaded.model, cfg.seed, cfg.random_seeds) if cfg.baselines and store.with_truth
                  else [])
     band = band_rows(store.grid.shape[0], cfg.rows)
@@ -72,7 +66,27 @@ def cluster_store(
         title=f"{loaded.name} (step {loaded.step}) on {Path(store_path).name}, sample {result.slots[0]}: "
               f"k-means (k={cfg.k}) per encoder stage",
     ))
-    data = {**result.to_json(), "checkpoint": str(ckpt), "store": str(store_path), "step": loaded.step,
+    _write_outputs(result, out, ckpt, store_path, loaded.step, cfg, precision)
+    log.info("clustered %d samples in %.1f s; wrote %s", len(result.slots), result.seconds, out)
+    return result
+
+
+def _pick_samples(ds, cfg: ClusterConfig, store_path: str | Path) -> list[int]:
+    """``max_samples`` dataset indices spread evenly over the store, ``cfg.index``'s sample first
+    (the one the figure shows)."""
+    pick = sorted(set(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int).tolist()))
+    if cfg.index is not None:
+        where = np.nonzero(ds.slots == cfg.index)[0]
+        if not where.size:
+            raise InputError(f"{store_path}: sample {cfg.index} is not a complete sample of the store")
+        pick = [int(where[0]), *(p for p in pick if p != int(where[0]))]
+    return pick
+
+
+def _write_outputs(result: ClusterResult, out: Path, ckpt: str | Path, store_path: str | Path, step: int,
+                   cfg: ClusterConfig, precision) -> None:
+    """``clusters.json``, ``clusters.md`` and ``config.yaml`` (the figure is already written)."""
+    data = {**result.to_json(), "checkpoint": str(ckpt), "store": str(store_path), "step": step,
             "config": {**to_dict(cfg), "precision": precision.value}, "precision": precision.describe()}
     atomic_write_text(out / "clusters.json", json.dumps(data, indent=1))
     atomic_write_text(out / "clusters.md", render_markdown(result))
@@ -80,8 +94,6 @@ def cluster_store(
                   "store": str(store_path)}, out / "config.yaml",
                  extra={"command": "dbff cluster", "precision": precision.describe()})
     result.paths += [out / "clusters.json", out / "clusters.md", out / "config.yaml"]
-    log.info("clustered %d samples in %.1f s; wrote %s", len(result.slots), result.seconds, out)
-    return result
 
 
 def band_rows(H: int, rows: int | None) -> slice:

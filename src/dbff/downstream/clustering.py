@@ -79,9 +79,6 @@ RANDOM = "random-init"
 """Name of the randomly initialised encoders' row (each seed's method is ``random-init/<seed>``)."""
 
 
-# ------------------------------------------------------------------------------ building blocks
-
-
 # ------------------------------------------------------------------------------------ pipeline
 
 
@@ -416,8 +413,3 @@ def baseline_methods(model, seed: int, n_random: int = 1) -> list[FeatureSource]
         encoder = FrozenEncoder(fresh.to(param.device if param is not None else "cpu"))
         methods.append(FeatureSource(f"{RANDOM}/{s}", lambda x, e=encoder: [e(x)], 1))
     return [*methods, FeatureSource("raw-channels", lambda x: [x], 1)]
-
-
-# ------------------------------------------------------------------------------------ store level
-
-

@@ -240,17 +240,17 @@ def train_costmap(
     """Train the cost MLP on the frozen stage-1 features of ``encoder_ckpt``'s generator (a
     ``dbff train`` checkpoint, or a :class:`~dbff.models.BevModel`) over the labelled training
     ``stores``; returns ``out/costmap.pt`` (see the module docstring)."""
+    from dbff.hardware import resolve_precision
+
     cfg = cfg or CostmapConfig()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     stores = [Path(p) for p in stores]
     if not stores:
         raise InputError("costmap train: give at least one labelled dataset store")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     dev = torch.device(device)
     t_start = time.perf_counter()
     loaded = load_generator(encoder_ckpt, dev)
-    from dbff.hardware import resolve_precision
-
     precision = resolve_precision(cfg.precision, dev)
     log.info("precision of the frozen encoder: %s", precision.describe())
     encoder = FrozenEncoder(loaded.model, cfg.rows, bf16=precision.bf16)
@@ -271,13 +271,7 @@ def train_costmap(
         "final_train_mse": fl.loss[-1][1], "loss_log": fl.loss,
         "seconds_features": t_feat, "seconds_train": t_train, "steps_per_s": fl.steps_run / max(t_train, 1e-9),
     }
-    for name, m in (("fit", fit), ("select", select), ("held_out", held)):
-        if m.any():
-            mt = torch.from_numpy(m)
-            pred = predict_costs(mlp, X[mt].to(dev), torch.from_numpy(V[m]).to(dev)).cpu().numpy()
-            summary[f"{name}_mae_mlp"] = mae_or_none(pred, Y[m])
-            # The constant predictor gets every training cell's mean (fit and select).
-            summary[f"{name}_mae_constant_mean"] = mae_or_none(np.full(Y[m].shape, mean_cost), Y[m])
+    summary.update(_split_maes(mlp, X, V, Y, {"fit": fit, "select": select, "held_out": held}, mean_cost, dev))
     path = out / COSTMAP_FILE
     _save_atomic({
         "format": "dbff-costmap", "version": CHECKPOINT_VERSION,
@@ -295,6 +289,18 @@ def train_costmap(
              summary["cells_train"], fmt_value(summary.get("held_out_mae_mlp")),
              fmt_value(summary.get("held_out_mae_constant_mean")), t_feat, t_train)
     return path
+
+
+def _split_maes(mlp: CostMLP, X: torch.Tensor, V: np.ndarray, Y: np.ndarray, splits: dict[str, np.ndarray],
+                mean_cost: float, dev: torch.device) -> dict[str, float | None]:
+    """The MLP's MAE and the constant predictor's (every training cell's mean) on each split."""
+    out: dict[str, float | None] = {}
+    for name, m in splits.items():
+        if m.any():
+            pred = predict_costs(mlp, X[torch.from_numpy(m)].to(dev), torch.from_numpy(V[m]).to(dev)).cpu().numpy()
+            out[f"{name}_mae_mlp"] = mae_or_none(pred, Y[m])
+            out[f"{name}_mae_constant_mean"] = mae_or_none(np.full(Y[m].shape, mean_cost), Y[m])
+    return out
 
 
 @dataclass

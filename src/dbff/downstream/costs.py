@@ -275,26 +275,11 @@ def label_store(
     ``run_paths`` the store recorded at generation). Resumable; ``overwrite`` replaces labels made
     with another recipe or statistics.
     """
-    from rich.progress import track
-
-    from dbff.dataset.store import RUN_PATHS_ATTR, DatasetStore
-    from dbff.sources import open_run
+    from dbff.dataset.store import DatasetStore
 
     cfg = cfg or CostConfig()
     store = DatasetStore.open(store_path, mode="r+")
-    paths = [Path(p) for p in runs] if runs is not None else [Path(p) for p in store.run_paths]
-    if len(paths) != len(store.run_names):
-        raise InputError(
-            f"{store_path}: {len(store.run_names)} runs ({', '.join(store.run_names)}) but {len(paths)} run paths "
-            f"{'given' if runs is not None else f'recorded in its {RUN_PATHS_ATTR!r} attribute'}; pass the run folders "
-            "in the store's run order (--run)"
-        )
-    opened = []
-    for name, p in zip(store.run_names, paths):
-        run = open_run(p)
-        if run.name != name:
-            raise InputError(f"{p}: run {run.name!r}, but the store's run at that position is {name!r}")
-        opened.append(run)
+    paths, opened = _open_runs(store, runs)
     series = [run_costs(r, cfg) for r in opened]
     given = stats_of(stats, cfg)
     st = given if given is not None else fit_stats(series, cfg, store.run_names)
@@ -305,6 +290,37 @@ def label_store(
              "dbff_version": __import__("dbff").__version__}
     group = _open_costs_group(store, attrs, overwrite)
     costs = [s.cost(cfg, st) for s in series]
+    written, skipped, cells = _label_samples(store, group, opened, paths, series, costs, cfg, progress)
+    log.info("%s: cost labels for %d samples (%d already done), %d labelled cells", store_path, written, skipped, cells)
+    return LabelSummary(str(store_path), written, skipped, cells, st.to_dict())
+
+
+def _open_runs(store: DatasetStore, runs: Sequence[str | Path] | None) -> tuple[list[Path], list[Run]]:
+    """The store's source runs (given, or the paths it recorded), checked against its run names."""
+    from dbff.dataset.store import RUN_PATHS_ATTR
+    from dbff.sources import open_run
+
+    paths = [Path(p) for p in runs] if runs is not None else [Path(p) for p in store.run_paths]
+    if len(paths) != len(store.run_names):
+        raise InputError(
+            f"{store.path}: {len(store.run_names)} runs ({', '.join(store.run_names)}) but {len(paths)} run paths "
+            f"{'given' if runs is not None else f'recorded in its {RUN_PATHS_ATTR!r} attribute'}; pass the run folders "
+            "in the store's run order (--run)"
+        )
+    opened = []
+    for name, p in zip(store.run_names, paths):
+        run = open_run(p)
+        if run.name != name:
+            raise InputError(f"{p}: run {run.name!r}, but the store's run at that position is {name!r}")
+        opened.append(run)
+    return paths, opened
+
+
+def _label_samples(store: DatasetStore, group, opened: list[Run], paths: list[Path], series: list[CostSeries],
+                   costs: list[np.ndarray], cfg: CostConfig, progress: bool) -> tuple[int, int, int]:
+    """Stamp every complete sample not labelled yet; returns (written, skipped, labelled cells)."""
+    from rich.progress import track
+
     meta = store.read_meta()
     todo = [int(i) for i in store.complete_indices()]
     done = np.asarray(group["complete"][:], dtype=bool)
@@ -326,8 +342,7 @@ def label_store(
         group["complete"][slot] = True  # last: a killed labeller leaves this sample to redo
         written += 1
         cells += int(np.isfinite(layers.cost).sum())
-    log.info("%s: cost labels for %d samples (%d already done), %d labelled cells", store_path, written, skipped, cells)
-    return LabelSummary(str(store_path), written, skipped, cells, st.to_dict())
+    return written, skipped, cells
 
 
 def _open_costs_group(store: DatasetStore, attrs: dict[str, Any], overwrite: bool):

@@ -55,6 +55,7 @@ import numpy as np
 import torch
 
 from dbff.errors import InputError
+from dbff.fusion.attribution import KEY_NONE, LOW32, MAX_POINTS, Z_HALF, Accumulators, range_key
 from dbff.geometry import EgoFrame
 from dbff.grid import BevGrid
 from dbff.layers import BevMap
@@ -62,14 +63,6 @@ from dbff.sections import MapperConfig
 
 SOURCE_STEREO = 0
 SOURCE_LIDAR = 1
-
-_MAX_POINTS = 2**32
-"""Closest packs the point index into the low 32 bits of an int64 key."""
-_LOW32 = 0xFFFFFFFF
-_KEY_NONE = torch.iinfo(torch.int64).max
-"""Closest's "no point yet" key."""
-_Z_HALF = 2**15
-"""Voxel z slices are clamped to [-_Z_HALF, _Z_HALF) so a voxel id fits an int64."""
 
 
 @dataclass
@@ -182,6 +175,21 @@ class PointCloud:
         )
 
 
+def _check_cloud(rng: torch.Tensor, src: torch.Tensor) -> bool:
+    """Refuse negative ranges and unknown sources; whether any range is non-finite (so the
+    per-point range test is needed at all: one pass over the ranges decides it)."""
+    P = rng.numel()
+    lowest, highest = (float(v) for v in torch.aminmax(rng)) if P else (0.0, 0.0)
+    if lowest < 0 or (math.isnan(lowest) and bool((rng < 0).any())):
+        raise InputError("PointCloud.range_m: ranges must be >= 0 (|p - sensor origin|)")
+    if P and int(src.max()) > SOURCE_LIDAR:
+        raise InputError(
+            f"PointCloud.source: values must be {SOURCE_STEREO} (stereo) or {SOURCE_LIDAR} (lidar), "
+            f"got {int(src.max())}"
+        )
+    return not (math.isfinite(lowest) and math.isfinite(highest))
+
+
 class LocalMapper:
     """Rasterise world-frame clouds into BEV layers in the ego frame of one pose (CPU or CUDA).
 
@@ -251,44 +259,24 @@ class LocalMapper:
 
     def __call__(self, cloud: PointCloud, ego: EgoFrame) -> BevMap:
         """Map ``cloud`` (any device; moved to the mapper's) in the ego frame ``ego``."""
-        cfg, grid, dev = self.cfg, self.grid, self.device
-        H, W = grid.shape
+        cfg = self.cfg
+        H, W = self.grid.shape
         n_cells = H * W
         P = len(cloud)
-        if P >= _MAX_POINTS:
+        if P >= MAX_POINTS:
             raise InputError(
-                f"LocalMapper: {P} points is too many for one call (limit {_MAX_POINTS - 1}); map "
+                f"LocalMapper: {P} points is too many for one call (limit {MAX_POINTS - 1}); map "
                 "the cloud in parts or voxel-downsample it first"
             )
-        cloud = cloud.to(dev)
+        cloud = cloud.to(self.device)
         xyz, rng, src = cloud.xyz.to(torch.float64), cloud.range_m, cloud.source
-        # One pass over the ranges decides whether any per-point range test is needed.
-        lowest, highest = (float(v) for v in torch.aminmax(rng)) if P else (0.0, 0.0)
-        if lowest < 0 or (math.isnan(lowest) and bool((rng < 0).any())):
-            raise InputError("PointCloud.range_m: ranges must be >= 0 (|p - sensor origin|)")
-        check_range = not (math.isfinite(lowest) and math.isfinite(highest))
-        if P and int(src.max()) > SOURCE_LIDAR:
-            raise InputError(
-                f"PointCloud.source: values must be {SOURCE_STEREO} (stereo) or {SOURCE_LIDAR} (lidar), "
-                f"got {int(src.max())}"
-            )
-
-        # The ego transform and the grid's scale as one affine map to continuous cell
-        # coordinates: row 0 -> x_ego, row 1 -> y_left - y_ego (negated y row, y_left folded into
-        # the offset: for an ego on the world axes this is bit-identical to y_left - y_ego).
-        T = ego.T_ego_world()
-        A = torch.tensor(np.stack([T[0, :3], -T[1, :3]]), dtype=torch.float64, device=dev)
-        b = torch.tensor([[T[0, 3]], [grid.y_left_m - T[1, 3]]], dtype=torch.float64, device=dev)
-        lim = torch.tensor([[W], [H]], dtype=torch.float64, device=dev)
-        z0 = float(np.asarray(ego.xyz, dtype=np.float64).reshape(3)[2])
-
-        acc = _Accumulators(self, cfg, n_cells, cloud, xyz, z0)
-        chunk = self.chunk_points
-        n_nonfinite = 0
-        n_used = 0
+        check_range = _check_cloud(rng, src)
+        A, b, lim, z0 = self._to_cells(ego)
+        acc = Accumulators(self, cfg, n_cells, cloud, xyz, z0)
+        n_nonfinite = n_used = 0
         collected: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {"stereo": [], "lidar": []}
-        for start in range(0, P, chunk):
-            end = min(P, start + chunk)
+        for start in range(0, P, self.chunk_points):
+            end = min(P, start + self.chunk_points)
             parts, bad = self._bin_chunk(xyz[start:end], rng[start:end], src[start:end], start, A, b, lim, check_range)
             n_nonfinite += bad
             for name, (idx, cell) in parts.items():
@@ -300,23 +288,35 @@ class LocalMapper:
         n_outside = P - n_nonfinite - n_used
         n_voxel_dropped = 0
         if cfg.voxel_downsample:
-            parts = {}
-            for name, pieces in collected.items():
-                idx = torch.cat([p[0] for p in pieces]) if pieces else torch.zeros(0, dtype=torch.int64, device=dev)
-                cell = torch.cat([p[1] for p in pieces]) if pieces else torch.zeros(0, dtype=torch.int64, device=dev)
-                parts[name] = self._voxel_keep(idx, cell, xyz, rng, z0)
+            parts = self._voxel_parts(collected, xyz, rng, z0)
             n_kept = sum(p[0].numel() for p in parts.values())
-            n_voxel_dropped = n_used - n_kept
-            n_used = n_kept
+            n_voxel_dropped, n_used = n_used - n_kept, n_kept
             acc.add(parts)
-        stats = {
-            "n_in": P,
-            "n_nonfinite": n_nonfinite,
-            "n_outside": n_outside,
-            "n_voxel_dropped": n_voxel_dropped,
-            "n_used": n_used,
-        }
+        stats = {"n_in": P, "n_nonfinite": n_nonfinite, "n_outside": n_outside, "n_voxel_dropped": n_voxel_dropped,
+                 "n_used": n_used}
         return acc.finish(H, W, stats)
+
+    def _to_cells(self, ego: EgoFrame) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+        """The ego transform and the grid's scale as one affine map to continuous cell coordinates
+        (``A @ p + b``, row 0 -> x_ego, row 1 -> y_left - y_ego; y_left folded into the offset: for an
+        ego on the world axes this is bit-identical to y_left - y_ego), the grid size and the ego z."""
+        grid, dev = self.grid, self.device
+        T = ego.T_ego_world()
+        A = torch.tensor(np.stack([T[0, :3], -T[1, :3]]), dtype=torch.float64, device=dev)
+        b = torch.tensor([[T[0, 3]], [grid.y_left_m - T[1, 3]]], dtype=torch.float64, device=dev)
+        lim = torch.tensor([[grid.shape[1]], [grid.shape[0]]], dtype=torch.float64, device=dev)
+        return A, b, lim, float(np.asarray(ego.xyz, dtype=np.float64).reshape(3)[2])
+
+    def _voxel_parts(self, collected: dict[str, list[tuple[torch.Tensor, torch.Tensor]]], xyz: torch.Tensor,
+                     rng: torch.Tensor, z0: float) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """Each source's binned points, thinned to one per voxel."""
+        parts = {}
+        for name, pieces in collected.items():
+            empty = torch.zeros(0, dtype=torch.int64, device=self.device)
+            idx = torch.cat([p[0] for p in pieces]) if pieces else empty
+            cell = torch.cat([p[1] for p in pieces]) if pieces else empty
+            parts[name] = self._voxel_keep(idx, cell, xyz, rng, z0)
+        return parts
 
     def _bin_chunk(
         self,
@@ -378,128 +378,11 @@ class LocalMapper:
         if idx.numel() == 0:
             return idx, cell
         z = (xyz[idx, 2] - z0) * self.grid.inv_res
-        zbin = torch.floor(z).clamp_(-_Z_HALF, _Z_HALF - 1).to(torch.int64) + _Z_HALF
-        _, inverse = torch.unique(cell * (2 * _Z_HALF) + zbin, return_inverse=True)
-        best = torch.full((int(inverse.max()) + 1,), _KEY_NONE, dtype=torch.int64, device=self.device)
-        best.scatter_reduce_(0, inverse, _range_key(rng[idx], idx), reduce="amin", include_self=True)
-        kept = torch.sort(best & _LOW32).values
+        zbin = torch.floor(z).clamp_(-Z_HALF, Z_HALF - 1).to(torch.int64) + Z_HALF
+        _, inverse = torch.unique(cell * (2 * Z_HALF) + zbin, return_inverse=True)
+        best = torch.full((int(inverse.max()) + 1,), KEY_NONE, dtype=torch.int64, device=self.device)
+        best.scatter_reduce_(0, inverse, range_key(rng[idx], idx), reduce="amin", include_self=True)
+        kept = torch.sort(best & LOW32).values
         return kept, cell[torch.searchsorted(idx, kept)]
 
 
-def _range_key(r: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Closest's int64 keys ``(range bits << 32) | index`` (ranges >= 0, so their IEEE bits
-    order like the values; clearing the sign bit turns -0.0 into +0.0). ``r`` is modified."""
-    key = torch.empty(r.shape, dtype=torch.int64, device=r.device) if out is None else out
-    key.copy_(r.view(torch.int32).bitwise_and_(0x7FFFFFFF))
-    return key.bitwise_left_shift_(32).bitwise_or_(idx)
-
-
-class _Accumulators:
-    """Per-cell sums and minima of one call, filled chunk by chunk, then turned into a BevMap."""
-
-    def __init__(self, mapper: LocalMapper, cfg: MapperConfig, n_cells: int, cloud: PointCloud, xyz: torch.Tensor, z0: float) -> None:
-        dev = mapper.device
-        self.m, self.cfg, self.n_cells, self.z0 = mapper, cfg, n_cells, z0
-        self.rng = cloud.range_m
-        self.P = len(cloud)
-        self.z_col = xyz[:, 2]
-        self.rgb_cols = (
-            [cloud.rgb_u8[:, ch] for ch in range(3)]
-            if cloud.rgb_u8 is not None
-            else [torch.zeros(self.P, dtype=torch.uint8, device=dev)] * 3
-        )
-        self.count = {
-            name: torch.zeros(n_cells, dtype=torch.int32, device=dev) for name in ("stereo", "lidar")
-        }
-        # per layer: Closest keeps a best key per cell; Avg/IDW sums per channel (+ weights)
-        self.layers = {}
-        for layer, strategy, channels in (("rgb", cfg.rgb_strategy, 3), ("height", cfg.height_strategy, 1)):
-            if strategy == "closest":
-                state = mapper._buf("best_" + layer, (n_cells,), torch.int64).fill_(_KEY_NONE)
-            else:
-                sums = mapper._buf("sum_" + layer, (channels, n_cells), torch.float32).zero_()
-                wsum = mapper._buf("w_" + layer, (n_cells,), torch.float32).zero_() if strategy == "idw" else None
-                state = (sums, wsum)
-            self.layers[layer] = state
-
-    def _groups(self, parts: dict, source: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        return [parts[source]] if source != "all" else [parts["stereo"], parts["lidar"]]
-
-    def add(self, parts: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
-        """Accumulate the used points ``{source: (global index, cell)}`` of one chunk."""
-        m, cfg = self.m, self.cfg
-        for name, (idx, cell) in parts.items():
-            self.count[name].scatter_add_(0, cell, m._ones(idx.numel()))
-        for layer, strategy, source in (
-            ("rgb", cfg.rgb_strategy, cfg.rgb_source),
-            ("height", cfg.height_strategy, cfg.height_source),
-        ):
-            state = self.layers[layer]
-            for idx, cell in self._groups(parts, source):
-                k = idx.numel()
-                if k == 0:
-                    continue
-                r = torch.index_select(self.rng, 0, idx, out=m._buf("r", (k,), torch.float32))
-                if strategy == "closest":
-                    key = _range_key(r, idx, out=m._buf("key", (k,), torch.int64))
-                    state.scatter_reduce_(0, cell, key, reduce="amin", include_self=True)
-                    continue
-                sums, wsum = state
-                w = None
-                if wsum is not None:
-                    w = r.clamp_(min=cfg.idw_d_min_m).reciprocal_()
-                    wsum.scatter_add_(0, cell, w)  # (faster than index_add_ for 1-D)
-                v = m._buf("v", (k,), torch.float32)
-                if layer == "height":
-                    # relative to the ego in float64, then float32
-                    v.copy_(torch.index_select(self.z_col, 0, idx, out=m._buf("z", (k,), torch.float64)).sub_(self.z0))
-                for ch in range(sums.shape[0]):
-                    if layer == "rgb":
-                        v.copy_(torch.index_select(self.rgb_cols[ch], 0, idx, out=m._buf("c", (k,), torch.uint8)))
-                    if w is not None:
-                        v.mul_(w)
-                    sums[ch].scatter_add_(0, cell, v)
-
-    def finish(self, H: int, W: int, stats: dict[str, int]) -> BevMap:
-        cfg, n_cells = self.cfg, self.n_cells
-        count_s, count_l = self.count["stereo"], self.count["lidar"]
-        mask = {"stereo": count_s.bool(), "lidar": count_l.bool()}  # (cheaper than > 0)
-        mask["all"] = mask["stereo"] | mask["lidar"]
-
-        def count_of(source: str) -> torch.Tensor:
-            return self.count[source] if source != "all" else count_s + count_l
-
-        def winner(best: torch.Tensor) -> torch.Tensor:
-            # empty cells decode to 0xFFFFFFFF; clamping keeps every index valid for the gathers
-            return best.bitwise_and_(_LOW32).clamp_(max=max(self.P - 1, 0))
-
-        def means(layer: str, source: str) -> torch.Tensor:
-            sums, wsum = self.layers[layer]
-            return sums / (wsum if wsum is not None else count_of(source))
-
-        if stats["n_used"] == 0:  # nothing to gather from (the cloud may be empty)
-            rgb_u8 = torch.zeros((3, n_cells), dtype=torch.uint8, device=count_s.device)
-            height = torch.zeros(n_cells, dtype=torch.float32, device=count_s.device)
-        else:
-            if cfg.rgb_strategy == "closest":
-                win = winner(self.layers["rgb"])
-                rgb_u8 = torch.empty((3, n_cells), dtype=torch.uint8, device=count_s.device)
-                for ch in range(3):
-                    torch.index_select(self.rgb_cols[ch], 0, win, out=rgb_u8[ch])
-            else:
-                rgb_u8 = means("rgb", cfg.rgb_source).round_().nan_to_num_(0.0).to(torch.uint8)
-            rgb_u8.mul_(mask[cfg.rgb_source])
-            if cfg.height_strategy == "closest":
-                height = (torch.index_select(self.z_col, 0, winner(self.layers["height"])) - self.z0).to(torch.float32)
-            else:
-                height = means("height", cfg.height_source)[0]
-            height.mul_(mask[cfg.height_source]).nan_to_num_(0.0)  # empty cells hold 0/0 or garbage
-        return BevMap(
-            rgb_u8.view(3, H, W),
-            height.view(H, W),
-            mask["stereo"].view(H, W),
-            mask["lidar"].view(H, W),
-            count_s.view(H, W),
-            count_l.view(H, W),
-            stats,
-        )

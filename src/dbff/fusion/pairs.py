@@ -120,65 +120,81 @@ def register_frame(
     # float32 throughout: sensor-frame points are float32 already and the result is run-local
     # (metres to kilometres), where float32 resolves 0.1 mm.
     p = xyz_s.astype(np.float32, copy=False)
-    T_vs = np.asarray(stream.T_vehicle_sensor, dtype=np.float64)
-    times = None
-    t_min = t_max = float(frame.t)
-    if frame.dt_s is not None:
-        dt = np.asarray(frame.dt_s, dtype=np.float64).reshape(-1)
-        if dt.shape[0] != P:
-            raise InputError(f"stream {stream.name!r} frame {i}: dt_s has {dt.shape[0]} values for {P} points")
-        # A NaN offset carries no timing information: use the frame stamp for that point.
-        times = float(frame.t) + np.nan_to_num(dt, nan=0.0, posinf=0.0, neginf=0.0)
-        if P:
-            t_min, t_max = float(times.min()), float(times.max())
-    if t_max > t_min:
-        knots = np.linspace(t_min, t_max, max(2, math.ceil((t_max - t_min) / KNOT_S) + 1))
-    else:
-        knots = np.array([t_min])
+    times, t_min, t_max = _capture_times(frame, P, f"stream {stream.name!r} frame {i}")
+    knots = np.linspace(t_min, t_max, max(2, math.ceil((t_max - t_min) / KNOT_S) + 1)) if t_max > t_min else np.array([t_min])
     if not traj.covers(knots).all():
         return None
-    T = traj.T_world_vehicle(knots) @ T_vs
+    T = traj.T_world_vehicle(knots) @ np.asarray(stream.T_vehicle_sensor, dtype=np.float64)
     T[:, :3, 3] -= origin
     with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf points stay NaN/inf, by design
-        if len(knots) == 1:
-            world = p @ T[0, :3, :3].T.astype(np.float32)
-            world += T[0, :3, 3].astype(np.float32)
-        else:
-            k = np.clip(np.searchsorted(knots, times, side="right") - 1, 0, len(knots) - 2)
-            w = ((times - knots[k]) / (knots[k + 1] - knots[k])).astype(np.float32)[:, None, None]
-            T32 = T[:, :3, :].astype(np.float32)
-            M = T32[k] * (1.0 - w) + T32[k + 1] * w
-            world = np.einsum("pij,pj->pi", M[:, :, :3], p) + M[:, :, 3]
+        world = _transform(p, T, knots, times)
         range_m = np.sqrt(np.einsum("ij,ij->i", p, p))
-        lo, hi = world.min(axis=0, initial=np.inf), world.max(axis=0, initial=-np.inf)
-    if np.isfinite(lo).all() and np.isfinite(hi).all():
-        n_nonfinite = 0
-        bbox = np.array([lo[0], lo[1], hi[0], hi[1]], dtype=np.float64)
-    else:  # some NaN/inf points (or none at all): bound the finite ones
-        finite = np.isfinite(world).all(axis=1)
-        n_nonfinite = int(P - finite.sum())
-        f = world[finite]
-        bbox = (np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
-                if len(f) else np.full(4, np.nan))
-    rgb = None
-    if stream.kind == "stereo":
-        if frame.rgb_u8 is None:
-            rgb = np.zeros((P, 3), dtype=np.uint8)
-            log.debug("stream %s frame %d has no colours; using black", stream.name, i)
-        else:
-            rgb = np.ascontiguousarray(frame.rgb_u8, dtype=np.uint8)
-            if rgb.shape != (P, 3):
-                raise InputError(f"stream {stream.name!r} frame {i}: rgb_u8 has shape {rgb.shape}, expected ({P}, 3)")
+    bbox, n_nonfinite = _bbox(world)
     return RegisteredFrame(
         xyz=world,
         range_m=range_m,
-        rgb_u8=rgb,
+        rgb_u8=_colours(frame, stream, i, P),
         source=SOURCE_STEREO if stream.kind == "stereo" else SOURCE_LIDAR,
         t_min=t_min,
         t_max=t_max,
         bbox=bbox,
         n_nonfinite=n_nonfinite,
     )
+
+
+def _capture_times(frame, P: int, where: str) -> tuple[np.ndarray | None, float, float]:
+    """Per-point capture times (None without ``dt_s``) and their span."""
+    t_min = t_max = float(frame.t)
+    if frame.dt_s is None:
+        return None, t_min, t_max
+    dt = np.asarray(frame.dt_s, dtype=np.float64).reshape(-1)
+    if dt.shape[0] != P:
+        raise InputError(f"{where}: dt_s has {dt.shape[0]} values for {P} points")
+    # A NaN offset carries no timing information: use the frame stamp for that point.
+    times = float(frame.t) + np.nan_to_num(dt, nan=0.0, posinf=0.0, neginf=0.0)
+    if P:
+        t_min, t_max = float(times.min()), float(times.max())
+    return times, t_min, t_max
+
+
+def _transform(p: np.ndarray, T: np.ndarray, knots: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+    """Points into the world with the sensor poses ``T`` at ``knots``: one pose, or each point's
+    pose interpolated linearly between its two knots."""
+    if len(knots) == 1:
+        world = p @ T[0, :3, :3].T.astype(np.float32)
+        world += T[0, :3, 3].astype(np.float32)
+        return world
+    k = np.clip(np.searchsorted(knots, times, side="right") - 1, 0, len(knots) - 2)
+    w = ((times - knots[k]) / (knots[k + 1] - knots[k])).astype(np.float32)[:, None, None]
+    T32 = T[:, :3, :].astype(np.float32)
+    M = T32[k] * (1.0 - w) + T32[k + 1] * w
+    return np.einsum("pij,pj->pi", M[:, :, :3], p) + M[:, :, 3]
+
+
+def _bbox(world: np.ndarray) -> tuple[np.ndarray, int]:
+    """The x/y bounding box of the finite points (NaN when there are none) and the count of the others."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        lo, hi = world.min(axis=0, initial=np.inf), world.max(axis=0, initial=-np.inf)
+    if np.isfinite(lo).all() and np.isfinite(hi).all():
+        return np.array([lo[0], lo[1], hi[0], hi[1]], dtype=np.float64), 0
+    finite = np.isfinite(world).all(axis=1)  # some NaN/inf points (or none at all): bound the finite ones
+    f = world[finite]
+    bbox = (np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
+            if len(f) else np.full(4, np.nan))
+    return bbox, int(world.shape[0] - finite.sum())
+
+
+def _colours(frame, stream: SensorStream, i: int, P: int) -> np.ndarray | None:
+    """A stereo frame's colours (black when it has none); None for LiDAR."""
+    if stream.kind != "stereo":
+        return None
+    if frame.rgb_u8 is None:
+        log.debug("stream %s frame %d has no colours; using black", stream.name, i)
+        return np.zeros((P, 3), dtype=np.uint8)
+    rgb = np.ascontiguousarray(frame.rgb_u8, dtype=np.uint8)
+    if rgb.shape != (P, 3):
+        raise InputError(f"stream {stream.name!r} frame {i}: rgb_u8 has shape {rgb.shape}, expected ({P}, 3)")
+    return rgb
 
 
 class FrameCache:

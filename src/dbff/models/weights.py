@@ -82,6 +82,23 @@ def load_checked(
     ``torch.load(weights_only=True)``: a pickle with code in it is refused.
     """
     path = Path(path)
+    raw = _read_state_dict(path)
+    state, unused = _select(raw, prefix, key_map)
+    expected = module.state_dict()
+    extra = _check_keys(path, module, raw, state, expected)
+    if extra and strict:
+        raise InputError(
+            f"weights file {path}: unexpected key {extra[0]!r} {tuple(state[extra[0]].shape)} "
+            f"({len(extra)} in all) not in {type(module).__name__}"
+        )
+    module.load_state_dict({k: state[k] for k in expected}, strict=True)
+    unused = sorted(unused + extra)
+    log.info("loaded %s into %s (%d tensors, %d file keys unused)", path, type(module).__name__, len(expected), len(unused))
+    return unused
+
+
+def _read_state_dict(path: Path) -> Mapping[str, torch.Tensor]:
+    """The tensors of a weight file (unwrapping a checkpoint's ``state_dict``), weights only."""
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError as exc:
@@ -92,20 +109,25 @@ def load_checked(
         raw = raw["state_dict"]  # checkpoints that wrap their weights (Lightning, some releases)
     if not isinstance(raw, Mapping) or not all(isinstance(v, torch.Tensor) for v in raw.values()):
         raise InputError(f"weights file {path}: expected a mapping of names to tensors, got {type(raw).__name__}")
+    return raw
 
+
+def _select(raw: Mapping[str, torch.Tensor], prefix: str | None, key_map: KeyMap | None) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """The file's tensors under the module's key names, and the file keys left out."""
     unused: list[str] = []
     state: dict[str, torch.Tensor] = {}
     for file_key, tensor in raw.items():
-        if prefix is not None and not file_key.startswith(prefix):
-            unused.append(file_key)
-            continue
-        key = _rename(file_key, key_map)
+        key = None if prefix is not None and not file_key.startswith(prefix) else _rename(file_key, key_map)
         if key is None:
             unused.append(file_key)
-            continue
-        state[key] = tensor
+        else:
+            state[key] = tensor
+    return state, unused
 
-    expected = module.state_dict()
+
+def _check_keys(path: Path, module: nn.Module, raw: Mapping[str, torch.Tensor], state: dict[str, torch.Tensor],
+                expected: dict[str, torch.Tensor]) -> list[str]:
+    """Every key the module expects is there with its shape; returns the file's extra keys (sorted)."""
     missing = [k for k in expected if k not in state]
     if missing:
         shown = ", ".join(f"{k!r} {tuple(expected[k].shape)}" for k in missing[:5])
@@ -121,16 +143,7 @@ def load_checked(
                 f"weights file {path}: key {key!r} has shape {tuple(got.shape)} in the file, "
                 f"but {type(module).__name__} expects {tuple(want.shape)}"
             )
-    extra = sorted(k for k in state if k not in expected)
-    if extra and strict:
-        raise InputError(
-            f"weights file {path}: unexpected key {extra[0]!r} {tuple(state[extra[0]].shape)} "
-            f"({len(extra)} in all) not in {type(module).__name__}"
-        )
-    module.load_state_dict({k: state[k] for k in expected}, strict=True)
-    unused = sorted(unused + extra)
-    log.info("loaded %s into %s (%d tensors, %d file keys unused)", path, type(module).__name__, len(expected), len(unused))
-    return unused
+    return sorted(k for k in state if k not in expected)
 
 
 def _rename(key: str, key_map: KeyMap | None) -> str | None:

@@ -71,22 +71,14 @@ import numpy as np
 
 from dbff.errors import InputError, require
 from dbff.geometry import T_from_xyz_quat, Trajectory, invert_T
-from dbff.sources._common import Extrinsic, check_increasing, decode_packed_rgb, uncovered_frames
+from dbff.sources._common import Extrinsic, check_increasing, uncovered_frames
 from dbff.sources.base import PointFrame, Run, SensorKind, SensorStream, TimeSeries
+from dbff.sources.pointcloud2 import decode_pointcloud2, frame_name, header_stamp
 
 log = logging.getLogger(__name__)
 
 CLOUD_STREAMS: dict[str, SensorKind] = {"stereo": "stereo", "velodyne_0": "lidar", "velodyne_1": "lidar", "livox": "lidar"}
 """Stream name (a :class:`RosbagConfig` field holding its topic) -> kind."""
-
-TIME_FIELDS = ("time", "t", "offset_time", "timestamp")
-"""Per-point time fields looked for, in this order (units: see the module docstring)."""
-
-MAX_POINT_DT_S = 10.0
-"""Largest plausible per-point offset (s) from the header stamp (sweeps last ~0.1 s)."""
-
-_PC2_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
-"""sensor_msgs/PointField datatype -> numpy type (INT8 ... FLOAT64)."""
 
 
 @dataclass(frozen=True)
@@ -245,85 +237,6 @@ def _open_reader(paths: list[Path]):
     return reader
 
 
-# --------------------------------------------------------------------------------- PointCloud2
-
-
-def _stamp(header) -> float:
-    return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
-
-
-def _frame(frame_id: str) -> str:
-    """Frame ids compared without ROS1's optional leading slash."""
-    return frame_id.lstrip("/")
-
-
-def decode_pointcloud2(msg, point_time: bool = True, where: str = "") -> PointFrame:
-    """A PointCloud2 message as a :class:`PointFrame` (sensor frame): see the module docstring."""
-    fields = {f.name: f for f in msg.fields}
-    missing = [n for n in "xyz" if n not in fields]
-    if missing:
-        raise InputError(f"{where}: PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(fields)})")
-    order = ">" if msg.is_bigendian else "<"
-    names, formats, offsets = [], [], []
-
-    def want(name: str) -> None:
-        f = fields[name]
-        if f.datatype not in _PC2_DTYPES:
-            raise InputError(f"{where}: PointCloud2 field {name!r} has unknown datatype {f.datatype}")
-        names.append(name)
-        formats.append((order + _PC2_DTYPES[f.datatype], (f.count,)) if f.count > 1 else order + _PC2_DTYPES[f.datatype])
-        offsets.append(f.offset)
-
-    for n in "xyz":
-        want(n)
-    rgb_name = next((n for n in ("rgb", "rgba") if n in fields), None)
-    if rgb_name:
-        want(rgb_name)
-    time_name = next((n for n in TIME_FIELDS if n in fields), None) if point_time else None
-    if time_name:
-        want(time_name)
-    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
-    try:
-        dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
-    except ValueError as exc:  # a field that overlaps the next point
-        table = ", ".join(f"{n}@{o}" for n, o in zip(names, offsets))
-        raise InputError(f"{where}: PointCloud2 fields ({table}) do not fit point_step {step} ({exc})") from exc
-    data = np.asarray(msg.data, dtype=np.uint8)
-    n = width * height
-    row_step = int(msg.row_step) if height > 1 else width * step
-    if n and (row_step < width * step or data.size < (height - 1) * row_step + width * step):
-        raise InputError(f"{where}: PointCloud2 data has {data.size} bytes, too few for {height} x {width} "
-                         f"points of {step} bytes (row_step {msg.row_step})")
-    if n == 0:
-        rec = np.zeros(0, dtype=dtype)
-    elif height == 1 or row_step == width * step:
-        rec = data[: n * step].view(dtype)
-    else:  # rows padded at their ends
-        rows = np.lib.stride_tricks.as_strided(data, (height, width * step), (row_step, 1))
-        rec = np.ascontiguousarray(rows).reshape(-1).view(dtype)
-    xyz = np.stack([rec[c] for c in "xyz"], axis=1).astype(np.float32)
-    rgb = None
-    if rgb_name:
-        col = np.ascontiguousarray(rec[rgb_name])
-        # The colour's bits as a native uint32 (a float conversion could alter them).
-        bits = col.view(order + "u4") if col.dtype.itemsize == 4 else col
-        rgb = decode_packed_rgb(bits.astype(np.uint32))
-    dt = None
-    if time_name:
-        raw = np.asarray(rec[time_name], dtype=np.float64)
-        scale = 1.0 if rec[time_name].dtype.kind == "f" else 1e-9
-        if time_name == "timestamp":  # absolute stamps
-            stamp = _stamp(msg.header)
-            dt = (raw * scale - stamp).astype(np.float32)
-        else:
-            dt = (raw * scale).astype(np.float32)
-        worst = float(np.nanmax(np.abs(dt))) if dt.size else 0.0
-        if worst > MAX_POINT_DT_S:
-            raise InputError(f"{where}: per-point time field {time_name!r} is up to {worst:.3g} s from the header "
-                             "stamp; its unit is not understood (set rosbag.point_time: false to ignore it)")
-    return PointFrame(_stamp(msg.header), xyz, rgb, dt)
-
-
 # -------------------------------------------------------------------------------- transforms
 
 
@@ -334,7 +247,7 @@ def _static_tree(log_: _Log, topic: str) -> dict[str, list[tuple[str, np.ndarray
         return graph
     for _, msg in log_.messages(topic):
         for tr in msg.transforms:
-            parent, child = _frame(tr.header.frame_id), _frame(tr.child_frame_id)
+            parent, child = frame_name(tr.header.frame_id), frame_name(tr.child_frame_id)
             r, q = tr.transform.translation, tr.transform.rotation
             quat = np.array([q.x, q.y, q.z, q.w])
             T = T_from_xyz_quat(np.array([r.x, r.y, r.z]), quat / np.linalg.norm(quat))
@@ -358,7 +271,7 @@ def _T_vehicle(frame: str, vehicle: str, graph: dict, cfg: RosbagConfig, topic: 
                     return seen[nb]
                 queue.append(nb)
     for e in cfg.extrinsics:
-        if _frame(e.frame) == frame:
+        if frame_name(e.frame) == frame:
             return e.T_vehicle_frame()
     raise InputError(
         f"{where}: topic {topic} is in frame {frame!r}, which {cfg.tf_static or '/tf_static'} does not link to the "
@@ -393,9 +306,9 @@ def _cloud_stream(log_: _Log, name: str, topic: str, vehicle: str, graph: dict, 
     for t_ns, msg in log_.messages(topic):
         nth = nth + 1 if t_ns == last_ns else 0
         last_ns = t_ns
-        stamps.append(_stamp(msg.header))
+        stamps.append(header_stamp(msg.header))
         keys.append((t_ns, nth))
-        frames.add(_frame(msg.header.frame_id))
+        frames.add(frame_name(msg.header.frame_id))
     if len(frames) > 1:
         raise InputError(f"{log_.where}: topic {topic} changes frame ({', '.join(sorted(frames))}); one frame per topic")
     t = np.asarray(stamps, dtype=np.float64)
@@ -410,10 +323,10 @@ def _poses(log_: _Log, cfg: RosbagConfig) -> tuple[Trajectory, str, int]:
     t, xyz, quat, child = [], [], [], set()
     for _, m in log_.messages(cfg.odometry):
         p, q = m.pose.pose.position, m.pose.pose.orientation
-        t.append(_stamp(m.header))
+        t.append(header_stamp(m.header))
         xyz.append((p.x, p.y, p.z))
         quat.append((q.x, q.y, q.z, q.w))
-        child.add(_frame(m.child_frame_id))
+        child.add(frame_name(m.child_frame_id))
     if len(child) > 1:
         raise InputError(f"{log_.where}: topic {cfg.odometry} changes child_frame_id ({', '.join(sorted(child))})")
     t_arr = np.asarray(t, dtype=np.float64)
@@ -427,9 +340,9 @@ def _imu(log_: _Log, cfg: RosbagConfig, vehicle: str, graph: dict) -> TimeSeries
     t, v, frames = [], [], set()
     for _, m in log_.messages(cfg.imu):
         w, a = m.angular_velocity, m.linear_acceleration
-        t.append(_stamp(m.header))
+        t.append(header_stamp(m.header))
         v.append((w.x, w.y, w.z, a.x, a.y, a.z))
-        frames.add(_frame(m.header.frame_id))
+        frames.add(frame_name(m.header.frame_id))
     if not t:
         return None
     t_arr = np.asarray(t, dtype=np.float64)

@@ -60,12 +60,6 @@ from dbff.training.resume import LAST_CKPT, StepCheckpoint, resume_step
 log = logging.getLogger(__name__)
 
 
-# ---------------------------------------------------------------------------------------- data
-
-
-# -------------------------------------------------------------------------------------- module
-
-
 # ------------------------------------------------------------------------------------ train
 
 
@@ -105,12 +99,7 @@ def train(
 
     _quiet_lightning()
     stores = [Path(p) for p in stores]
-    if not stores:
-        raise InputError("train: no dataset store given (--data)")
-    if devices < 1 or num_nodes < 1:
-        raise InputError(f"train: --devices and --num-nodes must be >= 1, got {devices} and {num_nodes}")
-    if num_nodes > 1:
-        _check_multinode(num_nodes)
+    _check_world(stores, devices, num_nodes)
     precision = resolve_precision(cfg.precision, accelerator_device(accelerator))
     cfg = dataclasses.replace(cfg, precision=precision.value)
     log.info("precision: %s", precision.describe())
@@ -128,13 +117,7 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     trainer = _trainer(cfg, out_dir, data, devices, num_nodes, accelerator, callbacks)
     if trainer.is_global_zero:
-        write_config(cfg.sections(), out_dir / "config.yaml", extra={
-            "dbff_version": dbff.__version__, "precision": precision.describe(),
-            "data": [str(p) for p in stores], "grid": to_dict(grid),
-            "world_size": trainer.world_size, "per_device_batch": cfg.batch_size // trainer.world_size,
-            "model_config": to_dict(module.model.config), "parameter_count": module.model.parameter_count(),
-            "loss_describe": module.loss.describe(),
-        })
+        _write_run_config(cfg, out_dir, module, stores, grid, precision.describe(), trainer.world_size)
     if cfg.batch_size % trainer.world_size:
         raise InputError(f"config train.batch_size={cfg.batch_size} does not divide by the world size {trainer.world_size}")
     log.info("training %s (%d parameters) on %d samples (%d for validation), %d steps of %d, world size %d",
@@ -145,6 +128,27 @@ def train(
                  os.environ.get("MASTER_PORT", "default port"), os.environ.get("NODE_RANK", "from the cluster"))
     _fit(trainer, module, data, last if last.exists() else None)  # exists only when resuming (checked above)
     return last
+
+
+def _check_world(stores: list[Path], devices: int, num_nodes: int) -> None:
+    if not stores:
+        raise InputError("train: no dataset store given (--data)")
+    if devices < 1 or num_nodes < 1:
+        raise InputError(f"train: --devices and --num-nodes must be >= 1, got {devices} and {num_nodes}")
+    if num_nodes > 1:
+        _check_multinode(num_nodes)
+
+
+def _write_run_config(cfg: TrainConfig, out_dir: Path, module: DbffModule, stores: list[Path], grid: BevGrid,
+                      precision: str, world_size: int) -> None:
+    """``out_dir/config.yaml``: the three training sections (a preset) plus what the run resolved."""
+    write_config(cfg.sections(), out_dir / "config.yaml", extra={
+        "dbff_version": dbff.__version__, "precision": precision,
+        "data": [str(p) for p in stores], "grid": to_dict(grid),
+        "world_size": world_size, "per_device_batch": cfg.batch_size // world_size,
+        "model_config": to_dict(module.model.config), "parameter_count": module.model.parameter_count(),
+        "loss_describe": module.loss.describe(),
+    })
 
 
 def _trainer(cfg: TrainConfig, out_dir: Path, data: DbffDataModule, devices: int, num_nodes: int, accelerator: str,

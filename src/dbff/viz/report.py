@@ -22,6 +22,7 @@ produce becomes a short section saying so and which file was expected, never an 
 
 from __future__ import annotations
 
+import functools
 import html
 import json
 import logging
@@ -368,94 +369,39 @@ def render_html(title: str, stamp: str, run: Path, sections: list[Section]) -> s
             f"<style>{_CSS}</style>\n</head>\n<body>\n" + "\n".join(body) + "\n</body>\n</html>\n")
 
 
-# ------------------------------------------------------------------------------ Markdown subset
+# ----------------------------------------------------------------------------------- Markdown
 
-_BULLET = re.compile(r"^\s*[-*]\s+")
 _NUM = re.compile(r"^[-+]?[\d.,]+(\s*(%|s|m|M|ms))?$|^-$")
+"""A table cell that holds a number (with an optional unit), right-aligned in tabular figures."""
 
 
 def _inline(text: str) -> str:
-    """Escape, then the inline Markdown the pipeline writes: `code`, **bold**, *italic*."""
-    parts = re.split(r"(`[^`]*`)", text)
-    out = []
-    for p in parts:
-        if p.startswith("`") and p.endswith("`") and len(p) >= 2:
-            out.append(f"<code>{html.escape(p[1:-1])}</code>")
-            continue
-        p = html.escape(p, quote=False)
-        p = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", p)
-        p = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", p)
-        out.append(p)
-    return "".join(out)
+    """One line of inline Markdown (`code`, **bold**, *italic*), escaped."""
+    return _markdown().renderInline(text)
 
 
-def _cells(line: str) -> list[str]:
-    return [c.strip() for c in line.strip().strip("|").split("|")]
+@functools.cache
+def _markdown():
+    from markdown_it import MarkdownIt
+
+    return MarkdownIt("commonmark", {"html": False}).enable("table")  # raw HTML in a .md file is shown, not run
 
 
 def markdown_to_html(text: str) -> str:
-    """The Markdown subset the pipeline's ``.md`` files use: ``#`` headings, paragraphs, ``-`` / ``*``
-    lists, fenced code and pipe tables (the second line ``|---|---:|`` sets right-aligned columns)."""
-    lines = text.splitlines()
-    out: list[str] = []
-    para: list[str] = []
-    i = 0
-
-    def flush() -> None:
-        if para:
-            out.append(f"<p>{_inline(' '.join(para))}</p>")
-            para.clear()
-
-    while i < len(lines):
-        line = lines[i]
-        stripped = line.strip()
-        if stripped.startswith("```"):
-            flush()
-            j = i + 1
-            while j < len(lines) and not lines[j].strip().startswith("```"):
-                j += 1
-            out.append(f"<pre>{html.escape(chr(10).join(lines[i + 1:j]))}</pre>")
-            i = j + 1
-            continue
-        if stripped.startswith("|") and i + 1 < len(lines) and re.fullmatch(r"\|?\s*:?-{3,}:?\s*(\|\s*:?-{3,}:?\s*)*\|?",
-                                                                              lines[i + 1].strip()):
-            flush()
-            header = _cells(line)
-            right = [c.endswith(":") for c in _cells(lines[i + 1])]
-            rows = []
-            j = i + 2
-            while j < len(lines) and lines[j].strip().startswith("|"):
-                rows.append(_cells(lines[j]))
-                j += 1
-            head = "".join(f"<th>{_inline(c)}</th>" for c in header)
-            body = "".join(
-                "<tr>" + "".join(
-                    f'<td class="num">{_inline(c)}</td>' if (k < len(right) and right[k]) or (k > 0 and _NUM.match(c))
-                    else f"<td>{_inline(c)}</td>" for k, c in enumerate(r)) + "</tr>"
-                for r in rows)
-            out.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
-            i = j
-            continue
-        m = re.match(r"^(#{1,6})\s+(.*)$", stripped)
-        if m:
-            flush()
-            level = min(len(m.group(1)), 6)
-            out.append(f"<h{level}>{_inline(m.group(2))}</h{level}>")
-        elif _BULLET.match(stripped):
-            flush()
-            items = []
-            while i < len(lines) and _BULLET.match(lines[i]):
-                items.append(f"<li>{_inline(_BULLET.sub('', lines[i]))}</li>")
-                i += 1
-            out.append("<ul>" + "".join(items) + "</ul>")
-            continue
-        elif not stripped:
-            flush()
-        elif stripped.startswith(">"):
-            flush()
-            out.append(f"<blockquote>{_inline(stripped.lstrip('> '))}</blockquote>")
-        else:
-            para.append(stripped)
-        i += 1
-    flush()
-    return "\n".join(out)
+    """The pipeline's ``.md`` files as HTML (CommonMark plus pipe tables, by markdown-it-py; raw
+    HTML escaped). Body cells of right-aligned columns (``---:``) and body cells after the first
+    that hold a number get the ``num`` class (right-aligned, tabular figures)."""
+    md = _markdown()
+    tokens = md.parse(text)
+    col = 0
+    for i, tok in enumerate(tokens):
+        if tok.type == "tr_open":
+            col = 0
+        elif tok.type == "th_open":
+            col += 1
+        elif tok.type == "td_open":
+            if "right" in (tok.attrGet("style") or "") or (col > 0 and _NUM.match(tokens[i + 1].content.strip())):
+                tok.attrs.pop("style", None)
+                tok.attrSet("class", "num")
+            col += 1
+    return md.renderer.render(tokens, md.options, {})

@@ -44,34 +44,44 @@ def render_sweep(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_sen
     """One sweep. ``s``: samples relative to ``origin``; ``T_world_sensor``: ``(M, 4, 4)`` sensor
     poses at M evenly spaced firing times over the sweep (first to last firing)."""
     dev = tt.device
-    n_az = cfg.n_azimuth
     elev = torch.tensor(np.radians(np.sort(np.asarray(cfg.elevations_deg))), dtype=torch.float32, device=dev)
-    n_beam = elev.shape[0]
-    d_az = 2 * np.pi / n_az
-    M = T_world_sensor.shape[0]
-    mid = M // 2
-    R_mid = T_world_sensor[mid, :3, :3]
-    # Sensor-frame angular velocity over the sweep: R_m ~ R_mid exp([w] tau_m), so a point q seen
-    # at firing time m is R_m^T q ~ d - tau_m (w x d) with d = R_mid^T q (first order; w tau < 0.02).
-    rel = T_world_sensor[0, :3, :3].T @ T_world_sensor[-1, :3, :3]
-    w_vec = torch.as_tensor(_rotvec(rel) / cfg.sweep_s, dtype=torch.float32, device=dev)
-    Rm = torch.as_tensor(R_mid, dtype=torch.float32, device=dev)
-    ps = torch.as_tensor(T_world_sensor[:, :3, 3] - origin, dtype=torch.float32, device=dev)
-    tau = torch.linspace(-cfg.sweep_s / 2, cfg.sweep_s / 2, M, device=dev)
+    motion = _SweepMotion(T_world_sensor, origin, cfg.sweep_s, dev)
+    sub, m, dc, rho_c = _candidates(s, motion, elev, cfg)
+    valid, win, rng_img = _first_hits(sub, m, dc, rho_c, motion, elev, cfg.n_azimuth)
+    return _returns(tt, sub, valid, win, rng_img, elev, cfg, gen, noise)
 
-    def to_sensor(q: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        d = (q - take(ps, m)) @ Rm
-        return d - take(tau, m)[:, None] * torch.linalg.cross(w_vec.expand_as(d), d)
 
-    # Place each sample in the sweep by its azimuth at the stamp (bin 0 fires first, backwards).
-    d0 = (s.p - ps[mid]) @ Rm
+class _SweepMotion:
+    """The sensor's motion over one sweep, to first order: positions at the ``M`` firing times and
+    a constant angular velocity about the middle pose. ``R_m ~ R_mid exp([w] tau_m)``, so a point
+    ``q`` seen at firing time ``m`` is ``R_m^T q ~ d - tau_m (w x d)`` with ``d = R_mid^T q``
+    (``w tau < 0.02``)."""
+
+    def __init__(self, T_world_sensor: np.ndarray, origin: np.ndarray, sweep_s: float, dev: torch.device) -> None:
+        M = self.M = T_world_sensor.shape[0]
+        self.mid = M // 2
+        rel = T_world_sensor[0, :3, :3].T @ T_world_sensor[-1, :3, :3]
+        self.w_vec = torch.as_tensor(_rotvec(rel) / sweep_s, dtype=torch.float32, device=dev)
+        self.Rm = torch.as_tensor(T_world_sensor[self.mid, :3, :3], dtype=torch.float32, device=dev)
+        self.ps = torch.as_tensor(T_world_sensor[:, :3, 3] - origin, dtype=torch.float32, device=dev)
+        self.tau = torch.linspace(-sweep_s / 2, sweep_s / 2, M, device=dev)
+
+    def to_sensor(self, q: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        d = (q - take(self.ps, m)) @ self.Rm
+        return d - take(self.tau, m)[:, None] * torch.linalg.cross(self.w_vec.expand_as(d), d)
+
+
+def _candidates(s: Samples, motion: _SweepMotion, elev: torch.Tensor, cfg: VelodyneConfig):
+    """The samples a beam can hit, each placed in the sweep by its azimuth at the stamp (bin 0
+    fires first, backwards): ``(samples, firing index, sensor-frame centre, its horizontal range)``."""
+    d0 = (s.p - motion.ps[motion.mid]) @ motion.Rm
     rho0 = d0[:, 0] ** 2 + d0[:, 1] ** 2
     idx = torch.nonzero(rho0 < (cfg.max_range_m + 1.0) ** 2).squeeze(1)
     d0 = take(d0, idx)
     frac = torch.remainder(np.pi - torch.atan2(d0[:, 1], d0[:, 0]), 2 * np.pi) / (2 * np.pi)
-    m = torch.round(frac * (M - 1)).to(torch.int64).clamp_(0, M - 1)
+    m = torch.round(frac * (motion.M - 1)).to(torch.int64).clamp_(0, motion.M - 1)
     sub = Samples(*(take(x, idx) for x in (s.p, s.zlo, s.zhi, s.half, s.cell)))
-    dc = to_sensor(sub.p, m)
+    dc = motion.to_sensor(sub.p, m)
     rho_c = torch.sqrt(dc[:, 0] ** 2 + dc[:, 1] ** 2).clamp(min=1e-3)
     e_c = torch.atan2(dc[:, 2], rho_c)
     # Cheap first-order bound of the box's elevation span; boxes that span no beam are dropped
@@ -83,9 +93,17 @@ def render_sweep(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_sen
     ok = (nb0 > 0) & (rng_c2 > cfg.min_range_m ** 2) & (rng_c2 < cfg.max_range_m ** 2)
     keep = torch.nonzero(ok).squeeze(1)
     sub = Samples(*(take(x, keep) for x in (sub.p, sub.zlo, sub.zhi, sub.half, sub.cell)))
-    m, dc, rho_c = take(m, keep), take(dc, keep), take(rho_c, keep)
-    near, far = _extent_from(sub, take(ps, m))
-    dn, dfar = to_sensor(near, m), to_sensor(far, m)
+    return sub, take(m, keep), take(dc, keep), take(rho_c, keep)
+
+
+def _first_hits(sub: Samples, m: torch.Tensor, dc: torch.Tensor, rho_c: torch.Tensor, motion: _SweepMotion,
+                elev: torch.Tensor, n_az: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every sample box splatted into the (beam, azimuth) image, the nearest one winning per pixel;
+    ``(valid, winner, range)`` per pixel in scan order (by firing, i.e. azimuth bin, then beam)."""
+    n_beam = elev.shape[0]
+    d_az = 2 * np.pi / n_az
+    near, far = _extent_from(sub, take(motion.ps, m))
+    dn, dfar = motion.to_sensor(near, m), motion.to_sensor(far, m)
     e_n = torch.atan2(dn[:, 2], torch.linalg.norm(dn[:, :2], dim=1))
     e_f = torch.atan2(dfar[:, 2], torch.linalg.norm(dfar[:, :2], dim=1))
     e_c = torch.atan2(dc[:, 2], rho_c)
@@ -101,10 +119,14 @@ def render_sweep(tt: TerrainTensors, s: Samples, origin: np.ndarray, T_world_sen
     depth = interp_depth(e_n, e_f, r_n, r_f, lambda u, v: elev.index_select(0, v))
     buf = splat(n_az, n_beam, a0, na, b_lo, nb, depth, wrap_u=True)
     valid, win, rng_img = winners(buf)
-    # Scan order: by firing (azimuth bin), then beam.
-    valid = valid.view(n_beam, n_az).T.reshape(-1)
-    win = win.view(n_beam, n_az).T.reshape(-1)
-    rng_img = rng_img.view(n_beam, n_az).T.reshape(-1)
+    return tuple(t.view(n_beam, n_az).T.reshape(-1) for t in (valid, win, rng_img))
+
+
+def _returns(tt: TerrainTensors, sub: Samples, valid: torch.Tensor, win: torch.Tensor, rng_img: torch.Tensor,
+             elev: torch.Tensor, cfg: VelodyneConfig, gen: torch.Generator, noise: bool) -> LidarFrame:
+    """The returned points: range noise, water dropouts, each at its beam's direction and firing time."""
+    dev, n_az, n_beam = tt.device, cfg.n_azimuth, elev.shape[0]
+    d_az = 2 * np.pi / n_az
     cells = torch.nonzero(valid).squeeze(1)
     w = take(win, cells)
     bins = torch.div(cells, n_beam, rounding_mode="floor")

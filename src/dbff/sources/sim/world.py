@@ -245,68 +245,117 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
                   tile_rows: int = 256) -> Terrain:
     """Rasterise the world over the corridor around the trail from ``s_start`` to ``s_end`` (m)."""
     res = cfg.res_m
+    x0, y0, ny, nx = _raster_extent(cfg, trail, s_start, s_end)
+    log.info("terrain raster %d x %d cells (%.0f x %.0f m at %.0f cm)", ny, nx, ny * res, nx * res, res * 100)
+    rough = 0.0 if cfg.flat else cfg.roughness
+    fields = _TerrainFields.draw(np.random.default_rng([seed, 1]), (ny, nx))
+    height = np.empty((ny, nx), np.float32)
+    rgb = np.empty((ny, nx, 3), np.uint8)
+    cls = np.empty((ny, nx), np.uint8)
+    lattice = _ClassLattice.build(cfg, trail, fields, x0, y0, res, ny, nx)
+    und_c = _centre_profile(fields.und, trail, x0, y0, res, nx) * (0.0 if cfg.flat else cfg.undulation_m)
+    for r0 in range(0, ny, tile_rows):
+        tile = _Tile(cfg, trail, fields, lattice, x0, y0, res, nx, r0, min(r0 + tile_rows, ny), seed)
+        height[tile.r0:tile.r1], cls[tile.r0:tile.r1] = tile.height(und_c, rough), tile.c
+        rgb[tile.r0:tile.r1] = tile.colour()
+    terrain = Terrain(height, rgb, cls, float(x0), float(y0), res)
+    _place_objects(terrain, cfg, trail, np.random.default_rng([seed, 3]), rough)
+    return terrain
+
+
+def _raster_extent(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: float) -> tuple[float, float, int, int]:
+    """``(x0, y0, ny, nx)``: the raster's corner and size, covering the corridor (2 m more in x)."""
+    res = cfg.res_m
     x_lo, x_hi = float(trail.x_of_s(s_start)), float(trail.x_of_s(s_end))
-    xs = np.linspace(x_lo, x_hi, 2000)
-    yc = trail.y(xs)
+    yc = trail.y(np.linspace(x_lo, x_hi, 2000))
     x0 = np.floor((x_lo - 2.0) / res) * res
     y0 = np.floor((yc.min() - cfg.half_width_m) / res) * res
     nx = int(np.ceil((x_hi + 2.0 - x0) / res))
     ny = int(np.ceil((yc.max() + cfg.half_width_m - y0) / res))
-    log.info("terrain raster %d x %d cells (%.0f x %.0f m at %.0f cm)", ny, nx, ny * res, nx * res, res * 100)
+    return x0, y0, ny, nx
 
-    rng = np.random.default_rng([seed, 1])
-    shape = (ny, nx)
-    rough = 0.0 if cfg.flat else cfg.roughness
-    und_amp = 0.0 if cfg.flat else cfg.undulation_m
-    # Coarse fields; factor = truth cells per coarse cell, sigma in coarse cells.
-    f_und = _CoarseField(rng, shape, 50, 16.0)      # 1 m grid, ~30-50 m features
-    f_cls = {k: _CoarseField(rng, shape, 10, 12.0) for k in ("gravel", "grass", "medveg", "mud")}
-    f_cls["puddle"] = _CoarseField(rng, shape, 10, 8.0)
-    f_cls["edge"] = _CoarseField(rng, shape, 5, 4.0)
-    f_jit_y = _CoarseField(rng, shape, 2, 1.5)        # ragged class borders (~4-8 cm)
-    f_jit_x = _CoarseField(rng, shape, 2, 1.5)
-    f_hue = _CoarseField(rng, shape, 25, 3.0)         # colour mix, ~1-2 m blotches
-    f_mid = _CoarseField(rng, shape, 4, 1.0)          # 8 cm texture and relief
-    f_mid2 = _CoarseField(rng, shape, 2, 0.8)         # 4 cm detail
-    f_bump = _CoarseField(rng, shape, 15, 1.5)        # 30-60 cm bumps and potholes
-    f_veg = _CoarseField(rng, shape, 8, 1.5)          # vegetation top roughness (16-30 cm)
 
-    height = np.empty(shape, np.float32)
-    rgb = np.empty(shape + (3,), np.uint8)
-    cls = np.empty(shape, np.uint8)
-    xcol = x0 + (np.arange(nx) + 0.5) * res
-    yc_col = trail.y(xcol).astype(np.float32)
-    cos_col = np.cos(trail.heading(xcol)).astype(np.float32)
-    und_c = None
-    # The class map is decided on a 10 cm lattice, then looked up at jittered 2 cm positions, which
-    # gives ragged borders at full resolution for the cost of one gather per cell.
-    cf = 5
-    crow = np.arange(0, ny + cf, cf) + cf // 2
-    ccol = np.arange(0, nx + cf, cf) + cf // 2
-    cx = x0 + (ccol + 0.5) * res
-    cdist = ((y0 + (crow[:, None] + 0.5) * res) - trail.y(cx)[None, :]) * np.cos(trail.heading(cx))[None, :]
-    cls_coarse = _class_scores(cfg, cdist.astype(np.float32), {k: f.at(crow, ccol) for k, f in f_cls.items()})
-    for r0 in range(0, ny, tile_rows):
-        r1 = min(r0 + tile_rows, ny)
-        trng = np.random.default_rng([seed, 2, r0])
+@dataclass
+class _TerrainFields:
+    """The world's smooth random fields (drawn in this order from one generator, so a seed gives
+    the same world); factor = truth cells per coarse cell, sigma in coarse cells."""
+
+    und: _CoarseField
+    """1 m grid, ~30-50 m features."""
+    cls: dict[str, _CoarseField]
+    jit_y: _CoarseField
+    """Ragged class borders (~4-8 cm)."""
+    jit_x: _CoarseField
+    hue: _CoarseField
+    """Colour mix, ~1-2 m blotches."""
+    mid: _CoarseField
+    """8 cm texture and relief."""
+    mid2: _CoarseField
+    """4 cm detail."""
+    bump: _CoarseField
+    """30-60 cm bumps and potholes."""
+    veg: _CoarseField
+    """Vegetation top roughness (16-30 cm)."""
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, shape: tuple[int, int]) -> _TerrainFields:
+        und = _CoarseField(rng, shape, 50, 16.0)
+        f_cls = {k: _CoarseField(rng, shape, 10, 12.0) for k in ("gravel", "grass", "medveg", "mud")}
+        f_cls["puddle"] = _CoarseField(rng, shape, 10, 8.0)
+        f_cls["edge"] = _CoarseField(rng, shape, 5, 4.0)
+        return cls(und, f_cls, *(_CoarseField(rng, shape, f, s) for f, s in
+                                 ((2, 1.5), (2, 1.5), (25, 3.0), (4, 1.0), (2, 0.8), (15, 1.5), (8, 1.5))))
+
+
+@dataclass
+class _ClassLattice:
+    """The class map decided on a 10 cm lattice (``cf`` cells), then looked up at jittered 2 cm
+    positions: ragged borders at full resolution for the cost of one gather per cell."""
+
+    classes: np.ndarray
+    cf: int = 5
+
+    @classmethod
+    def build(cls, cfg: WorldConfig, trail: TrailPath, fields: _TerrainFields, x0: float, y0: float, res: float,
+              ny: int, nx: int, cf: int = 5) -> _ClassLattice:
+        crow = np.arange(0, ny + cf, cf) + cf // 2
+        ccol = np.arange(0, nx + cf, cf) + cf // 2
+        cx = x0 + (ccol + 0.5) * res
+        cdist = ((y0 + (crow[:, None] + 0.5) * res) - trail.y(cx)[None, :]) * np.cos(trail.heading(cx))[None, :]
+        return cls(_class_scores(cfg, cdist.astype(np.float32), {k: f.at(crow, ccol) for k, f in fields.cls.items()}), cf)
+
+
+class _Tile:
+    """Rows ``r0:r1`` of the raster: their classes, then their height and colour."""
+
+    def __init__(self, cfg: WorldConfig, trail: TrailPath, fields: _TerrainFields, lattice: _ClassLattice, x0: float,
+                 y0: float, res: float, nx: int, r0: int, r1: int, seed: int) -> None:
+        self.cfg, self.fields, self.nx, self.r0, self.r1 = cfg, fields, nx, r0, r1
+        self.rng = np.random.default_rng([seed, 2, r0])
+        xcol = x0 + (np.arange(nx) + 0.5) * res
         yrow = (y0 + (np.arange(r0, r1) + 0.5) * res).astype(np.float32)[:, None]
-        dist = (yrow - yc_col[None, :]) * cos_col[None, :]
-        jy = f_jit_y.rows(r0, r1, nx) * (0.06 / res)
-        jx = f_jit_x.rows(r0, r1, nx) * (0.06 / res)
-        ci = np.clip(((np.arange(r0, r1)[:, None] + jy) / cf).astype(np.int64), 0, cls_coarse.shape[0] - 1)
-        cj = np.clip(((np.arange(nx)[None, :] + jx) / cf).astype(np.int64), 0, cls_coarse.shape[1] - 1)
-        c = cls_coarse[ci, cj]
-        # Ground: large-scale undulation, flattened across the trail (a graded track).
-        und = f_und.rows(r0, r1, nx) * und_amp
-        if und_c is None:
-            und_c = _centre_profile(f_und, trail, x0, y0, res, nx) * und_amp
+        self.dist = (yrow - trail.y(xcol).astype(np.float32)[None, :]) * np.cos(trail.heading(xcol)).astype(np.float32)[None, :]
+        jy = fields.jit_y.rows(r0, r1, nx) * (0.06 / res)
+        jx = fields.jit_x.rows(r0, r1, nx) * (0.06 / res)
+        cf, grid = lattice.cf, lattice.classes
+        ci = np.clip(((np.arange(r0, r1)[:, None] + jy) / cf).astype(np.int64), 0, grid.shape[0] - 1)
+        cj = np.clip(((np.arange(nx)[None, :] + jx) / cf).astype(np.int64), 0, grid.shape[1] - 1)
+        self.c = grid[ci, cj]
+        self.mid = fields.mid.rows(r0, r1, nx)
+        self.white = None
+
+    def height(self, und_c: np.ndarray, rough: float) -> np.ndarray:
+        """Ground (large-scale undulation, flattened across the trail: a graded track), per-class
+        relief and canopy, ruts, mud ripples, flat water."""
+        cfg, f, c, dist, mid = self.cfg, self.fields, self.c, self.dist, self.mid
+        r0, r1, nx = self.r0, self.r1, self.nx
+        und = f.und.rows(r0, r1, nx) * (0.0 if cfg.flat else cfg.undulation_m)
         wt = np.clip(1.0 - (np.abs(dist) - cfg.trail_half_width_m) / 3.0, 0.0, 1.0) * 0.85
         g = und * (1 - wt) + und_c[None, :] * wt
-        mid = f_mid.rows(r0, r1, nx)
-        mid2 = f_mid2.rows(r0, r1, nx)
-        white = trng.standard_normal((r1 - r0, nx), dtype=np.float32)
-        bump = f_bump.rows(r0, r1, nx)
-        veg = f_veg.rows(r0, r1, nx)
+        mid2 = f.mid2.rows(r0, r1, nx)
+        self.white = white = self.rng.standard_normal((r1 - r0, nx), dtype=np.float32)
+        bump = f.bump.rows(r0, r1, nx)
+        veg = f.veg.rows(r0, r1, nx)
         # Per-class relief and canopy as look-up tables of coefficients (one gather per term).
         h = g + rough * (_REL_MID[c] * mid + _REL_MID2[c] * mid2 + _REL_WHITE[c] * white + _REL_BUMP[c] * bump)
         h += _CANOPY[c] + _CAN_VEG[c] * veg + _CAN_MID[c] * mid + _CAN_MID2[c] * mid2 + _CAN_WHITE[c] * white
@@ -320,21 +369,22 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
         # Water is flat: the puddle surface sits a few cm below the smoothed ground.
         pud_m = c == PUDDLES
         h[pud_m] = g[pud_m] - 0.05
-        height[r0:r1] = h
-        cls[r0:r1] = c
-        # Colour: two-colour mix, then mid and fine brightness texture per class.
-        hue = np.clip(0.5 + 0.35 * f_hue.rows(r0, r1, nx) + 0.15 * mid, 0.0, 1.0)[..., None]
+        return h
+
+    def colour(self) -> np.ndarray:
+        """Two-colour mix, then mid and fine brightness texture per class (after :meth:`height`,
+        whose white noise it reuses and whose generator it continues)."""
+        c, mid, white, dist = self.c, self.mid, self.white, self.dist
+        hue = np.clip(0.5 + 0.35 * self.fields.hue.rows(self.r0, self.r1, self.nx) + 0.15 * mid, 0.0, 1.0)[..., None]
         base = _PALETTE_A[c] * (1 - hue) + _PALETTE_B[c] * hue
         # Grass blades: white noise smeared along x (within a tile row, so no seams).
-        blades = ndimage.gaussian_filter1d(trng.standard_normal((r1 - r0, nx), dtype=np.float32), 2.5, axis=1)
+        blades = ndimage.gaussian_filter1d(self.rng.standard_normal((self.r1 - self.r0, self.nx), dtype=np.float32), 2.5, axis=1)
         blades *= 1.0 / max(float(blades.std()), 1e-6)
         bright = 1.0 + _TEX_MID[c] * mid + _TEX_FINE[c] * white + _TEX_BLADE[c] * blades
-        if cfg.two_track:
+        if self.cfg.two_track:
+            trail_m = c == TRAIL
             bright[trail_m] -= 0.12 * np.exp(-0.5 * ((np.abs(dist[trail_m]) - 0.65) / 0.14) ** 2)
-        rgb[r0:r1] = np.clip(base * bright[..., None], 0, 255).astype(np.uint8)
-    terrain = Terrain(height, rgb, cls, float(x0), float(y0), res)
-    _place_objects(terrain, cfg, trail, np.random.default_rng([seed, 3]), rough)
-    return terrain
+        return np.clip(base * bright[..., None], 0, 255).astype(np.uint8)
 
 
 def _centre_profile(f_und: _CoarseField, trail: TrailPath, x0: float, y0: float, res: float,
