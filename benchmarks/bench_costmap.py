@@ -66,7 +66,7 @@ def _label_classes(run: Run, terrain, cfg: CostConfig, stats, grid: BevGrid, eve
         i, j, inside = terrain.cell_of(ego.xyz[0] + c * x - s * y, ego.xyz[1] + s * x + c * y)
         cls = np.where(inside, terrain.cls[i, j], 255)
         m = np.isfinite(layers.cost)
-        k, v, b = cls[m], layers.cost[m].astype(np.float64), speed_bin(layers.speed[m])
+        k, v, b = cls[m], layers.cost[m].astype(np.float64), speed_bin(layers.speed_mps[m])
         for kk in np.unique(k):
             for bb in (-1, 0, 1, 2):
                 sel = (k == kk) & ((b == bb) if bb >= 0 else True)

@@ -119,3 +119,22 @@ def test_every_dotted_name_in_the_readme_and_the_docstrings_exists():
     missing = sorted((where, ref) for where, ref in refs if not _resolves(ref))
     assert not missing, missing
     assert not _resolves("dbff.fusion.pairs.generate")  # the check can fail: that function moved
+
+
+def test_no_module_over_500_lines_and_no_function_over_60_outside_the_cli():
+    """The house rule: a module a newcomer can read in one sitting, a function on one screen."""
+    import ast
+    from pathlib import Path
+
+    root = Path(dbff.__file__).parent
+    long_modules, long_functions = [], []
+    for p in sorted(root.rglob("*.py")):
+        if p.name == "cli.py":  # one command per function, each a table of typer options
+            continue
+        text = p.read_text()
+        if len(text.splitlines()) > 500:
+            long_modules.append(str(p.relative_to(root)))
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 60:
+                long_functions.append(f"{p.relative_to(root)}:{node.name} ({node.end_lineno - node.lineno + 1})")
+    assert not long_modules and not long_functions, (long_modules, long_functions)
