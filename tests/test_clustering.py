@@ -206,6 +206,21 @@ def test_pipeline_noisy_share_and_ari_on_a_known_case():
     assert res.ari_stage1["raw-channels"]["label"] == pytest.approx(1.0)
     assert res.ari_stage1["raw-channels"]["input"] == pytest.approx(1.0)
     assert res.ari_stage1_known["raw-channels"]["input"] < 0.9
+    # One common cell set for every row and method: known class, observed by input and label.
+    common = known & seen["input"]
+    assert all(res.ari_cells["common"][row] == common.sum() for row in ROWS)
+    n = 32 * 64
+    for method in ("trained", "raw-channels"):
+        for row in ROWS:
+            pred = torch.cat([res.upsampled(method, row, i, 1).reshape(-1) for i in range(2)]).numpy()
+            assert res.ari_stage1_common[method][row] == pytest.approx(
+                adjusted_rand_score(truth[common], pred[common]), abs=1e-4)
+            per = [adjusted_rand_score(truth[i * n:(i + 1) * n][common[i * n:(i + 1) * n]],
+                                       pred[i * n:(i + 1) * n][common[i * n:(i + 1) * n]]) for i in range(2)]
+            assert res.ari_common_per_sample[method][row] == pytest.approx(per, abs=1e-4)
+    d = res.ari_common_vs["input"]["raw-channels"]
+    want = np.mean(res.ari_common_per_sample["trained"]["input"]) - np.mean(res.ari_common_per_sample["raw-channels"]["input"])
+    assert d["value"] == pytest.approx(want, abs=1e-4) and d["ci"][0] <= d["value"] <= d["ci"][1] and d["n_samples"] == 2
 
 
 def test_ari_is_the_mean_over_kmeans_seeds_and_random_encoders():

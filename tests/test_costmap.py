@@ -18,7 +18,7 @@ from dbff.dataset.torch_dataset import BevPairDataset
 from dbff.downstream.costmap import _select_split, _split, load_costmap, train_costmap
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, _fit, predict_costs, prediction_input, speed_features, truth_input
 from dbff.downstream.costs import label_store, labelled_slots, read_costs, speed_bin
-from dbff.downstream.table2 import RAW_ROW, evaluate_costmap
+from dbff.downstream.table2 import ORACLE_ROW, RAW_ROW, SPEED_ROW, evaluate_costmap
 from dbff.models import create_model, proximal_px_for
 from dbff.sections import CostmapConfig
 
@@ -217,19 +217,37 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
     store = DatasetStore.open(held)
     slots = labelled_slots(store)
     slots = slots[np.unique(np.round(np.linspace(0, len(slots) - 1, 4)).astype(int))]
-    err, bins = [], []
+    baselines = load_costmap(path).baselines
+    err, err_speed, err_oracle, bins = [], [], [], []
     for slot in slots:
         c = read_costs(store, int(slot))
         lab = store.read_layers("label", int(slot))
         m = np.isfinite(c.cost) & lab["mask_stereo"] & lab["mask_lidar"]
-        err.append(np.abs(mean - c.cost[m].astype(np.float64)))
+        cost = c.cost[m].astype(np.float64)
+        err.append(np.abs(mean - cost))
+        err_speed.append(np.abs(baselines.speed_only(c.speed_mps[m]) - cost))
+        cls = store.read_layers("truth", int(slot))["cls"][m]
+        err_oracle.append(np.abs(baselines.class_oracle(c.speed_mps[m], cls) - cost))
         bins.append(speed_bin(c.speed_mps[m]))
-    err, bins = np.concatenate(err), np.concatenate(bins)
+    err, err_speed, err_oracle, bins = map(np.concatenate, (err, err_speed, err_oracle, bins))
     for b, name in enumerate(("0-4", "4-8", ">8")):
         got = res.sparse["constant mean"][name]
         assert got["cells"] == int((bins == b).sum())
         if got["cells"]:
             assert got["mae"] == pytest.approx(err[bins == b].mean(), rel=1e-6)
+            assert res.sparse[SPEED_ROW][name]["mae"] == pytest.approx(err_speed[bins == b].mean(), rel=1e-6)
+            assert res.sparse[ORACLE_ROW][name]["mae"] == pytest.approx(err_oracle[bins == b].mean(), rel=1e-6)
+    # The paired intervals: per feature row and map-free predictor, the pooled difference (the
+    # same cells) inside its interval, and a plain sentence for each in the markdown.
+    vs = res.sparse_vs_baselines
+    assert set(vs) == {"Label (future fusion)", RAW_ROW, "Bayes-UNet/e2", "UNet"}
+    for row, refs in vs.items():
+        assert set(refs) == {"constant mean", SPEED_ROW, ORACLE_ROW}
+        for ref, d in refs.items():
+            assert d["value"] == pytest.approx(res.sparse[row]["all"]["mae"] - res.sparse[ref]["all"]["mae"], abs=1e-9)
+            assert d["ci"][0] <= d["value"] <= d["ci"][1] and d["n_samples"] == len(slots)
+            assert d["lower"] == (d["ci"][1] < 0)
+    assert "## Do the map features carry cost information?" in md and "through Bayes-UNet/e2's encoder" in md
 
 
 def _fake_checkpoint(path: Path, model: torch.nn.Module, grid) -> Path:
@@ -256,3 +274,28 @@ def test_cli_train_and_evaluate_on_the_tiny_store(labelled, tmp_path):
     assert "Table II" in res.stdout and (tmp_path / "eval" / "table2.md").is_file()
     bad = run_dbff("costmap", "train", ckpt, "--data", tmp_path / "missing.zarr", "--out", tmp_path / "x")
     assert bad.returncode == 2 and "missing.zarr" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_map_free_baselines_against_hand_computed_bins():
+    from dbff.downstream.baselines import Baselines, SpeedCurve
+
+    # Bins of 0.5 m/s: [0, 0.5) holds costs 0.1 and 0.3, [1.0, 1.5) holds 0.6; [0.5, 1.0) is empty.
+    speed = np.array([0.1, 0.4, 1.2])
+    cost = np.array([0.1, 0.3, 0.6])
+    curve = SpeedCurve.fit(speed, cost, min_cells=1)
+    assert curve.centres == [0.25, 1.25] and curve.means == pytest.approx([0.2, 0.6])
+    # Linear between bin centres, flat beyond them.
+    assert curve(np.array([0.0, 0.25, 0.75, 1.25, 9.0])) == pytest.approx([0.2, 0.2, 0.4, 0.6, 0.6])
+    assert SpeedCurve.fit(speed, cost, min_cells=3) is None
+    # Per class: class 1 has its own curve (>= MIN_CELLS cells), class 2 too few and falls back
+    # to the global curve.
+    rng = np.random.default_rng(0)
+    v = rng.uniform(0, 4, 300)
+    cls = np.where(np.arange(300) < 290, 1, 2)
+    y = np.where(cls == 1, 0.8, 0.1) + 0.0 * v
+    b = Baselines.fit(v, y, cls)
+    assert set(b.by_class) == {1} and b.constant == pytest.approx(y.mean())
+    got = b.class_oracle(np.array([1.0, 1.0]), np.array([1, 2]))
+    assert got[0] == pytest.approx(0.8) and got[1] == pytest.approx(b.speed_only(np.array([1.0]))[0])
+    again = Baselines.from_dict(json.loads(json.dumps(b.to_dict())))
+    assert again.class_oracle(v, cls) == pytest.approx(b.class_oracle(v, cls))

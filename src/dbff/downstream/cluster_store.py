@@ -233,4 +233,31 @@ def render_markdown(result: ClusterResult) -> str:
         if result.ari_cells:
             lines.append("| cells scored | " + " | ".join(f"{result.ari_cells[kind][r]:,}" for kind in ("observed", "known")
                                                          for r in ROWS) + " |")
+    lines += _common_cells_table(result)
     return "\n".join(lines) + "\n"
+
+
+def _common_cells_table(result: ClusterResult) -> list[str]:
+    """Every row and method on one cell set, with the spread over samples and the intervals."""
+    if not result.ari_common_per_sample:
+        return []
+    n_cells = result.ari_cells.get("common", {}).get("input", 0)
+    out = ["", f"On one common cell set for every row and method ({n_cells:,} cells of known class that both the "
+           "input and the label observed): stage-1 ARI per sample, mean ± standard deviation over the "
+           f"{len(result.slots)} samples (first k-means seed), and the trained encoder minus each baseline with a "
+           "95 % bootstrap interval over samples.", "",
+           "| features clustered | " + " | ".join(ROWS) + " |", "|---|" + "---:|" * len(ROWS)]
+    for m, rows in result.ari_common_per_sample.items():
+        cells = []
+        for r in ROWS:
+            v = np.asarray(rows[r], float)
+            v = v[np.isfinite(v)]
+            cells.append(f"{v.mean():.3f} ± {v.std(ddof=1):.3f}" if v.size > 1 else "–")
+        out.append(f"| {m} | " + " | ".join(cells) + " |")
+    for other in (m for m in result.ari_common_per_sample if m != "trained"):
+        cells = []
+        for r in ROWS:
+            d = result.ari_common_vs.get(r, {}).get(other)
+            cells.append(f"{d['value']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}]" if d else "–")
+        out.append(f"| trained − {other} | " + " | ".join(cells) + " |")
+    return out

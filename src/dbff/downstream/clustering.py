@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from dbff.config import to_dict
@@ -144,7 +145,14 @@ class ClusterResult:
     ari_kmeans_seeds: dict[str, dict[str, list[dict[str, float]]]] = field(default_factory=dict)
     """``observed`` / ``known`` -> method (each random encoder apart) -> per k-means seed row -> ARI."""
     ari_cells: dict[str, dict[str, int]] = field(default_factory=dict)
-    """``observed`` / ``known`` -> row -> number of grid cells scored."""
+    """``observed`` / ``known`` / ``common`` -> row -> number of grid cells scored."""
+    ari_stage1_common: dict[str, dict[str, float]] = field(default_factory=dict)
+    """Method -> row -> stage-1 ARI on the common cells (known class, observed by input and label)."""
+    ari_common_per_sample: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    """Method -> row -> stage-1 ARI of each sample on its common cells (the spread over samples)."""
+    ari_common_vs: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    """Row -> baseline -> the trained encoder's mean per-sample ARI minus the baseline's, with a 95 %
+    bootstrap interval over samples and both standard deviations."""
     labels: dict[str, dict[str, list[list[torch.Tensor]]]] = field(default_factory=dict, repr=False)
     grid_shape: tuple[int, int] = (0, 0)
     seconds: float = 0.0
@@ -161,6 +169,8 @@ class ClusterResult:
             "stages": [to_dict(s) for s in self.stages], "ari_stage1": self.ari_stage1,
             "ari_stage1_known": self.ari_stage1_known, "ari_random_seeds": self.ari_random_seeds,
             "ari_kmeans_seeds": self.ari_kmeans_seeds, "ari_cells": self.ari_cells,
+            "ari_stage1_common": self.ari_stage1_common, "ari_common_per_sample": self.ari_common_per_sample,
+            "ari_common_vs": self.ari_common_vs,
             "seconds": round(self.seconds, 2),
         }
 
@@ -329,14 +339,18 @@ def _assign_pass(samples: Sequence[Sample], methods: list[FeatureSource], rows: 
 def _scored_cells(assigned: _Assigned, result: ClusterResult,
                   ) -> tuple[dict[str, dict[str, torch.Tensor]] | None, torch.Tensor | None]:
     """Where the ARI is scored (``observed``: cells of known class the row observed; ``known``: all
-    cells of known class) and the true classes, flattened over samples; (None, None) without truth."""
+    cells of known class; ``common``: the cells of known class both the input and the label
+    observed, one set for every row and method) and the true classes, flattened over samples;
+    (None, None) without truth."""
     from dbff.sources.sim.reader import OUTSIDE_CLS
 
     if not all(t is not None for t in assigned.truth):
         return None, None
     cls = torch.cat([t.reshape(-1) for t in assigned.truth])
     known = cls != OUTSIDE_CLS
-    scored = {"observed": {r: known & torch.cat(assigned.seen[r]) for r in ROWS}, "known": {r: known for r in ROWS}}
+    common = known & torch.cat(assigned.seen["input"]) & torch.cat(assigned.seen["label"])
+    scored = {"observed": {r: known & torch.cat(assigned.seen[r]) for r in ROWS}, "known": {r: known for r in ROWS},
+              "common": {r: common for r in ROWS}}
     result.ari_cells = {kind: {r: int(m.sum()) for r, m in masks.items()} for kind, masks in scored.items()}
     return scored, cls
 
@@ -384,6 +398,45 @@ def _ari_tables(result: ClusterResult, methods: list[FeatureSource], more: dict,
             table[RANDOM] = _mean_rows(randoms)
         tables[kind] = table
     result.ari_stage1, result.ari_stage1_known = tables["observed"], tables["known"]
+    result.ari_stage1_common = tables["common"]
+    _common_spread(result, methods, n_samples, scored["common"]["input"], cls)
+
+
+def _common_spread(result: ClusterResult, methods: list[FeatureSource], n_samples: int, common: torch.Tensor,
+                   cls: torch.Tensor) -> None:
+    """Stage-1 ARI per sample on the common cells (first k-means seed; random encoders averaged per
+    sample), and the trained encoder minus each baseline with a 95 % bootstrap interval over samples."""
+    from dbff.evaluation.stats import paired_difference
+
+    n = common.numel() // n_samples  # cells per sample (every sample has the grid's shape)
+
+    def per_sample(name: str, row: str) -> np.ndarray:
+        out = []
+        for i in range(n_samples):
+            mask, truth = common[i * n:(i + 1) * n], cls[i * n:(i + 1) * n]
+            lab = upsample_labels(result.labels[name][row][i][0], 1, result.grid_shape).reshape(-1)
+            out.append(adjusted_rand_index(lab[mask], truth[mask]) if int(mask.sum()) > 1 else np.nan)
+        return np.asarray(out, np.float64)
+
+    groups: dict[str, list[str]] = {}
+    for m in methods:
+        groups.setdefault(RANDOM if m.name.startswith(RANDOM + "/") else m.name, []).append(m.name)
+    per = {g: {r: np.mean([per_sample(name, r) for name in names], axis=0) for r in ROWS} for g, names in groups.items()}
+    result.ari_common_per_sample = {g: {r: [round(float(v), 4) for v in vals] for r, vals in rows.items()}
+                                    for g, rows in per.items()}
+    result.ari_common_vs = {}
+    for r in ROWS:
+        t = per["trained"][r]
+        for other in (g for g in per if g != "trained"):
+            b = per[other][r]
+            ok = np.isfinite(t) & np.isfinite(b)
+            if ok.sum() < 2:
+                continue
+            iv = paired_difference(t[ok][None], b[ok][None], np.ones(int(ok.sum())))
+            result.ari_common_vs.setdefault(r, {})[other] = {
+                "value": round(iv.value, 4), "ci": [round(iv.low, 4), round(iv.high, 4)], "n_samples": iv.n_samples,
+                "mean_trained": round(float(t[ok].mean()), 4), "sd_trained": round(float(t[ok].std(ddof=1)), 4),
+                "mean_other": round(float(b[ok].mean()), 4), "sd_other": round(float(b[ok].std(ddof=1)), 4)}
 
 
 def _mean_rows(values: Sequence[dict[str, float]]) -> dict[str, float]:

@@ -54,6 +54,7 @@ from torch import nn
 
 from dbff.config import atomic_temp, atomic_write_text, json_safe, to_dict, write_config
 from dbff.dataset.tensors import model_input
+from dbff.downstream.baselines import Baselines
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, fit_cost_mlp, mae_or_none, observed, predict_costs
 from dbff.downstream.costs import labelled_slots, read_costs, require_costs
 from dbff.errors import InputError
@@ -75,12 +76,19 @@ class _Cells:
     cost: list[np.ndarray] = field(default_factory=list)
     t_abs: list[np.ndarray] = field(default_factory=list)
     run_key: list[np.ndarray] = field(default_factory=list)
+    cls: list[np.ndarray] = field(default_factory=list)
+    """True terrain class per cell (-1 where the store has no truth)."""
 
     def cat(self) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if not self.feats:
             raise InputError("costmap: no labelled cells that the label map observed; label the stores first")
         return (torch.cat(self.feats), np.concatenate(self.speed), np.concatenate(self.cost),
                 np.concatenate(self.t_abs), np.concatenate(self.run_key))
+
+    def classes(self) -> np.ndarray | None:
+        """Every cell's true class, or None unless every store had truth."""
+        c = np.concatenate(self.cls)
+        return None if (c < 0).any() else c
 
 
 def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapConfig, device: torch.device,
@@ -128,6 +136,8 @@ def _gather_cells(encoder: FrozenEncoder, stores: Sequence[Path], cfg: CostmapCo
             cells.t_abs.append(float(meta["time"][slot]) + c.dt_s.reshape(-1)[idx].astype(np.float64))
             r = int(meta["run_index"][slot])
             cells.run_key.append(np.full(idx.size, len(run_names) + r, np.int64))
+            cells.cls.append(store.read_layers("truth", slot, rows=band)["cls"].reshape(-1)[idx].astype(np.int64)
+                             if store.with_truth else np.full(idx.size, -1, np.int64))
         run_names += [f"{Path(path).name}:{n}" for n in store.run_names]
     info = {"labelled_cells": n_labelled, "labelled_observed_cells": n_observed, **(recipes[0] if recipes else {})}
     return cells, run_names, info
@@ -242,13 +252,10 @@ def train_costmap(
     ``stores``; returns ``out/costmap.pt`` (see the module docstring)."""
     from dbff.hardware import resolve_precision
 
-    cfg = cfg or CostmapConfig()
-    stores = [Path(p) for p in stores]
+    cfg, stores, out, dev = cfg or CostmapConfig(), [Path(p) for p in stores], Path(out), torch.device(device)
     if not stores:
         raise InputError("costmap train: give at least one labelled dataset store")
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    dev = torch.device(device)
     t_start = time.perf_counter()
     loaded = load_generator(encoder_ckpt, dev)
     precision = resolve_precision(cfg.precision, dev)
@@ -260,18 +267,18 @@ def train_costmap(
     t_feat = time.perf_counter() - t_start
 
     mlp, fl, t_train = fit_cost_mlp(X, V, Y, fit, select, cfg, dev)
-    mean_cost = float(Y[train].mean())
+    baselines, classes = _fit_baselines(cells, V, Y, train)
     summary: dict[str, Any] = {
         "encoder_checkpoint": loaded.source, "encoder_model": loaded.name, "encoder_step": loaded.step,
         "feature_channels": encoder.channels, "stores": [str(p) for p in stores], "runs": run_names,
         "cells_train": int(train.sum()), "cells_fit": int(fit.sum()), "cells_select": int(select.sum()),
-        "cells_held_out": int(held.sum()), "train_mean_cost": mean_cost,
+        "cells_held_out": int(held.sum()), "train_mean_cost": baselines.constant,
         "labelled_cells": info["labelled_cells"], "labelled_observed_cells": info["labelled_observed_cells"],
         "selected_step": fl.best_step, "steps_run": fl.steps_run, "select_mae_log": fl.select_mae,
         "final_train_mse": fl.loss[-1][1], "loss_log": fl.loss,
         "seconds_features": t_feat, "seconds_train": t_train, "steps_per_s": fl.steps_run / max(t_train, 1e-9),
     }
-    summary.update(_split_maes(mlp, X, V, Y, {"fit": fit, "select": select, "held_out": held}, mean_cost, dev))
+    summary.update(_split_maes(mlp, X, V, Y, {"fit": fit, "select": select, "held_out": held}, baselines, classes, dev))
     path = out / COSTMAP_FILE
     _save_atomic({
         "format": "dbff-costmap", "version": CHECKPOINT_VERSION,
@@ -279,6 +286,7 @@ def train_costmap(
         "encoder": {"name": loaded.name, "config": loaded.model.config, "state_dict": loaded.model.state_dict(),
                     "rows": cfg.rows, "source": loaded.source, "grid": loaded.grid},
         "cost_recipe": info["recipe"], "cost_stats": info["stats"], "config": to_dict(cfg), "summary": summary,
+        "baselines": baselines.to_dict(),
     }, path)
     write_config({"costmap": {**to_dict(cfg), "precision": precision.value}}, out / "config.yaml", extra={
         "precision": precision.describe(),
@@ -291,15 +299,25 @@ def train_costmap(
     return path
 
 
+def _fit_baselines(cells: _Cells, V: np.ndarray, Y: np.ndarray, train: np.ndarray) -> tuple[Baselines, np.ndarray | None]:
+    """The map-free predictors on the training cells, and every cell's true class (None without truth)."""
+    classes = cells.classes()
+    return Baselines.fit(V[train], Y[train], None if classes is None else classes[train]), classes
+
+
 def _split_maes(mlp: CostMLP, X: torch.Tensor, V: np.ndarray, Y: np.ndarray, splits: dict[str, np.ndarray],
-                mean_cost: float, dev: torch.device) -> dict[str, float | None]:
-    """The MLP's MAE and the constant predictor's (every training cell's mean) on each split."""
+                baselines: Baselines, classes: np.ndarray | None, dev: torch.device) -> dict[str, float | None]:
+    """On each split, the MAE of the MLP and of the map-free predictors fitted on the training
+    cells (:mod:`dbff.downstream.baselines`)."""
     out: dict[str, float | None] = {}
     for name, m in splits.items():
         if m.any():
             pred = predict_costs(mlp, X[torch.from_numpy(m)].to(dev), torch.from_numpy(V[m]).to(dev)).cpu().numpy()
             out[f"{name}_mae_mlp"] = mae_or_none(pred, Y[m])
-            out[f"{name}_mae_constant_mean"] = mae_or_none(np.full(Y[m].shape, mean_cost), Y[m])
+            out[f"{name}_mae_constant_mean"] = mae_or_none(np.full(Y[m].shape, baselines.constant), Y[m])
+            out[f"{name}_mae_speed_only"] = mae_or_none(baselines.speed_only(V[m]), Y[m])
+            if classes is not None:
+                out[f"{name}_mae_class_oracle"] = mae_or_none(baselines.class_oracle(V[m], classes[m]), Y[m])
     return out
 
 
@@ -331,6 +349,8 @@ class Costmap:
     mlp: CostMLP
     info: dict[str, Any]
     """The checkpoint without weights (recipe, stats, config, summary)."""
+    baselines: Baselines | None = None
+    """The map-free predictors fitted on the same training cells (None in costmaps written before them)."""
 
 
 def load_costmap(path: str | Path, device: str | torch.device = "cpu") -> Costmap:
@@ -362,10 +382,11 @@ def load_costmap(path: str | Path, device: str | torch.device = "cpu") -> Costma
     mlp.to(device).eval()
     info = {k: v for k, v in ck.items() if k not in ("mlp",)}
     info["encoder"] = {k: v for k, v in enc.items() if k != "state_dict"}
-    return Costmap(FrozenEncoder(model, enc.get("rows")), mlp, info)
+    baselines = Baselines.from_dict(ck["baselines"]) if "baselines" in ck else None
+    return Costmap(FrozenEncoder(model, enc.get("rows")), mlp, info, baselines)
 
 
-# ------------------------------------------------------------------------------------- evaluation
+# ------------------------------------------------------------------------------------- formatting
 
 
 def fmt_value(v: float | None, digits: int = 4) -> str:

@@ -9,7 +9,7 @@ import json
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +19,7 @@ from torch import nn
 
 from dbff.config import atomic_write_text, json_safe, write_config
 from dbff.dataset.tensors import model_input
+from dbff.downstream.baselines import Baselines
 from dbff.downstream.costmap import Costmap, cost_norm, cut_band, fmt_value, load_costmap, load_generator
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, autocast_bf16, observed, prediction_input, truth_input
 from dbff.downstream.costs import SPEED_BINS_MPS, labelled_slots, read_costs, require_costs, speed_bin, speed_bin_names
@@ -42,15 +43,27 @@ PAPER_TABLE2 = {
 """Table II of Aich et al., "Deep Bayesian Future Fusion" (MAE by speed 0-4, 4-8, > 8 m/s)."""
 
 
+CONSTANT_ROW = "constant mean"
+SPEED_ROW = "speed only"
+ORACLE_ROW = "class oracle (true class + speed)"
+BASELINE_ROWS = (CONSTANT_ROW, SPEED_ROW, ORACLE_ROW)
+"""The map-free predictors of the sparse check (:mod:`dbff.downstream.baselines`)."""
+
+
 class _Acc:
-    """Sums of absolute errors per (table, row, speed stratum): pooled MAE over cells."""
+    """Sums of absolute errors per (table, row, speed stratum): pooled MAE over cells; and per
+    (table, row, sample), for intervals paired over samples."""
 
     def __init__(self) -> None:
         self.sum: dict[tuple[str, str, int], float] = {}
         self.cells: dict[tuple[str, str, int], int] = {}
         self.samples: dict[tuple[str, str, int], set] = {}
+        self.by_sample: dict[tuple[str, str], dict[Any, tuple[float, int]]] = {}
 
     def add(self, table: str, row: str, bins: np.ndarray | int, err: np.ndarray, sample: Any) -> None:
+        per = self.by_sample.setdefault((table, row), {})
+        s0, n0 = per.get(sample, (0.0, 0))
+        per[sample] = (s0 + float(err.sum(dtype=np.float64)), n0 + int(err.size))
         bins = np.broadcast_to(np.asarray(bins), err.shape)
         for b in np.unique(bins[bins >= 0]):
             e = err[bins == b]
@@ -58,6 +71,25 @@ class _Acc:
             self.sum[key] = self.sum.get(key, 0.0) + float(e.sum(dtype=np.float64))
             self.cells[key] = self.cells.get(key, 0) + int(e.size)
             self.samples.setdefault(key, set()).add(sample)
+
+    def versus(self, table: str, rows: Sequence[str], references: Sequence[str]) -> dict[str, dict[str, Any]]:
+        """``row - reference`` pooled MAE with a 95 % paired bootstrap interval over the samples
+        both were scored on (the same cells), per row and reference."""
+        from dbff.evaluation.stats import paired_difference
+
+        out: dict[str, dict[str, Any]] = {}
+        for row in rows:
+            a = self.by_sample.get((table, row), {})
+            for ref in references:
+                b = self.by_sample.get((table, ref), {})
+                common = [k for k in a if k in b]
+                if len(common) < 2 or (table, ref) == (table, row):
+                    continue
+                iv = paired_difference(np.array([[a[k][0] for k in common]]), np.array([[b[k][0] for k in common]]),
+                                       np.array([a[k][1] for k in common], float))
+                out.setdefault(row, {})[ref] = {"value": iv.value, "ci": [iv.low, iv.high], "n_samples": iv.n_samples,
+                                                "cells": int(sum(a[k][1] for k in common)), "lower": iv.high < 0}
+        return out
 
     def table(self, table: str, rows: Sequence[str]) -> dict[str, dict[str, Any]]:
         out: dict[str, dict[str, Any]] = {}
@@ -84,8 +116,11 @@ class CostmapResult:
     vs_truth: dict[str, dict[str, Any]]
     """Against the MLP on the true terrain maps (simulated stores), by sample speed."""
     sparse: dict[str, dict[str, Any]]
-    """Against the sparse IMU cost labels, by driven speed; includes the constant-mean predictor."""
+    """Against the sparse IMU cost labels, by driven speed; includes the map-free predictors."""
     info: dict[str, Any]
+    sparse_vs_baselines: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per feature row and map-free predictor: row MAE minus predictor MAE on the held-out sparse
+    labels, with its interval (``lower``: the row's error is lower, interval below 0)."""
 
 
 def evaluate_costmap(
@@ -115,7 +150,7 @@ def evaluate_costmap(
     out.mkdir(parents=True, exist_ok=True)
     cm.encoder.bf16 = resolved.bf16
     ctx = _Scoring(cm.encoder, cm.mlp, _generators(model_ckpts, dev), dev, resolved.bf16,
-                   float(cm.info["summary"]["train_mean_cost"]))
+                   float(cm.info["summary"]["train_mean_cost"]), cm.baselines)
     acc = _Acc()
     t0 = time.perf_counter()
     n_samples = 0
@@ -139,15 +174,21 @@ def evaluate_costmap(
     result = CostmapResult(
         table2=acc.table("table2", ctx.rows),
         vs_truth=acc.table("vs_truth", [LABEL_ROW, *ctx.rows]),
-        sparse=acc.table("sparse", [LABEL_ROW, *ctx.rows, "constant mean"]),
+        sparse=acc.table("sparse", [LABEL_ROW, *ctx.rows, *BASELINE_ROWS]),
         info=info,
+        sparse_vs_baselines=acc.versus("sparse", [LABEL_ROW, *ctx.rows], BASELINE_ROWS),
     )
+    _write_outputs(result, out, {"costmap": str(costmap_ckpt), "models": [src for _, _, src in ctx.models],
+                                 "stores": [str(p) for p in stores], "max_samples": max_samples, "device": device,
+                                 "precision": resolved.describe()})
+    return result
+
+
+def _write_outputs(result: CostmapResult, out: Path, config: dict[str, Any]) -> None:
     atomic_write_text(out / "table2.json", json.dumps(json_safe(to_json(result)), indent=1))
     atomic_write_text(out / "table2.md", render_markdown(result))
-    write_config({"costmap": str(costmap_ckpt), "models": [src for _, _, src in ctx.models], "stores": [str(p) for p in stores],
-                  "max_samples": max_samples, "device": device, "precision": resolved.describe()}, out / "config.yaml",
-                 extra={"command": "dbff costmap evaluate", "dbff_version": __import__("dbff").__version__})
-    return result
+    write_config(config, out / "config.yaml", extra={"command": "dbff costmap evaluate",
+                                                    "dbff_version": __import__("dbff").__version__})
 
 
 @dataclass
@@ -162,6 +203,8 @@ class _Scoring:
     bf16: bool
     mean_cost: float
     """The training labels' mean cost: the constant predictor of the sparse check."""
+    baselines: Baselines | None = None
+    """The speed-only and class-oracle predictors (None for a costmap written before them)."""
 
     @property
     def rows(self) -> list[str]:
@@ -237,8 +280,20 @@ def _score_sample(ctx: _Scoring, pair, store, slot: int, sample: tuple[str, int]
             speed_t = torch.from_numpy(cell_speed).to(dev)
             for r in [LABEL_ROW, *ctx.rows]:
                 acc.add("sparse", r, bins, np.abs(mlp.cells(feats[r], labelled, speed_t).cpu().numpy() - cost), sample)
-            acc.add("sparse", "constant mean", bins, np.abs(ctx.mean_cost - cost), sample)
+            for r, pred in _map_free(ctx, cell_speed, pair, band, cells).items():
+                acc.add("sparse", r, bins, np.abs(pred - cost), sample)
     return 1
+
+
+def _map_free(ctx: _Scoring, speed_mps: np.ndarray, pair, band: slice, cells: np.ndarray) -> dict[str, np.ndarray]:
+    """The map-free predictions at the labelled cells: constant, speed only, and (simulated
+    samples) the class oracle."""
+    out = {CONSTANT_ROW: np.full(speed_mps.shape, ctx.mean_cost)}
+    if ctx.baselines is not None:
+        out[SPEED_ROW] = ctx.baselines.speed_only(speed_mps)
+        if pair.truth is not None and ctx.baselines.by_class:
+            out[ORACLE_ROW] = ctx.baselines.class_oracle(speed_mps, pair.truth.cls[band].numpy()[cells])
+    return out
 
 
 def _has_costs(store) -> bool:
@@ -249,7 +304,8 @@ def _has_costs(store) -> bool:
 
 def to_json(result: CostmapResult) -> dict[str, Any]:
     """The result as plain JSON data."""
-    return {"table2": result.table2, "vs_truth": result.vs_truth, "sparse": result.sparse, "info": result.info}
+    return {"table2": result.table2, "vs_truth": result.vs_truth, "sparse": result.sparse,
+            "sparse_vs_baselines": result.sparse_vs_baselines, "info": result.info}
 
 
 def _cells(entry: dict[str, Any], bins: Sequence[str]) -> list[str]:
@@ -260,15 +316,17 @@ def render_markdown(result: CostmapResult) -> str:
     """Table II and its two checks as Markdown."""
     bins = speed_bin_names()
     info = result.info
+    encoder = DISPLAY_NAMES.get(info["encoder_model"], info["encoder_model"])
     parts = [
         "# Table II: downstream costmap MAE by speed",
         "",
-        f"Frozen stage-1 features of {info['encoder_model']} ({info['encoder']}); cost MLP {info['costmap']}. "
+        f"Frozen stage-1 features of {encoder} ({info['encoder']}); every row goes through this one encoder; cost MLP {info['costmap']}. "
         f"{info['samples']} samples of {', '.join(Path(s).name for s in info['stores'])}; cells the label observed "
         "(RGB and height); MAE pooled over cells, (n) = samples per stratum of the sample's speed (m/s). "
         "Dense evaluation labels: the MLP on the label map's features at the sample's speed.",
         "",
-        md_table(["input features", *[f"{b} m/s" for b in bins], *[f"paper {b}" for b in bins]],
+        md_table([f"input features (all through {encoder}'s encoder)", *[f"{b} m/s" for b in bins],
+                  *[f"paper {b}" for b in bins]],
             [[r, *_cells(e, bins), *[fmt_value(v) for v in PAPER_TABLE2.get(r, (None,) * 3)]] for r, e in result.table2.items()]),
     ]
     if result.vs_truth:
@@ -279,16 +337,52 @@ def render_markdown(result: CostmapResult) -> str:
     if result.sparse:
         ts = info["train_summary"]
         parts += ["", "## Against the sparse IMU cost labels", "",
-                  "Each row's MLP cost at the labelled cells (at the speed each was driven over) vs the IMU cost; "
-                  f"constant mean = the training labels' mean ({ts['train_mean_cost']:.4f}). Strata by driven speed; "
-                  "(n) = samples.", "",
+                  "Each row's MLP cost at the labelled cells (at the speed each was driven over) vs the IMU cost, "
+                  "next to predictors that see no map, fitted on the same training cells: "
+                  f"constant mean = the training labels' mean ({ts['train_mean_cost']:.4f}); speed only = the mean "
+                  "training cost at the driven speed (0.5 m/s bins); class oracle = the same per true terrain class "
+                  "(simulated stores): what knowing the terrain class exactly adds to the speed. Strata by driven "
+                  "speed; (n) = samples.", "",
                   md_table(["features", *[f"{b} m/s" for b in bins], "all (cells)"],
                       [[r, *_cells(e, bins), f"{fmt_value(e['all']['mae'])} ({e['all']['cells']})"] for r, e in result.sparse.items()])]
+    parts += _verdict(result)
     ts = info["train_summary"]
     if ts.get("held_out_mae_mlp") is not None:
         parts += ["", f"Training split (held-out cells of the training runs): MLP MAE {fmt_value(ts['held_out_mae_mlp'])}, "
                       f"constant mean {fmt_value(ts['held_out_mae_constant_mean'])} over {ts['cells_held_out']} cells."]
     return "\n".join(parts) + "\n"
+
+
+def verdict_lines(result: CostmapResult) -> list[str]:
+    """Plain sentences: does the MLP on each row's features beat the map-free predictors on the
+    held-out sparse labels (a 95 % interval of the MAE difference below 0)?"""
+    lines = []
+    for row, refs in result.sparse_vs_baselines.items():
+        for ref, d in refs.items():
+            if ref == ORACLE_ROW:
+                continue
+            word = "beats" if d["lower"] else "does NOT beat"
+            lines.append(f"{row} {word} {ref}: MAE difference {d['value']:+.4f} "
+                         f"[{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}] over {d['n_samples']} held-out samples")
+    return lines
+
+
+def _verdict(result: CostmapResult) -> list[str]:
+    if not result.sparse_vs_baselines:
+        return []
+    label = result.sparse_vs_baselines.get(LABEL_ROW, {})
+    flag = []
+    if SPEED_ROW in label and not label[SPEED_ROW]["lower"]:
+        flag = ["", "**The cost MLP does not beat the speed-only predictor on held-out sparse labels, even on the label "
+                    "map's features: the rows of Table II may differ by what their maps say about speed, not about "
+                    "the ground.**"]
+    rows = [[row, ref, f"{d['value']:+.4f}", f"[{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]", str(d["n_samples"]),
+             "yes" if d["lower"] else "NO"] for row, refs in result.sparse_vs_baselines.items() for ref, d in refs.items()]
+    return ["", "## Do the map features carry cost information?", "",
+            "MAE of the MLP on each row's features minus that of a map-free predictor, on the held-out sparse labels; "
+            "95 % paired bootstrap over samples. Lower (interval below 0) means the features add something the "
+            "predictor lacks.", "",
+            md_table(["features", "vs", "MAE difference", "95 % interval", "samples", "lower"], rows), *flag]
 
 
 def print_tables(result: CostmapResult, console=None) -> None:
@@ -313,3 +407,5 @@ def print_tables(result: CostmapResult, console=None) -> None:
             extra = [fmt_value(v) for v in PAPER_TABLE2.get(r, (None,) * 3)] if paper else []
             t.add_row(r, *_cells(e, bins), *extra)
         console.print(t)
+    for line in verdict_lines(result):
+        console.print(line)

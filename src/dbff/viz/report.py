@@ -227,16 +227,32 @@ def _fmt(v) -> str:
 
 
 def _ari_verdict(data: dict) -> str:
-    """One sentence per row on the issue's bar: stage-1 clusters of the trained encoder agree with
-    the true classes better than raw channels and a random encoder. Scores are on each row's
-    observed cells (``dbff.downstream.clustering``), averaged over k-means seeds and random encoders."""
+    """One sentence per row: do stage-1 clusters of the trained encoder agree with the true classes
+    better than raw channels and a random encoder? On one common cell set with a 95 % interval over
+    samples where ``clusters.json`` has it (else on each row's observed cells, means only)."""
+    vs = data.get("ari_common_vs") or {}
+    if vs:
+        lines = ["Stage-1 clusters against the true terrain classes: the trained encoder's ARI minus each baseline's, "
+                 "per sample on the cells both input and label observed, mean and 95 % interval over "
+                 f"{len(data.get('samples') or [])} samples:", ""]
+        for row in ("input", "label", "reconstruction"):
+            refs = vs.get(row, {})
+            if not refs:
+                continue
+            parts = [f"{name} {d['value']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}]" for name, d in refs.items()]
+            better = all(d["ci"][0] > 0 for d in refs.values())
+            worse = [name for name, d in refs.items() if d["ci"][1] < 0]
+            verdict = ("agrees better than all of them" if better else
+                       f"agrees **worse** than {', '.join(worse)}" if worse else "is **not** shown to agree better than all")
+            lines.append(f"- {row} row: trained − " + "; − ".join(parts) + f": the trained encoder {verdict}.")
+        return "\n".join(lines)
     ari = data.get("ari_stage1") or {}
     if not {"trained", "raw-channels", "random-init"} <= set(ari):
         return ""
     n_km = len(((data.get("ari_kmeans_seeds") or {}).get("observed") or {}).get("trained") or [None])
     n_rnd = len((data.get("ari_random_seeds") or {}).get("observed") or [None])
     lines = [f"Stage-1 clusters against the true terrain classes (ARI on each row's observed cells; mean of "
-             f"{n_km} k-means seed(s), random encoder: mean of {n_rnd}):", ""]
+             f"{n_km} k-means seed(s), random encoder: mean of {n_rnd}; one number each, no spread):", ""]
     for row in ("input", "label", "reconstruction"):
         if not all(row in ari[m] for m in ("trained", "raw-channels", "random-init")):
             continue
