@@ -11,6 +11,7 @@ under the vehicle centre at static ride height), rotations applied as intrinsic 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 # VLP-32C beam elevations (deg), from Velodyne's VLP-32C user manual (non-uniform: dense near the
 # horizon, sparse towards -25 and +15).
@@ -81,7 +82,22 @@ class VehicleConfig:
     stop_at_m: float = -1.0
     """Distance (m) along the drive of a full stop; negative: no stop."""
     stop_s: float = 2.0
-    """Duration of that stop (s)."""
+    """Duration of each stop (s)."""
+    stop_every_m: float = -1.0
+    """Mean distance (m) between random stops (Poisson, besides ``stop_at_m``); negative: none."""
+    route: Literal["trail", "roam"] = "trail"
+    """``trail``: along the centreline; ``roam``: off the trail now and then (through vegetation,
+    over rocks), at speeds the ground allows (:mod:`dbff.sources.sim.route`)."""
+    roam_every_m: float = 50.0
+    """``roam``: mean distance (m) on the trail between excursions."""
+    roam_length_m: tuple[float, float] = (24.0, 50.0)
+    """``roam``: range of an excursion's length along the trail (m)."""
+    roam_offset_m: tuple[float, float] = (2.5, 7.0)
+    """``roam``: range of an excursion's peak lateral offset from the centreline (m)."""
+    class_speed_mps: dict[str, float] = field(default_factory=lambda: {
+        "low_grass": 7.0, "medium_vegetation": 4.0, "bushes": 2.5, "rocks": 2.0, "mud": 4.0, "puddles": 4.5})
+    """Speed caps (m/s) by the terrain class under any tyre (what a driver slows to); classes
+    left out are capped only by ``v_max_mps``."""
     wheelbase_m: float = 2.0
     """Front-to-rear axle distance (m)."""
     track_m: float = 1.3
@@ -113,6 +129,17 @@ class VehicleConfig:
     """IMU gyro white noise per sample (rad/s)."""
     shock_noise_m: float = 0.0005
     """Shock potentiometer noise (m)."""
+
+    def __post_init__(self) -> None:
+        from dbff.sources.sim.world import CLASS_NAMES  # (world imports this module)
+
+        unknown = sorted(set(self.class_speed_mps) - set(CLASS_NAMES))
+        if unknown:
+            raise ValueError(f"vehicle.class_speed_mps: unknown class {unknown[0]!r}; known: {', '.join(CLASS_NAMES)}")
+        for name in ("roam_length_m", "roam_offset_m"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"vehicle.{name}: expected 0 < low <= high, got {[lo, hi]}")
 
 
 @dataclass

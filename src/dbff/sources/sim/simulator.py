@@ -18,6 +18,7 @@ from dbff.geometry import make_T
 from dbff.sources.sim.config import SimConfig
 from dbff.sources.sim.lidar import lidar_levels, render_rosette, render_sweep, rosette_angles
 from dbff.sources.sim.render import TerrainTensors, sample_terrain
+from dbff.sources.sim.route import plan_route
 from dbff.sources.sim.stereo import render_stereo
 from dbff.sources.sim.vehicle import Drive, drift_poses, pose_array, simulate_drive
 from dbff.sources.sim.world import CLASS_NAMES, Terrain, TrailPath, build_terrain, make_trail
@@ -61,8 +62,10 @@ class World:
         t0 = time.perf_counter()
         self.terrain: Terrain = build_terrain(cfg.world, self.trail, -cfg.world.behind_m, s_end, cfg.seed)
         log.info("terrain built in %.1f s", time.perf_counter() - t0)
-        self.drive: Drive = simulate_drive(cfg.vehicle, self.trail, self.terrain, cfg.length_m,
-                                           np.random.default_rng([cfg.seed, 4]))
+        self.route = plan_route(cfg.vehicle, self.trail, cfg.length_m, cfg.world.half_width_m,
+                                np.random.default_rng([cfg.seed, 6]))
+        self.drive: Drive = simulate_drive(cfg.vehicle, self.route.path, self.terrain, cfg.length_m,
+                                           np.random.default_rng([cfg.seed, 4]), stops_m=self.route.stops_m)
         n = int(np.floor(self.drive.t[-1] * cfg.poses_hz + 1e-9)) + 1
         self.pose_times = np.arange(n) / cfg.poses_hz
         self.true_poses = pose_array(self.drive, self.pose_times)

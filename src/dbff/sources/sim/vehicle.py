@@ -58,21 +58,27 @@ class Drive:
         return np.clip(np.rint((np.asarray(times) - self.t[0]) / dt).astype(np.int64), 0, len(self.t) - 1)
 
 
-def speed_profile(cfg: VehicleConfig, trail: TrailPath, length_m: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Speed (m/s) and distance (m) at each sim step: rest, accelerate, slow for curves, optional stop."""
+def speed_profile(cfg: VehicleConfig, trail: TrailPath, length_m: float, dt: float, stops_m: list[float] | None = None,
+                  caps=None) -> tuple[np.ndarray, np.ndarray]:
+    """Speed (m/s) and distance (m) at each sim step: rest, accelerate, slow for curves and for
+    ``caps(s_grid)`` (the ground, :func:`~dbff.sources.sim.route.ground_speed_caps`), stop at
+    ``stops_m`` (default: ``stop_at_m``)."""
     ds = 0.05
     s_grid = np.arange(0.0, length_m + 5.0, ds)
     kappa = np.abs(trail.curvature(trail.x_of_s(s_grid)))
     v_lim = np.minimum(cfg.v_max_mps, np.sqrt(cfg.a_lat_max_mps2 / np.maximum(kappa, 1e-6)))
-    stop = cfg.stop_at_m if 0 <= cfg.stop_at_m < length_m else None
-    if stop is not None:
+    if caps is not None:
+        v_lim = np.minimum(v_lim, caps(s_grid))
+    if stops_m is None:
+        stops_m = [cfg.stop_at_m] if 0 <= cfg.stop_at_m < length_m else []
+    for stop in stops_m:
         v_lim[np.abs(s_grid - stop) < ds] = 0.0
     # Backward pass: braking-feasible limit.
     for i in range(len(s_grid) - 2, -1, -1):
         v_lim[i] = min(v_lim[i], np.sqrt(v_lim[i + 1] ** 2 + 2 * cfg.a_brake_mps2 * ds))
     v_list, s_list = [], []
     s, v, t = 0.0, 0.0, 0.0
-    stopped = False
+    pending = sorted(stops_m)
     hold = cfg.rest_s
     creep = 0.3  # m/s: the planned profile reaches 0 only at the stop point itself
     while s < length_m:
@@ -82,8 +88,9 @@ def speed_profile(cfg: VehicleConfig, trail: TrailPath, length_m: float, dt: flo
         else:
             target = float(np.interp(s, s_grid, v_lim))
             v = min(v + cfg.a_accel_mps2 * dt, max(target, creep))
-            if stop is not None and not stopped and s >= stop:
-                stopped, hold, v = True, cfg.stop_s, 0.0
+            if pending and s >= pending[0]:
+                pending.pop(0)
+                hold, v = cfg.stop_s, 0.0
         s += v * dt
         t += dt
         v_list.append(v)
@@ -113,10 +120,15 @@ def _quarter_car(cfg: VehicleConfig, dt: float) -> tuple[np.ndarray, np.ndarray,
 
 
 def simulate_drive(cfg: VehicleConfig, trail: TrailPath, terrain: Terrain, length_m: float,
-                   rng: np.random.Generator) -> Drive:
-    """Drive ``length_m`` along the trail over ``terrain``; returns true motion and proprioception."""
+                   rng: np.random.Generator, stops_m: list[float] | None = None) -> Drive:
+    """Drive ``length_m`` along ``trail`` (the trail, or a :class:`~dbff.sources.sim.route.RoutePath`)
+    over ``terrain``, the tyres on its ground; returns true motion and proprioception. With
+    ``route: roam`` the speed also respects the ground under the tyres."""
+    from dbff.sources.sim.route import ground_speed_caps
+
     dt = 1.0 / cfg.sim_hz
-    v, s = speed_profile(cfg, trail, length_m, dt)
+    caps = (lambda sg: ground_speed_caps(cfg, terrain, trail, sg)) if cfg.route == "roam" else None
+    v, s = speed_profile(cfg, trail, length_m, dt, stops_m, caps)
     K = v.shape[0]
     t = np.arange(K) * dt
     x = trail.x_of_s(s)
@@ -127,15 +139,7 @@ def simulate_drive(cfg: VehicleConfig, trail: TrailPath, terrain: Terrain, lengt
     L, W = cfg.wheelbase_m, cfg.track_m
     corners = np.array([[L / 2, W / 2], [L / 2, -W / 2], [-L / 2, W / 2], [-L / 2, -W / 2]])
     c, sn = np.cos(yaw), np.sin(yaw)
-    patch = np.linspace(-cfg.tyre_patch_m / 2, cfg.tyre_patch_m / 2, 5)
-    road = np.zeros((K, 4))
-    for ci, (cx, cy) in enumerate(corners):
-        acc = 0.0
-        for p in patch:
-            wx = x + c * (cx + p) - sn * cy
-            wy = y + sn * (cx + p) + c * cy
-            acc = acc + terrain.height_at(wx, wy)
-        road[:, ci] = acc / len(patch)
+    road = _road(cfg, terrain, corners, x, y, c, sn)
     A, B, Ad, Bd = _quarter_car(cfg, dt)
     state = np.zeros((K, 4, 4))  # time, corner, [ys vs yu vu]
     xk = np.tile(road[0][:, None], (1, 4)) * np.array([1.0, 0.0, 1.0, 0.0])
@@ -172,6 +176,21 @@ def simulate_drive(cfg: VehicleConfig, trail: TrailPath, terrain: Terrain, lengt
     wheel_speed = _decimate(t, wheel, cfg.sim_hz, cfg.wheel_hz)
     wheel_speed[:, 1:] = np.maximum(wheel_speed[:, 1:] + rng.normal(0, 0.02, wheel_speed[:, 1:].shape) * (wheel_speed[:, 1:] > 0.05), 0.0)
     return Drive(t, xyz, rot, v, s, imu, shock, wheel_speed)
+
+
+def _road(cfg: VehicleConfig, terrain: Terrain, corners: np.ndarray, x: np.ndarray, y: np.ndarray, c: np.ndarray,
+          sn: np.ndarray) -> np.ndarray:
+    """``(K, 4)`` ground height under each tyre, averaged over its contact patch."""
+    patch = np.linspace(-cfg.tyre_patch_m / 2, cfg.tyre_patch_m / 2, 5)
+    road = np.zeros((x.shape[0], 4))
+    for ci, (cx, cy) in enumerate(corners):
+        acc = 0.0
+        for p in patch:
+            wx = x + c * (cx + p) - sn * cy
+            wy = y + sn * (cx + p) + c * cy
+            acc = acc + terrain.ground_at(wx, wy)
+        road[:, ci] = acc / len(patch)
+    return road
 
 
 def _decimate(t: np.ndarray, x: np.ndarray, fs_in: int, fs_out: int) -> np.ndarray:

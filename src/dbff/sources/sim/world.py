@@ -83,6 +83,9 @@ class Terrain:
     """World y (m) of the raster's first row edge."""
     res_m: float
     class_names: tuple[str, ...] = CLASS_NAMES
+    ground_m: np.ndarray | None = None
+    """``float32`` height (m) of what a tyre rolls on: the ground under grass, vegetation and
+    bushes (their canopy gives way), the top of rocks; None: the top surface everywhere."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -97,7 +100,14 @@ class Terrain:
         return np.where(inside, i, 0).astype(np.int64), np.where(inside, j, 0).astype(np.int64), inside
 
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear height (m) at world points; edge-clamped outside the raster."""
+        """Bilinear top-surface height (m) at world points; edge-clamped outside the raster."""
+        return self._bilinear(self.height_m, x, y)
+
+    def ground_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear height (m) of what a tyre rolls on (:attr:`ground_m`) at world points."""
+        return self._bilinear(self.height_m if self.ground_m is None else self.ground_m, x, y)
+
+    def _bilinear(self, h: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         fx = (np.asarray(x, dtype=np.float64) - self.x0) / self.res_m - 0.5
         fy = (np.asarray(y, dtype=np.float64) - self.y0) / self.res_m - 0.5
         ny, nx = self.shape
@@ -105,7 +115,6 @@ class Terrain:
         i0 = np.clip(np.floor(fy).astype(np.int64), 0, ny - 2)
         wx = np.clip(fx - j0, 0.0, 1.0)
         wy = np.clip(fy - i0, 0.0, 1.0)
-        h = self.height_m
         top = h[i0, j0] * (1 - wx) + h[i0, j0 + 1] * wx
         bot = h[i0 + 1, j0] * (1 - wx) + h[i0 + 1, j0 + 1] * wx
         return top * (1 - wy) + bot * wy
@@ -250,6 +259,7 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
     rough = 0.0 if cfg.flat else cfg.roughness
     fields = _TerrainFields.draw(np.random.default_rng([seed, 1]), (ny, nx))
     height = np.empty((ny, nx), np.float32)
+    ground = np.empty((ny, nx), np.float32)
     rgb = np.empty((ny, nx, 3), np.uint8)
     cls = np.empty((ny, nx), np.uint8)
     lattice = _ClassLattice.build(cfg, trail, fields, x0, y0, res, ny, nx)
@@ -257,8 +267,9 @@ def build_terrain(cfg: WorldConfig, trail: TrailPath, s_start: float, s_end: flo
     for r0 in range(0, ny, tile_rows):
         tile = _Tile(cfg, trail, fields, lattice, x0, y0, res, nx, r0, min(r0 + tile_rows, ny), seed)
         height[tile.r0:tile.r1], cls[tile.r0:tile.r1] = tile.height(und_c, rough), tile.c
+        ground[tile.r0:tile.r1] = height[tile.r0:tile.r1] - np.maximum(tile.canopy, 0.0)  # never above the top
         rgb[tile.r0:tile.r1] = tile.colour()
-    terrain = Terrain(height, rgb, cls, float(x0), float(y0), res)
+    terrain = Terrain(height, rgb, cls, float(x0), float(y0), res, ground_m=ground)
     _place_objects(terrain, cfg, trail, np.random.default_rng([seed, 3]), rough)
     return terrain
 
@@ -358,7 +369,8 @@ class _Tile:
         veg = f.veg.rows(r0, r1, nx)
         # Per-class relief and canopy as look-up tables of coefficients (one gather per term).
         h = g + rough * (_REL_MID[c] * mid + _REL_MID2[c] * mid2 + _REL_WHITE[c] * white + _REL_BUMP[c] * bump)
-        h += _CANOPY[c] + _CAN_VEG[c] * veg + _CAN_MID[c] * mid + _CAN_MID2[c] * mid2 + _CAN_WHITE[c] * white
+        self.canopy = _CANOPY[c] + _CAN_VEG[c] * veg + _CAN_MID[c] * mid + _CAN_MID2[c] * mid2 + _CAN_WHITE[c] * white
+        h += self.canopy
         trail_m = c == TRAIL
         if cfg.two_track and rough > 0:
             # Two-track ruts where the wheels run (|d| = track / 2 = 0.65 m).
@@ -467,6 +479,8 @@ def _stamp(t: Terrain, rng: np.random.Generator, x: float, y: float, cls_id: int
     if n == 0 or not sel.any():
         return
     ground[sel] = surf[sel]
+    if cls_id == ROCKS and t.ground_m is not None:  # a tyre climbs a rock; a bush gives way
+        t.ground_m[i0:i1, j0:j1][sel] = surf[sel]
     t.cls[i0:i1, j0:j1][sel] = cls_id
     mix = rng.uniform(0, 1)
     # Rocks darken towards their base and brighten on top; bushes are speckled leaves.
