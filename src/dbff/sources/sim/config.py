@@ -13,6 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+CLASS_NAMES: tuple[str, ...] = (
+    "trail", "gravel", "low_grass", "medium_vegetation", "bushes", "rocks", "puddles", "mud",
+)
+"""The terrain classes of the built-in world, by id (the truth layer's ``cls``)."""
+
 # VLP-32C beam elevations (deg), from Velodyne's VLP-32C user manual (non-uniform: dense near the
 # horizon, sparse towards -25 and +15).
 VLP32C_ELEVATIONS_DEG: tuple[float, ...] = (
@@ -131,8 +136,6 @@ class VehicleConfig:
     """Shock potentiometer noise (m)."""
 
     def __post_init__(self) -> None:
-        from dbff.sources.sim.world import CLASS_NAMES  # (world imports this module)
-
         unknown = sorted(set(self.class_speed_mps) - set(CLASS_NAMES))
         if unknown:
             raise ValueError(f"vehicle.class_speed_mps: unknown class {unknown[0]!r}; known: {', '.join(CLASS_NAMES)}")

@@ -19,13 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from dbff.sources.sim.config import WorldConfig
+from dbff.sources.sim.config import CLASS_NAMES, WorldConfig
 
 log = logging.getLogger(__name__)
 
-CLASS_NAMES: tuple[str, ...] = (
-    "trail", "gravel", "low_grass", "medium_vegetation", "bushes", "rocks", "puddles", "mud",
-)
 TRAIL, GRAVEL, LOW_GRASS, MEDIUM_VEG, BUSHES, ROCKS, PUDDLES, MUD = range(8)
 
 # Per-class colour palettes (two end colours mixed by a coarse noise) and texture amplitudes.
