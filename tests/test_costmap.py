@@ -299,3 +299,25 @@ def test_map_free_baselines_against_hand_computed_bins():
     assert got[0] == pytest.approx(0.8) and got[1] == pytest.approx(b.speed_only(np.array([1.0]))[0])
     again = Baselines.from_dict(json.loads(json.dumps(b.to_dict())))
     assert again.class_oracle(v, cls) == pytest.approx(b.class_oracle(v, cls))
+
+
+def test_each_model_through_its_own_encoder(trained, labelled, tmp_path):
+    """The own-encoder Table II: each pair scored alone, its rows gathered; the sparse labels are
+    the same for every model, so those columns compare models on one ground truth."""
+    from dbff.downstream.table2 import evaluate_own_encoders
+
+    bayes_costmap, bayes = trained
+    unet = create_model("unet", base_channels=4)
+    unet_costmap = train_costmap(unet, [labelled], tmp_path / "unet_mlp", TINY_CFG, progress=False)
+    out = tmp_path / "own"
+    results = evaluate_own_encoders([(bayes_costmap, bayes), (unet_costmap, unet)], [labelled], out, max_samples=3,
+                                    progress=False)
+    assert list(results) == ["Bayes-UNet/e2", "UNet"]
+    data = json.loads((out / "table2_own.json").read_text())
+    for name, res in results.items():
+        assert res.info["encoder_model"] == {"Bayes-UNet/e2": "bayes-unet-e2", "UNet": "unet"}[name]
+        assert data[name]["model_row"] == json.loads(json.dumps(res.table2[name]))  # its own row, through its encoder
+        assert (out / name.replace("/", "_") / "table2.md").is_file()
+        assert data[name]["sparse_mae"]["speed only"] == pytest.approx(res.sparse["speed only"]["all"]["mae"])
+    md = (out / "table2_own.md").read_text()
+    assert "each model through its own encoder" in md and "Raw (input), through UNet's encoder" in md

@@ -26,7 +26,7 @@ cluster: {k: 4, max_samples: 1, fit_cells: 2000, n_init: 1}
 """
 
 STAGES = ["simulate", "generate", "train unet", "train unet-e2", "train bayes-unet-e2", "evaluate", "predict", "show",
-          "cost labels", "costmap", "cluster", "report"]
+          "cost labels", "costmap", "costmap, own encoders", "cluster", "report"]
 
 
 def dbff_in(cwd, *args, timeout: float = 900) -> subprocess.CompletedProcess:
@@ -66,8 +66,14 @@ def test_demo_writes_every_stage_and_the_report(demo_run):
     table2 = (out / "costmap" / "table2.md").read_text()
     for row in ("Raw (input)", "UNet", "UNet/e2", "Bayes-UNet/e2"):
         assert f"| {row} |" in table2, row
+    # Each model through its own encoder too: one cost MLP per model, gathered in one table.
+    own = json.loads((out / "costmap" / "own" / "table2_own.json").read_text())
+    assert list(own) == ["UNet", "UNet/e2", "Bayes-UNet/e2"]
+    for shown, model in zip(own, ("unet", "unet-e2", "bayes-unet-e2")):
+        assert own[shown]["encoder"].endswith(f"train/{model}/last.ckpt") and own[shown]["model_row"], shown
     page = (out / "report" / "index.html").read_text()
     assert "was not run" not in page  # every part of the pipeline is in the report
+    assert "each model through its own encoder" in page
     # The precision the hardware chose, named in the log, the run's config and the report.
     from dbff.hardware import resolve_precision
 

@@ -580,14 +580,28 @@ def costmap_evaluate(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for table2.md, table2.json, config.yaml.")] = Path("costmap_eval"),
     max_samples: Annotated[int | None, typer.Option(help="At most N samples per store, evenly spread.")] = None,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
+    own: Annotated[list[str] | None, typer.Option(
+        "--own", help="COSTMAP=CHECKPOINT: also score this model through a cost MLP trained on its own encoder "
+                      "(repeatable; gathered in OUT/own/table2_own.md).")] = None,
 ) -> None:
     """Table II: costmap MAE by speed (0-4, 4-8, > 8 m/s) for Raw and each model, plus its checks."""
+    from dbff.errors import InputError
+
     device = _device(device)
-    from dbff.downstream.table2 import evaluate_costmap, print_tables
+    pairs = []
+    for item in own or []:
+        cm, sep, ck = item.partition("=")
+        if not sep or not cm or not ck:
+            raise InputError(f"--own {item!r}: expected COSTMAP=CHECKPOINT")
+        pairs.append((Path(cm), Path(ck)))
+    from dbff.downstream.table2 import evaluate_costmap, evaluate_own_encoders, print_tables
 
     result = evaluate_costmap(costmap, model or [], data, out, max_samples=max_samples, device=device)
     print_tables(result)
     log.info("wrote %s", out / "table2.md")
+    if pairs:
+        evaluate_own_encoders(pairs, data, out / "own", max_samples=max_samples, device=device)
+        log.info("wrote %s", out / "own" / "table2_own.md")
 
 
 def main() -> None:

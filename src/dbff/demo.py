@@ -258,10 +258,33 @@ def _downstream(cfg: DbffConfig, stages: Stages, out: Path, stores: dict[str, Pa
                              max_samples=demo.costmap_eval_samples, precision=cfg.costmap.precision,
                              progress=progress)
         st.skipped = not (train_mlp or table)
+    if demo.own_encoders:
+        _own_encoders(cfg, stages, out, stores, ckpts, mlp, progress)
     with stages("cluster") as st:
         st.skipped = _fresh([out / "cluster" / "clusters.json"], [encoder])
         if not st.skipped:
             cluster_store(encoder, stores["test"], out / "cluster", cfg=cfg.cluster, progress=progress)
+
+
+def _own_encoders(cfg: DbffConfig, stages: Stages, out: Path, stores: dict[str, Path], ckpts: dict[str, Path],
+                  encoder_mlp: Path, progress: bool) -> None:
+    """A cost MLP on each other model's frozen encoder, then Table II with every model through its own."""
+    from dbff.downstream.costmap import COSTMAP_FILE, train_costmap
+    from dbff.downstream.table2 import evaluate_own_encoders
+
+    with stages("costmap, own encoders") as st:
+        pairs, trained = [], False
+        for name, ck in ckpts.items():
+            mlp = encoder_mlp if name == cfg.demo.encoder else out / "costmap" / f"mlp_{name}" / COSTMAP_FILE
+            if not _fresh([mlp], [ck]):
+                train_costmap(ck, [stores["train"]], mlp.parent, cfg.costmap, progress=progress)
+                trained = True
+            pairs.append((mlp, ck))
+        table = out / "costmap" / "own" / "table2_own.json"
+        st.skipped = not trained and _fresh([table], [p for p, _ in pairs] + list(ckpts.values()))
+        if not st.skipped:
+            evaluate_own_encoders(pairs, [stores["test"]], table.parent, max_samples=cfg.demo.costmap_eval_samples,
+                                  precision=cfg.costmap.precision, progress=progress)
 
 
 def write_timings(stages: Stages, out: Path) -> None:

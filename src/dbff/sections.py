@@ -484,6 +484,9 @@ class DemoConfig:
     """The trained model whose frozen encoder the costmap and the clustering use (the paper's)."""
     costmap_eval_samples: int | None = 4
     """Held-out samples in Table II (evenly spread); null: all."""
+    own_encoders: bool = True
+    """Also train a cost MLP on every other model's own encoder and score Table II that way
+    (``costmap/own/table2_own.md``), beside the common-encoder table."""
 
     def __post_init__(self) -> None:
         if self.train_seed == self.test_seed:

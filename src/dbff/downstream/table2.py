@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -409,3 +411,66 @@ def print_tables(result: CostmapResult, console=None) -> None:
         console.print(t)
     for line in verdict_lines(result):
         console.print(line)
+
+
+def evaluate_own_encoders(pairs: Sequence[tuple[str | Path, str | Path | nn.Module]], stores: Sequence[str | Path],
+                          out: str | Path, max_samples: int | None = None, device: str = "cpu", precision: str = "auto",
+                          progress: bool = True) -> dict[str, CostmapResult]:
+    """Table II with every model through its own encoder: each ``(costmap, checkpoint)`` pair is a
+    cost MLP trained on that model's frozen encoder and the model itself. Each pair is scored alone
+    (``out/<model>/table2.*``: the model's row and Raw, both through its encoder, against its own
+    dense labels), and the rows are gathered into ``out/table2_own.md`` and ``.json``. The dense
+    labels differ between models here (each MLP on its own encoder's label features); the sparse
+    IMU labels do not, so the last columns compare the models on the same ground truth."""
+    out = Path(out)
+    results: dict[str, CostmapResult] = {}
+    for costmap, ckpt in pairs:
+        res = evaluate_costmap(costmap, [ckpt], stores, out / "_pending", max_samples, device, precision, progress)
+        name = next(iter(res.info["models"]))
+        folder = out / name.replace("/", "_").replace(" ", "_")
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(out / "_pending", folder)
+        results[name] = res
+    data = own_encoder_rows(results)
+    atomic_write_text(out / "table2_own.json", json.dumps(json_safe(data), indent=1))
+    atomic_write_text(out / "table2_own.md", render_own_markdown(data))
+    return results
+
+
+def own_encoder_rows(results: dict[str, CostmapResult]) -> dict[str, dict[str, Any]]:
+    """Per model: its Table II row and the Raw row through its own encoder (by speed), and the
+    sparse-label MAE of the MLP on its label, Raw and model features next to the speed-only predictor."""
+    out = {}
+    for name, res in results.items():
+        sparse = res.sparse
+        out[name] = {
+            "encoder": res.info["encoder"], "model_row": res.table2.get(name), "raw_row": res.table2.get(RAW_ROW),
+            "sparse_mae": {r: sparse[r]["all"]["mae"] for r in (LABEL_ROW, RAW_ROW, name, SPEED_ROW) if r in sparse},
+            "vs_speed_only": res.sparse_vs_baselines.get(name, {}).get(SPEED_ROW),
+        }
+    return out
+
+
+def render_own_markdown(data: dict[str, dict[str, Any]]) -> str:
+    bins = speed_bin_names()
+    rows = []
+    for name, d in data.items():
+        for label, entry in ((name, d["model_row"]), (f"Raw (input), through {name}'s encoder", d["raw_row"])):
+            if entry:
+                rows.append([label, *_cells(entry, bins)])
+    sparse_rows = [[name, *[fmt_value(d["sparse_mae"].get(r)) for r in (LABEL_ROW, RAW_ROW, name, SPEED_ROW)],
+                    (f"{d['vs_speed_only']['value']:+.4f} [{d['vs_speed_only']['ci'][0]:+.4f}, "
+                     f"{d['vs_speed_only']['ci'][1]:+.4f}]") if d["vs_speed_only"] else "–"] for name, d in data.items()]
+    return "\n".join([
+        "# Table II, each model through its own encoder", "",
+        "Each model's cost MLP is trained on its own frozen stage-1 features and scored against its own dense "
+        "labels (the same MLP on the label map), so the rows of different models use different labels; "
+        "(n) = samples per stratum of the sample's speed (m/s).", "",
+        md_table(["features", *[f"{b} m/s" for b in bins]], rows), "",
+        "On the held-out sparse IMU labels (the same for every model): MAE of each model's MLP on the label "
+        "map's, the input's and the model's own features, the speed-only predictor, and the model row minus "
+        "the speed-only predictor with a 95 % paired interval over samples.", "",
+        md_table(["model", "label features", "raw features", "model features", "speed only", "model - speed only"],
+                 sparse_rows),
+    ]) + "\n"

@@ -158,7 +158,7 @@ class _Gather:
     def table2(self) -> Section:
         s = Section("Table II: downstream costmap", anchor="table2")
         base = self.run / "costmap"
-        found = sorted({*base.glob("table2.md"), *base.glob("*/table2.md")}) if base.is_dir() else []
+        found = sorted({*base.glob("table2.md"), *base.glob("*/table2.md"), *base.glob("*/table2_own.md")}) if base.is_dir() else []
         s.blocks += [self.md_file(p) for p in found] or [
             self.missing("The costmap stage", "costmap/table2.md", "`dbff costmap train` then `dbff costmap evaluate --out costmap`")]
         return s
