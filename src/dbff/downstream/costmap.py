@@ -160,6 +160,10 @@ def _cell_splits(t_abs: np.ndarray, run_key: np.ndarray, run_names: list[str], c
     training cells' fit and selection parts (:func:`_select_split`); without a selection slice
     when it would leave almost nothing to fit."""
     train, held = _split(t_abs, run_key, run_names, cfg, margin_s=margin_s)
+    if not train.any():
+        raise InputError(f"costmap: no training cells left after holding out {cfg.val_fraction:.0%} of each run's drive "
+                         f"time and {margin_s:g} s around it; label longer drives, lower costmap.val_fraction or set "
+                         "costmap.val_runs")
     fit, select = _select_split(t_abs, run_key, train, cfg.select_fraction, margin_s=margin_s)
     if select.any() and fit.sum() < cfg.batch_cells // 4:
         # A short single drive: the slice and its margins would leave almost nothing to fit.

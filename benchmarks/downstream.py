@@ -1,0 +1,271 @@
+"""Downstream benchmark: do the map features carry cost information, on worlds the vehicle really
+drives through? Table II's protocol with map-free baselines, costs by class, and clustering.
+
+The worlds are the built-in world with ``vehicle.route: roam`` (the route leaves the trail now and
+then, through grass, vegetation and bushes and over rocks, slowing to what the ground allows, with
+random stops every ``stop_every_m``), so every speed bin and every class is driven over.
+
+Stages (each resumable; outputs under ``--work``, default ``bench_out/downstream_<scale>``):
+
+1. ``data``: simulate every world and build its store (the quality benchmark's world builder),
+   then label every store with cost statistics fitted on all training runs;
+2. ``encoder``: the frozen encoder whose stage-1 features the cost MLP reads: ``--encoder CKPT``
+   (e.g. a Bayes-UNet/e2 of the quality benchmark at the same scale), or trained here briefly;
+3. ``costmap``: the cost MLP on the training stores, then Table II on the held-out stores with the
+   map-free predictors and paired intervals (:mod:`dbff.downstream.table2`);
+4. ``cluster``: stage-wise clustering of each held-out store, with raw-channel and random-encoder
+   baselines on one common cell set;
+5. ``verdicts``: the bars of the issue, one JSON line each (``bar, holds, value, ci, n_samples,
+   n_worlds, cpu, precision, command, commit``), into ``<work>/downstream.jsonl`` and ``--results``.
+
+    python benchmarks/downstream.py --encoder WORK_Q/train/bayes-unete2-s0/last.ckpt
+    python benchmarks/downstream.py --smoke                       # tiny pipeline check
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit, machine_fields, parser  # noqa: E402
+from quality import SCALES as QUALITY_SCALES  # noqa: E402
+from quality import _make_world  # noqa: E402
+
+BENCH = "downstream"
+ROAM = ("sim.vehicle.route=roam", "sim.vehicle.stop_every_m=80")
+log = logging.getLogger("downstream")
+
+
+@dataclass(frozen=True)
+class Scale:
+    preset: str | None
+    train_worlds: tuple[int, ...] = (31, 32, 33, 34)
+    test_worlds: tuple[int, ...] = (931, 932, 933)
+    """Held-out worlds: seeds used nowhere else in dbff."""
+    train_length_m: float = 150.0
+    test_length_m: float = 120.0
+    overrides: tuple[str, ...] = ()
+    max_eval_samples: int | None = 16
+    min_class_cells: int = 500
+    min_bin_samples: int = 2
+
+
+SCALES = {
+    "science": Scale("science", overrides=ROAM),
+    "smoke": Scale(None, train_worlds=(31,), test_worlds=(931,), train_length_m=45.0, test_length_m=45.0,
+                   max_eval_samples=3,
+                   overrides=(*ROAM, *QUALITY_SCALES["smoke"].overrides, *QUALITY_SCALES["smoke"].sim_overrides,
+                              "costmap.steps=20", "costmap.val_fraction=0", "costmap.batch_cells=256",
+                              "costmap.cells_per_sample=512", "cluster.k=4", "cluster.max_samples=2",
+                              "cluster.fit_cells=2000", "cluster.n_init=1", "cluster.random_seeds=2",
+                              "cluster.kmeans_seeds=2")),
+}
+
+
+def settings(scale: Scale):
+    from dbff.settings import load_settings
+
+    return load_settings(scale.preset, list(scale.overrides))
+
+
+def stage_data(scale: Scale, work: Path, workers: int) -> tuple[list[Path], list[Path]]:
+    """Every world's run and store, then cost labels with statistics fitted on all training runs."""
+    jobs, stores = [], {}
+    for seed, length in [*((s, scale.train_length_m) for s in scale.train_worlds),
+                         *((s, scale.test_length_m) for s in scale.test_worlds)]:
+        run, store = work / "runs" / f"sim{seed}", work / "data" / f"sim{seed}.zarr"
+        stores[seed] = store
+        if not (store / "zarr.json").is_file():
+            jobs.append((scale.preset or "", seed, length, str(run), str(store), list(scale.overrides)))
+    if jobs:
+        with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
+            for info in ex.map(_make_world, jobs):
+                log.info("world %s", info)
+    train = [stores[s] for s in scale.train_worlds]
+    test = [stores[s] for s in scale.test_worlds]
+    _label(scale, work, train, test)
+    return train, test
+
+
+def _label(scale: Scale, work: Path, train: list[Path], test: list[Path]) -> None:
+    from dbff.downstream.bandpower import fit_stats, run_costs
+    from dbff.downstream.costs import cost_attrs, label_store
+    from dbff.sources import open_run
+
+    if all(cost_attrs(_open(p)) is not None for p in (*train, *test)):
+        return
+    cfg = settings(scale).costs
+    runs = [open_run(work / "runs" / p.stem) for p in train]
+    stats = fit_stats([run_costs(r, cfg) for r in runs], cfg, [r.name for r in runs])
+    for p in (*train, *test):
+        label_store(p, cfg, stats=stats, runs=[work / "runs" / p.stem], progress=False)
+
+
+def _open(path: Path):
+    from dbff.dataset.store import DatasetStore
+
+    return DatasetStore.open(path)
+
+
+def stage_encoder(scale: Scale, work: Path, train: list[Path], given: Path | None) -> Path:
+    """The encoder checkpoint: given, or a Bayes-UNet/e2 trained here with the scale's settings."""
+    if given is not None:
+        return given
+    from dbff.training.loop import train as run_train
+
+    cfg = dataclasses.replace(settings(scale).train, model="bayes-unet-e2")
+    return run_train(cfg, train, work / "encoder", devices=1, accelerator="cpu", resume=True)
+
+
+def stage_costmap(scale: Scale, work: Path, encoder: Path, train: list[Path], test: list[Path]) -> dict[str, Any]:
+    from dbff.downstream.costmap import COSTMAP_FILE, train_costmap
+    from dbff.downstream.table2 import evaluate_costmap, to_json
+
+    mlp = work / "costmap" / "mlp" / COSTMAP_FILE
+    if not mlp.is_file() or mlp.stat().st_mtime < encoder.stat().st_mtime:
+        train_costmap(encoder, train, mlp.parent, settings(scale).costmap, progress=False)
+    table = work / "costmap" / "eval" / "table2.json"
+    if not table.is_file() or table.stat().st_mtime < mlp.stat().st_mtime:
+        res = evaluate_costmap(mlp, [encoder], test, table.parent, max_samples=scale.max_eval_samples, progress=False)
+        return json.loads(json.dumps(to_json(res), default=float))
+    return json.loads(table.read_text())
+
+
+def stage_cluster(scale: Scale, work: Path, encoder: Path, test: list[Path]) -> dict[str, dict]:
+    from dbff.downstream.cluster_store import cluster_store
+
+    cfg = settings(scale).cluster
+    out = {}
+    for store in test:
+        folder = work / "cluster" / store.stem
+        if not (folder / "clusters.json").is_file():
+            cluster_store(encoder, store, folder, cfg=cfg, progress=False)
+        out[store.stem] = json.loads((folder / "clusters.json").read_text())
+    return out
+
+
+def class_cells(test: list[Path]) -> dict[str, dict]:
+    from dbff.downstream.costs import cost_by_class
+
+    return {p.stem: cost_by_class(p) for p in test}
+
+
+# ------------------------------------------------------------------------------------- verdicts
+
+
+def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dict[str, dict], command: str) -> list[dict]:
+    machine = machine_fields("cpu", "auto")
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).parent).stdout.strip()
+    n_worlds = len(scale.test_worlds)
+
+    def bar(name: str, holds: bool, value: Any, ci: list | None, n_samples: int, want: str) -> dict:
+        return {"bar": name, "holds": bool(holds), "value": value, "ci": ci, "n_samples": n_samples, "n_worlds": n_worlds,
+                "cpu": machine["cpu"], "precision": machine["precision"], "command": command, "commit": commit, "want": want}
+
+    from dbff.downstream.table2 import LABEL_ROW as label_row
+
+    out = []
+    for b, entry in table2["sparse"][label_row].items():
+        if b != "all":
+            out.append(bar(f"held-out samples with labels in speed bin {b} m/s", entry["samples"] >= scale.min_bin_samples,
+                           entry["samples"], None, entry["samples"], f">= {scale.min_bin_samples}"))
+    for cls in ("bushes", "low_grass"):
+        cells = sum(c["classes"].get(cls, {}).get("all", {}).get("cells", 0) for c in classes.values())
+        out.append(bar(f"labelled held-out cells driven over {cls}", cells >= scale.min_class_cells, cells, None,
+                       sum(c["samples"] for c in classes.values()), f">= {scale.min_class_cells}"))
+    for ref in ("speed only", "constant mean"):
+        d = table2["sparse_vs_baselines"].get(label_row, {}).get(ref)
+        if d:
+            out.append(bar(f"cost MLP (label features) - {ref}, MAE on held-out sparse labels", d["lower"], d["value"],
+                           d["ci"], d["n_samples"], "< 0"))
+    out += _class_bars(bar, classes)
+    out += _cluster_bars(bar, clusters)
+    return out
+
+
+def _pooled(classes: dict[str, dict], name: str, b: str) -> tuple[float | None, int]:
+    total, cells = 0.0, 0
+    for c in classes.values():
+        e = c["classes"].get(name, {}).get(b)
+        if e and e["cells"] and e["mean"] is not None:
+            total, cells = total + e["mean"] * e["cells"], cells + e["cells"]
+    return (total / cells if cells else None), cells
+
+
+def _class_bars(bar, classes: dict[str, dict]) -> list[dict]:
+    """Rocks costlier than the trail, and faster costlier within each class, stratified by speed."""
+    out = []
+    n = sum(c["samples"] for c in classes.values())
+    for b in ("0-4", "4-8", ">8"):
+        rock, nr = _pooled(classes, "rocks", b)
+        trail, nt = _pooled(classes, "trail", b)
+        if rock is not None and trail is not None and min(nr, nt) >= 50:
+            out.append(bar(f"mean cost rocks - trail at {b} m/s", rock > trail, round(rock - trail, 4), None, n, "> 0"))
+    names = sorted({k for c in classes.values() for k in c["classes"]})
+    for name in names:
+        means = [_pooled(classes, name, b) for b in ("0-4", "4-8", ">8")]
+        seen = [(m, c) for m, c in means if m is not None and c >= 50]
+        if len(seen) >= 2:
+            ok = all(a[0] < b[0] for a, b in zip(seen, seen[1:]))
+            out.append(bar(f"{name}: mean cost rises with speed bin", ok, [round(m, 4) for m, _ in seen], None, n,
+                           "increasing"))
+    return out
+
+
+def _cluster_bars(bar, clusters: dict[str, dict]) -> list[dict]:
+    """Trained encoder minus raw channels and minus a random encoder, stage-1 ARI on one common
+    cell set, with the interval over samples (per held-out world: reported, whichever wins)."""
+    out = []
+    for world, data in clusters.items():
+        for row, refs in (data.get("ari_common_vs") or {}).items():
+            for ref, d in refs.items():
+                out.append(bar(f"{world} {row} row: stage-1 ARI trained - {ref} (common cells)", d["ci"][0] > 0,
+                               d["value"], d["ci"], d["n_samples"], "> 0 (reported either way)"))
+    return out
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--scale", choices=("science",), default="science")
+    p.add_argument("--work", type=Path, default=None)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--encoder", type=Path, default=None, help="encoder checkpoint (default: train one here)")
+    p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) here")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    name = "smoke" if args.smoke else args.scale
+    scale = SCALES[name]
+    work = args.work or Path("bench_out") / f"downstream_{name}"
+    work.mkdir(parents=True, exist_ok=True)
+    command = "python benchmarks/downstream.py " + " ".join(sys.argv[1:])
+    t0 = time.perf_counter()
+    train, test = stage_data(scale, work, args.workers)
+    encoder = stage_encoder(scale, work, train, args.encoder)
+    table2 = stage_costmap(scale, work, encoder, train, test)
+    clusters = stage_cluster(scale, work, encoder, test)
+    checks = verdicts(scale, table2, class_cells(test), clusters, command)
+    from dbff.config import atomic_write_text
+
+    text = "".join(json.dumps(c) + "\n" for c in checks)
+    atomic_write_text(work / "downstream.jsonl", text)
+    if args.results:
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.results, text)
+    for c in checks:
+        emit(BENCH, "bar", c["bar"], c["holds"], "", "held-out worlds", c["n_samples"], estimate=c["value"], ci=c["ci"],
+             want=c["want"])
+    emit(BENCH, "total", "wall", round(time.perf_counter() - t0, 1), "s", "this invocation", 1, scale=dataclasses.asdict(scale))
+
+
+if __name__ == "__main__":
+    main()
