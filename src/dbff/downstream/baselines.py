@@ -67,7 +67,8 @@ class Baselines:
     @classmethod
     def fit(cls, speed_mps: np.ndarray, cost: np.ndarray, classes: np.ndarray | None = None) -> Baselines:
         speed = SpeedCurve.fit(speed_mps, cost, min_cells=1)
-        assert speed is not None, "no training cells"
+        if speed is None:
+            raise ValueError("Baselines.fit: no training cells with a finite speed and cost")
         by_class: dict[int, SpeedCurve] = {}
         if classes is not None:
             for c in np.unique(classes):
