@@ -7,7 +7,10 @@ sensors, written as a run folder that :mod:`dbff.sources.sim.reader` opens as a
 
 Pieces (each deterministic from ``SimConfig.seed``):
 
-* :mod:`.world`: trail centreline and the 2 cm truth rasters (height, colour, class) of the corridor;
+* :mod:`.world`: trail centreline and the 2 cm truth rasters (height, colour, class) of the corridor,
+  and the ground the tyres roll on under the canopy;
+* :mod:`.route`: where the vehicle drives (the trail, or ``vehicle.route: roam`` off it now and then)
+  and the speeds the ground allows;
 * :mod:`.vehicle`: speed profile, four-corner quarter-car suspension at 1 kHz, IMU (200 Hz), shock
   travel and wheel speed (50 Hz), 10 Hz true poses and drifted odometry;
 * :mod:`.render`, :mod:`.stereo`, :mod:`.lidar`: z-buffer splatting of terrain samples into the
