@@ -183,11 +183,12 @@ def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dic
         cells = sum(c["classes"].get(cls, {}).get("all", {}).get("cells", 0) for c in classes.values())
         out.append(bar(f"labelled held-out cells driven over {cls}", cells >= scale.min_class_cells, cells, None,
                        sum(c["samples"] for c in classes.values()), f">= {scale.min_class_cells}"))
-    for ref in ("speed only", "constant mean"):
-        d = table2["sparse_vs_baselines"].get(label_row, {}).get(ref)
-        if d:
-            out.append(bar(f"cost MLP (label features) - {ref}, MAE on held-out sparse labels", d["lower"], d["value"],
-                           d["ci"], d["n_samples"], "< 0"))
+    for row, refs in table2["sparse_vs_baselines"].items():
+        for ref in ("speed only", "constant"):
+            if (d := refs.get(ref)) and (row == label_row or ref == "speed only"):
+                what = "label features" if row == label_row else f"{row} features"
+                out.append(bar(f"cost MLP ({what}) - {ref}, MAE on held-out sparse labels", d["lower"], d["value"],
+                               d["ci"], d["n_samples"], "< 0"))
     out += _class_bars(bar, classes)
     out += _cluster_bars(bar, clusters)
     return out

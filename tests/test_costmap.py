@@ -208,12 +208,12 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
             for b in ("0-4", "4-8", ">8"):
                 assert row[b]["mae"] is None or 0 <= row[b]["mae"] <= 1
     md = (tmp_path / "eval" / "table2.md").read_text()
-    assert "0.1238" in md and "Raw (input)" in md and "constant mean" in md
+    assert "0.1238" in md and "Raw (input)" in md and "constant" in md
     data = json.loads((tmp_path / "eval" / "table2.json").read_text())
     assert data["table2"][RAW_ROW] == json.loads(json.dumps(res.table2[RAW_ROW]))
     # The constant predictor's sparse MAE, recomputed from the store: the same cells (labelled
     # and observed by the label in RGB and height), the training mean from the checkpoint.
-    mean = load_costmap(path).info["summary"]["train_mean_cost"]
+    mean = load_costmap(path).baselines.constant
     store = DatasetStore.open(held)
     slots = labelled_slots(store)
     slots = slots[np.unique(np.round(np.linspace(0, len(slots) - 1, 4)).astype(int))]
@@ -231,7 +231,7 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
         bins.append(speed_bin(c.speed_mps[m]))
     err, err_speed, err_oracle, bins = map(np.concatenate, (err, err_speed, err_oracle, bins))
     for b, name in enumerate(("0-4", "4-8", ">8")):
-        got = res.sparse["constant mean"][name]
+        got = res.sparse["constant"][name]
         assert got["cells"] == int((bins == b).sum())
         if got["cells"]:
             assert got["mae"] == pytest.approx(err[bins == b].mean(), rel=1e-6)
@@ -242,7 +242,7 @@ def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_pa
     vs = res.sparse_vs_baselines
     assert set(vs) == {"Label (future fusion)", RAW_ROW, "Bayes-UNet/e2", "UNet"}
     for row, refs in vs.items():
-        assert set(refs) == {"constant mean", SPEED_ROW, ORACLE_ROW}
+        assert set(refs) == {"constant", SPEED_ROW, ORACLE_ROW}
         for ref, d in refs.items():
             assert d["value"] == pytest.approx(res.sparse[row]["all"]["mae"] - res.sparse[ref]["all"]["mae"], abs=1e-9)
             assert d["ci"][0] <= d["value"] <= d["ci"][1] and d["n_samples"] == len(slots)
@@ -279,14 +279,16 @@ def test_cli_train_and_evaluate_on_the_tiny_store(labelled, tmp_path):
 def test_map_free_baselines_against_hand_computed_bins():
     from dbff.downstream.baselines import Baselines, SpeedCurve
 
-    # Bins of 0.5 m/s: [0, 0.5) holds costs 0.1 and 0.3, [1.0, 1.5) holds 0.6; [0.5, 1.0) is empty.
-    speed = np.array([0.1, 0.4, 1.2])
-    cost = np.array([0.1, 0.3, 0.6])
+    # Bins of 0.5 m/s: [0, 0.5) holds costs 0.1, 0.3 and 0.35 (median 0.3, mean 0.25), [1.0, 1.5)
+    # holds 0.6; [0.5, 1.0) is empty.
+    speed = np.array([0.1, 0.2, 0.4, 1.2])
+    cost = np.array([0.35, 0.1, 0.3, 0.6])
     curve = SpeedCurve.fit(speed, cost, min_cells=1)
-    assert curve.centres == [0.25, 1.25] and curve.means == pytest.approx([0.2, 0.6])
+    assert curve.centres == [0.25, 1.25] and curve.values == pytest.approx([0.3, 0.6])
+    assert SpeedCurve.fit(speed, cost, min_cells=1, statistic="mean").values == pytest.approx([0.25, 0.6])
     # Linear between bin centres, flat beyond them.
-    assert curve(np.array([0.0, 0.25, 0.75, 1.25, 9.0])) == pytest.approx([0.2, 0.2, 0.4, 0.6, 0.6])
-    assert SpeedCurve.fit(speed, cost, min_cells=3) is None
+    assert curve(np.array([0.0, 0.25, 0.75, 1.25, 9.0])) == pytest.approx([0.3, 0.3, 0.45, 0.6, 0.6])
+    assert SpeedCurve.fit(speed, cost, min_cells=4) is None
     # Per class: class 1 has its own curve (>= MIN_CELLS cells), class 2 too few and falls back
     # to the global curve.
     rng = np.random.default_rng(0)
@@ -294,11 +296,35 @@ def test_map_free_baselines_against_hand_computed_bins():
     cls = np.where(np.arange(300) < 290, 1, 2)
     y = np.where(cls == 1, 0.8, 0.1) + 0.0 * v
     b = Baselines.fit(v, y, cls)
-    assert set(b.by_class) == {1} and b.constant == pytest.approx(y.mean())
+    assert set(b.by_class) == {1} and b.constant == pytest.approx(0.8) and b.statistic == "median"
+    assert Baselines.fit(v, y, cls, statistic="mean").constant == pytest.approx(y.mean())
     got = b.class_oracle(np.array([1.0, 1.0]), np.array([1, 2]))
     assert got[0] == pytest.approx(0.8) and got[1] == pytest.approx(b.speed_only(np.array([1.0]))[0])
     again = Baselines.from_dict(json.loads(json.dumps(b.to_dict())))
-    assert again.class_oracle(v, cls) == pytest.approx(b.class_oracle(v, cls))
+    assert again.class_oracle(v, cls) == pytest.approx(b.class_oracle(v, cls)) and again.statistic == "median"
+    # A costmap written before the statistic was a choice holds means under "means".
+    old = Baselines.from_dict({"constant": 0.2, "speed": {"centres": [0.25], "means": [0.4]}, "by_class": {}})
+    assert old.statistic == "mean" and old.speed_only(np.array([3.0]))[0] == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize("loss, target", [("l1", "median"), ("mse", "mean")])
+def test_the_cost_mlp_fits_the_statistic_of_its_loss(loss, target):
+    """Costs that carry nothing the features could know (80 % of cells 0.1, 20 % 0.9): an L1 fit
+    predicts their median, an MSE fit their mean (0.26), the constants the baselines use."""
+    from dbff.downstream.costnet import fit_cost_mlp
+    from dbff.sections import CostmapConfig
+
+    rng = np.random.default_rng(0)
+    n = 20000
+    X = torch.from_numpy(rng.normal(size=(n, 4)).astype(np.float32))
+    V = np.full(n, 3.0, np.float32)
+    Y = np.where(rng.random(n) < 0.2, 0.9, 0.1).astype(np.float32)
+    cfg = CostmapConfig(steps=400, batch_cells=2048, loss=loss, lr=3e-3)
+    mlp, _, _ = fit_cost_mlp(X, V, Y, np.ones(n, bool), np.zeros(n, bool), cfg, torch.device("cpu"))
+    with torch.no_grad():
+        pred = float(mlp(X[:4000], torch.from_numpy(V[:4000])).mean())
+    want = float(np.median(Y) if target == "median" else Y.mean())
+    assert pred == pytest.approx(want, abs=0.04), (loss, pred, want)
 
 
 def test_each_model_through_its_own_encoder(trained, labelled, tmp_path):

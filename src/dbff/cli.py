@@ -565,8 +565,8 @@ def costmap_train(
     path = train_costmap(encoder, data, out, root.costmap, device=device)
     _record(root, out, "costmap train")
     summary = json.loads((path.parent / "train_summary.json").read_text())
-    log.info("wrote [bold]%s[/bold]: held-out MAE %s vs constant mean %s", path, summary.get("held_out_mae_mlp"),
-             summary.get("held_out_mae_constant_mean"), extra={"markup": True})
+    log.info("wrote [bold]%s[/bold]: held-out MAE %s vs constant %s", path, summary.get("held_out_mae_mlp"),
+             summary.get("held_out_mae_constant"), extra={"markup": True})
 
 
 @costmap_app.command("evaluate")

@@ -363,6 +363,8 @@ class CostmapConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     """Decoupled weight decay (AdamW): a little, against fitting each training ground cell."""
+    loss: Literal["l1", "mse"] = "l1"
+    """L1, as Table II scores MAE (the map-free baselines then use medians); ``mse``: HDIF's (means)."""
     select_fraction: float = 0.25
     """Share of the training data kept out of fitting to select the training step (early
     stopping): of the training runs (two or more), else of the run's longest stretch of

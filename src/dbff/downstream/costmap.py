@@ -54,7 +54,7 @@ from torch import nn
 
 from dbff.config import atomic_temp, atomic_write_text, json_safe, to_dict, write_config
 from dbff.dataset.tensors import model_input
-from dbff.downstream.baselines import Baselines
+from dbff.downstream.baselines import STATISTIC_OF_LOSS, Baselines, Statistic
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, fit_cost_mlp, mae_or_none, observed, predict_costs
 from dbff.downstream.costs import labelled_slots, read_costs, require_costs
 from dbff.errors import InputError
@@ -271,15 +271,15 @@ def train_costmap(
     t_feat = time.perf_counter() - t_start
 
     mlp, fl, t_train = fit_cost_mlp(X, V, Y, fit, select, cfg, dev)
-    baselines, classes = _fit_baselines(cells, V, Y, train)
+    baselines, classes = _fit_baselines(cells, V, Y, train, STATISTIC_OF_LOSS[cfg.loss])
     summary: dict[str, Any] = {
         "encoder_checkpoint": loaded.source, "encoder_model": loaded.name, "encoder_step": loaded.step,
         "feature_channels": encoder.channels, "stores": [str(p) for p in stores], "runs": run_names,
         "cells_train": int(train.sum()), "cells_fit": int(fit.sum()), "cells_select": int(select.sum()),
-        "cells_held_out": int(held.sum()), "train_mean_cost": baselines.constant,
+        "cells_held_out": int(held.sum()), "train_mean_cost": float(Y[train].mean()),
         "labelled_cells": info["labelled_cells"], "labelled_observed_cells": info["labelled_observed_cells"],
         "selected_step": fl.best_step, "steps_run": fl.steps_run, "select_mae_log": fl.select_mae,
-        "final_train_mse": fl.loss[-1][1], "loss_log": fl.loss,
+        "final_train_loss": fl.loss[-1][1], "loss_log": fl.loss,
         "seconds_features": t_feat, "seconds_train": t_train, "steps_per_s": fl.steps_run / max(t_train, 1e-9),
     }
     summary.update(_split_maes(mlp, X, V, Y, {"fit": fit, "select": select, "held_out": held}, baselines, classes, dev))
@@ -297,16 +297,18 @@ def train_costmap(
         "command": "dbff costmap train", "encoder": loaded.source, "stores": [str(p) for p in stores],
         "device": device, "dbff_version": __import__("dbff").__version__})
     atomic_write_text(out / "train_summary.json", json.dumps(json_safe(summary), indent=1))
-    log.info("costmap: %d training cells, held-out MAE %s (constant mean %s), %.1f s features + %.1f s training",
+    log.info("costmap: %d training cells, held-out MAE %s (constant %s, speed only %s), %.1f s features + %.1f s training",
              summary["cells_train"], fmt_value(summary.get("held_out_mae_mlp")),
-             fmt_value(summary.get("held_out_mae_constant_mean")), t_feat, t_train)
+             fmt_value(summary.get("held_out_mae_constant")), fmt_value(summary.get("held_out_mae_speed_only")),
+             t_feat, t_train)
     return path
 
 
-def _fit_baselines(cells: _Cells, V: np.ndarray, Y: np.ndarray, train: np.ndarray) -> tuple[Baselines, np.ndarray | None]:
+def _fit_baselines(cells: _Cells, V: np.ndarray, Y: np.ndarray, train: np.ndarray,
+                   statistic: Statistic) -> tuple[Baselines, np.ndarray | None]:
     """The map-free predictors on the training cells, and every cell's true class (None without truth)."""
     classes = cells.classes()
-    return Baselines.fit(V[train], Y[train], None if classes is None else classes[train]), classes
+    return Baselines.fit(V[train], Y[train], None if classes is None else classes[train], statistic), classes
 
 
 def _split_maes(mlp: CostMLP, X: torch.Tensor, V: np.ndarray, Y: np.ndarray, splits: dict[str, np.ndarray],
@@ -318,7 +320,7 @@ def _split_maes(mlp: CostMLP, X: torch.Tensor, V: np.ndarray, Y: np.ndarray, spl
         if m.any():
             pred = predict_costs(mlp, X[torch.from_numpy(m)].to(dev), torch.from_numpy(V[m]).to(dev)).cpu().numpy()
             out[f"{name}_mae_mlp"] = mae_or_none(pred, Y[m])
-            out[f"{name}_mae_constant_mean"] = mae_or_none(np.full(Y[m].shape, baselines.constant), Y[m])
+            out[f"{name}_mae_constant"] = mae_or_none(np.full(Y[m].shape, baselines.constant), Y[m])
             out[f"{name}_mae_speed_only"] = mae_or_none(baselines.speed_only(V[m]), Y[m])
             if classes is not None:
                 out[f"{name}_mae_class_oracle"] = mae_or_none(baselines.class_oracle(V[m], classes[m]), Y[m])

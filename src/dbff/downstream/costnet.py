@@ -166,7 +166,7 @@ class FitLog:
     """What :func:`_fit` did."""
 
     loss: list = field(default_factory=list)
-    """``(step, training-batch MSE)`` every ``eval_every`` steps."""
+    """``(step, training-batch loss)`` every ``eval_every`` steps."""
     select_mae: list = field(default_factory=list)
     """``(step, MAE on the selection slice)`` (empty without one)."""
     best_step: int = -1
@@ -177,7 +177,7 @@ class FitLog:
 def _fit(mlp: CostMLP, opt: torch.optim.Optimizer, X: torch.Tensor, V: torch.Tensor, Y: torch.Tensor,
          cfg: CostmapConfig, gen: torch.Generator,
          select: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> FitLog:
-    """Adam on the mean squared error over random batches of cells. With a ``select`` slice
+    """AdamW on ``cfg.loss`` (L1 or squared error) over random batches of cells. With a ``select`` slice
     ``(X, V, Y)``, its MAE (eval mode) is measured every ``cfg.eval_every`` steps, the best
     step's weights are restored at the end and training stops after ``cfg.patience``
     evaluations without improvement (early stopping)."""
@@ -189,7 +189,8 @@ def _fit(mlp: CostMLP, opt: torch.optim.Optimizer, X: torch.Tensor, V: torch.Ten
     mlp.train()
     for step in range(1, cfg.steps + 1):
         idx = torch.randint(0, n, (min(cfg.batch_cells, n),), generator=gen).to(X.device)
-        loss = torch.mean((mlp(X[idx], V[idx]) - Y[idx]) ** 2)
+        err = mlp(X[idx], V[idx]) - Y[idx]
+        loss = err.abs().mean() if cfg.loss == "l1" else (err * err).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

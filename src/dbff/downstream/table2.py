@@ -45,7 +45,7 @@ PAPER_TABLE2 = {
 """Table II of Aich et al., "Deep Bayesian Future Fusion" (MAE by speed 0-4, 4-8, > 8 m/s)."""
 
 
-CONSTANT_ROW = "constant mean"
+CONSTANT_ROW = "constant"
 SPEED_ROW = "speed only"
 ORACLE_ROW = "class oracle (true class + speed)"
 BASELINE_ROWS = (CONSTANT_ROW, SPEED_ROW, ORACLE_ROW)
@@ -151,8 +151,8 @@ def evaluate_costmap(
     cm = load_costmap(costmap_ckpt, dev)
     out.mkdir(parents=True, exist_ok=True)
     cm.encoder.bf16 = resolved.bf16
-    ctx = _Scoring(cm.encoder, cm.mlp, _generators(model_ckpts, dev), dev, resolved.bf16,
-                   float(cm.info["summary"]["train_mean_cost"]), cm.baselines)
+    constant = cm.baselines.constant if cm.baselines is not None else float(cm.info["summary"]["train_mean_cost"])
+    ctx = _Scoring(cm.encoder, cm.mlp, _generators(model_ckpts, dev), dev, resolved.bf16, constant, cm.baselines)
     acc = _Acc()
     t0 = time.perf_counter()
     n_samples = 0
@@ -171,7 +171,8 @@ def evaluate_costmap(
         "models": {n: src for n, _, src in ctx.models}, "stores": [str(p) for p in stores], "samples": n_samples,
         "rows_window": cm.encoder.rows, "speed_bins_mps": [list(b) for b in SPEED_BINS_MPS], "seconds": seconds,
         "seconds_per_sample": seconds / n_samples, "train_summary": {k: v for k, v in cm.info["summary"].items() if k != "loss_log"},
-        "paper_table2": PAPER_TABLE2, "cost_recipe": cm.info["cost_recipe"],
+        "paper_table2": PAPER_TABLE2, "cost_recipe": cm.info["cost_recipe"], "constant_cost": constant,
+        "baseline_statistic": cm.baselines.statistic if cm.baselines is not None else "mean",
     }
     result = CostmapResult(
         table2=acc.table("table2", ctx.rows),
@@ -203,8 +204,8 @@ class _Scoring:
     models: list[tuple[str, nn.Module, str]]
     dev: torch.device
     bf16: bool
-    mean_cost: float
-    """The training labels' mean cost: the constant predictor of the sparse check."""
+    constant_cost: float
+    """The constant predictor of the sparse check: the training labels' median (mean, for an MSE fit)."""
     baselines: Baselines | None = None
     """The speed-only and class-oracle predictors (None for a costmap written before them)."""
 
@@ -290,7 +291,7 @@ def _score_sample(ctx: _Scoring, pair, store, slot: int, sample: tuple[str, int]
 def _map_free(ctx: _Scoring, speed_mps: np.ndarray, pair, band: slice, cells: np.ndarray) -> dict[str, np.ndarray]:
     """The map-free predictions at the labelled cells: constant, speed only, and (simulated
     samples) the class oracle."""
-    out = {CONSTANT_ROW: np.full(speed_mps.shape, ctx.mean_cost)}
+    out = {CONSTANT_ROW: np.full(speed_mps.shape, ctx.constant_cost)}
     if ctx.baselines is not None:
         out[SPEED_ROW] = ctx.baselines.speed_only(speed_mps)
         if pair.truth is not None and ctx.baselines.by_class:
@@ -337,11 +338,11 @@ def render_markdown(result: CostmapResult) -> str:
                   md_table(["features", *[f"{b} m/s" for b in bins], "all"],
                       [[r, *_cells(e, bins), fmt_value(e["all"]["mae"])] for r, e in result.vs_truth.items()])]
     if result.sparse:
-        ts = info["train_summary"]
+        constant, stat = info.get("constant_cost", info["train_summary"]["train_mean_cost"]), info.get("baseline_statistic", "mean")
         parts += ["", "## Against the sparse IMU cost labels", "",
                   "Each row's MLP cost at the labelled cells (at the speed each was driven over) vs the IMU cost, "
                   "next to predictors that see no map, fitted on the same training cells: "
-                  f"constant mean = the training labels' mean ({ts['train_mean_cost']:.4f}); speed only = the mean "
+                  f"constant = the training labels' {stat} ({constant:.4f}); speed only = the {stat} "
                   "training cost at the driven speed (0.5 m/s bins); class oracle = the same per true terrain class "
                   "(simulated stores): what knowing the terrain class exactly adds to the speed. Strata by driven "
                   "speed; (n) = samples.", "",
@@ -351,7 +352,8 @@ def render_markdown(result: CostmapResult) -> str:
     ts = info["train_summary"]
     if ts.get("held_out_mae_mlp") is not None:
         parts += ["", f"Training split (held-out cells of the training runs): MLP MAE {fmt_value(ts['held_out_mae_mlp'])}, "
-                      f"constant mean {fmt_value(ts['held_out_mae_constant_mean'])} over {ts['cells_held_out']} cells."]
+                      f"constant {fmt_value(ts.get('held_out_mae_constant', ts.get('held_out_mae_constant_mean')))}, "
+                      f"speed only {fmt_value(ts.get('held_out_mae_speed_only'))} over {ts['cells_held_out']} cells."]
     return "\n".join(parts) + "\n"
 
 
