@@ -162,7 +162,7 @@ def test_training_writes_a_self_contained_checkpoint(trained, labelled):
     path, model = trained
     summary = json.loads((path.parent / "train_summary.json").read_text())
     assert summary["cells_train"] > 0 and summary["cells_held_out"] > 0
-    assert 0 <= summary["held_out_mae_mlp"] <= 1 and 0 <= summary["held_out_mae_constant_mean"] <= 1
+    assert 0 <= summary["held_out_mae_mlp"] <= 1 and 0 <= summary["held_out_mae_constant"] <= 1
     assert (path.parent / "config.yaml").is_file()
     # One drive: the selection slice is carved from the middle of its training stretch.
     assert summary["cells_select"] > 0 and summary["cells_fit"] + summary["cells_select"] <= summary["cells_train"]
@@ -194,7 +194,7 @@ def test_training_writes_a_self_contained_checkpoint(trained, labelled):
     assert cm.info["cost_stats"]["source"] == "fit" and cm.info["encoder"]["name"] == "bayes-unet-e2"
 
 
-def test_evaluation_tables_and_the_constant_mean_check(trained, labelled, tmp_path):
+def test_evaluation_tables_and_the_map_free_checks(trained, labelled, tmp_path):
     path, model = trained
     # A "held-out" store labelled with the training store's statistics (as the demo labels its test drive).
     held = tmp_path / "held.zarr"
