@@ -60,7 +60,8 @@ class Scale:
 
 
 SCALES = {
-    "science": Scale("science", overrides=ROAM),
+    # Clustering on as many samples per world as Table II, so its intervals span samples.
+    "science": Scale("science", overrides=(*ROAM, "cluster.max_samples=16")),
     "smoke": Scale(None, train_worlds=(31,), test_worlds=(931,), train_length_m=45.0, test_length_m=45.0,
                    max_eval_samples=3,
                    overrides=(*ROAM, *QUALITY_SCALES["smoke"].overrides, *QUALITY_SCALES["smoke"].sim_overrides,
