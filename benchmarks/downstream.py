@@ -163,6 +163,19 @@ def class_cells(test: list[Path]) -> dict[str, dict]:
 # ------------------------------------------------------------------------------------- verdicts
 
 
+def portable_command(args) -> str:
+    """The command line with this machine's folders as placeholders: ``WORK`` for ``--work`` and
+    ``ENCODER`` (``QUALITY_WORK/train/...`` for a quality-benchmark checkpoint) for ``--encoder``;
+    ``--results`` names only where a copy went and is left out."""
+    parts = ["python benchmarks/downstream.py"] + (["--smoke"] if args.smoke else [f"--scale {args.scale}"])
+    if args.work is not None:
+        parts.append("--work WORK")
+    if args.encoder is not None:
+        enc = Path(args.encoder).as_posix()
+        parts.append("--encoder " + ("QUALITY_WORK/train/" + enc.split("/train/", 1)[1] if "/train/" in enc else "ENCODER"))
+    return " ".join([*parts, f"--workers {args.workers}"])
+
+
 def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dict[str, dict], command: str) -> list[dict]:
     machine = machine_fields("cpu", "auto")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -249,7 +262,7 @@ def main() -> None:
     scale = SCALES[name]
     work = args.work or Path("bench_out") / f"downstream_{name}"
     work.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/downstream.py " + " ".join(sys.argv[1:])
+    command = portable_command(args)
     t0 = time.perf_counter()
     train, test = stage_data(scale, work, args.workers)
     encoder = stage_encoder(scale, work, train, args.encoder)
