@@ -323,6 +323,27 @@ def predict(
 
 
 @command()
+def export(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `dbff train`.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for model.<format>, model.json and README.md.")] = Path("export"),
+    fmt: Annotated[str, typer.Option("--format", "-f", help="onnx (onnxruntime, needs the export extra) or pt2 (torch.export).")] = "onnx",
+    data: Annotated[Path | None, typer.Option("--data", "-d", help="Check on this store's first input map (default: a synthetic sparse map).")] = None,
+    shape: Annotated[tuple[int, int] | None, typer.Option(help="ROWS COLS of the exported input (default: the checkpoint's grid).")] = None,
+    atol: Annotated[float, typer.Option(help="Largest accepted difference from PyTorch, in model units.")] = 1e-4,
+) -> None:
+    """Export a trained model to run without dbff: ONNX (onnxruntime on a CPU) or a torch.export
+    program, with its input/output convention next to it, after checking that its output matches
+    PyTorch's on a full map."""
+    from dbff.inference.export import export_model
+
+    done = export_model(checkpoint, out, fmt=fmt, data=data, shape=shape, atol=atol)
+    ch = done.convention["check"]
+    log.info("wrote [bold]%s[/bold] (%s): largest difference from PyTorch %.3g (atol %g); %.2f s in PyTorch, "
+             "%.2f s exported, on one map", done.path, done.convention["model"], ch["max_abs_diff"], atol,
+             ch["seconds_torch"], ch["seconds_exported"], extra={"markup": True})
+
+
+@command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
     preset: Annotated[str, typer.Option("--preset", "-p", help="Preset name or YAML file (default: demo).")] = "demo",

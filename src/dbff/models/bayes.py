@@ -183,12 +183,11 @@ class LocalCrossAttention(nn.Module):
         v_win = v_win.permute(0, 1, 4, 2, 3)
         rows = torch.arange(hl, device=dev)[:, None] + torch.arange(-r, r + 1, device=dev)[None, :]
         valid = ((rows >= 0) & (rows < hl))[:, :, None].expand(hl, w, lk).reshape(1, hl, 1, w * lk)
-        q = q.reshape(b * hl, lq, d)
-        k_win = k_win.reshape(b * hl, w * lk, d)
-        v_win = v_win.reshape(b * hl, w * lk, d)
-        mask = valid.expand(b, hl, 1, w * lk).reshape(b * hl, 1, w * lk)
-        chi = F.scaled_dot_product_attention(q, k_win, v_win, attn_mask=mask)  # scale 1/sqrt(d)
-        return chi.reshape(b, hl, lq, d).permute(0, 3, 1, 2)
+        # Rows act as attention heads: 4-D (B, Hl, L, d) operands, which ONNX export also takes.
+        k_win = k_win.reshape(b, hl, w * lk, d)
+        v_win = v_win.reshape(b, hl, w * lk, d)
+        chi = F.scaled_dot_product_attention(q, k_win, v_win, attn_mask=valid)  # scale 1/sqrt(d)
+        return chi.permute(0, 3, 1, 2)
 
 
 class ColumnGRU(nn.Module):
