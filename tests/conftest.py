@@ -33,6 +33,19 @@ def run_dbff(*args: object, timeout: float = 900) -> subprocess.CompletedProcess
     )
 
 
+def fake_checkpoint(path: Path, model, grid) -> Path:
+    """A checkpoint of ``model`` on ``grid`` with the fields
+    :func:`dbff.inference.checkpoints.load_checkpoint` reads (no training)."""
+    import torch
+
+    from dbff.inference.checkpoints import CKPT_KEY
+
+    torch.save({CKPT_KEY: {"step": 0}, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
+                "hyper_parameters": {"model": model.name, "model_config": model.config, "train": {}, "grid": grid.to_dict()}},
+               path)
+    return path
+
+
 @pytest.fixture(scope="session")
 def tiny_preset(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("preset") / "tiny.yaml"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_dbff
+from conftest import fake_checkpoint, run_dbff
 from dbff.dataset.store import DatasetStore
 from dbff.dataset.tensors import model_input
 from dbff.dataset.torch_dataset import BevPairDataset
@@ -250,20 +250,10 @@ def test_evaluation_tables_and_the_map_free_checks(trained, labelled, tmp_path):
     assert "## Do the map features carry cost information?" in md and "through Bayes-UNet/e2's encoder" in md
 
 
-def _fake_checkpoint(path: Path, model: torch.nn.Module, grid) -> Path:
-    """A checkpoint with the fields :func:`dbff.inference.checkpoints.load_checkpoint` reads (no training)."""
-    from dbff.inference.checkpoints import CKPT_KEY
-
-    torch.save({CKPT_KEY: {"step": 0}, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()},
-                "hyper_parameters": {"model": model.name, "model_config": model.config, "train": {}, "grid": grid.to_dict()}},
-               path)
-    return path
-
-
 @pytest.mark.slow  # subprocesses: about 40 s on the loaded 2 cores
 def test_cli_train_and_evaluate_on_the_tiny_store(labelled, tmp_path):
     grid = DatasetStore.open(labelled).grid
-    ckpt = _fake_checkpoint(tmp_path / "bayes.ckpt", _bayes(grid.proximal_cols), grid)
+    ckpt = fake_checkpoint(tmp_path / "bayes.ckpt", _bayes(grid.proximal_cols), grid)
     res = run_dbff("costmap", "train", ckpt, "--data", labelled, "--out", tmp_path / "cm",
                    "--set", "costmap.steps=20", "--set", "costmap.cells_per_sample=256", "--set", "costmap.max_samples=4",
                    "--set", "costmap.batch_cells=128")

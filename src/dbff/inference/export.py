@@ -1,0 +1,284 @@
+"""Exported models: a trained generator as a file that runs without dbff.
+
+``dbff export CKPT --format onnx`` writes ``model.onnx`` (onnxruntime on a CPU, or any ONNX
+runtime), ``--format pt2`` a ``torch.export`` program (``torch.export.load(path).module()``; the
+input of AOTInductor for C++). Next to it go ``model.json`` (the input/output convention, the grid,
+where the weights came from and the check) and ``README.md`` (the same in words).
+
+The exported graph has one fixed shape: ``x`` ``(1, 6, rows, cols)`` float32 on the checkpoint's
+training grid (Bayes-UNet/e2 splits its columns into proximal and distal at a fixed column, so
+every model is exported for the grid it was trained on; ``shape`` overrides it). Before anything
+is written the export is run on a check input (a store's first input map with ``data``, else a
+synthetic sparse map that thins out with range, as the input maps do) and its output compared with
+PyTorch's fp32 output: the largest absolute difference in model units must be at most ``atol``.
+
+TorchScript is not offered: ``torch.jit.trace`` is deprecated in current PyTorch releases, and
+``pt2`` is its successor.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from dbff.config import atomic_temp, atomic_write_text
+from dbff.dataset.tensors import HEIGHT_SCALE_M, IN_CHANNELS, OUT_CHANNELS, model_input
+from dbff.errors import InputError
+
+log = logging.getLogger(__name__)
+
+Format = Literal["onnx", "pt2"]
+FORMATS: tuple[str, ...] = ("onnx", "pt2")
+EXPORT_HINT = "pip install 'dbff[export]'"
+OPSET = 18
+"""ONNX opset of the exported graph (onnxruntime >= 1.14 runs it)."""
+ATOL = 1e-4
+"""Largest accepted difference from PyTorch, in model units (RGB in [-1, 1], height / 2 m)."""
+
+
+@dataclass
+class Exported:
+    """What :func:`export_model` wrote and measured."""
+
+    path: Path
+    convention: dict[str, Any]
+    """The contents of ``model.json``."""
+
+
+def require_onnx() -> Any:
+    """``onnxruntime``, or an :class:`InputError` naming the extra that installs it."""
+    try:
+        import onnx  # noqa: F401  (the exporter needs it)
+        import onnxruntime
+    except ImportError as exc:
+        raise InputError(f"ONNX export needs onnx and onnxruntime ({exc.name} is missing): {EXPORT_HINT}") from exc
+    return onnxruntime
+
+
+def onnx_session(path: str | Path, threads: int | None = None) -> Any:
+    """An onnxruntime CPU session on ``path`` (``threads``: intra-op threads; None: onnxruntime's default)."""
+    ort = require_onnx()
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def synthetic_input(shape: tuple[int, int], seed: int = 0) -> torch.Tensor:
+    """``(1, 6, rows, cols)`` model input of a plausible sparse map: smooth colour and height
+    fields (heights within about +/-1 m), observed densely over the first fifth of the columns
+    and ever more sparsely beyond, as the input maps are (stereo thinner than LiDAR)."""
+    from dbff.layers import BevLayers
+
+    rows, cols = shape
+    g = torch.Generator().manual_seed(seed)
+
+    def smooth(channels: int, cells: int = 16) -> torch.Tensor:
+        coarse = torch.rand(1, channels, max(rows // cells, 2), max(cols // cells, 2), generator=g)
+        return torch.nn.functional.interpolate(coarse, size=(rows, cols), mode="bilinear", align_corners=False)[0]
+
+    reach = torch.linspace(0.0, 1.0, cols).expand(rows, cols)
+    density = torch.where(reach < 0.2, torch.tensor(0.95), 0.6 * (1.0 - reach) ** 2 + 0.02)
+    lidar = torch.rand(rows, cols, generator=g) < density
+    stereo = (torch.rand(rows, cols, generator=g) < 0.7 * density) & lidar
+    layers = BevLayers(smooth(3).clamp(0, 1), (smooth(1)[0] - 0.5) * 2.0, stereo, lidar)
+    return model_input(layers)
+
+
+@torch.no_grad()
+def calibrate_batchnorm(model: torch.nn.Module, inputs: list[torch.Tensor]) -> torch.nn.Module:
+    """Set every batch norm's running statistics to those of ``inputs`` (their cumulative mean
+    over the forward passes) and return the model in eval mode. For models without trained
+    weights (benchmarks, tests): freshly initialised statistics (mean 0, variance 1) let
+    activations grow layer by layer to ~1e9, where float32 rounding alone exceeds any tolerance."""
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None
+    model.train()
+    for x in inputs:
+        model(x)
+    return model.eval()
+
+
+def store_input(data: str | Path) -> torch.Tensor:
+    """The model input of the first sample of a dataset store."""
+    from dbff.dataset.torch_dataset import BevPairDataset
+
+    ds = BevPairDataset(data)
+    if len(ds) == 0:
+        raise InputError(f"{data}: no complete samples to check the export on")
+    return model_input(ds[0].input)
+
+
+def export_model(ckpt: str | Path, out: str | Path, fmt: Format = "onnx", data: str | Path | None = None,
+                 shape: tuple[int, int] | None = None, atol: float = ATOL) -> Exported:
+    """Export the generator of ``ckpt`` into ``out`` (``model.onnx`` or ``model.pt2``, with
+    ``model.json`` and ``README.md``); see the module docstring. Raises :class:`InputError` when
+    the exported model's output differs from PyTorch's by more than ``atol``; nothing is written then."""
+    from dbff.inference.checkpoints import load_checkpoint
+
+    if fmt not in FORMATS:
+        raise InputError(f"export: unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if fmt == "onnx":
+        require_onnx()
+    loaded = load_checkpoint(ckpt, map_location="cpu")
+    model = loaded.model.float().eval()
+    grid_shape = _grid_shape(loaded.grid, shape, ckpt)
+    x = store_input(data) if data is not None else synthetic_input(grid_shape)
+    if tuple(x.shape[-2:]) != grid_shape:
+        raise InputError(f"{data}: its maps are {tuple(x.shape[-2:])} cells, the export is for {grid_shape}; "
+                         "give a store on the checkpoint's grid or --shape ROWS COLS to match it")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"model.{fmt}"
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        ref = model(x)
+        t_torch = time.perf_counter() - t0
+    tmp = _export(model, x, path, fmt)
+    try:
+        got, t_run = _run_exported(tmp, fmt, x)
+        check = _compare(ref, got, atol)
+        check.update(input="first sample of " + str(data) if data is not None else "synthetic sparse map (seed 0)",
+                     seconds_torch=t_torch, seconds_exported=t_run)
+        if not check["passed"]:
+            raise InputError(f"{ckpt}: the exported model differs from PyTorch by {check['max_abs_diff']:.3g} "
+                             f"(model units) > atol {atol:g}; nothing written")
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    convention = describe(loaded, grid_shape, fmt, path, check, ckpt)
+    atomic_write_text(out / "model.json", json.dumps(convention, indent=1))
+    atomic_write_text(out / "README.md", readme(convention))
+    return Exported(path, convention)
+
+
+def _grid_shape(grid: dict[str, Any], shape: tuple[int, int] | None, ckpt: str | Path) -> tuple[int, int]:
+    if shape is not None:
+        if len(shape) != 2 or min(shape) < 8:
+            raise InputError(f"export: shape must be two sizes of at least 8 cells (rows, cols), got {shape}")
+        return int(shape[0]), int(shape[1])
+    from dbff.grid import BevGrid
+
+    try:
+        return BevGrid(**grid).shape
+    except TypeError as exc:
+        raise InputError(f"{ckpt}: the checkpoint names no training grid; give --shape ROWS COLS") from exc
+
+
+@contextmanager
+def _quiet_exporter():
+    """The exporters log every graph rewrite at INFO and warn about optional ops (torchvision's)
+    and their own deprecations; the check on the output is what tells whether an export is right."""
+    names = ("torch.onnx", "torch.export", "torch._export", "onnxscript", "onnx_ir")
+    before = {n: logging.getLogger(n).level for n in names}
+    try:
+        for n in names:
+            logging.getLogger(n).setLevel(logging.ERROR)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for n, level in before.items():
+            logging.getLogger(n).setLevel(level)
+
+
+def _export(model: torch.nn.Module, x: torch.Tensor, path: Path, fmt: str) -> str:
+    """Write the exported model to a temporary file beside ``path``; returns its name."""
+    fd, tmp = atomic_temp(path, suffix=path.suffix)
+    os.close(fd)
+    try:
+        with torch.no_grad(), _quiet_exporter():
+            if fmt == "onnx":
+                torch.onnx.export(model, (x,), tmp, dynamo=True, input_names=["x"], output_names=["y"],
+                                  opset_version=OPSET, external_data=False, verbose=False)
+            else:
+                torch.export.save(torch.export.export(model, (x,)), tmp)
+    except Exception:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return tmp
+
+
+def _run_exported(path: str, fmt: str, x: torch.Tensor) -> tuple[np.ndarray, float]:
+    if fmt == "onnx":
+        sess = onnx_session(path)
+        t0 = time.perf_counter()
+        y = sess.run(["y"], {"x": x.numpy()})[0]
+        return y, time.perf_counter() - t0
+    prog = torch.export.load(path).module()
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        y = prog(x)
+        return y.numpy(), time.perf_counter() - t0
+
+
+def _compare(ref: torch.Tensor, got: np.ndarray, atol: float) -> dict[str, Any]:
+    """Differences of an exported output from PyTorch's: model units, RGB levels, height (m)."""
+    r = ref.float().numpy()
+    if got.shape != r.shape:
+        return {"passed": False, "max_abs_diff": float("inf"), "shape": list(got.shape)}
+    d = np.abs(got.astype(np.float64) - r)
+
+    def rgb(y: np.ndarray) -> np.ndarray:
+        return np.clip((y[:, :3] + 1.0) * 0.5, 0, 1) * 255.0
+
+    return {"passed": bool(d.max() <= atol), "atol": atol, "max_abs_diff": float(d.max()),
+            "mean_abs_diff": float(d.mean()), "max_rgb_levels": float(np.abs(rgb(got) - rgb(r)).max()),
+            "max_height_m": float(d[:, 3].max() * HEIGHT_SCALE_M)}
+
+
+def describe(loaded, shape: tuple[int, int], fmt: str, path: Path, check: dict[str, Any], ckpt: str | Path) -> dict[str, Any]:
+    """The convention written to ``model.json``."""
+    rows, cols = shape
+    return {
+        "format": fmt, "file": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "opset": OPSET if fmt == "onnx" else None,
+        "model": loaded.name, "checkpoint": str(ckpt), "step": loaded.step, "parameters": loaded.parameter_count,
+        "grid": loaded.grid,
+        "input": {"name": "x", "shape": [1, IN_CHANNELS, rows, cols], "dtype": "float32",
+                  "channels": ["r", "g", "b", "h", "mask_stereo", "mask_lidar"],
+                  "layout": "rows = lateral (row 0 = far left), cols = forward (col 0 at the vehicle)",
+                  "encoding": {"rgb": "2 * rgb01 - 1 where the stereo mask is 1, else 0",
+                               "h": f"height_m / {HEIGHT_SCALE_M:g} where the LiDAR mask is 1, else 0 "
+                                    "(height relative to the ego z)",
+                               "mask_stereo, mask_lidar": "1 where the input map observed the cell, else 0"}},
+        "output": {"name": "y", "shape": [1, OUT_CHANNELS, rows, cols], "dtype": "float32",
+                   "channels": ["r", "g", "b", "h"],
+                   "decoding": {"rgb01": "clip((y[:, :3] + 1) / 2, 0, 1)", "height_m": f"y[:, 3] * {HEIGHT_SCALE_M:g}"}},
+        "check": check, "torch": torch.__version__, "dbff_version": __import__("dbff").__version__,
+    }
+
+
+def readme(c: dict[str, Any]) -> str:
+    """``README.md`` next to the exported model."""
+    i, o, ch = c["input"], c["output"], c["check"]
+    run = ('sess = onnxruntime.InferenceSession("model.onnx", providers=["CPUExecutionProvider"])\n'
+           'y = sess.run(["y"], {"x": x})[0]' if c["format"] == "onnx" else
+           'prog = torch.export.load("model.pt2").module()\ny = prog(torch.from_numpy(x)).numpy()')
+    enc = "\n".join(f"  - `{k}`: {v}" for k, v in i["encoding"].items())
+    dec = "\n".join(f"  - `{k}` = `{v}`" for k, v in o["decoding"].items())
+    g = c["grid"]
+    grid = (f"{g['length_m']:g} m forward x {g['width_m']:g} m lateral at {g['res_m'] * 100:g} cm"
+            if {"length_m", "width_m", "res_m"} <= set(g) else "not recorded in the checkpoint")
+    return (f"# {c['model']} exported as {c['format']}\n\n"
+            f"`{c['file']}` from `{c['checkpoint']}` (step {c['step']}, {c['parameters']:,} parameters), "
+            f"torch {c['torch']}, dbff {c['dbff_version']}. Grid: {grid}.\n\n"
+            f"## Input `{i['name']}`: {i['dtype']} {i['shape']}\n\n"
+            f"Channels {', '.join(i['channels'])}; {i['layout']}.\n\n{enc}\n\n"
+            f"## Output `{o['name']}`: {o['dtype']} {o['shape']}\n\nChannels {', '.join(o['channels'])}.\n\n{dec}\n\n"
+            f"## Run it\n\n```python\n{run}\n```\n\n"
+            f"## Check\n\nOn {ch['input']}: largest difference from PyTorch {ch['max_abs_diff']:.3g} in model units "
+            f"(atol {ch['atol']:g}), {ch['max_rgb_levels']:.3g} colour levels, {ch['max_height_m']:.3g} m of height.\n")

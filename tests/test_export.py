@@ -1,0 +1,132 @@
+"""Exported models (``dbff export``): onnxruntime and torch.export run the exported file, and their
+outputs match the PyTorch model's on maps the check never saw; the written convention is the
+one the model is fed by."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import fake_checkpoint, run_dbff
+from dbff.dataset.tensors import model_input
+from dbff.errors import InputError
+from dbff.grid import BevGrid
+from dbff.layers import BevLayers
+from dbff.models import create_model, proximal_px_for
+
+ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
+
+# 64 x 96 cells at 25 cm: a 16 m forward by 24 m lateral map; Bayes-UNet/e2's proximal 6 m is 24 columns.
+GRID = BevGrid(length_m=24.0, width_m=16.0, res_m=0.25, proximal_m=6.0)
+
+
+def _model(name: str) -> torch.nn.Module:
+    from dbff.inference.export import calibrate_batchnorm, synthetic_input
+
+    torch.manual_seed(0)
+    kw = {"proximal_px": proximal_px_for(GRID.proximal_cols)} if name.startswith("bayes") else {}
+    model = create_model(name, base_channels=4, **kw)
+    # Sane activations (untrained batch-norm statistics blow them up), from maps the checks never see.
+    return calibrate_batchnorm(model, [synthetic_input(GRID.shape, seed=s) for s in (10, 11, 12)])
+
+
+def _unseen_map() -> tuple[BevLayers, torch.Tensor]:
+    """A map unlike the exporter's check input: uniform noise, random masks, seed 99."""
+    g = torch.Generator().manual_seed(99)
+    rows, cols = GRID.shape
+    layers = BevLayers(torch.rand(3, rows, cols, generator=g), torch.randn(rows, cols, generator=g) * 0.8,
+                       torch.rand(rows, cols, generator=g) < 0.4, torch.rand(rows, cols, generator=g) < 0.6)
+    return layers, model_input(layers)
+
+
+@pytest.mark.parametrize("name", ["unet", "unet-e2", "bayes-unet-e2"])
+def test_onnx_export_runs_in_onnxruntime_like_pytorch(name, tmp_path):
+    from dbff.inference.export import export_model
+
+    model = _model(name)
+    ckpt = fake_checkpoint(tmp_path / "m.ckpt", model, GRID)
+    done = export_model(ckpt, tmp_path / "out")
+    assert done.path == tmp_path / "out" / "model.onnx"
+    layers, x = _unseen_map()
+    sess = ort.InferenceSession(str(done.path), providers=["CPUExecutionProvider"])
+    (y,) = sess.run(None, {"x": x.numpy()})
+    with torch.no_grad():
+        ref = model(x).numpy()
+    assert y.shape == ref.shape == (1, 4, *GRID.shape)
+    assert 0.01 < np.abs(ref).max() < 100  # a sane model, so 1e-4 means something
+    assert np.abs(y - ref).max() <= 1e-4, np.abs(y - ref).max()
+    c = json.loads((tmp_path / "out" / "model.json").read_text())
+    assert c == json.loads(json.dumps(done.convention))
+    assert c["input"]["shape"] == [1, 6, *GRID.shape] and c["output"]["shape"] == [1, 4, *GRID.shape]
+    assert c["sha256"] == hashlib.sha256(done.path.read_bytes()).hexdigest()
+    assert c["model"] == name and c["check"]["passed"] and c["check"]["max_abs_diff"] <= 1e-4
+    assert [i.name for i in sess.get_inputs()] == ["x"] and [o.name for o in sess.get_outputs()] == ["y"]
+    assert "float32 [1, 6, 64, 96]" in (tmp_path / "out" / "README.md").read_text()
+
+
+def test_the_documented_encoding_is_the_models_input():
+    """model.json's formulas, applied by hand in numpy, give exactly what the model is fed."""
+    layers, x = _unseen_map()
+    rgb, h = layers.rgb.numpy(), layers.height_m.numpy()
+    ms, ml = layers.mask_stereo.numpy().astype(np.float32), layers.mask_lidar.numpy().astype(np.float32)
+    by_hand = np.concatenate([(2 * rgb - 1) * ms, (h / 2.0 * ml)[None], ms[None], ml[None]])[None]
+    assert np.array_equal(x.numpy(), by_hand.astype(np.float32))
+
+
+def test_pt2_export_loads_without_dbff_and_matches(tmp_path):
+    from dbff.inference.export import export_model
+
+    model = _model("bayes-unet-e2")
+    done = export_model(fake_checkpoint(tmp_path / "m.ckpt", model, GRID), tmp_path / "out", fmt="pt2")
+    prog = torch.export.load(str(done.path)).module()
+    _, x = _unseen_map()
+    with torch.no_grad():
+        assert torch.allclose(prog(x), model(x), atol=1e-5, rtol=0)
+    assert done.convention["format"] == "pt2" and "torch.export.load" in (tmp_path / "out" / "README.md").read_text()
+
+
+def test_a_failed_check_writes_nothing(tmp_path, monkeypatch):
+    from dbff.inference import export
+
+    ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("unet"), GRID)
+    real = export._run_exported
+    monkeypatch.setattr(export, "_run_exported", lambda p, f, x: (lambda y, t: (y + 1e-3, t))(*real(p, f, x)))
+    with pytest.raises(InputError, match="differs from PyTorch by 0.001"):
+        export.export_model(ckpt, tmp_path / "out")
+    assert not any((tmp_path / "out").iterdir())
+
+
+def test_export_errors_name_the_problem(tmp_path, monkeypatch):
+    import builtins
+
+    from dbff.inference.export import export_model
+
+    ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("unet"), GRID)
+    with pytest.raises(InputError, match="unknown format 'tflite'"):
+        export_model(ckpt, tmp_path / "o", fmt="tflite")
+    with pytest.raises(InputError, match=r"shape must be two sizes"):
+        export_model(ckpt, tmp_path / "o", shape=(4, 4))
+    real_import = builtins.__import__
+
+    def no_onnxruntime(name, *a, **k):
+        if name == "onnxruntime":
+            raise ImportError("No module named 'onnxruntime'", name="onnxruntime")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_onnxruntime)
+    with pytest.raises(InputError, match=r"onnxruntime is missing\): pip install 'dbff\[export\]'"):
+        export_model(ckpt, tmp_path / "o")
+
+
+def test_export_command(tmp_path):
+    ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("unet-e2"), GRID)
+    res = run_dbff("export", ckpt, "--out", tmp_path / "out")
+    assert res.returncode == 0, res.stderr
+    assert {p.name for p in (tmp_path / "out").iterdir()} == {"model.onnx", "model.json", "README.md"}
+    assert "largest difference from PyTorch" in " ".join((res.stderr + res.stdout).split())  # rich wraps lines
+    bad = run_dbff("export", tmp_path / "missing.ckpt")
+    assert bad.returncode == 2 and "missing.ckpt" in bad.stderr and "Traceback" not in bad.stderr
