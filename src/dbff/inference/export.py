@@ -35,6 +35,7 @@ import torch
 from dbff.config import atomic_temp, atomic_write_text
 from dbff.dataset.tensors import HEIGHT_SCALE_M, IN_CHANNELS, OUT_CHANNELS, model_input
 from dbff.errors import InputError
+from dbff.inference.checkpoints import LoadedModel
 
 log = logging.getLogger(__name__)
 
@@ -129,11 +130,15 @@ def export_model(ckpt: str | Path, out: str | Path, fmt: Format = "onnx", data: 
     the exported model's output differs from PyTorch's by more than ``atol``; nothing is written then."""
     from dbff.inference.checkpoints import load_checkpoint
 
-    if fmt not in FORMATS:
-        raise InputError(f"export: unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
-    if fmt == "onnx":
-        require_onnx()
-    loaded = load_checkpoint(ckpt, map_location="cpu")
+    _check_format(fmt)
+    return export_loaded(load_checkpoint(ckpt, map_location="cpu"), out, fmt, data, shape, atol, source=str(ckpt))
+
+
+def export_loaded(loaded: LoadedModel, out: str | Path, fmt: Format = "onnx", data: str | Path | None = None,
+                  shape: tuple[int, int] | None = None, atol: float = ATOL, source: str = "") -> Exported:
+    """:func:`export_model` for a generator already in memory (``source``: where it came from)."""
+    _check_format(fmt)
+    ckpt = source or loaded.name
     model = loaded.model.float().eval()
     grid_shape = _grid_shape(loaded.grid, shape, ckpt)
     x = store_input(data) if data is not None else synthetic_input(grid_shape)
@@ -159,10 +164,17 @@ def export_model(ckpt: str | Path, out: str | Path, fmt: Format = "onnx", data: 
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-    convention = describe(loaded, grid_shape, fmt, path, check, ckpt)
+    convention = describe(loaded, grid_shape, fmt, path, check, source)
     atomic_write_text(out / "model.json", json.dumps(convention, indent=1))
     atomic_write_text(out / "README.md", readme(convention))
     return Exported(path, convention)
+
+
+def _check_format(fmt: str) -> None:
+    if fmt not in FORMATS:
+        raise InputError(f"export: unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if fmt == "onnx":
+        require_onnx()
 
 
 def _grid_shape(grid: dict[str, Any], shape: tuple[int, int] | None, ckpt: str | Path) -> tuple[int, int]:
@@ -240,7 +252,7 @@ def _compare(ref: torch.Tensor, got: np.ndarray, atol: float) -> dict[str, Any]:
             "max_height_m": float(d[:, 3].max() * HEIGHT_SCALE_M)}
 
 
-def describe(loaded, shape: tuple[int, int], fmt: str, path: Path, check: dict[str, Any], ckpt: str | Path) -> dict[str, Any]:
+def describe(loaded: LoadedModel, shape: tuple[int, int], fmt: str, path: Path, check: dict[str, Any], ckpt: str | Path) -> dict[str, Any]:
     """The convention written to ``model.json``."""
     rows, cols = shape
     return {
