@@ -1,14 +1,13 @@
 """Exported models: onnxruntime against PyTorch on full maps, for every registered model.
 
-Each model at its defaults (``base_channels=16``; Bayes-UNet/e2 with ``proximal_px=304``), or the
-generator of ``--ckpt`` files, is exported with ``dbff export``'s code path
-(:func:`dbff.inference.export.export_loaded`: ONNX opset 18 through ``torch.export``). Models
-without a checkpoint get batch-norm statistics from two synthetic sparse maps first (untrained
-statistics let activations grow to ~1e9, where float32 rounding alone exceeds any tolerance).
+Each model at its defaults (``base_channels=16``; Bayes-UNet/e2 with ``proximal_px=304``; seeded
+random weights), or the generator of ``--ckpt`` files (trained weights; exported at ``--rows x
+--cols`` whatever their grid: the networks are convolutional), is exported with ``dbff export``'s
+code path (:func:`dbff.inference.export.export_loaded`: ONNX opset 18 through ``torch.export``).
 Reported per model:
 
 * ``max_abs_diff``: the largest |onnxruntime - PyTorch| over the whole output in model units
-  (RGB in [-1, 1], height / 2 m) on a synthetic sparse map the batch norms never saw (seed 5);
+  (RGB in [-1, 1], height / 2 m) on a synthetic sparse map other than the export's check (seed 5);
   bar: <= 1e-4 on the full 1500 x 1500 map;
 * ``full_map_inference_s`` for ``impl`` ``torch`` and ``onnxruntime``: median wall time of one
   forward pass (fp32, batch 1, ``--threads`` threads for both), timed round-robin (one call of
@@ -17,6 +16,7 @@ Reported per model:
 
     python benchmarks/bench_export.py                 # 1500 x 1500, 3 rounds, 2 threads
     python benchmarks/bench_export.py --smoke         # 32 x 320, 1 round, seconds
+    python benchmarks/bench_export.py --ckpt runs/train/*/last.ckpt   # trained weights
 """
 
 from __future__ import annotations
@@ -34,27 +34,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, load_average, parser  # noqa: E402
 from dbff.grid import BevGrid  # noqa: E402
 from dbff.inference.checkpoints import LoadedModel, load_checkpoint  # noqa: E402
-from dbff.inference.export import (  # noqa: E402
-    calibrate_batchnorm,
-    export_loaded,
-    onnx_session,
-    synthetic_input,
-)
+from dbff.inference.export import export_loaded, onnx_session, synthetic_input  # noqa: E402
 from dbff.models import create_model, model_names  # noqa: E402
 
 BENCH = "export"
 
 
-def _generators(args, shape: tuple[int, int]) -> list[LoadedModel]:
+def _generators(args) -> list[LoadedModel]:
     if args.ckpt:
         return [load_checkpoint(c) for c in args.ckpt]
-    grid = BevGrid().to_dict()
-    calib = [synthetic_input(shape, seed=s) for s in (1, 2)]
     out = []
     for name in model_names():
         torch.manual_seed(0)
-        m = calibrate_batchnorm(create_model(name), calib)
-        out.append(LoadedModel(model=m, name=name, config={}, step=0, parameter_count=m.parameter_count(), grid=grid))
+        m = create_model(name).eval()
+        out.append(LoadedModel(model=m, name=name, config={}, step=0, parameter_count=m.parameter_count(),
+                               grid=BevGrid().to_dict()))
     return out
 
 
@@ -71,11 +65,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     shape = (args.rows, args.cols)
     with tempfile.TemporaryDirectory() as tmp:
-        for loaded in _generators(args, shape):
-            _one(loaded, shape if not args.ckpt else None, Path(tmp) / loaded.name, args)
+        for loaded in _generators(args):
+            _one(loaded, shape, Path(tmp) / loaded.name, args)
 
 
-def _one(loaded: LoadedModel, shape: tuple[int, int] | None, out: Path, args) -> None:
+def _one(loaded: LoadedModel, shape: tuple[int, int], out: Path, args) -> None:
     t0 = time.perf_counter()
     done = export_loaded(loaded, out, shape=shape)
     t_export = time.perf_counter() - t0
@@ -87,7 +81,7 @@ def _one(loaded: LoadedModel, shape: tuple[int, int] | None, out: Path, args) ->
     diff = float(np.abs(sess.run(["y"], {"x": x.numpy()})[0] - ref).max())
     common = {"shape": [1, 6, rows, cols], "threads": args.threads, "torch": torch.__version__,
               "onnxruntime": __import__("onnxruntime").__version__, "precision": "32", "model_source":
-              str(args.ckpt and done.convention["checkpoint"] or "defaults, batch norms from synthetic maps")}
+              f"trained checkpoint, step {loaded.step}" if args.ckpt else "defaults, seeded random weights"}
     emit(BENCH, loaded.name, "max_abs_diff", diff, "model units", "whole output, unseen synthetic map", 1,
          bar="<= 1e-4", holds=diff <= 1e-4, check_at_export=done.convention["check"]["max_abs_diff"],
          export_s=t_export, onnx_mb=done.path.stat().st_size / 2**20, **common)

@@ -25,13 +25,9 @@ GRID = BevGrid(length_m=24.0, width_m=16.0, res_m=0.25, proximal_m=6.0)
 
 
 def _model(name: str) -> torch.nn.Module:
-    from dbff.inference.export import calibrate_batchnorm, synthetic_input
-
     torch.manual_seed(0)
     kw = {"proximal_px": proximal_px_for(GRID.proximal_cols)} if name.startswith("bayes") else {}
-    model = create_model(name, base_channels=4, **kw)
-    # Sane activations (untrained batch-norm statistics blow them up), from maps the checks never see.
-    return calibrate_batchnorm(model, [synthetic_input(GRID.shape, seed=s) for s in (10, 11, 12)])
+    return create_model(name, base_channels=4, **kw).eval()
 
 
 def _unseen_map() -> tuple[BevLayers, torch.Tensor]:
@@ -66,6 +62,24 @@ def test_onnx_export_runs_in_onnxruntime_like_pytorch(name, tmp_path):
     assert c["model"] == name and c["check"]["passed"] and c["check"]["max_abs_diff"] <= 1e-4
     assert [i.name for i in sess.get_inputs()] == ["x"] and [o.name for o in sess.get_outputs()] == ["y"]
     assert "float32 [1, 6, 64, 96]" in (tmp_path / "out" / "README.md").read_text()
+
+
+def test_stable_group_norm_is_group_norm():
+    """The export's spelled-out GroupNorm against torch's, on a map-sized group with an offset
+    (where a one-pass variance would cancel badly)."""
+    from dbff.inference.export import StableGroupNorm, for_export
+
+    gn = torch.nn.GroupNorm(2, 4)
+    with torch.no_grad():
+        gn.weight.copy_(torch.tensor([0.5, 1.0, 2.0, -1.0]))
+        gn.bias.copy_(torch.tensor([0.1, 0.0, -0.2, 0.3]))
+    x = torch.randn(1, 4, 300, 400, generator=torch.Generator().manual_seed(0)) * 0.1 + 20.0
+    with torch.no_grad():
+        want = torch.nn.functional.group_norm(x.double(), 2, gn.weight.double(), gn.bias.double(), gn.eps)
+        assert (StableGroupNorm(gn)(x).double() - want).abs().max() < 2e-4
+    model = for_export(_model("unet"))
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in model.modules())
+    assert any(isinstance(m, StableGroupNorm) for m in model.modules())
 
 
 def test_the_documented_encoding_is_the_models_input():

@@ -249,7 +249,7 @@ class FrameCache:
         return reg
 
 
-def _footprint_bbox(grid: BevGrid, ego: EgoFrame) -> np.ndarray:
+def footprint_bbox(grid: BevGrid, ego: EgoFrame) -> np.ndarray:
     """Axis-aligned bbox (xmin, ymin, xmax, ymax) of the map footprint, in ego.xyz's frame."""
     corners = np.array(
         [[0.0, -grid.width_m / 2], [0.0, grid.width_m / 2], [grid.length_m, -grid.width_m / 2], [grid.length_m, grid.width_m / 2]]
@@ -261,11 +261,11 @@ def _footprint_bbox(grid: BevGrid, ego: EgoFrame) -> np.ndarray:
     )
 
 
-def _overlaps(a: np.ndarray, b: np.ndarray) -> bool:
+def bbox_overlaps(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3])
 
 
-def _cloud(frames: list[RegisteredFrame]) -> PointCloud:
+def frames_cloud(frames: list[RegisteredFrame]) -> PointCloud:
     """Concatenate frames (already in capture order) into one mapper cloud."""
     import torch
 
@@ -334,7 +334,7 @@ class PairBuilder:
                 if reg is None or reg.t_min < t0 or reg.t_max > t1:
                     continue
                 # A frame without finite points (NaN bbox) still goes in: the mapper counts them.
-                if np.isfinite(reg.bbox).all() and not _overlaps(reg.bbox, footprint):
+                if np.isfinite(reg.bbox).all() and not bbox_overlaps(reg.bbox, footprint):
                     continue
                 picked.append((reg.t_min, s, i, reg))
         picked.sort(key=lambda x: x[:3])
@@ -345,9 +345,9 @@ class PairBuilder:
         (all in the run-local world frame): e.g. to map them again with other strategies."""
         ego = self.run.poses.ego_frame(sample.t)
         ego_local = EgoFrame(ego.xyz - self.origin, ego.yaw)
-        footprint = _footprint_bbox(self.grid, ego_local)
-        inp = _cloud(self._frames(sample.t_start, sample.t, footprint))
-        lab = _cloud(self._frames(sample.t_start, sample.t_end, footprint))
+        footprint = footprint_bbox(self.grid, ego_local)
+        inp = frames_cloud(self._frames(sample.t_start, sample.t, footprint))
+        lab = frames_cloud(self._frames(sample.t_start, sample.t_end, footprint))
         return PairClouds(inp, lab, ego_local)
 
     def build(self, sample: SamplePlan) -> PairMaps:
@@ -363,7 +363,7 @@ class PairBuilder:
 
 
 
-def _pose7(traj: Trajectory, t: float) -> np.ndarray:
+def pose7(traj: Trajectory, t: float) -> np.ndarray:
     rot, xyz = traj.interpolate(np.array([t]))
     return np.concatenate([xyz[0], rot.as_quat()[0]])
 
@@ -372,12 +372,12 @@ def sample_record(sample: SamplePlan, maps: PairMaps, run: Run) -> SampleRecord:
     """The store record of one built sample (layers as numpy arrays plus metadata)."""
     from dbff.dataset.store import SampleMeta, SampleRecord
 
-    pose_true = _pose7(run.true_poses, sample.t) if run.true_poses is not None else np.full(7, np.nan)
+    pose_true = pose7(run.true_poses, sample.t) if run.true_poses is not None else np.full(7, np.nan)
     meta = SampleMeta(
         run_index=sample.run_index,
         frame_index=sample.index,
         time=sample.t,
-        pose=_pose7(run.poses, sample.t),
+        pose=pose7(run.poses, sample.t),
         yaw=maps.ego.yaw,
         speed=float(run.poses.speed(np.array([sample.t]))[0]),
         pose_true=pose_true,

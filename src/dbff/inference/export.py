@@ -12,6 +12,10 @@ is written the export is run on a check input (a store's first input map with ``
 synthetic sparse map that thins out with range, as the input maps do) and its output compared with
 PyTorch's fp32 output: the largest absolute difference in model units must be at most ``atol``.
 
+For ONNX, every GroupNorm is written out as plain means (:class:`StableGroupNorm`): the
+exporter's ``InstanceNormalization`` runs in onnxruntime at a precision that misses 1e-4 on a
+full map.
+
 TorchScript is not offered: ``torch.jit.trace`` is deprecated in current PyTorch releases, and
 ``pt2`` is its successor.
 """
@@ -97,22 +101,6 @@ def synthetic_input(shape: tuple[int, int], seed: int = 0) -> torch.Tensor:
     return model_input(layers)
 
 
-@torch.no_grad()
-def calibrate_batchnorm(model: torch.nn.Module, inputs: list[torch.Tensor]) -> torch.nn.Module:
-    """Set every batch norm's running statistics to those of ``inputs`` (their cumulative mean
-    over the forward passes) and return the model in eval mode. For models without trained
-    weights (benchmarks, tests): freshly initialised statistics (mean 0, variance 1) let
-    activations grow layer by layer to ~1e9, where float32 rounding alone exceeds any tolerance."""
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None
-    model.train()
-    for x in inputs:
-        model(x)
-    return model.eval()
-
-
 def store_input(data: str | Path) -> torch.Tensor:
     """The model input of the first sample of a dataset store."""
     from dbff.dataset.torch_dataset import BevPairDataset
@@ -190,6 +178,44 @@ def _grid_shape(grid: dict[str, Any], shape: tuple[int, int] | None, ckpt: str |
         raise InputError(f"{ckpt}: the checkpoint names no training grid; give --shape ROWS COLS") from exc
 
 
+class StableGroupNorm(torch.nn.Module):
+    """:class:`torch.nn.GroupNorm` spelled out for export: two passes (the mean, then the mean
+    squared deviation), each mean taken over columns, then rows, then the group's channels.
+
+    The exporter writes GroupNorm as ONNX ``InstanceNormalization``, whose onnxruntime CPU
+    kernel loses precision over a full map's group (two channels x 1500 x 1500 cells): 2e-4 off
+    float64 on a trained UNet, where PyTorch stays within 1e-6. Means of at most a few thousand
+    values at a time keep the rounding at the level of the other ops."""
+
+    def __init__(self, gn: torch.nn.GroupNorm) -> None:
+        super().__init__()
+        self.groups, self.eps = gn.num_groups, gn.eps
+        self.weight, self.bias = gn.weight, gn.bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        xg = x.reshape(b, self.groups, c // self.groups, h, w)
+        mean = xg.mean(4, keepdim=True).mean(3, keepdim=True).mean(2, keepdim=True)
+        d = xg - mean
+        var = (d * d).mean(4, keepdim=True).mean(3, keepdim=True).mean(2, keepdim=True)
+        y = (d * torch.rsqrt(var + self.eps)).reshape(b, c, h, w)
+        if self.weight is not None:
+            y = y * self.weight.view(1, c, 1, 1) + self.bias.view(1, c, 1, 1)
+        return y
+
+
+def for_export(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of ``model`` with every GroupNorm replaced by :class:`StableGroupNorm` (same maths)."""
+    import copy
+
+    out = copy.deepcopy(model)
+    for mod in list(out.modules()):
+        for child, sub in list(mod.named_children()):
+            if isinstance(sub, torch.nn.GroupNorm):
+                setattr(mod, child, StableGroupNorm(sub))
+    return out.eval()
+
+
 @contextmanager
 def _quiet_exporter():
     """The exporters log every graph rewrite at INFO and warn about optional ops (torchvision's)
@@ -214,7 +240,7 @@ def _export(model: torch.nn.Module, x: torch.Tensor, path: Path, fmt: str) -> st
     try:
         with torch.no_grad(), _quiet_exporter():
             if fmt == "onnx":
-                torch.onnx.export(model, (x,), tmp, dynamo=True, input_names=["x"], output_names=["y"],
+                torch.onnx.export(for_export(model), (x,), tmp, dynamo=True, input_names=["x"], output_names=["y"],
                                   opset_version=OPSET, external_data=False, verbose=False)
             else:
                 torch.export.save(torch.export.export(model, (x,)), tmp)
