@@ -344,6 +344,59 @@ def export(
 
 
 @command()
+def stream(
+    source_path: Annotated[Path, typer.Argument(help="A readable run (sim folder, TartanDrive, KITTI, bag, folder).")],
+    checkpoint: Annotated[Path, typer.Option("--ckpt", "-c", help="Checkpoint written by `dbff train`.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for stream.zarr, ticks.jsonl, summary.json (and stream_bag/).")] = Path("stream"),
+    rate: Annotated[float, typer.Option(help="Ticks per second of source time.")] = 2.0,
+    start: Annotated[float, typer.Option(help="Skip this many seconds after the first pose.")] = 0.0,
+    duration: Annotated[float | None, typer.Option(help="Replay at most this many seconds (default: to the end).")] = None,
+    realtime: Annotated[bool, typer.Option(help="Wait for each tick's source time instead of running ticks back to back.")] = False,
+    bag: Annotated[bool, typer.Option(help="Also write a ROS 2 bag (mcap; needs the ros extra).")] = False,
+    source: Annotated[str | None, typer.Option(help="Force a reader instead of guessing from the path.")] = None,
+    preset: PresetOpt = None,
+    set_: SetOpt = None,
+    device: Annotated[str, typer.Option(help="Torch device for the mapper and the model (cpu, cuda).")] = "cpu",
+    precision: Annotated[str, typer.Option(help="auto (bf16 autocast where the device has native bf16, else fp32), 32 or bf16-mixed.")] = "auto",
+) -> None:
+    """Replay a run in time order as a robot receives it: a rolling buffer of the past points, an
+    input map at every tick at the current pose, the completed map, written as a zarr sequence
+    (and a ROS 2 bag with --bag); prints the achieved rate and p50 / p95 latency per stage.
+
+    The map's past window and mapper come from the preset (fusion.past_s, mapper); the grid is
+    the checkpoint's."""
+    from dbff.inference.predict import Completer
+    from dbff.inference.stream import StreamOptions, stream_run
+    from dbff.sources import get_source, guess_source, open_run
+
+    opts = StreamOptions(rate_hz=rate, start_s=start, duration_s=duration, realtime=realtime, bag=bag)
+    cfg = _settings(preset, set_)
+    device = _device(device)
+    completer = Completer.from_checkpoint(checkpoint, device=device, precision=precision)
+    src = get_source(source) if source else guess_source(source_path)
+    run = open_run(source_path, source=src.name, **cfg.reader_options(src.name))
+    summary = stream_run(run, completer, out, mapper_cfg=cfg.mapper, past_s=cfg.fusion.past_s, opts=opts, device=device)
+    _record(cfg, out, "stream")
+    _print_stream(summary)
+
+
+def _print_stream(summary) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(stderr=True)
+    console.print(f"{summary.ticks} ticks: {summary.achieved_hz:.2f} Hz achieved (target {summary.rate_hz_target:g} Hz)")
+    table = Table()
+    for col in ("stage", "p50 (ms)", "p95 (ms)"):
+        table.add_column(col, justify="right" if col != "stage" else "left")
+    for stage, v in summary.latency_s.items():
+        table.add_row(stage, f"{v['p50'] * 1e3:.1f}", f"{v['p95'] * 1e3:.1f}")
+    console.print(table)
+    console.print(f"rate drop first -> last tenth {summary.rate_drop:+.1%}, resident memory {summary.rss_growth:+.1%}; "
+                  f"wrote {', '.join(summary.outputs.values())}")
+
+
+@command()
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
     preset: Annotated[str, typer.Option("--preset", "-p", help="Preset name or YAML file (default: demo).")] = "demo",
