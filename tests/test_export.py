@@ -91,6 +91,23 @@ def test_the_documented_encoding_is_the_models_input():
     assert np.array_equal(x.numpy(), by_hand.astype(np.float32))
 
 
+def test_onnx_completer_completes_like_the_pytorch_completer(tmp_path):
+    from dbff.inference.export import OnnxCompleter, export_model
+    from dbff.inference.predict import Completer
+
+    ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("bayes-unet-e2"), GRID)
+    done = export_model(ckpt, tmp_path / "out")
+    layers, _ = _unseen_map()
+    got, want = OnnxCompleter(done.path)(layers), Completer.from_checkpoint(ckpt, precision="32")(layers)
+    assert got.rgb_u8.shape == want.rgb_u8.shape == (3, *GRID.shape)
+    assert (got.rgb_u8.int() - want.rgb_u8.int()).abs().max() <= 1
+    assert (got.height_m - want.height_m).abs().max() <= 2e-4
+    assert OnnxCompleter(done.path).grid == GRID.to_dict()
+    with pytest.raises(InputError, match="exported for input"):
+        OnnxCompleter(done.path)(BevLayers(layers.rgb[:, :32], layers.height_m[:32], layers.mask_stereo[:32],
+                                           layers.mask_lidar[:32]))
+
+
 def test_pt2_export_loads_without_dbff_and_matches(tmp_path):
     from dbff.inference.export import export_model
 

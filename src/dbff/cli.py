@@ -346,7 +346,8 @@ def export(
 @command()
 def stream(
     source_path: Annotated[Path, typer.Argument(help="A readable run (sim folder, TartanDrive, KITTI, bag, folder).")],
-    checkpoint: Annotated[Path, typer.Option("--ckpt", "-c", help="Checkpoint written by `dbff train`.")],
+    checkpoint: Annotated[Path | None, typer.Option("--ckpt", "-c", help="Checkpoint written by `dbff train`.")] = None,
+    onnx: Annotated[Path | None, typer.Option(help="Or a model.onnx written by `dbff export` (onnxruntime; the export extra).")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for stream.zarr, ticks.jsonl, summary.json (and stream_bag/).")] = Path("stream"),
     rate: Annotated[float, typer.Option(help="Ticks per second of source time.")] = 2.0,
     start: Annotated[float, typer.Option(help="Skip this many seconds after the first pose.")] = 0.0,
@@ -365,14 +366,22 @@ def stream(
 
     The map's past window and mapper come from the preset (fusion.past_s, mapper); the grid is
     the checkpoint's."""
+    from dbff.errors import InputError
     from dbff.inference.predict import Completer
     from dbff.inference.stream import StreamOptions, stream_run
     from dbff.sources import get_source, guess_source, open_run
 
+    if (checkpoint is None) == (onnx is None):
+        raise InputError("stream: give the model as --ckpt CKPT or --onnx MODEL.onnx (one of them)")
     opts = StreamOptions(rate_hz=rate, start_s=start, duration_s=duration, realtime=realtime, bag=bag)
     cfg = _settings(preset, set_)
     device = _device(device)
-    completer = Completer.from_checkpoint(checkpoint, device=device, precision=precision)
+    if onnx is not None:
+        from dbff.inference.export import OnnxCompleter
+
+        completer = OnnxCompleter(onnx)
+    else:
+        completer = Completer.from_checkpoint(checkpoint, device=device, precision=precision)
     src = get_source(source) if source else guess_source(source_path)
     run = open_run(source_path, source=src.name, **cfg.reader_options(src.name))
     summary = stream_run(run, completer, out, mapper_cfg=cfg.mapper, past_s=cfg.fusion.past_s, opts=opts, device=device)

@@ -320,3 +320,35 @@ def readme(c: dict[str, Any]) -> str:
             f"## Run it\n\n```python\n{run}\n```\n\n"
             f"## Check\n\nOn {ch['input']}: largest difference from PyTorch {ch['max_abs_diff']:.3g} in model units "
             f"(atol {ch['atol']:g}), {ch['max_rgb_levels']:.3g} colour levels, {ch['max_height_m']:.3g} m of height.\n")
+
+
+class OnnxCompleter:
+    """Complete maps with an exported ONNX model on onnxruntime's CPU provider: the call of
+    :class:`dbff.inference.predict.Completer` (a :class:`~dbff.layers.BevMap` or
+    :class:`~dbff.layers.BevLayers` on the exported grid in, a
+    :class:`~dbff.inference.predict.CompletedMap` out), with the grid and model name read from the
+    ``model.json`` beside the file."""
+
+    precision = "32"
+
+    def __init__(self, path: str | Path, threads: int | None = None) -> None:
+        path = Path(path)
+        meta = path.with_name("model.json")
+        if not path.is_file() or not meta.is_file():
+            raise InputError(f"{path}: an exported model and its model.json (written by `dbff export`) are needed")
+        self.convention = json.loads(meta.read_text())
+        self.session = onnx_session(path, threads)
+        self.grid: dict = self.convention.get("grid", {})
+        self.name = f"{self.convention['model']} (onnx)"
+        self.shape = tuple(self.convention["input"]["shape"])
+
+    def __call__(self, input_map):
+        from dbff.inference.predict import as_layers, decode_output
+
+        layers = as_layers(input_map)
+        x = model_input(layers)
+        if tuple(x.shape) != self.shape:
+            raise InputError(f"{self.name}: exported for input {list(self.shape)}, got {list(x.shape)}")
+        y = self.session.run(["y"], {"x": x.numpy()})[0]
+        return decode_output(torch.from_numpy(y), batched=layers.rgb.dim() == 4)
+

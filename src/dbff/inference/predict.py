@@ -77,22 +77,30 @@ class Completer:
 
     @torch.no_grad()
     def __call__(self, input_map) -> CompletedMap:
-        from dbff.dataset.tensors import model_input, to_height_m, to_rgb
+        from dbff.dataset.tensors import model_input
 
-        layers = _as_layers(input_map)
+        layers = as_layers(input_map)
         batched = layers.rgb.dim() == 4
         x = model_input(layers.to(self.device))
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16-mixed"):
             y = self.model(x)
-        y = y.float()
-        rgb_u8 = (to_rgb(y) * 255.0).round().to(torch.uint8)
-        height = to_height_m(y).float()
-        if not batched:
-            rgb_u8, height = rgb_u8[0], height[0]
-        return CompletedMap(rgb_u8=rgb_u8, height_m=height)
+        return decode_output(y, batched)
 
 
-def _as_layers(m) -> BevLayers:
+def decode_output(y: torch.Tensor, batched: bool) -> CompletedMap:
+    """A model's ``(B, 4, H, W)`` output (model units) as a :class:`CompletedMap` (batch dimension
+    dropped unless ``batched``)."""
+    from dbff.dataset.tensors import to_height_m, to_rgb
+
+    y = y.float()
+    rgb_u8 = (to_rgb(y) * 255.0).round().to(torch.uint8)
+    height = to_height_m(y).float()
+    if not batched:
+        rgb_u8, height = rgb_u8[0], height[0]
+    return CompletedMap(rgb_u8=rgb_u8, height_m=height)
+
+
+def as_layers(m) -> BevLayers:
     if isinstance(m, BevLayers):
         return m
     if isinstance(m, BevMap):
