@@ -134,13 +134,14 @@ def test_a_failed_check_writes_nothing(tmp_path, monkeypatch):
 def test_export_errors_name_the_problem(tmp_path, monkeypatch):
     import builtins
 
-    from dbff.inference.export import export_model
+    from dbff.inference.export import OnnxCompleter, export_model
 
     ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("unet"), GRID)
     with pytest.raises(InputError, match="unknown format 'tflite'"):
         export_model(ckpt, tmp_path / "o", fmt="tflite")
     with pytest.raises(InputError, match=r"shape must be two sizes"):
         export_model(ckpt, tmp_path / "o", shape=(4, 4))
+    exported = export_model(ckpt, tmp_path / "ok").path
     real_import = builtins.__import__
 
     def no_onnxruntime(name, *a, **k):
@@ -151,6 +152,8 @@ def test_export_errors_name_the_problem(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_onnxruntime)
     with pytest.raises(InputError, match=r"onnxruntime is missing\): pip install 'dbff\[export\]'"):
         export_model(ckpt, tmp_path / "o")
+    with pytest.raises(InputError, match=r"running an ONNX model needs onnxruntime"):
+        OnnxCompleter(exported)
 
 
 def test_export_command(tmp_path):

@@ -61,19 +61,23 @@ class Exported:
     """The contents of ``model.json``."""
 
 
-def require_onnx() -> Any:
-    """``onnxruntime``, or an :class:`InputError` naming the extra that installs it."""
+def require_onnx(export: bool = True) -> Any:
+    """``onnxruntime`` (and with ``export`` the exporter's onnx and onnxscript), or an
+    :class:`InputError` naming the extra that installs them."""
     try:
-        import onnx  # noqa: F401  (the exporter needs it)
+        if export:
+            import onnx  # noqa: F401
+            import onnxscript  # noqa: F401
         import onnxruntime
     except ImportError as exc:
-        raise InputError(f"ONNX export needs onnx and onnxruntime ({exc.name} is missing): {EXPORT_HINT}") from exc
+        what = "ONNX export needs onnx, onnxscript and onnxruntime" if export else "running an ONNX model needs onnxruntime"
+        raise InputError(f"{what} ({exc.name} is missing): {EXPORT_HINT}") from exc
     return onnxruntime
 
 
 def onnx_session(path: str | Path, threads: int | None = None) -> Any:
     """An onnxruntime CPU session on ``path`` (``threads``: intra-op threads; None: onnxruntime's default)."""
-    ort = require_onnx()
+    ort = require_onnx(export=False)
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = threads
