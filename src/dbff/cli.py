@@ -344,6 +344,28 @@ def export(
 
 
 @command()
+def calibrate(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint of a model trained with model.uncertainty: true.")],
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Held-out zarr store(s) (repeat the option).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for calibration.md / .json and sparsification.png.")] = Path("calibration"),
+    max_samples: Annotated[int | None, typer.Option(help="At most this many samples per store, evenly spread (0: all).")] = 16,
+    device: Annotated[str, typer.Option(help="Torch device (cpu, cuda).")] = "cpu",
+    precision: Annotated[str, typer.Option(help="auto, 32 or bf16-mixed.")] = "auto",
+) -> None:
+    """How honest is a model's per-cell uncertainty: coverage of its 50 / 80 / 95 % intervals and
+    the sparsification curve (AUSE against the oracle and a random order) on held-out maps."""
+    from dbff.evaluation.uncertainty import calibrate as run_calibrate
+
+    res = run_calibrate(checkpoint, data, out, max_samples=max_samples or None, device=_device(device), precision=precision)
+    for m in ("rgb", "height"):
+        if m in res:
+            r = res[m]
+            log.info("%s: 80 %% interval covers %.3f, AUSE %.2f of a random order's (%d cells, %d samples)",
+                     m, r["coverage"]["80"], r["ause_ratio"], r["cells"], r["samples"])
+    log.info("wrote %s", out / "calibration.md")
+
+
+@command()
 def stream(
     source_path: Annotated[Path, typer.Argument(help="A readable run (sim folder, TartanDrive, KITTI, bag, folder).")],
     checkpoint: Annotated[Path | None, typer.Option("--ckpt", "-c", help="Checkpoint written by `dbff train`.")] = None,

@@ -334,6 +334,8 @@ class OnnxCompleter:
     ``model.json`` beside the file."""
 
     precision = "32"
+    has_uncertainty = False
+    """The exported graph computes the estimate only (an uncertainty head is not exported yet)."""
 
     def __init__(self, path: str | Path, threads: int | None = None) -> None:
         path = Path(path)

@@ -35,10 +35,18 @@ class CompletedMap:
 
     rgb_u8: torch.Tensor
     height_m: torch.Tensor
+    uncertainty: torch.Tensor | None = None
+    """Models with an uncertainty head: ``(4, H, W)`` float32, each cell's Laplace scale ``b``
+    for r, g, b (colour in [0, 1]) and height (m). The central ``p`` interval of a cell's value
+    is ``estimate +/- b ln(1 / (1 - p))`` (``b ln 2`` for 50 %, ``b ln 5`` for 80 %, ``b ln 20``
+    for 95 %), and ``b`` is the expected absolute error."""
 
     def numpy(self) -> dict[str, np.ndarray]:
         """Layers as numpy arrays on the CPU."""
-        return {"rgb_u8": self.rgb_u8.cpu().numpy(), "height_m": self.height_m.cpu().numpy()}
+        out = {"rgb_u8": self.rgb_u8.cpu().numpy(), "height_m": self.height_m.cpu().numpy()}
+        if self.uncertainty is not None:
+            out["uncertainty"] = self.uncertainty.cpu().numpy()
+        return out
 
 
 class Completer:
@@ -83,21 +91,36 @@ class Completer:
         batched = layers.rgb.dim() == 4
         x = model_input(layers.to(self.device))
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16-mixed"):
-            y = self.model(x)
-        return decode_output(y, batched)
+            y, log_b = self.model.forward_with_scale(x)
+        return decode_output(y, batched, log_b)
+
+    @property
+    def has_uncertainty(self) -> bool:
+        return bool(getattr(self.model, "has_uncertainty", False))
 
 
-def decode_output(y: torch.Tensor, batched: bool) -> CompletedMap:
-    """A model's ``(B, 4, H, W)`` output (model units) as a :class:`CompletedMap` (batch dimension
-    dropped unless ``batched``)."""
+def scale_units(log_b: torch.Tensor) -> torch.Tensor:
+    """``(B, 4, H, W)`` log Laplace scales in model units -> scales in output units: colour in
+    [0, 1] (model RGB spans 2) and metres (model height is ``height_m / HEIGHT_SCALE_M``)."""
+    from dbff.dataset.tensors import HEIGHT_SCALE_M
+
+    b = torch.exp(log_b.float())
+    return torch.cat([b[:, :3] * 0.5, b[:, 3:] * HEIGHT_SCALE_M], dim=1)
+
+
+def decode_output(y: torch.Tensor, batched: bool, log_b: torch.Tensor | None = None) -> CompletedMap:
+    """A model's ``(B, 4, H, W)`` output (model units) and optional log-scales as a
+    :class:`CompletedMap` (batch dimension dropped unless ``batched``)."""
     from dbff.dataset.tensors import to_height_m, to_rgb
 
     y = y.float()
     rgb_u8 = (to_rgb(y) * 255.0).round().to(torch.uint8)
     height = to_height_m(y).float()
+    unc = scale_units(log_b) if log_b is not None else None
     if not batched:
         rgb_u8, height = rgb_u8[0], height[0]
-    return CompletedMap(rgb_u8=rgb_u8, height_m=height)
+        unc = unc[0] if unc is not None else None
+    return CompletedMap(rgb_u8=rgb_u8, height_m=height, uncertainty=unc)
 
 
 def as_layers(m) -> BevLayers:

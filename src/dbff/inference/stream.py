@@ -9,7 +9,9 @@ Per tick at source time ``t`` (every ``1 / rate_hz`` seconds from the first pose
    in the ego frame of the pose at ``t``, exactly as ``dbff generate`` maps a sample's input
    (same frames, same order, same mapper), so a streamed map equals the stored input map of a
    sample at the same time;
-2. **complete**: the model completes the map (:class:`dbff.inference.predict.Completer`);
+2. **complete**: the model completes the map (:class:`dbff.inference.predict.Completer`, or an
+   exported model's :class:`dbff.inference.export.OnnxCompleter`), with its per-cell uncertainty
+   when it has a head;
 3. **write**: the completed map, the input's observation masks, the stamp and the pose go to a
    zarr sequence and, with ``bag``, a ROS 2 bag (:mod:`dbff.inference.sequence`).
 
@@ -209,9 +211,10 @@ def stream_run(run: Run, completer, out: str | Path, mapper_cfg=None, past_s: fl
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     attrs = {"run": run.name, "model": completer.name, "rate_hz": opts.rate_hz, "grid": grid.to_dict(), "past_s": past_s}
-    writers = [ZarrSequence(out / "stream.zarr", len(ticks), grid.shape, uncertainty=False, attrs=attrs)]
+    unc = bool(getattr(completer, "has_uncertainty", False))
+    writers = [ZarrSequence(out / "stream.zarr", len(ticks), grid.shape, uncertainty=unc, attrs=attrs)]
     if opts.bag:
-        writers.append(RosBagSequence(out / "stream_bag", uncertainty=False))
+        writers.append(RosBagSequence(out / "stream_bag", uncertainty=unc))
     state = _Tick(run, FrameBuffer(run, np.round(run.poses.xyz[0]), past_s),
                   LocalMapper(grid, mapper_cfg, device=device), completer, grid, writers)
     state.warm_up()

@@ -261,6 +261,7 @@ class BayesUNetE2(BevModel):
         update: str = "concat",
         distal_skip_dropout: float = 0.0,
         distal_skip_gate: bool = False,
+        uncertainty: bool = False,
     ) -> None:
         snapped = proximal_px_for(proximal_px)
         if snapped != proximal_px:
@@ -277,6 +278,7 @@ class BayesUNetE2(BevModel):
             "update": update,
             "distal_skip_dropout": distal_skip_dropout,
             "distal_skip_gate": distal_skip_gate,
+            "uncertainty": uncertainty,
         }
         if update not in UPDATES:
             raise InputError(f"bayes-unet-e2: update {update!r} is not one of {list(UPDATES)}")

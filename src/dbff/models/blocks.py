@@ -24,6 +24,16 @@ STRIDE = 2 ** (N_STAGES - 1)
 """Network stride (px): padded inputs are a multiple of it."""
 
 
+SCALE_CHANNELS = 4
+"""Log-scale channels of the uncertainty head (r, g, b, h)."""
+LOG_SCALE_INIT = math.log(0.05)
+"""Added to the head's raw log-scale: an untrained head predicts b = 0.05 model units (2.5 colour
+levels of 255 in RGB, 10 cm of height), about the size of a completed map's error."""
+LOG_SCALE_RANGE = (-9.0, 3.0)
+"""``log b`` is clamped here (b from 1e-4 to 20 model units): a cell the loss pushes to a zero
+scale would otherwise make the likelihood unbounded."""
+
+
 def stage_widths(base_channels: int) -> list[int]:
     """Channels per stage, doubling from ``base_channels``: 16 -> [16, 32, 64, 128, 256]."""
     if base_channels < 1:
@@ -199,28 +209,43 @@ class BevModel(nn.Module):
 
     @property
     def head_channels(self) -> int:
-        """Channels of the decoder's head: the 4 outputs, plus 2 confidences with ``input_blend``."""
-        return self.out_channels + (2 if self.config.get("input_blend", False) else 0)
+        """Channels of the decoder's head: the 4 outputs, plus 2 confidences with ``input_blend``,
+        plus 4 log-scales with ``uncertainty``."""
+        return self.out_channels + (2 if self._head_blend else 0) + (SCALE_CHANNELS if self.has_uncertainty else 0)
 
     def __init__(self, config: dict[str, Any], stage_channels: Sequence[int]) -> None:
         super().__init__()
         self.config = dict(config)
         self.stage_channels = list(stage_channels)
+        # The head's layout is fixed at construction (an ablation may clear config flags later).
+        self._head_blend = bool(self.config.get("input_blend", False))
+        self.has_uncertainty = bool(self.config.get("uncertainty", False))
+        """Whether the head also predicts a Laplace scale per cell and channel (:meth:`forward_with_scale`)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, 6, H, W)`` model input -> ``(B, 4, H, W)`` prediction, for any ``H, W``."""
+        return self.forward_with_scale(x)[0]
+
+    def forward_with_scale(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The prediction and, with ``uncertainty``, ``log b`` ``(B, 4, H, W)`` float32: the log of
+        each cell's Laplace scale in model units (None without the head). ``log b`` is the head's
+        output plus :data:`LOG_SCALE_INIT`, clamped to :data:`LOG_SCALE_RANGE`."""
         self._check_input(x)
         h, w = x.shape[-2:]
         xin, prior = self._prepare(x)
         y = self._forward_padded(xin)
-        conf = None
-        if y.shape[1] > self.out_channels:  # input_blend: confidences follow the 4 outputs
-            y, conf = y[:, : self.out_channels], torch.sigmoid(y[:, self.out_channels:].float())
+        n = self.out_channels
+        y, extra = y[:, :n], y[:, n:]
+        conf = log_b = None
+        if self._head_blend:  # confidences follow the 4 outputs
+            conf, extra = torch.sigmoid(extra[:, :2].float()), extra[:, 2:]
+        if self.has_uncertainty:
+            log_b = (extra[:, :SCALE_CHANNELS].float() + LOG_SCALE_INIT).clamp(*LOG_SCALE_RANGE)[..., :h, :w]
         if prior is not None:
             y = y + prior.to(y.dtype)
         if conf is not None and self.config.get("input_blend", False):  # (the ``no-blend`` ablation clears it)
             y = blend_input(y.float(), pad_to_stride(x).float(), conf)
-        return y[..., :h, :w]
+        return y[..., :h, :w], log_b
 
     def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
         """The five encoder stage features of ``x`` (B, 6, H, W): stage ``k`` is

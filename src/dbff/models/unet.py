@@ -27,9 +27,11 @@ class UNet(BevModel):
 
     name = "unet"
 
-    def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False) -> None:
+    def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False,
+                 uncertainty: bool = False) -> None:
         widths = stage_widths(base_channels)
-        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend}, widths)
+        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend,
+                          "uncertainty": uncertainty}, widths)
         self.encoder = Encoder(self.in_channels, widths)
         self.decoder = Decoder(widths, widths, self.head_channels)
 
@@ -81,10 +83,11 @@ class UNetE2(BevModel):
 
     name = "unet-e2"
 
-    def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False) -> None:
+    def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False,
+                 uncertainty: bool = False) -> None:
         encoder = E2Encoder(base_channels)
-        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend},
-                         encoder.out_channels)
+        super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend,
+                          "uncertainty": uncertainty}, encoder.out_channels)
         self.encoder = encoder
         self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.head_channels)
 

@@ -17,7 +17,14 @@ Terms (``u`` = union of the label's stereo and LiDAR masks, per cell):
 - perceptual: VGG16 LPIPS-style distance (:class:`dbff.models.perceptual.VGGPerceptual`) on RGB plus the
   same on height mapped to [0, 1] (:func:`dbff.dataset.tensors.height_unit`) replicated to 3 channels; or
   discriminator feature matching (:func:`dbff.models.perceptual.feature_matching`);
-- ``G = l_rec L_rec + l_adv L_adv + l_perp L_perp``; before ``warmup_steps`` only ``l_rec L_rec``
+- uncertainty (models with ``uncertainty``): the Laplace negative log-likelihood of the label
+  under the predicted scale, ``L_nll = (NLL_rgb + NLL_h) / 2`` with ``NLL = mean(|y - mu| / b +
+  log b)`` over the same entries, added with weight ``l_rec``. The mean ``mu`` is detached in it,
+  so the mean is trained by exactly the L1 term above (adding the head changes nothing it is
+  trained for) and the scale is fitted to the error, whose minimiser is ``b = E|y - mu|`` per
+  cell. Training both through the full likelihood would weigh each cell's L1 by ``1 / b``: cells
+  the model is unsure of would count less, which changes the mean it learns;
+- ``G = l_rec (L_rec + L_nll) + l_adv L_adv + l_perp L_perp``; before ``warmup_steps`` only the ``l_rec`` terms
   (the perceptual term too waits: feature matching needs a trained discriminator, and one rule for
   every perceptual choice keeps runs comparable).
 """
@@ -54,6 +61,15 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> t
     """Mean ``|pred - target|`` over entries with ``mask = 1`` (0 when none is observed)."""
     err, count = masked_l1_sums(pred, target, mask)
     return err / count.clamp_min(1.0)
+
+
+def laplace_nll(mean: torch.Tensor, log_b: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``|target - mean| / b + log b`` (the Laplace negative log-likelihood less
+    ``log 2``) over entries with ``mask = 1``, in float32; ``mean`` as given (detach it to train
+    the scale alone)."""
+    m = mask.float()
+    nll = (target.float() - mean.float()).abs() * torch.exp(-log_b.float()) + log_b.float()
+    return (nll * m).sum() / m.sum().clamp_min(1.0)
 
 
 def bce_logits(logit: torch.Tensor, target: float | torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -148,14 +164,23 @@ class GanLoss(nn.Module):
             parts += [mask[:, 0:1].to(y.dtype), mask[:, 3:4].to(y.dtype)]
         return torch.cat(parts, dim=1)
 
-    def generator_loss(self, pred: torch.Tensor, batch: ModelBatch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
-        """Generator loss for ``pred`` (B, 4, H, W) in model units and its logs (floats)."""
+    def generator_loss(self, pred: torch.Tensor, batch: ModelBatch, step: int,
+                       log_b: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """Generator loss for ``pred`` (B, 4, H, W) in model units (and the uncertainty head's
+        ``log_b``, same shape) and its logs (floats)."""
         cfg, y, mask = self.cfg, batch.y, batch.mask
         rec_rgb = masked_l1(pred[:, :3], y[:, :3], mask[:, :3])
         rec_h = masked_l1(pred[:, 3:], y[:, 3:], mask[:, 3:])
         rec = 0.5 * (rec_rgb + rec_h)
         loss = cfg.l_rec * rec
         logs = {"g/rec": rec, "g/rec_rgb": rec_rgb, "g/rec_h": rec_h}
+        if log_b is not None:
+            mu = pred.detach()
+            nll_rgb = laplace_nll(mu[:, :3], log_b[:, :3], y[:, :3], mask[:, :3])
+            nll_h = laplace_nll(mu[:, 3:], log_b[:, 3:], y[:, 3:], mask[:, 3:])
+            nll = 0.5 * (nll_rgb + nll_h)
+            loss = loss + cfg.l_rec * nll
+            logs.update({"g/nll": nll, "g/nll_rgb": nll_rgb, "g/nll_h": nll_h})
         if self.adversarial_active(step):
             need_d = cfg.l_adv > 0 or (self.perceptual_kind == "feature-matching" and cfg.l_perp > 0)
             if need_d:

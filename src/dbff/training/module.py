@@ -137,8 +137,8 @@ class DbffModule(L.LightningModule):
     def training_step(self, batch: ModelBatch, batch_idx: int) -> None:
         opt_g, opt_d = self.optimizers()
         step = self.step
-        pred = self.model(batch.x)
-        g_loss, logs = self.loss.generator_loss(pred, batch, step)
+        pred, log_b = self.model.forward_with_scale(batch.x)
+        g_loss, logs = self.loss.generator_loss(pred, batch, step, log_b)
         opt_g.zero_grad(set_to_none=True)
         self.manual_backward(g_loss)
         opt_g.step()
@@ -172,7 +172,7 @@ class DbffModule(L.LightningModule):
         rate = n * per_device_batch * self.trainer.world_size / max(now - self._t_last, 1e-9)
         self._t_last, self._step_last = now, self.step
         if self.trainer.is_global_zero:
-            shown = [k for k in ("g/loss", "g/rec", "g/adv", "g/perp", "d/loss") if f"train/{k}" in logs]
+            shown = [k for k in ("g/loss", "g/rec", "g/nll", "g/adv", "g/perp", "d/loss") if f"train/{k}" in logs]
             parts = "  ".join(f"{k} {logs[f'train/{k}']:.4g}" for k in shown)
             log.info("step %d/%d  %s  %.2f samples/s", self.step, self.cfg.max_steps, parts, rate)
 

@@ -1,0 +1,112 @@
+"""The uncertainty head: what it predicts, what its loss trains, and the calibration measures
+against hand-computed cases and known distributions."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_dbff
+from dbff.dataset.tensors import ModelBatch
+from dbff.models import create_model, proximal_px_for
+
+
+@pytest.mark.parametrize("name", ["unet", "unet-e2", "bayes-unet-e2"])
+def test_the_head_adds_a_scale_and_leaves_the_estimate_alone(name):
+    kw = {"proximal_px": proximal_px_for(24)} if name.startswith("bayes") else {}
+    torch.manual_seed(0)
+    plain = create_model(name, base_channels=4, **kw).eval()
+    torch.manual_seed(0)
+    head = create_model(name, base_channels=4, uncertainty=True, **kw).eval()
+    assert plain.forward_with_scale(torch.zeros(1, 6, 32, 96))[1] is None
+    x = torch.zeros(1, 6, 40, 100)
+    x[:, 4:, :, :30] = 1.0
+    y, log_b = head.forward_with_scale(x)
+    assert y.shape == log_b.shape == (1, 4, 40, 100) and log_b.dtype == torch.float32
+    assert torch.equal(head(x), y)  # forward is the estimate alone
+    # The head's layers are the only difference: 4 more output channels in the last conv.
+    extra = head.parameter_count() - plain.parameter_count()
+    last = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    assert extra == 4 * (last.in_channels * last.kernel_size[0] * last.kernel_size[1] + 1)
+
+
+def test_the_nll_trains_the_scale_and_leaves_the_mean_to_l1():
+    from dbff.sections import LossConfig
+    from dbff.training.losses import GanLoss, laplace_nll
+
+    # Hand-computed: |2 - 0.5| / e^0 + 0 = 1.5 and |1 - 1| / e^1 + 1 = 1, mean 1.25 (third entry masked).
+    got = laplace_nll(torch.tensor([0.5, 1.0, 9.0]), torch.tensor([0.0, 1.0, 0.0]), torch.tensor([2.0, 1.0, 0.0]),
+                      torch.tensor([1.0, 1.0, 0.0]))
+    assert float(got) == pytest.approx(1.25)
+    # The scale's gradient vanishes at b = |error| (the Laplace MLE of one cell).
+    log_b = torch.tensor([math.log(0.3)], requires_grad=True)
+    laplace_nll(torch.tensor([0.0]), log_b, torch.tensor([0.3]), torch.tensor([1.0])).backward()
+    assert abs(float(log_b.grad)) < 1e-6
+    # With the head, the estimate's gradient is exactly the L1 term's.
+    g = torch.Generator().manual_seed(0)
+    y = torch.randn(2, 4, 16, 16, generator=g)
+    mask = (torch.rand(2, 4, 16, 16, generator=g) > 0.3).float()
+    batch = ModelBatch(x=torch.zeros(2, 6, 16, 16), y=y, mask=mask)
+    loss = GanLoss(LossConfig(perceptual="none", warmup_steps=10))
+    grads = []
+    for with_head in (False, True):
+        pred = torch.randn(2, 4, 16, 16, generator=torch.Generator().manual_seed(1), requires_grad=True)
+        lb = torch.randn(2, 4, 16, 16, generator=torch.Generator().manual_seed(2), requires_grad=True) if with_head else None
+        total, logs = loss.generator_loss(pred, batch, step=0, log_b=lb)
+        total.backward()
+        grads.append(pred.grad.clone())
+        assert ("g/nll" in logs) == with_head
+    assert torch.equal(grads[0], grads[1])
+
+
+def test_coverage_of_laplace_errors_is_the_level():
+    from dbff.evaluation.uncertainty import coverage
+
+    rng = np.random.default_rng(0)
+    b = rng.uniform(0.01, 2.0, 400_000)
+    err = np.abs(rng.laplace(0.0, b))
+    cov = coverage(err, b)
+    assert cov == pytest.approx({"50": 0.5, "80": 0.8, "95": 0.95}, abs=0.005)
+    assert coverage(err, 0.5 * b)["80"] < 0.7  # overconfident scales cover less
+
+
+def test_sparsification_against_a_hand_computed_case():
+    from dbff.evaluation.uncertainty import ause, sparsification
+
+    err = np.array([4.0, 1.0, 3.0, 2.0])
+    # Remove by key descending: key ranks cells 1, 0, 3, 2 -> remaining MAEs after 0, 1, 2, 3 removals.
+    key = np.array([0.9, 1.0, 0.1, 0.5])
+    assert sparsification(err, key, np.array([0.0, 0.25, 0.5, 0.75])) == pytest.approx([2.5, 3.0, 2.5, 3.0])
+    assert sparsification(err, err, np.array([0.0, 0.25, 0.5, 0.75])) == pytest.approx([2.5, 2.0, 1.5, 1.0])
+    rng = np.random.default_rng(0)
+    e = np.abs(rng.laplace(0.0, rng.uniform(0.1, 1.0, 100_000)))
+    assert ause(e, e)["ause"] == pytest.approx(0.0, abs=1e-12)
+    assert ause(e, rng.random(e.size))["ause_ratio"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_calibrate_and_predict_with_a_trained_head(tiny_train_preset, tiny_store, tmp_path):
+    out = tmp_path / "unc"
+    res = run_dbff("train", "--model", "unet", "--data", tiny_store, "--out", out, "--preset", tiny_train_preset,
+                   "--set", "model.uncertainty=true")
+    assert res.returncode == 0, res.stderr
+    ckpt = out / "last.ckpt"
+    cal = run_dbff("calibrate", ckpt, "--data", tiny_store, "--out", tmp_path / "cal", "--max-samples", 3)
+    assert cal.returncode == 0, cal.stderr
+    data = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    for m in ("rgb", "height"):
+        r = data[m]
+        assert r["samples"] == 3 and r["cells"] > 1000 and 0 <= r["coverage"]["50"] <= r["coverage"]["95"] <= 1
+        assert r["coverage_ci"]["80"][0] <= r["coverage"]["80"] <= r["coverage_ci"]["80"][1]
+    assert (tmp_path / "cal" / "sparsification.png").stat().st_size > 5000
+    from dbff.dataset.torch_dataset import BevPairDataset
+    from dbff.inference.predict import Completer
+
+    done = Completer.from_checkpoint(ckpt, precision="32")(BevPairDataset(tiny_store)[0].input)
+    assert done.uncertainty is not None and done.uncertainty.shape == (4, *done.height_m.shape)
+    assert bool((done.uncertainty > 0).all())
+    plain = run_dbff("calibrate", tiny_store.parent / "missing.ckpt", "--data", tiny_store)
+    assert plain.returncode == 2 and "missing.ckpt" in plain.stderr
