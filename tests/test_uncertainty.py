@@ -108,5 +108,10 @@ def test_calibrate_and_predict_with_a_trained_head(tiny_train_preset, tiny_store
     done = Completer.from_checkpoint(ckpt, precision="32")(BevPairDataset(tiny_store)[0].input)
     assert done.uncertainty is not None and done.uncertainty.shape == (4, *done.height_m.shape)
     assert bool((done.uncertainty > 0).all())
+    pred = run_dbff("predict", ckpt, "--data", tiny_store, "--out", tmp_path / "pred", "--max-samples", 1, "--panels", 1)
+    assert pred.returncode == 0, pred.stderr
+    (npz,) = (tmp_path / "pred" / "maps").glob("*.npz")
+    assert np.load(npz)["uncertainty"].shape == (4, *done.height_m.shape)
+    assert len(list((tmp_path / "pred").glob("uncertainty_*.png"))) == 1
     plain = run_dbff("calibrate", tiny_store.parent / "missing.ckpt", "--data", tiny_store)
     assert plain.returncode == 2 and "missing.ckpt" in plain.stderr

@@ -142,8 +142,9 @@ def predict_store(
     precision: str = "auto",
     progress: bool = True,
 ) -> list[Path]:
-    """Complete the maps of a store: ``out/maps/<slot>.npz`` (``rgb_u8``, ``height_m``) per sample
-    and ``out/panels_<slot>.png`` (input / prediction / label, RGB and height) for the first
+    """Complete the maps of a store: ``out/maps/<slot>.npz`` (``rgb_u8``, ``height_m``, and
+    ``uncertainty`` for a model with the head) per sample and ``out/panels_<slot>.png`` (input /
+    prediction / label, RGB and height; ``uncertainty_<slot>.png`` beside it) for the first
     ``panels`` of them. Resumable: samples whose ``.npz`` exists are skipped, as long as ``out``
     holds predictions of the same checkpoint, store and precision; otherwise its maps and panels
     are replaced (``out`` holds one prediction, the one its ``config.yaml`` names)."""
@@ -171,7 +172,7 @@ def predict_store(
     written: list[Path] = []
     for k in track(order, description=f"predict {completer.name}", disable=not progress):
         written += _predict_one(completer, ds, k, store, Path(store_path).name, out, with_panel=k < panels)
-    for stale in [*(out / "maps").glob("*.npz"), *out.glob("panels_*.png")]:
+    for stale in [*(out / "maps").glob("*.npz"), *out.glob("panels_*.png"), *out.glob("uncertainty_*.png")]:
         if stale not in written:  # from an earlier call with other samples or panels
             stale.unlink()
     write_config(
@@ -204,9 +205,12 @@ def _predict_one(completer: Completer, ds: BevPairDataset, k: int, store: Datase
     maps = read_sample(store, slot)
     maps = {"input": maps["input"], "prediction": {"rgb_u8": pred["rgb_u8"], "height_m": pred["height_m"]},
             "label": maps["label"]}
-    panel = figures.save_panels(maps, store.grid, out / f"panels_{slot}.png",
-                                title=f"{completer.name} on {store_name}, sample {slot}", columns=("input", "prediction", "label"))
-    return [path, panel]
+    title = f"{completer.name} on {store_name}, sample {slot}"
+    panel = figures.save_panels(maps, store.grid, out / f"panels_{slot}.png", title=title,
+                                columns=("input", "prediction", "label"))
+    if "uncertainty" not in pred:
+        return [path, panel]
+    return [path, panel, figures.save_uncertainty(pred["uncertainty"], store.grid, out / f"uncertainty_{slot}.png", title)]
 
 
 def _clear_other_prediction(out: Path, source: dict) -> None:
@@ -214,7 +218,7 @@ def _clear_other_prediction(out: Path, source: dict) -> None:
     ``source`` (same checkpoint file, store and precision), so a folder never mixes predictions."""
     index = out / "index.json"
     maps = list((out / "maps").glob("*.npz")) if (out / "maps").is_dir() else []
-    panels = list(out.glob("panels_*.png"))
+    panels = [*out.glob("panels_*.png"), *out.glob("uncertainty_*.png")]
     if not maps and not panels:
         return
     try:

@@ -90,6 +90,25 @@ def save_panels(
     return _save(fig, path)
 
 
+def save_uncertainty(uncertainty: np.ndarray, grid: BevGrid, path: Path, title: str = "") -> Path:
+    """A model's per-cell uncertainty (``(4, H, W)`` Laplace scales: r, g, b in [0, 1], height in
+    m) as two panels, the mean colour scale and the height scale, each with its own colour bar
+    (clipped at its 99th percentile, so a few extreme cells do not wash the map out)."""
+    plt = _plt()
+    row_h = float(np.clip(0.9 + 3.4 * grid.width_m / grid.length_m, 1.8, 4.3))
+    fig, axes = plt.subplots(1, 2, figsize=(9.6, row_h + 0.4), squeeze=False, constrained_layout=True)
+    parts = ((np.asarray(uncertainty[:3]).mean(0), "colour scale b (of [0, 1])"),
+             (np.asarray(uncertainty[3]), "height scale b (m)"))
+    for ax, (img, label) in zip(axes[0], parts):
+        im = ax.imshow(img, extent=_extent(grid), cmap="magma", vmin=0.0, vmax=float(np.percentile(img, 99)) or None,
+                       interpolation="nearest")
+        _decorate(ax, grid, label)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
 def save_zoom(
     maps: Mapping[str, Mapping[str, np.ndarray]],
     grid: BevGrid,
