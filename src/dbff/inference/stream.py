@@ -15,7 +15,8 @@ Per tick at source time ``t`` (every ``1 / rate_hz`` seconds from the first pose
 3. **write**: the completed map, the input's observation masks, the stamp and the pose go to a
    zarr sequence and, with ``bag``, a ROS 2 bag (:mod:`dbff.inference.sequence`).
 
-Each stage is timed per tick (``ticks.jsonl``: one JSON line per tick, with the resident memory),
+Each stage is timed per tick (``ticks.jsonl``: one JSON line per tick, with the resident memory,
+anonymous and file-backed apart: :func:`memory_mb`),
 and ``summary.json`` gives the achieved rate, p50 / p95 latency per stage and the drift of rate
 and memory between the first and the last tenth of the ticks. Memory stays bounded: the buffer
 holds ``past_s`` of frames and nothing else accumulates. Before the first tick the mapper and the
@@ -142,19 +143,35 @@ class TickLog:
     complete_s: float
     write_s: float
     total_s: float
-    rss_mb: float
+    rss_anon_mb: float
+    """Anonymous resident memory (see :func:`memory_mb`)."""
+    rss_file_mb: float
+    """File-backed resident memory (mapped log files read so far)."""
     buffer_mb: float
 
 
-def rss_mb() -> float:
-    """Resident memory of this process (MiB): ``/proc/self/statm`` on Linux, else the peak."""
+def memory_mb() -> tuple[float, float]:
+    """Resident memory of this process (MiB): ``(anonymous, file-backed)`` from
+    ``/proc/self/status`` on Linux (elsewhere the peak resident size and 0).
+
+    The two differ in kind. Anonymous memory is what the process allocated: buffers, tensors,
+    writers' state; growth there is a leak. File-backed pages are parts of memory-mapped files
+    that have been read, such as a simulated run's point files, which readers map rather than
+    copy. They stay counted while the kernel keeps them cached, and it drops them under
+    pressure. A replay that reads a 10-minute log through maps shows them growing by the log's
+    size, which a robot fed by its sensors never does."""
     try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError, IndexError):
+        fields = {}
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(("RssAnon:", "RssFile:", "RssShmem:")):
+                    name, value = line.split(":", 1)
+                    fields[name] = int(value.split()[0]) / 1024.0
+        return fields["RssAnon"], fields["RssFile"] + fields.get("RssShmem", 0.0)
+    except (OSError, ValueError, KeyError):
         import resource
 
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 0.0
 
 
 @dataclass
@@ -171,7 +188,7 @@ class StreamSummary:
     rate_drop: float = 0.0
     """``1 - last tenth's rate / first tenth's``: positive when the stream slows down."""
     rss_growth: float = 0.0
-    """``last tenth's median RSS / first tenth's - 1``."""
+    """``last tenth's median anonymous resident memory / first tenth's - 1`` (:func:`memory_mb`)."""
     outputs: dict[str, str] = field(default_factory=dict)
 
 
@@ -184,13 +201,14 @@ def summarise(logs: list[TickLog], rate_hz: float, seconds: float, outputs: dict
 
     def tenth(part: list[TickLog]) -> dict[str, float]:
         return {"ticks": len(part), "hz": len(part) / max(sum(g.total_s for g in part), 1e-12),
-                "rss_mb": float(np.median([g.rss_mb for g in part]))}
+                "rss_anon_mb": float(np.median([g.rss_anon_mb for g in part])),
+                "rss_file_mb": float(np.median([g.rss_file_mb for g in part]))}
 
     first, last = tenth(logs[:k]), tenth(logs[-k:])
     return StreamSummary(ticks=len(logs), rate_hz_target=rate_hz, seconds=seconds,
                          achieved_hz=len(logs) / max(float(tot.sum()), 1e-12), latency_s=lat, first_tenth=first,
                          last_tenth=last, rate_drop=1.0 - last["hz"] / first["hz"],
-                         rss_growth=last["rss_mb"] / first["rss_mb"] - 1.0, outputs=outputs)
+                         rss_growth=last["rss_anon_mb"] / first["rss_anon_mb"] - 1.0, outputs=outputs)
 
 
 def stream_run(run: Run, completer, out: str | Path, mapper_cfg=None, past_s: float = 4.0,
@@ -277,7 +295,7 @@ class _Tick:
         for w in self.writers:
             w.write(i, t, pose, done, inp)
         t3 = time.perf_counter()
-        return TickLog(i, t, len(cloud), t1 - t0, t2 - t1, t3 - t2, t3 - t0, rss_mb(), self.buffer.nbytes / 2**20)
+        return TickLog(i, t, len(cloud), t1 - t0, t2 - t1, t3 - t2, t3 - t0, *memory_mb(), self.buffer.nbytes / 2**20)
 
 
 def _progress(ticks: np.ndarray, progress: bool, name: str):
