@@ -52,6 +52,18 @@ def emit(bench: str, impl: str, metric: str, value: Any, unit: str, timed_region
     sys.stdout.flush()
 
 
+def git_commit() -> str:
+    """The commit the benchmarks' checkout is at ("unknown" outside git)."""
+    import subprocess
+    from pathlib import Path
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def machine_fields(device: str = "cpu", precision: str = "32") -> dict[str, Any]:
     """CPU model and extensions, ISA limit, torch threads and version, device, resolved precision
     (``auto`` resolved for ``device``; the common names ``fp32`` / ``bf16`` are accepted)."""

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -36,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, machine_fields, parser  # noqa: E402
+from _common import emit, git_commit, machine_fields, parser  # noqa: E402
 from quality import SCALES as QUALITY_SCALES  # noqa: E402
 from quality import _make_world  # noqa: E402
 
@@ -178,8 +177,7 @@ def portable_command(args) -> str:
 
 def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dict[str, dict], command: str) -> list[dict]:
     machine = machine_fields("cpu", "auto")
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = git_commit()
     n_worlds = len(scale.test_worlds)
 
     def bar(name: str, holds: bool, value: Any, ci: list | None, n_samples: int, want: str) -> dict:

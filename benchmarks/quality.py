@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -49,7 +48,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, load_average, machine_fields, parser  # noqa: E402
+from _common import emit, git_commit, load_average, machine_fields, parser  # noqa: E402
 
 BENCH = "quality"
 
@@ -468,12 +467,7 @@ def ablation_rows(ablations: dict[tuple[str, int], dict], far: str) -> list[str]
 
 def _provenance(command: str, precision: str) -> dict[str, Any]:
     m = machine_fields(precision=precision)
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                                cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    return {"cpu": m["cpu"], "precision": m["precision"], "command": command, "commit": commit}
+    return {"cpu": m["cpu"], "precision": m["precision"], "command": command, "commit": git_commit()}
 
 
 def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: list[dict], curves: dict, wall_s: float,

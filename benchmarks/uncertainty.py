@@ -1,0 +1,156 @@
+"""Uncertainty benchmark: is each model's per-cell uncertainty calibrated, and does the head cost accuracy?
+
+The three models of the quality benchmark (``benchmarks/quality.py``: the same worlds, stores,
+training steps, crops and confidence blend) are trained once more with the uncertainty head
+(``model.uncertainty``), in the quality benchmark's work folder, so its data, its plain
+checkpoints and its Table I evaluations are reused. Then, on the held-out worlds:
+
+* ``dbff calibrate`` per world and pooled over the worlds (``dbff.evaluation.uncertainty``):
+  coverage of the 50 / 80 / 95 % intervals for RGB and height (bar: 80 % covered within 75-85 %),
+  and AUSE against a random order's (bar: at least 30 % lower, ``ause_ratio <= 0.7``);
+* Table I MAE (RGB and height, all label-observed cells of the held-out worlds, pooled by cells)
+  of each head model against the same model without the head over the quality benchmark's
+  training seeds. Bar: the head model's MAE minus the plain seeds' mean is at most the plain
+  seeds' spread (max - min).
+
+One JSON line per bar in ``<quality work>/uncertainty/verdicts.jsonl`` (and ``--results``), plus
+``uncertainty.md``. Resumable stage by stage (training resumes checkpoint by checkpoint).
+
+    python benchmarks/uncertainty.py --work QUALITY_WORK --results benchmarks/results/uncertainty.jsonl
+    python benchmarks/uncertainty.py --smoke --work /tmp/u     # the pipeline on tiny worlds
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import quality as q  # noqa: E402
+from _common import emit, git_commit, machine_fields, parser  # noqa: E402
+
+BENCH = "uncertainty"
+HEAD = (("uncertainty", True),)
+PLAIN = q.VARIANTS[:3]
+"""UNet, UNet/e2 and Bayes-UNet/e2 as the quality benchmark trains them."""
+WITH_HEAD = tuple(q.Variant(f"{v.label} uncertainty", v.model, (*v.kwargs, *HEAD), seeds=(0,)) for v in PLAIN)
+
+
+def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path]) -> dict[str, dict]:
+    """``label -> {world or "pooled": calibration}`` (``dbff calibrate``'s JSON), resumable."""
+    from dbff.evaluation.uncertainty import calibrate
+
+    out: dict[str, dict] = {}
+    for v in WITH_HEAD:
+        ckpt = ckpts[(v.label, 0)]
+        out[v.label] = {}
+        for name, stores in [*((s.stem, [s]) for s in test), ("pooled", test)]:
+            folder = work / "uncertainty" / v.folder / name
+            done = folder / "calibration.json"
+            if not (done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime):
+                calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False)
+            out[v.label][name] = json.loads(done.read_text())
+    return out
+
+
+def pooled_mae(per_world: dict[str, dict], row: str) -> dict[str, float]:
+    """RGB and height MAE of one Table I row over every world's label-observed cells (pooled by cells)."""
+    out = {}
+    for record, key in (("rgb_mae", "rgb"), ("height_mae", "height")):
+        s = n = 0.0
+        for data in per_world.values():
+            arr = np.asarray(data["tables"]["label"]["rows"][row]["per_sample"][record]["all"], float)
+            s, n = s + arr[:, 0].sum(), n + arr[:, 1].sum()
+        out[key] = s / n
+    return out
+
+
+def verdicts(cal: dict[str, dict], per_world: dict[str, dict], scale: q.Scale, command: str) -> list[dict]:
+    machine, commit = machine_fields(precision="32"), git_commit()
+    n_worlds = len(per_world)
+
+    def bar(name, holds, value, ci, n, want, **extra):
+        return {"bar": name, "holds": bool(holds), "value": value, "ci": ci, "n_samples": n, "n_worlds": n_worlds,
+                "n_seeds": extra.pop("n_seeds", 1), "cpu": machine["cpu"], "precision": machine["precision"],
+                "command": command, "commit": commit, "want": want, **extra}
+
+    out = []
+    for v, plain in zip(WITH_HEAD, PLAIN):
+        pooled = cal[v.label]["pooled"]
+        for m in ("rgb", "height"):
+            r = pooled[m]
+            per = {w: round(c[m]["coverage"]["80"], 4) for w, c in cal[v.label].items() if w != "pooled"}
+            out.append(bar(f"{v.label}: {m} 80 % interval coverage", 0.75 <= r["coverage"]["80"] <= 0.85,
+                           r["coverage"]["80"], r["coverage_ci"]["80"], r["samples"], "in [0.75, 0.85]",
+                           per_world=per, cells=r["cells"], coverage=r["coverage"]))
+            out.append(bar(f"{v.label}: {m} AUSE / random order's AUSE", r["ause_ratio"] <= 0.7, r["ause_ratio"], None,
+                           r["samples"], "<= 0.7", ause=r["ause"], ause_random=r["ause_random"]))
+        head = pooled_mae(per_world, f"{v.label} #0")
+        seeds = [pooled_mae(per_world, f"{plain.label} #{s}") for s in scale.seeds]
+        for m in ("rgb", "height"):
+            vals = [s[m] for s in seeds]
+            spread = max(vals) - min(vals)
+            diff = head[m] - float(np.mean(vals))
+            out.append(bar(f"{v.label}: {m} MAE minus {plain.label}'s mean over seeds", diff <= spread, diff, None,
+                           per_world[next(iter(per_world))]["tables"]["label"]["samples"] * n_worlds,
+                           "<= the seeds' spread (max - min)", spread=spread, head_mae=head[m], seed_maes=vals,
+                           n_seeds=len(vals)))
+    return out
+
+
+def write_report(work: Path, cal: dict[str, dict], checks: list[dict]) -> Path:
+    from dbff.config import atomic_write_text
+    from dbff.evaluation.uncertainty import calibration_markdown
+
+    lines = ["# Uncertainty: calibration of the head on the held-out worlds", ""]
+    for c in checks:
+        ci = f" [{c['ci'][0]:.3f}, {c['ci'][1]:.3f}]" if c["ci"] else ""
+        lines.append(f"- {'holds' if c['holds'] else 'FAILS'}: {c['bar']} = {c['value']:.4f}{ci} (want {c['want']})")
+    for label, per in cal.items():
+        lines += ["", calibration_markdown(per["pooled"]).split("\n", 1)[1].replace("# ", f"## {label} (pooled) ")]
+    path = work / "uncertainty" / "uncertainty.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--scale", choices=("science",), default="science")
+    p.add_argument("--work", type=Path, default=None, help="the quality benchmark's work folder (default bench_out/quality_<scale>)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) here")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    name = "smoke" if args.smoke else args.scale
+    base = q.SCALES[name]
+    work = args.work or Path("bench_out") / f"quality_{name}"
+    command = f"python benchmarks/uncertainty.py {'--smoke' if args.smoke else '--scale ' + args.scale} --work QUALITY_WORK"
+    t0 = time.perf_counter()
+    train, test = q.stage_data(base, work, args.workers)
+    plain = q.stage_train(dataclasses.replace(base, variants=PLAIN), work, train)
+    heads = q.stage_train(dataclasses.replace(base, variants=WITH_HEAD), work, train)
+    both = dataclasses.replace(base, variants=(*PLAIN, *WITH_HEAD))
+    per_world = q.stage_evaluate(both, work, {**plain, **heads}, test)
+    cal = stage_calibrate(base, work, heads, test)
+    checks = verdicts(cal, per_world, base, command)
+    from dbff.config import atomic_write_text
+
+    text = "".join(json.dumps(c) + "\n" for c in checks)
+    atomic_write_text(work / "uncertainty" / "verdicts.jsonl", text)
+    if args.results:
+        atomic_write_text(args.results, text)
+    report = write_report(work, cal, checks)
+    for c in checks:
+        emit(BENCH, "bar", c["bar"], c["holds"], "", "held-out worlds", c["n_samples"], estimate=c["value"], ci=c["ci"],
+             want=c["want"])
+    emit(BENCH, "total", "wall", round(time.perf_counter() - t0, 1), "s", "this invocation", 1, report=str(report))
+
+
+if __name__ == "__main__":
+    main()
