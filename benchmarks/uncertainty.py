@@ -71,9 +71,10 @@ def pooled_mae(per_world: dict[str, dict], row: str) -> dict[str, float]:
     return out
 
 
-def verdicts(cal: dict[str, dict], per_world: dict[str, dict], scale: q.Scale, command: str) -> list[dict]:
+def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.Scale, command: str) -> list[dict]:
+    """The calibration bars, and the MAE bars once ``per_world`` (Table I of every checkpoint) is there."""
     machine, commit = machine_fields(precision="32"), git_commit()
-    n_worlds = len(per_world)
+    n_worlds = len(scale.test_worlds)
 
     def bar(name, holds, value, ci, n, want, **extra):
         return {"bar": name, "holds": bool(holds), "value": value, "ci": ci, "n_samples": n, "n_worlds": n_worlds,
@@ -91,6 +92,8 @@ def verdicts(cal: dict[str, dict], per_world: dict[str, dict], scale: q.Scale, c
                            per_world=per, cells=r["cells"], coverage=r["coverage"]))
             out.append(bar(f"{v.label}: {m} AUSE / random order's AUSE", r["ause_ratio"] <= 0.7, r["ause_ratio"], None,
                            r["samples"], "<= 0.7", ause=r["ause"], ause_random=r["ause_random"]))
+        if per_world is None:
+            continue
         head = pooled_mae(per_world, f"{v.label} #0")
         seeds = [pooled_mae(per_world, f"{plain.label} #{s}") for s in scale.seeds]
         for m in ("rgb", "height"):
@@ -119,6 +122,17 @@ def write_report(work: Path, cal: dict[str, dict], checks: list[dict]) -> Path:
     return path
 
 
+def save(work: Path, cal: dict[str, dict], checks: list[dict], results: Path | None) -> Path:
+    """Verdicts as JSON lines (work folder and ``results``) and the report; returns the report's path."""
+    from dbff.config import atomic_write_text
+
+    text = "".join(json.dumps(c) + "\n" for c in checks)
+    atomic_write_text(work / "uncertainty" / "verdicts.jsonl", text)
+    if results:
+        atomic_write_text(results, text)
+    return write_report(work, cal, checks)
+
+
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--scale", choices=("science",), default="science")
@@ -133,19 +147,16 @@ def main() -> None:
     command = f"python benchmarks/uncertainty.py {'--smoke' if args.smoke else '--scale ' + args.scale} --work QUALITY_WORK"
     t0 = time.perf_counter()
     train, test = q.stage_data(base, work, args.workers)
-    plain = q.stage_train(dataclasses.replace(base, variants=PLAIN), work, train)
+    # The head models and their calibration first: those bars need nothing else, and a long run
+    # interrupted after them has already measured them (verdicts written at each step).
     heads = q.stage_train(dataclasses.replace(base, variants=WITH_HEAD), work, train)
+    cal = stage_calibrate(base, work, heads, test)
+    report = save(work, cal, verdicts(cal, None, base, command), args.results)
+    plain = q.stage_train(dataclasses.replace(base, variants=PLAIN), work, train)
     both = dataclasses.replace(base, variants=(*PLAIN, *WITH_HEAD))
     per_world = q.stage_evaluate(both, work, {**plain, **heads}, test)
-    cal = stage_calibrate(base, work, heads, test)
     checks = verdicts(cal, per_world, base, command)
-    from dbff.config import atomic_write_text
-
-    text = "".join(json.dumps(c) + "\n" for c in checks)
-    atomic_write_text(work / "uncertainty" / "verdicts.jsonl", text)
-    if args.results:
-        atomic_write_text(args.results, text)
-    report = write_report(work, cal, checks)
+    report = save(work, cal, checks, args.results)
     for c in checks:
         emit(BENCH, "bar", c["bar"], c["holds"], "", "held-out worlds", c["n_samples"], estimate=c["value"], ci=c["ci"],
              want=c["want"])
