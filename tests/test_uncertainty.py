@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -74,6 +75,28 @@ def test_coverage_of_laplace_errors_is_the_level():
     assert coverage(err, 0.5 * b)["80"] < 0.7  # overconfident scales cover less
 
 
+def test_fit_scale_is_the_laplace_maximum_likelihood_factor():
+    from scipy.optimize import minimize_scalar
+
+    from dbff.evaluation.uncertainty import coverage, fit_scale
+
+    rng = np.random.default_rng(1)
+    per_sample = []
+    for _ in range(4):
+        b = rng.uniform(0.02, 1.0, 50_000)
+        per_sample.append((np.abs(rng.laplace(0.0, 2.5 * b)), b))  # scales 2.5x too small
+    e = np.concatenate([x for x, _ in per_sample])
+    b = np.concatenate([y for _, y in per_sample])
+
+    def nll(s):  # Laplace negative log-likelihood of the errors under scales s * b, up to a constant
+        return float(np.sum(np.log(s * b) + e / (s * b)))
+
+    s = fit_scale(per_sample)
+    assert s == pytest.approx(minimize_scalar(nll, bounds=(0.1, 10.0), method="bounded").x, rel=1e-4)
+    assert s == pytest.approx(2.5, rel=0.01)
+    assert coverage(e, b)["80"] < 0.5 and coverage(e, s * b)["80"] == pytest.approx(0.8, abs=0.01)
+
+
 def test_sparsification_against_a_hand_computed_case():
     from dbff.evaluation.uncertainty import ause, sparsification
 
@@ -115,3 +138,25 @@ def test_calibrate_and_predict_with_a_trained_head(tiny_train_preset, tiny_store
     assert len(list((tmp_path / "pred").glob("uncertainty_*.png"))) == 1
     plain = run_dbff("calibrate", tiny_store.parent / "missing.ckpt", "--data", tiny_store)
     assert plain.returncode == 2 and "missing.ckpt" in plain.stderr
+
+    # A factor fitted on other maps (here a copy of the store), kept for predict / stream.
+    same = run_dbff("calibrate", ckpt, "--data", tiny_store, "--fit-on", tiny_store, "--out", tmp_path / "x")
+    assert same.returncode == 2 and "both fits the factors and is scored" in same.stderr
+    other = tmp_path / "other.zarr"
+    shutil.copytree(tiny_store, other)
+    fit = run_dbff("calibrate", ckpt, "--data", tiny_store, "--fit-on", other, "--out", tmp_path / "fit", "--max-samples", 3)
+    assert fit.returncode == 0, fit.stderr
+    data = json.loads((tmp_path / "fit" / "calibration.json").read_text())
+    for m in ("rgb", "height"):
+        r, k = data["recalibrated"][m], data["scale"][m]
+        assert k > 0 and r["cells"] == data[m]["cells"]
+        assert r["mean_b"] == pytest.approx(k * data[m]["mean_b"], rel=1e-5)
+    assert "b x" in (tmp_path / "fit" / "calibration.md").read_text()
+    scaled = Completer.from_checkpoint(ckpt, precision="32").load_calibration(tmp_path / "fit" / "calibration.json")
+    again = scaled(BevPairDataset(tiny_store)[0].input)
+    want = torch.tensor([data["scale"]["rgb"]] * 3 + [data["scale"]["height"]]).view(4, 1, 1)
+    assert torch.allclose(again.uncertainty, done.uncertainty * want, rtol=1e-5)
+    assert torch.equal(again.height_m, done.height_m)
+    bad = run_dbff("predict", ckpt, "--data", tiny_store, "--out", tmp_path / "pred2", "--calibration",
+                   tmp_path / "cal" / "calibration.json")
+    assert bad.returncode == 2 and "calibration.json" in bad.stderr and "scale" in bad.stderr

@@ -33,6 +33,10 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", "-s", help="Override a config value, e.g. --set fusion.past_s=4 (repeatable)."),
 ]
+CalibrationOpt = Annotated[
+    Path | None,
+    typer.Option(help="calibration.json from `dbff calibrate --fit-on`: scale the uncertainty by its fitted factors."),
+]
 
 _STATE = {"debug": False}
 
@@ -301,6 +305,7 @@ def predict(
     panels: Annotated[int, typer.Option(help="Draw input / prediction / label panels for this many samples.")] = 4,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = "cpu",
     precision: Annotated[str, typer.Option(help="auto (bf16 autocast where the device has native bf16, else fp32), 32 or bf16-mixed.")] = "auto",
+    calibration: CalibrationOpt = None,
 ) -> None:
     """Complete the input maps of a store with a trained model: maps/<slot>.npz plus PNG panels.
 
@@ -318,7 +323,7 @@ def predict(
     from dbff.inference.predict import predict_store
 
     written = predict_store(checkpoint, data, out, max_samples=max_samples, panels=panels, device=device,
-                            precision=resolved.value)
+                            precision=resolved.value, calibration=calibration)
     log.info("wrote %d files under %s", len(written), out)
 
 
@@ -351,17 +356,23 @@ def calibrate(
     max_samples: Annotated[int | None, typer.Option(help="At most this many samples per store, evenly spread (0: all).")] = 16,
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda).")] = "cpu",
     precision: Annotated[str, typer.Option(help="auto, 32 or bf16-mixed.")] = "auto",
+    fit_on: Annotated[list[Path] | None, typer.Option("--fit-on", help="Other held-out store(s) to fit one scale factor per modality on (repeat the option); calibration.json keeps it for --calibration.")] = None,
 ) -> None:
     """How honest is a model's per-cell uncertainty: coverage of its 50 / 80 / 95 % intervals and
-    the sparsification curve (AUSE against the oracle and a random order) on held-out maps."""
+    the sparsification curve (AUSE against the oracle and a random order) on held-out maps; with
+    --fit-on, also the coverage after a scale factor fitted on other held-out maps."""
     from dbff.evaluation.uncertainty import calibrate as run_calibrate
 
-    res = run_calibrate(checkpoint, data, out, max_samples=max_samples or None, device=_device(device), precision=precision)
+    res = run_calibrate(checkpoint, data, out, max_samples=max_samples or None, device=_device(device), precision=precision,
+                        fit_on=fit_on or ())
     for m in ("rgb", "height"):
         if m in res:
             r = res[m]
             log.info("%s: 80 %% interval covers %.3f, AUSE %.2f of a random order's (%d cells, %d samples)",
                      m, r["coverage"]["80"], r["ause_ratio"], r["cells"], r["samples"])
+            if m in res.get("recalibrated", {}):
+                log.info("%s: scales x %.3f (fitted on --fit-on): 80 %% interval covers %.3f",
+                         m, res["scale"][m], res["recalibrated"][m]["coverage"]["80"])
     log.info("wrote %s", out / "calibration.md")
 
 
@@ -381,6 +392,7 @@ def stream(
     set_: SetOpt = None,
     device: Annotated[str, typer.Option(help="Torch device for the mapper and the model (cpu, cuda).")] = "cpu",
     precision: Annotated[str, typer.Option(help="auto (bf16 autocast where the device has native bf16, else fp32), 32 or bf16-mixed.")] = "auto",
+    calibration: CalibrationOpt = None,
 ) -> None:
     """Replay a run in time order as a robot receives it: a rolling buffer of the past points, an
     input map at every tick at the current pose, the completed map, written as a zarr sequence
@@ -404,6 +416,8 @@ def stream(
         completer = OnnxCompleter(onnx)
     else:
         completer = Completer.from_checkpoint(checkpoint, device=device, precision=precision)
+        if calibration is not None:
+            completer.load_calibration(calibration)
     src = get_source(source) if source else guess_source(source_path)
     run = open_run(source_path, source=src.name, **cfg.reader_options(src.name))
     summary = stream_run(run, completer, out, mapper_cfg=cfg.mapper, past_s=cfg.fusion.past_s, opts=opts, device=device)

@@ -14,6 +14,14 @@ where the LiDAR label did, in metres):
   ranking, 1 no better than chance.
 
 Coverage gets a 95 % bootstrap interval over samples (cells of one map are not independent).
+
+A head trained on the training worlds' cells can be over- or under-confident elsewhere.
+``fit_on`` (``dbff calibrate --fit-on``) fits one factor per modality on other held-out maps,
+the maximum-likelihood factor ``s`` for Laplace scales ``s b`` (:func:`fit_scale`), and reports
+the evaluation maps' coverage with the fitted scales beside the raw ones. The sparsification
+curves do not change: a factor keeps the order. The factors go into ``calibration.json``
+(``scale``), which ``Completer.load_calibration`` and ``--calibration`` of ``dbff predict`` /
+``dbff stream`` apply.
 """
 
 from __future__ import annotations
@@ -91,41 +99,72 @@ def calibration(per_sample: list[tuple[np.ndarray, np.ndarray]], seed: int = 0, 
             "coverage": cov, "coverage_ci": ci, **ause(err, b)}
 
 
+def fit_scale(per_sample: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """The factor ``s`` that maximises the Laplace likelihood of the errors under scales ``s b``:
+    ``s = mean(|error| / b)`` over all cells (``(abs_err, b)`` per sample)."""
+    ratio = np.concatenate([e / np.maximum(b, 1e-12) for e, b in per_sample])
+    if ratio.size == 0:
+        raise ValueError("fit_scale: no cells")
+    return float(ratio.mean())
+
+
 def calibrate(ckpt: str | Path, stores: Sequence[str | Path], out: str | Path, max_samples: int | None = 16,
-              cells_per_sample: int = 50_000, device: str = "cpu", precision: str = "auto", progress: bool = True) -> dict:
+              cells_per_sample: int = 50_000, device: str = "cpu", precision: str = "auto", progress: bool = True,
+              fit_on: Sequence[str | Path] = ()) -> dict:
     """Calibration of ``ckpt``'s uncertainty on the label-observed cells of ``stores`` (at most
     ``max_samples`` per store, evenly spread; ``cells_per_sample`` random cells of each map and
-    modality): ``out/calibration.json``, ``calibration.md`` and ``sparsification.png``."""
-    from rich.progress import track
-
+    modality): ``out/calibration.json``, ``calibration.md`` and ``sparsification.png``. With
+    ``fit_on`` (other held-out stores, sampled the same way) also a factor per modality fitted
+    there (``scale``) and the coverage of ``stores`` with it (``recalibrated``)."""
     from dbff.config import atomic_write_text, json_safe, write_config
-    from dbff.dataset.torch_dataset import BevPairDataset, spread_evenly
     from dbff.inference.predict import Completer
 
     completer = Completer.from_checkpoint(ckpt, device=device, precision=precision)
     if not completer.has_uncertainty:
         raise InputError(f"{ckpt}: {completer.name} has no uncertainty head (train it with model.uncertainty: true)")
-    rng = np.random.default_rng(0)
-    cells: dict[str, list] = {"rgb": [], "height": []}
-    for path in stores:
-        ds = BevPairDataset(path)
-        ds = BevPairDataset(path, indices=spread_evenly(np.asarray(ds.slots), max_samples))
-        for k in track(range(len(ds)), description=f"calibrate {Path(path).name}", disable=not progress):
-            for name, pair in _sample_cells(completer, ds[k], rng, cells_per_sample).items():
-                cells[name].append(pair)
+    overlap = {str(Path(p).resolve()) for p in stores} & {str(Path(p).resolve()) for p in fit_on}
+    if overlap:
+        raise InputError(f"calibrate: {sorted(overlap)} both fits the factors and is scored; use other stores for --fit-on")
+    cells = _gather(completer, stores, max_samples, cells_per_sample, progress, seed=0)
     if not cells["rgb"] and not cells["height"]:
         raise InputError(f"calibrate: no label-observed cells in {[str(p) for p in stores]}")
     result = {"checkpoint": str(ckpt), "model": completer.name, "stores": [str(p) for p in stores],
               "precision": completer.precision, **{m: calibration(c) for m, c in cells.items() if c}}
+    if fit_on:
+        fit = _gather(completer, fit_on, max_samples, cells_per_sample, progress, seed=1)
+        scale = {m: fit_scale(c) if c else 1.0 for m, c in fit.items()}
+        result.update(fit_on=[str(p) for p in fit_on], scale=scale, recalibrated={
+            m: {k: v for k, v in calibration([(e, b * scale[m]) for e, b in c]).items()
+                if k in ("cells", "samples", "mean_b", "coverage", "coverage_ci")}
+            for m, c in cells.items() if c})
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "calibration.json", json.dumps(json_safe(result), indent=1))
     atomic_write_text(out / "calibration.md", calibration_markdown(result))
     _plot(result, out / "sparsification.png")
-    write_config({"max_samples": max_samples, "cells_per_sample": cells_per_sample}, out / "config.yaml",
+    write_config({"max_samples": max_samples, "cells_per_sample": cells_per_sample, "fit_on": [str(p) for p in fit_on]},
+                 out / "config.yaml",
                  extra={"command": "dbff calibrate", "checkpoint": str(ckpt), "stores": [str(p) for p in stores],
                         "device": device, "precision": completer.precision})
     return result
+
+
+def _gather(completer, stores: Sequence[str | Path], max_samples: int | None, n: int, progress: bool,
+            seed: int) -> dict[str, list]:
+    """``(|error|, b)`` per sample and modality over ``stores`` (:func:`_sample_cells`)."""
+    from rich.progress import track
+
+    from dbff.dataset.torch_dataset import BevPairDataset, spread_evenly
+
+    rng = np.random.default_rng(seed)
+    cells: dict[str, list] = {"rgb": [], "height": []}
+    for path in stores:
+        ds = BevPairDataset(path)
+        ds = BevPairDataset(path, indices=spread_evenly(np.asarray(ds.slots), max_samples))
+        for k in track(range(len(ds)), description=f"calibrate {Path(path).name}", disable=not progress):
+            for name, pair in _sample_cells(completer, ds[k], rng, n).items():
+                cells[name].append(pair)
+    return cells
 
 
 def _sample_cells(completer, pair, rng: np.random.Generator, n: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -158,13 +197,22 @@ def calibration_markdown(result: dict) -> str:
         cov = [f"{r['coverage'][k]:.3f} [{r['coverage_ci'][k][0]:.3f}, {r['coverage_ci'][k][1]:.3f}]" for k in r["coverage"]]
         rows.append([m, str(r["samples"]), str(r["cells"]), f"{r['mae']:.4f}", f"{r['mean_b']:.4f}", *cov,
                      f"{r['ause']:.4f}", f"{r['ause_random']:.4f}", f"{r['ause_ratio']:.3f}"])
+        if m in result.get("recalibrated", {}):
+            r = result["recalibrated"][m]
+            cov = [f"{r['coverage'][k]:.3f} [{r['coverage_ci'][k][0]:.3f}, {r['coverage_ci'][k][1]:.3f}]" for k in r["coverage"]]
+            rows.append([f"{m}, b x {result['scale'][m]:.3f}", str(r["samples"]), str(r["cells"]), "", f"{r['mean_b']:.4f}",
+                         *cov, "", "", ""])
     head = ["modality", "samples", "cells", "MAE", "mean b", "50 % covered", "80 % covered", "95 % covered",
             "AUSE", "AUSE random", "AUSE / random"]
+    fitted = ""
+    if "scale" in result:
+        fitted = (" Rows `b x s`: the scales times the factor fitted on "
+                  f"{', '.join(Path(s).name for s in result['fit_on'])} (maximum likelihood; the order, so AUSE, is unchanged).")
     return (f"# Uncertainty calibration: {result['model']}\n\n{result['checkpoint']} on "
             f"{', '.join(Path(s).name for s in result['stores'])}; label-observed cells (RGB in [0, 1], height in m); "
             "coverage: share of cells inside the central Laplace interval (95 % bootstrap over samples); AUSE: area "
-            "between the sparsification curve and the oracle's (lower is better; a random order gives AUSE random).\n\n"
-            + md_table(head, rows) + "\n")
+            "between the sparsification curve and the oracle's (lower is better; a random order gives AUSE random)."
+            f"{fitted}\n\n" + md_table(head, rows) + "\n")
 
 
 def _plot(result: dict, path: Path) -> None:

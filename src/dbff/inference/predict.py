@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,6 +73,10 @@ class Completer:
         self.name = name or getattr(model, "name", "model")
         self.grid: dict = {}
         """The training grid (:class:`dbff.grid.BevGrid` fields) when loaded from a checkpoint."""
+        self.uncertainty_scale: dict[str, float] = {"rgb": 1.0, "height": 1.0}
+        """Factors on the predicted scales ``b`` (colour, height), fitted on held-out maps by
+        ``dbff calibrate --fit-on`` (:func:`dbff.evaluation.uncertainty.fit_scale`); see
+        :meth:`load_calibration`."""
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto") -> Completer:
@@ -92,7 +97,26 @@ class Completer:
         x = model_input(layers.to(self.device))
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16-mixed"):
             y, log_b = self.model.forward_with_scale(x)
-        return decode_output(y, batched, log_b)
+        done = decode_output(y, batched, log_b)
+        k = self.uncertainty_scale
+        if done.uncertainty is not None and (k["rgb"] != 1.0 or k["height"] != 1.0):
+            factor = torch.tensor([k["rgb"]] * 3 + [k["height"]], dtype=done.uncertainty.dtype, device=done.uncertainty.device)
+            done.uncertainty = done.uncertainty * factor.view(4, 1, 1)
+        return done
+
+    def load_calibration(self, path: str | Path) -> Completer:
+        """Scale the uncertainty by the factors of a ``calibration.json`` written by ``dbff
+        calibrate --fit-on`` (its ``scale``); returns ``self``."""
+        if not self.has_uncertainty:
+            raise InputError(f"{path}: {self.name} has no uncertainty head to calibrate")
+        try:
+            scale = json.loads(Path(path).read_text())["scale"]
+            self.uncertainty_scale = {m: float(scale[m]) for m in ("rgb", "height")}
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{path}: not a calibration.json with fitted scales (dbff calibrate --fit-on): {e}") from None
+        if not all(math.isfinite(v) and v > 0 for v in self.uncertainty_scale.values()):
+            raise InputError(f"{path}: field 'scale' must hold positive factors, got {scale}")
+        return self
 
     @property
     def has_uncertainty(self) -> bool:
@@ -141,13 +165,15 @@ def predict_store(
     device: str = "cpu",
     precision: str = "auto",
     progress: bool = True,
+    calibration: Path | None = None,
 ) -> list[Path]:
     """Complete the maps of a store: ``out/maps/<slot>.npz`` (``rgb_u8``, ``height_m``, and
     ``uncertainty`` for a model with the head) per sample and ``out/panels_<slot>.png`` (input /
     prediction / label, RGB and height; ``uncertainty_<slot>.png`` beside it) for the first
     ``panels`` of them. Resumable: samples whose ``.npz`` exists are skipped, as long as ``out``
     holds predictions of the same checkpoint, store and precision; otherwise its maps and panels
-    are replaced (``out`` holds one prediction, the one its ``config.yaml`` names)."""
+    are replaced (``out`` holds one prediction, the one its ``config.yaml`` names). ``calibration``:
+    a ``calibration.json`` whose fitted factors scale the uncertainty (:meth:`Completer.load_calibration`)."""
     from rich.progress import track
 
     from dbff.dataset.store import DatasetStore
@@ -156,6 +182,8 @@ def predict_store(
     if max_samples is not None and max_samples < 1:
         raise InputError(f"max_samples={max_samples}: must be >= 1 (None predicts every sample)")
     completer = Completer.from_checkpoint(ckpt, device=device, precision=precision)
+    if calibration is not None:
+        completer.load_calibration(calibration)
     store = DatasetStore.open(store_path)
     ds = BevPairDataset(store_path, indices=indices)
     order = list(range(len(ds)))[: max_samples if max_samples else None]
@@ -166,7 +194,8 @@ def predict_store(
         log.warning("%s: %s; predictions on %s will be poor", ckpt, mismatch, store_path)
     out = Path(out)
     source = {"checkpoint": str(Path(ckpt).resolve()), "checkpoint_mtime": Path(ckpt).stat().st_mtime,
-              "store": str(Path(store_path).resolve()), "precision": completer.precision}
+              "store": str(Path(store_path).resolve()), "precision": completer.precision,
+              "uncertainty_scale": completer.uncertainty_scale}
     _clear_other_prediction(out, source)
     (out / "maps").mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
