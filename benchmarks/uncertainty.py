@@ -7,7 +7,9 @@ checkpoints and its Table I evaluations are reused. Then, on the held-out worlds
 
 * ``dbff calibrate`` per world and pooled over the worlds (``dbff.evaluation.uncertainty``):
   coverage of the 50 / 80 / 95 % intervals for RGB and height (bar: 80 % covered within 75-85 %),
-  and AUSE against a random order's (bar: at least 30 % lower, ``ause_ratio <= 0.7``);
+  as the head predicts them and with one factor per modality fitted on the validation world
+  (``--fit-on``: held out of training and never scored), and AUSE against a random order's (bar:
+  at least 30 % lower, ``ause_ratio <= 0.7``);
 * Table I MAE (RGB and height, all label-observed cells of the held-out worlds, pooled by cells)
   of each head model against the same model without the head over the quality benchmark's
   training seeds. Bar: the head model's MAE minus the plain seeds' mean is at most the plain
@@ -42,8 +44,9 @@ PLAIN = q.VARIANTS[:3]
 WITH_HEAD = tuple(q.Variant(f"{v.label} uncertainty", v.model, (*v.kwargs, *HEAD), seeds=(0,)) for v in PLAIN)
 
 
-def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path]) -> dict[str, dict]:
-    """``label -> {world or "pooled": calibration}`` (``dbff calibrate``'s JSON), resumable."""
+def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path], fit_on: list[Path]) -> dict[str, dict]:
+    """``label -> {world or "pooled": calibration}`` (``dbff calibrate``'s JSON, with the factors
+    fitted on ``fit_on``, the validation worlds), resumable."""
     from dbff.evaluation.uncertainty import calibrate
 
     out: dict[str, dict] = {}
@@ -53,8 +56,9 @@ def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path]) -
         for name, stores in [*((s.stem, [s]) for s in test), ("pooled", test)]:
             folder = work / "uncertainty" / v.folder / name
             done = folder / "calibration.json"
-            if not (done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime):
-                calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False)
+            if not (done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime
+                    and json.loads(done.read_text()).get("fit_on") == [str(p) for p in fit_on]):
+                calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False, fit_on=fit_on)
             out[v.label][name] = json.loads(done.read_text())
     return out
 
@@ -90,6 +94,13 @@ def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.S
             out.append(bar(f"{v.label}: {m} 80 % interval coverage", 0.75 <= r["coverage"]["80"] <= 0.85,
                            r["coverage"]["80"], r["coverage_ci"]["80"], r["samples"], "in [0.75, 0.85]",
                            per_world=per, cells=r["cells"], coverage=r["coverage"]))
+            if "recalibrated" in pooled:
+                k, rc = pooled["scale"][m], pooled["recalibrated"][m]
+                per = {w: round(c["recalibrated"][m]["coverage"]["80"], 4) for w, c in cal[v.label].items() if w != "pooled"}
+                out.append(bar(f"{v.label}: {m} 80 % interval coverage, scales x factor fitted on the validation world",
+                               0.75 <= rc["coverage"]["80"] <= 0.85, rc["coverage"]["80"], rc["coverage_ci"]["80"],
+                               rc["samples"], "in [0.75, 0.85]", per_world=per, factor=k, fit_on=pooled["fit_on"],
+                               coverage=rc["coverage"]))
             out.append(bar(f"{v.label}: {m} AUSE / random order's AUSE", r["ause_ratio"] <= 0.7, r["ause_ratio"], None,
                            r["samples"], "<= 0.7", ause=r["ause"], ause_random=r["ause_random"]))
         if per_world is None:
@@ -150,7 +161,8 @@ def main() -> None:
     # The head models and their calibration first: those bars need nothing else, and a long run
     # interrupted after them has already measured them (verdicts written at each step).
     heads = q.stage_train(dataclasses.replace(base, variants=WITH_HEAD), work, train)
-    cal = stage_calibrate(base, work, heads, test)
+    val = train[len(base.train_worlds):]  # the validation worlds: held out of training, not scored
+    cal = stage_calibrate(base, work, heads, test, fit_on=val)
     report = save(work, cal, verdicts(cal, None, base, command), args.results)
     plain = q.stage_train(dataclasses.replace(base, variants=PLAIN), work, train)
     both = dataclasses.replace(base, variants=(*PLAIN, *WITH_HEAD))
