@@ -57,7 +57,7 @@ def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path], f
             folder = work / "uncertainty" / v.folder / name
             done = folder / "calibration.json"
             if not (done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime
-                    and json.loads(done.read_text()).get("fit_on") == [str(p) for p in fit_on]):
+                    and json.loads(done.read_text()).get("fit_on", []) == [str(p) for p in fit_on]):
                 calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False, fit_on=fit_on)
             out[v.label][name] = json.loads(done.read_text())
     return out
