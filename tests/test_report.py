@@ -128,6 +128,21 @@ def test_report_shows_table2_when_the_costmap_stage_ran(tmp_path):
     assert text.count("<table>") == 7 and "<td>Raw</td>" in text and "costmap/table2.md" not in text
 
 
+def test_report_shows_the_uncertainty_only_when_there_is_some(tmp_path):
+    run = fake_run(tmp_path / "demo")
+    assert "Uncertainty" not in write_report(run).read_text()
+    png = next((run / "pred").glob("*/panels_*.png"))
+    shutil.copy(png, png.with_name("uncertainty_0.png"))
+    (run / "calibration" / "unet").mkdir(parents=True)
+    (run / "calibration" / "unet" / "calibration.md").write_text(
+        "# Uncertainty calibration: unet\n\n| modality | 80 % covered |\n|---|---:|\n| height | 0.7802 |\n")
+    shutil.copy(png, run / "calibration" / "unet" / "sparsification.png")
+    text = write_report(run).read_text()
+    assert "Uncertainty: the per-cell Laplace scale" in text and ">0.7802</td>" in text
+    srcs = re.findall(r'<img src="([^"]+)"', text)
+    assert any(src.endswith("uncertainty_0.png") for src in srcs) and any("sparsification" in src for src in srcs)
+
+
 def test_report_of_an_empty_folder_says_what_is_missing(tmp_path):
     page = write_report(tmp_path)
     text = page.read_text()

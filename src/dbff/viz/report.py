@@ -3,7 +3,9 @@
 Reads the folder layout of ``dbff demo`` (see :mod:`dbff.demo`) and of the commands it runs:
 
 * ``eval/table1.md``: Table I (map completion);
-* ``pred/<model>/panels_*.png``: input / prediction / label panels per model;
+* ``pred/<model>/panels_*.png``: input / prediction / label panels per model, and
+  ``pred/<model>/uncertainty_*.png`` with ``calibration/[<model>/]calibration.md`` (``dbff
+  calibrate``) for models with the uncertainty head;
 * ``costmap/table2.md`` or ``costmap/<folder>/table2.md``: Table II (downstream costmap), when
   the costmap stage ran;
 * ``cluster/clusters.{json,md,png}`` or ``cluster/<model>/clusters.*``: stage-wise clustering
@@ -153,6 +155,24 @@ class _Gather:
         if not found:
             s.blocks.append(self.missing("Prediction", "pred/<model>/panels_*.png",
                                          "`dbff predict CKPT --data STORE --out pred/<model>`"))
+        return s
+
+    def uncertainty(self) -> Section | None:
+        """The uncertainty pictures of ``dbff predict`` (models with the head) and the tables and
+        sparsification curves of ``dbff calibrate`` under ``calibration/``; no section without them."""
+        pics = sorted((self.run / "pred").glob("*/uncertainty_*.png")) if (self.run / "pred").is_dir() else []
+        base = self.run / "calibration"
+        cals = sorted({*base.glob("calibration.md"), *base.glob("*/calibration.md")}) if base.is_dir() else []
+        if not pics and not cals:
+            return None
+        s = Section("Uncertainty: the per-cell Laplace scale and its calibration", anchor="uncertainty")
+        for md in cals:
+            s.blocks.append(self.md_file(md))
+            curve = md.parent / "sparsification.png"
+            if curve.is_file():
+                s.blocks.append(self.image(curve, f"{md.parent.relative_to(self.run)}: sparsification"))
+        for pic in pics:
+            s.blocks.append(self.image(pic, f"{pic.parent.name}: {pic.stem.replace('_', ' ')}"))
         return s
 
     def table2(self) -> Section:
@@ -312,7 +332,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     out = Path(out) if out is not None else run / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
     g = _Gather(run, out.resolve())
-    sections = [g.verdict(), g.table1(), g.ablations(), g.panels(), g.table2(), g.clustering(), g.data(), g.timings(),
+    sections = [g.verdict(), g.table1(), g.ablations(), g.panels(), g.uncertainty(), g.table2(), g.clustering(), g.data(), g.timings(),
                 g.configs()]
     sections = [s for s in sections if s is not None]
     ver = {**machine(run), **versions()}
