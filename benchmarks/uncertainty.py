@@ -150,12 +150,17 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=None, help="the quality benchmark's work folder (default bench_out/quality_<scale>)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) here")
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="training seeds of the plain models to compare with (default the quality benchmark's)")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     name = "smoke" if args.smoke else args.scale
     base = q.SCALES[name]
+    if args.seeds:
+        base = dataclasses.replace(base, seeds=tuple(args.seeds))
     work = args.work or Path("bench_out") / f"quality_{name}"
-    command = f"python benchmarks/uncertainty.py {'--smoke' if args.smoke else '--scale ' + args.scale} --work QUALITY_WORK"
+    command = (f"python benchmarks/uncertainty.py {'--smoke' if args.smoke else '--scale ' + args.scale} --work QUALITY_WORK"
+               + (f" --seeds {' '.join(map(str, args.seeds))}" if args.seeds else ""))
     t0 = time.perf_counter()
     train, test = q.stage_data(base, work, args.workers)
     # The head models and their calibration first: those bars need nothing else, and a long run
