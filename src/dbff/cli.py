@@ -407,6 +407,8 @@ def stream(
 
     if (checkpoint is None) == (onnx is None):
         raise InputError("stream: give the model as --ckpt CKPT or --onnx MODEL.onnx (one of them)")
+    if onnx is not None and calibration is not None:
+        raise InputError(f"--calibration {calibration}: an exported model has no uncertainty output to scale; use --ckpt")
     opts = StreamOptions(rate_hz=rate, start_s=start, duration_s=duration, realtime=realtime, bag=bag)
     cfg = _settings(preset, set_)
     device = _device(device)
