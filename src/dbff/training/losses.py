@@ -22,8 +22,9 @@ Terms (``u`` = union of the label's stereo and LiDAR masks, per cell):
   log b)`` over the same entries, added with weight ``l_rec``. The mean ``mu`` is detached in it,
   so the output ``mu`` gets its gradient from the L1 term above alone and the scale is fitted to
   the error, whose minimiser is ``b = E|y - mu|`` per cell. (The scale is computed by the same
-  network, so the NLL's gradient still reaches the shared features ``mu`` is computed from.) Training both through the full likelihood would weigh each cell's L1 by ``1 / b``: cells
-  the model is unsure of would count less, which changes the mean it learns;
+  network, so the NLL's gradient still reaches the shared features ``mu`` is computed from.)
+  Training both through the full likelihood would weigh each cell's L1 by ``1 / b``: cells the
+  model is unsure of would count less, which changes the mean it learns;
 - ``G = l_rec (L_rec + L_nll) + l_adv L_adv + l_perp L_perp``; before ``warmup_steps`` only the ``l_rec`` terms
   (the perceptual term too waits: feature matching needs a trained discriminator, and one rule for
   every perceptual choice keeps runs comparable).
