@@ -99,7 +99,7 @@ def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.S
                 per = {w: round(c["recalibrated"][m]["coverage"]["80"], 4) for w, c in cal[v.label].items() if w != "pooled"}
                 out.append(bar(f"{v.label}: {m} 80 % interval coverage, scales x factor fitted on the validation world",
                                0.75 <= rc["coverage"]["80"] <= 0.85, rc["coverage"]["80"], rc["coverage_ci"]["80"],
-                               rc["samples"], "in [0.75, 0.85]", per_world=per, factor=k, fit_on=pooled["fit_on"],
+                               rc["samples"], "in [0.75, 0.85]", per_world=per, factor=k, fit_on=[Path(f).stem for f in pooled["fit_on"]],
                                coverage=rc["coverage"]))
             out.append(bar(f"{v.label}: {m} AUSE / random order's AUSE", r["ause_ratio"] <= 0.7, r["ause_ratio"], None,
                            r["samples"], "<= 0.7", ause=r["ause"], ause_random=r["ause_random"]))
