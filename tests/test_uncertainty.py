@@ -29,10 +29,20 @@ def test_the_head_adds_a_scale_and_leaves_the_estimate_alone(name):
     y, log_b = head.forward_with_scale(x)
     assert y.shape == log_b.shape == (1, 4, 40, 100) and log_b.dtype == torch.float32
     assert torch.equal(head(x), y)  # forward is the estimate alone
-    # The head's layers are the only difference: 4 more output channels in the last conv.
-    extra = head.parameter_count() - plain.parameter_count()
-    last = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d)][-1]
-    assert extra == 4 * (last.in_channels * last.kernel_size[0] * last.kernel_size[1] + 1)
+    # The head's branch is the only difference, and the same seed starts every other layer alike.
+    c_in = plain.decoder.head.in_channels + 6  # last decoder features + the network input
+    want_extra = (c_in * 9 + 1) * 16 + (16 * 9 + 1) * 16 + (16 + 1) * 4
+    assert head.parameter_count() - plain.parameter_count() == want_extra
+    ps, hs = plain.state_dict(), head.state_dict()
+    assert sorted(set(hs) - set(ps)) == sorted(f"scale_head.{k}" for k in head.scale_head.state_dict())
+    assert all(torch.equal(ps[k], hs[k]) for k in ps)
+    assert torch.equal(plain(x), y)
+    # The old layout: 4 more output channels in the last conv.
+    torch.manual_seed(0)
+    shared = create_model(name, base_channels=4, uncertainty=True, scale_head="shared", **kw).eval()
+    last = shared.decoder.head
+    assert shared.parameter_count() - plain.parameter_count() == 4 * (last.in_channels + 1)
+    assert shared.forward_with_scale(x)[1].shape == (1, 4, 40, 100)
 
 
 def test_the_nll_trains_the_scale_and_leaves_the_mean_to_l1():
@@ -111,12 +121,31 @@ def test_sparsification_against_a_hand_computed_case():
     assert ause(e, rng.random(e.size))["ause_ratio"] == pytest.approx(1.0, abs=0.05)
 
 
-def test_calibrate_and_predict_with_a_trained_head(tiny_train_preset, tiny_store, tmp_path):
+def test_calibrate_and_predict_with_a_trained_head(tiny_train_preset, tiny_store, tiny_ckpt, tmp_path):
     out = tmp_path / "unc"
     res = run_dbff("train", "--model", "unet", "--data", tiny_store, "--out", out, "--preset", tiny_train_preset,
                    "--set", "model.uncertainty=true")
     assert res.returncode == 0, res.stderr
     ckpt = out / "last.ckpt"
+    # Trained by `dbff train` with the same seed, the head model's estimate layers are the plain
+    # model's, bit for bit: the scale's loss never reached them.
+    from dbff.inference.checkpoints import load_checkpoint
+
+    head_model, plain_model = load_checkpoint(ckpt).model, load_checkpoint(tiny_ckpt).model
+    hs, ps = head_model.state_dict(), plain_model.state_dict()
+    assert set(hs) - set(ps) and all(k.startswith("scale_head.") for k in set(hs) - set(ps))
+    assert all(torch.equal(hs[k], ps[k]) for k in ps)
+    assert not torch.equal(ps["decoder.head.weight"], create_model("unet", base_channels=4).decoder.head.weight)
+    # A checkpoint written before the layouts existed (no ``scale_head`` in its config) is the shared one.
+    raw = torch.load(ckpt, weights_only=True)
+    del raw["hyper_parameters"]["model_config"]["scale_head"]
+    shared = create_model("unet", base_channels=4, uncertainty=True, scale_head="shared")
+    raw["state_dict"] = {**{k: v for k, v in raw["state_dict"].items() if not k.startswith("model.")},
+                         **{f"model.{k}": v for k, v in shared.state_dict().items()}}
+    torch.save(raw, tmp_path / "old.ckpt")
+    old = load_checkpoint(tmp_path / "old.ckpt").model
+    assert old.config["scale_head"] == "shared" and not hasattr(old, "scale_head")
+    assert torch.equal(old.decoder.head.weight, shared.decoder.head.weight)
     cal = run_dbff("calibrate", ckpt, "--data", tiny_store, "--out", tmp_path / "cal", "--max-samples", 3)
     assert cal.returncode == 0, cal.stderr
     data = json.loads((tmp_path / "cal" / "calibration.json").read_text())

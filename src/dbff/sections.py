@@ -20,11 +20,11 @@ Precision = Literal["auto", "32", "bf16-mixed"]
 # -------------------------------------------------------------------------------------------- models
 
 MODEL_ARGS: dict[str, dict[str, type]] = {
-    "unet": {"base_channels": int, "fill_prior": bool, "input_blend": bool, "uncertainty": bool},
-    "unet-e2": {"base_channels": int, "fill_prior": bool, "input_blend": bool, "uncertainty": bool},
+    "unet": {"base_channels": int, "fill_prior": bool, "input_blend": bool, "uncertainty": bool, "scale_head": str},
+    "unet-e2": {"base_channels": int, "fill_prior": bool, "input_blend": bool, "uncertainty": bool, "scale_head": str},
     "bayes-unet-e2": {"base_channels": int, "proximal_px": int, "attn_window_rows": int, "latent_dim": int,
                       "gru_kernel": int, "fill_prior": bool, "input_blend": bool, "update": str,
-                      "distal_skip_dropout": float, "distal_skip_gate": bool, "uncertainty": bool},
+                      "distal_skip_dropout": float, "distal_skip_gate": bool, "uncertainty": bool, "scale_head": str},
 }
 """Registered generators (the paper's order) and the keyword arguments of each constructor, so
 the ``model:`` section is checked without building a model (a test keeps this table equal to the

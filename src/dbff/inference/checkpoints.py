@@ -64,11 +64,20 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
+def model_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's ``model_config`` for today's constructors: an uncertainty head written before
+    the ``scale_head`` layouts existed is the ``shared`` one."""
+    config = dict(config)
+    if config.get("uncertainty") and "scale_head" not in config:
+        config["scale_head"] = "shared"
+    return config
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> LoadedModel:
     """The generator of a ``dbff train`` checkpoint, in eval mode (no loss or discriminator needed)."""
     ckpt = read_checkpoint(Path(path), map_location)
     hp = ckpt["hyper_parameters"]
-    model = create_model(hp["model"], **hp["model_config"])
+    model = create_model(hp["model"], **model_config(hp["model_config"]))
     prefix = "model."
     state = {k[len(prefix):]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
     try:

@@ -102,7 +102,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.errors import InputError
-from dbff.models.blocks import STRIDE, BevModel, Decoder, stage_widths
+from dbff.models.blocks import STRIDE, BevModel, stage_widths
 from dbff.models.unet import E2Encoder
 
 log = logging.getLogger(__name__)
@@ -262,6 +262,7 @@ class BayesUNetE2(BevModel):
         distal_skip_dropout: float = 0.0,
         distal_skip_gate: bool = False,
         uncertainty: bool = False,
+        scale_head: str = "branch",
     ) -> None:
         snapped = proximal_px_for(proximal_px)
         if snapped != proximal_px:
@@ -279,6 +280,7 @@ class BayesUNetE2(BevModel):
             "distal_skip_dropout": distal_skip_dropout,
             "distal_skip_gate": distal_skip_gate,
             "uncertainty": uncertainty,
+            "scale_head": scale_head,
         }
         if update not in UPDATES:
             raise InputError(f"bayes-unet-e2: update {update!r} is not one of {list(UPDATES)}")
@@ -303,7 +305,7 @@ class BayesUNetE2(BevModel):
             self.skip_gates = nn.ModuleList(nn.Conv2d(c5, c, 1) for c in self.stage_channels[:-1])
             for g in self.skip_gates:
                 nn.init.zeros_(g.bias)
-        self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.head_channels)
+        self.decoder = self._make_decoder(self.stage_channels, stage_widths(base_channels))
 
     def latents(self, x: torch.Tensor) -> BayesLatents:
         """The stage-5 prediction, measurement and update of ``x`` (B, 6, H, W), for inspection."""

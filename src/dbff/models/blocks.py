@@ -29,6 +29,11 @@ SCALE_CHANNELS = 4
 LOG_SCALE_INIT = math.log(0.05)
 """Added to the head's raw log-scale: an untrained head predicts b = 0.05 model units (2.5 colour
 levels of 255 in RGB, 10 cm of height), about the size of a completed map's error."""
+SCALE_HEADS = ("branch", "shared")
+"""Layouts of the uncertainty head (``config["scale_head"]``): ``branch`` (the default) is a
+:class:`ScaleHead` on detached features, so the estimate trains exactly as without the head;
+``shared`` (checkpoints written before ``scale_head`` existed) adds the log-scales to the
+decoder's 1x1 output conv, whose trunk the scale's loss then also trains."""
 LOG_SCALE_RANGE = (-9.0, 3.0)
 """``log b`` is clamped here (b from 1e-4 to 20 model units): a cell the loss pushes to a zero
 scale would otherwise make the likelihood unbounded."""
@@ -95,8 +100,11 @@ class Decoder(nn.Module):
     ``skip_channels``: channels of the five encoder features (the stage-5 one is the decoder's
     input); ``widths``: the decoder's own channels per level (the UNet widths for every model)."""
 
-    def __init__(self, skip_channels: Sequence[int], widths: Sequence[int], c_out: int = 4) -> None:
+    def __init__(self, skip_channels: Sequence[int], widths: Sequence[int], c_out: int = 4,
+                 with_features: bool = False) -> None:
         super().__init__()
+        self.with_features = with_features
+        """Whether :meth:`forward` also returns the last level's features (for a :class:`ScaleHead`)."""
         if len(skip_channels) != N_STAGES or len(widths) != N_STAGES:
             raise ValueError(f"Decoder needs {N_STAGES} skip channels and widths")
         self.ups = nn.ModuleList()
@@ -107,13 +115,39 @@ class Decoder(nn.Module):
             self.blocks.append(ConvBlock(widths[k] + skip_channels[k], widths[k]))
             c_prev = widths[k]
         self.head = nn.Conv2d(c_prev, c_out, 1)
+        self.feature_channels = c_prev
+        """Channels of the last level's features (``widths[0]``)."""
 
     def forward(self, feats: Sequence[torch.Tensor]) -> torch.Tensor:
+        """The head's ``c_out`` channels, followed by the last level's :attr:`feature_channels`
+        features with ``with_features``."""
         x = feats[-1]
         for i, (up, block) in enumerate(zip(self.ups, self.blocks)):
             skip = feats[N_STAGES - 2 - i]
             x = block(torch.cat([up(x), skip], dim=1))
-        return self.head(x)
+        y = self.head(x)
+        return torch.cat([y, x.to(y.dtype)], dim=1) if self.with_features else y
+
+
+class ScaleHead(nn.Module):
+    """The uncertainty head's own branch: ``(B, c_in, H, W)`` -> ``(B, 4, H, W)`` raw log-scales,
+    two 3x3 conv + ReLU layers of ``width`` channels and a 1x1 conv initialised to zero (so an
+    untrained head predicts ``LOG_SCALE_INIT`` everywhere). :class:`BevModel` feeds it the
+    decoder's last features and the network input, both detached: no gradient of its loss reaches
+    the layers the estimate is computed by."""
+
+    def __init__(self, c_in: int, width: int = 16) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(c_in, width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
+        )
+        self.out = nn.Conv2d(width, SCALE_CHANNELS, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.body(x))
 
 
 def pad_to_stride(x: torch.Tensor, stride: int = STRIDE) -> torch.Tensor:
@@ -210,8 +244,9 @@ class BevModel(nn.Module):
     @property
     def head_channels(self) -> int:
         """Channels of the decoder's head: the 4 outputs, plus 2 confidences with ``input_blend``,
-        plus 4 log-scales with ``uncertainty``."""
-        return self.out_channels + (2 if self._head_blend else 0) + (SCALE_CHANNELS if self.has_uncertainty else 0)
+        plus 4 log-scales with a ``shared`` uncertainty head."""
+        shared = self.has_uncertainty and not self._scale_branch
+        return self.out_channels + (2 if self._head_blend else 0) + (SCALE_CHANNELS if shared else 0)
 
     def __init__(self, config: dict[str, Any], stage_channels: Sequence[int]) -> None:
         super().__init__()
@@ -221,6 +256,21 @@ class BevModel(nn.Module):
         self._head_blend = bool(self.config.get("input_blend", False))
         self.has_uncertainty = bool(self.config.get("uncertainty", False))
         """Whether the head also predicts a Laplace scale per cell and channel (:meth:`forward_with_scale`)."""
+        layout = self.config.get("scale_head", "branch")
+        if layout not in SCALE_HEADS:
+            raise ValueError(f"{self.name}: scale_head must be one of {list(SCALE_HEADS)}, got {layout!r}")
+        self._scale_branch = self.has_uncertainty and layout == "branch"
+
+    def _make_decoder(self, skip_channels: Sequence[int], widths: Sequence[int]) -> Decoder:
+        """The model's :class:`Decoder` and, with a ``branch`` uncertainty head, its
+        :class:`ScaleHead` (``self.scale_head``). The branch is initialised under a forked RNG, so
+        every other layer starts from the weights the same seed gives the model without the head;
+        with its detached inputs, the estimate then trains identically too."""
+        decoder = Decoder(skip_channels, widths, self.head_channels, with_features=self._scale_branch)
+        if self._scale_branch:
+            with torch.random.fork_rng(devices=[]):
+                self.scale_head = ScaleHead(decoder.feature_channels + self.in_channels)
+        return decoder
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, 6, H, W)`` model input -> ``(B, 4, H, W)`` prediction, for any ``H, W``."""
@@ -229,18 +279,26 @@ class BevModel(nn.Module):
     def forward_with_scale(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The prediction and, with ``uncertainty``, ``log b`` ``(B, 4, H, W)`` float32: the log of
         each cell's Laplace scale in model units (None without the head). ``log b`` is the head's
-        output plus :data:`LOG_SCALE_INIT`, clamped to :data:`LOG_SCALE_RANGE`."""
+        output plus :data:`LOG_SCALE_INIT`, clamped to :data:`LOG_SCALE_RANGE`; with the default
+        ``branch`` layout the head is a :class:`ScaleHead` on the detached decoder features and
+        network input (see :data:`SCALE_HEADS`)."""
         self._check_input(x)
         h, w = x.shape[-2:]
         xin, prior = self._prepare(x)
         y = self._forward_padded(xin)
-        n = self.out_channels
-        y, extra = y[:, :n], y[:, n:]
-        conf = log_b = None
+        n, nh = self.out_channels, self.head_channels
+        y, extra, feats = y[:, :n], y[:, n:nh], y[:, nh:]
+        conf = log_b = raw = None
         if self._head_blend:  # confidences follow the 4 outputs
             conf, extra = torch.sigmoid(extra[:, :2].float()), extra[:, 2:]
-        if self.has_uncertainty:
-            log_b = (extra[:, :SCALE_CHANNELS].float() + LOG_SCALE_INIT).clamp(*LOG_SCALE_RANGE)[..., :h, :w]
+        if not self.has_uncertainty:
+            pass
+        elif not self._scale_branch:
+            raw = extra[:, :SCALE_CHANNELS]
+        elif feats.shape[1]:  # (the ``prior-only`` ablation replaces the network: no features, no scale)
+            raw = self.scale_head(torch.cat([feats.detach(), xin.detach().to(feats.dtype)], dim=1))
+        if raw is not None:
+            log_b = (raw.float() + LOG_SCALE_INIT).clamp(*LOG_SCALE_RANGE)[..., :h, :w]
         if prior is not None:
             y = y + prior.to(y.dtype)
         if conf is not None and self.config.get("input_blend", False):  # (the ``no-blend`` ablation clears it)

@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from dbff.models.blocks import BevModel, Decoder, Encoder, stage_widths
+from dbff.models.blocks import BevModel, Encoder, stage_widths
 
 RGB_CHANNELS = (0, 1, 2, 4)
 """Input channels of the RGB half: ``r, g, b, mask_stereo`` (see :mod:`dbff.dataset.tensors`)."""
@@ -28,12 +28,12 @@ class UNet(BevModel):
     name = "unet"
 
     def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False,
-                 uncertainty: bool = False) -> None:
+                 uncertainty: bool = False, scale_head: str = "branch") -> None:
         widths = stage_widths(base_channels)
         super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend,
-                          "uncertainty": uncertainty}, widths)
+                          "uncertainty": uncertainty, "scale_head": scale_head}, widths)
         self.encoder = Encoder(self.in_channels, widths)
-        self.decoder = Decoder(widths, widths, self.head_channels)
+        self.decoder = self._make_decoder(widths, widths)
 
     def _encode_padded(self, x: torch.Tensor) -> list[torch.Tensor]:
         return self.encoder(x)
@@ -84,12 +84,12 @@ class UNetE2(BevModel):
     name = "unet-e2"
 
     def __init__(self, base_channels: int = 16, fill_prior: bool = True, input_blend: bool = False,
-                 uncertainty: bool = False) -> None:
+                 uncertainty: bool = False, scale_head: str = "branch") -> None:
         encoder = E2Encoder(base_channels)
         super().__init__({"base_channels": base_channels, "fill_prior": fill_prior, "input_blend": input_blend,
-                          "uncertainty": uncertainty}, encoder.out_channels)
+                          "uncertainty": uncertainty, "scale_head": scale_head}, encoder.out_channels)
         self.encoder = encoder
-        self.decoder = Decoder(self.stage_channels, stage_widths(base_channels), self.head_channels)
+        self.decoder = self._make_decoder(self.stage_channels, stage_widths(base_channels))
 
     def _encode_padded(self, x: torch.Tensor) -> list[torch.Tensor]:
         return self.encoder(x)
