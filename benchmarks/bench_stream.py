@@ -15,13 +15,20 @@ exactly as ``dbff stream --bag`` does (zarr sequence and ROS 2 mcap bag), then r
 The rate is the replay's own: ticks run back to back (``--realtime`` off), so it measures the
 cost per tick, not the source clock.
 
+Two replays of the same drive, each in a fresh process: ``pinned`` (glibc's mmap threshold fixed,
+``dbff stream``'s default, :func:`dbff.inference.stream.pin_mmap_threshold`), whose bars are the
+verdicts, and the baseline ``adaptive`` (glibc's own adaptive threshold, ``--no-pin-malloc``),
+reported beside it with ``"baseline": true`` (``--no-baseline`` skips it).
+
     python benchmarks/bench_stream.py --run RUN --ckpt CKPT --preset science --results benchmarks/results/stream.jsonl
     python benchmarks/bench_stream.py --smoke        # a tiny simulated drive and an untrained model, seconds
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -32,6 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, git_commit, machine_fields, parser  # noqa: E402
 
 BENCH = "stream"
+ALLOCATORS = ("adaptive", "pinned")
+"""glibc's mmap threshold: its own adaptive default (the baseline), then fixed (``dbff stream``'s default)."""
 
 
 def tenths(values: list[float]) -> list[float]:
@@ -75,7 +84,12 @@ def main() -> None:
     p.add_argument("--rate", type=float, default=2.0, help="ticks per second of source time")
     p.add_argument("--out", type=Path, default=None, help="stream output folder (default: a temporary one)")
     p.add_argument("--results", type=Path, default=None, help="also write the bars (JSON lines) here")
+    p.add_argument("--no-baseline", action="store_true", help="skip the replay with glibc's adaptive mmap threshold")
+    p.add_argument("--allocator", choices=ALLOCATORS, default=None, help=argparse.SUPPRESS)  # one replay, in this process
+    p.add_argument("--bars-out", type=Path, default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.allocator is None:
+        return compare(args)
 
     from dbff.config import atomic_write_text
     from dbff.inference.predict import Completer
@@ -92,7 +106,7 @@ def main() -> None:
         cfg = load_settings(args.preset)
         run = open_run(args.run)
         completer = Completer.from_checkpoint(args.ckpt)
-        opts = StreamOptions(rate_hz=args.rate, bag=True)
+        opts = StreamOptions(rate_hz=args.rate, bag=True, pin_malloc=args.allocator == "pinned")
         out = args.out or tmp / "stream"
         summary = stream_run(run, completer, out, mapper_cfg=cfg.mapper, past_s=cfg.fusion.past_s, opts=opts,
                              progress=not args.smoke)
@@ -111,7 +125,8 @@ def main() -> None:
                f"python benchmarks/bench_stream.py --run RUN --ckpt CKPT --preset {args.preset} --rate {args.rate:g}")
     seconds = float(run.poses.t[-1] - run.poses.t[0])
     common = {"n_samples": summary.ticks, "n_worlds": 1, "cpu": machine["cpu"], "precision": machine["precision"],
-              "command": command, "commit": commit, "model": completer.name, "drive_s": round(seconds, 1)}
+              "command": command, "commit": commit, "model": completer.name, "drive_s": round(seconds, 1),
+              "allocator": args.allocator, "mmap_threshold": summary.mmap_threshold, "baseline": args.allocator != "pinned"}
     anon, file_mb = [g["rss_anon_mb"] for g in logs], [g["rss_file_mb"] for g in logs]
     bars = [
         {"bar": "ticks written (zarr and bag) / ticks scheduled", "holds": written_zarr == written_bag == scheduled,
@@ -127,9 +142,29 @@ def main() -> None:
          "file_backed_per_tenth_mb": tenths(file_mb)},
     ]
     bars = [{**b, **common} for b in bars]
+    atomic_write_text(args.bars_out, "".join(json.dumps(b) + "\n" for b in bars))
+
+
+def compare(args) -> None:
+    """Each replay in a fresh process (the allocator's settings are per process), the baseline
+    first; the bars of both, printed and written to ``--results``."""
+    import subprocess
+
+    from dbff.config import atomic_write_text
+
+    passed = [a for a in sys.argv[1:] if a not in ("--no-baseline",)]
+    bars = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for allocator in ALLOCATORS[1:] if args.no_baseline else ALLOCATORS:
+            one = Path(tmp) / f"{allocator}.jsonl"
+            out = [] if args.out is None else ["--out", str(args.out / allocator)]
+            clean = [a for i, a in enumerate(passed) if a != "--out" and (i == 0 or passed[i - 1] != "--out")]
+            subprocess.run([sys.executable, __file__, *clean, *out, "--allocator", allocator, "--bars-out", str(one)],
+                           check=True, env={k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")})
+            bars += [json.loads(line) for line in one.read_text().splitlines()]
     for b in bars:
-        emit(BENCH, "bar", b["bar"], b["holds"], "", "dbff.inference.stream.stream_run", b["n_samples"], estimate=b["value"],
-             want=b["want"])
+        emit(BENCH, "bar" if not b["baseline"] else f"baseline ({b['allocator']})", b["bar"], b["holds"], "",
+             "dbff.inference.stream.stream_run", b["n_samples"], estimate=b["value"], want=b["want"])
     if args.results:
         atomic_write_text(args.results, "".join(json.dumps(b) + "\n" for b in bars))
 

@@ -125,3 +125,35 @@ def test_stream_bag_without_rosbags_says_how_to_install(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_rosbags)
     with pytest.raises(InputError, match=r"pip install 'dbff\[ros\]'"):
         require_rosbags()
+
+
+FREED_BUFFER = """
+import sys
+import numpy as np
+from dbff.inference.stream import memory_mb, pin_mmap_threshold
+if sys.argv[1] == "pin":
+    assert pin_mmap_threshold() == 1 << 20
+a = np.ones(16 << 20, np.uint8); del a  # a freed 16 MiB mapping: glibc's adaptive threshold rises to it
+base = memory_mb()[0]
+b = np.ones(8 << 20, np.uint8)
+c = np.ones(64 << 10, np.uint8)  # allocated after b, so b's memory is not at the heap's top
+del b
+print(memory_mb()[0] - base)
+"""
+
+
+def test_a_pinned_mmap_threshold_returns_a_freed_tick_buffer():
+    """The resident memory an 8 MiB buffer leaves behind once freed, read from /proc: glibc's
+    adaptive default keeps it (after a larger buffer came and went), the pinned threshold does not."""
+    import platform
+    import subprocess
+    import sys
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc's allocator only")
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("MALLOC_")}
+    left = {}
+    for mode in ("default", "pin"):
+        res = subprocess.run([sys.executable, "-c", FREED_BUFFER, mode], capture_output=True, text=True, env=env, check=True)
+        left[mode] = float(res.stdout.split()[-1])
+    assert left["default"] > 6.0 and abs(left["pin"]) < 1.0, left

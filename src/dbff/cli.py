@@ -387,6 +387,7 @@ def stream(
     duration: Annotated[float | None, typer.Option(help="Replay at most this many seconds (default: to the end).")] = None,
     realtime: Annotated[bool, typer.Option(help="Wait for each tick's source time instead of running ticks back to back.")] = False,
     bag: Annotated[bool, typer.Option(help="Also write a ROS 2 bag (mcap; needs the ros extra).")] = False,
+    pin_malloc: Annotated[bool, typer.Option(help="Fix glibc's mmap threshold (1 MiB) so resident memory follows the current tick.")] = True,
     source: Annotated[str | None, typer.Option(help="Force a reader instead of guessing from the path.")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
@@ -409,7 +410,7 @@ def stream(
         raise InputError("stream: give the model as --ckpt CKPT or --onnx MODEL.onnx (one of them)")
     if onnx is not None and calibration is not None:
         raise InputError(f"--calibration {calibration}: an exported model has no uncertainty output to scale; use --ckpt")
-    opts = StreamOptions(rate_hz=rate, start_s=start, duration_s=duration, realtime=realtime, bag=bag)
+    opts = StreamOptions(rate_hz=rate, start_s=start, duration_s=duration, realtime=realtime, bag=bag, pin_malloc=pin_malloc)
     cfg = _settings(preset, set_)
     device = _device(device)
     if onnx is not None:

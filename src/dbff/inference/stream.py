@@ -19,7 +19,9 @@ Each stage is timed per tick (``ticks.jsonl``: one JSON line per tick, with the 
 anonymous and file-backed apart: :func:`memory_mb`),
 and ``summary.json`` gives the achieved rate, p50 / p95 latency per stage and the drift of rate
 and memory between the first and the last tenth of the ticks. Memory stays bounded: the buffer
-holds ``past_s`` of frames and nothing else accumulates. Before the first tick the mapper and the
+holds ``past_s`` of frames and nothing else accumulates, and glibc's mmap threshold is fixed
+(:func:`pin_mmap_threshold`) so that the allocator's high-water mark does not hold the largest
+tick's memory. Before the first tick the mapper and the
 model run once, untimed, on an empty map (the first call of a network builds its kernels). With ``realtime`` a tick waits for its
 source time (a robot's clock); otherwise ticks run back to back and the rate is what the machine
 sustains. Registration interpolates the estimated trajectory at each point's capture time; the
@@ -72,12 +74,46 @@ class StreamOptions:
     """Wait for each tick's source time (a robot's clock) instead of running ticks back to back."""
     bag: bool = False
     """Also write a ROS 2 bag (mcap; the ``ros`` extra)."""
+    pin_malloc: bool = True
+    """Fix glibc's mmap threshold before the first tick (:func:`pin_mmap_threshold`)."""
 
     def __post_init__(self) -> None:
         if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
             raise InputError(f"stream: --rate must be a positive number of Hz, got {self.rate_hz}")
         if self.start_s < 0 or (self.duration_s is not None and self.duration_s <= 0):
             raise InputError(f"stream: --start must be >= 0 and --duration > 0, got {self.start_s} / {self.duration_s}")
+
+
+MMAP_THRESHOLD_BYTES = 1 << 20
+"""The mmap threshold :func:`pin_mmap_threshold` fixes (1 MiB)."""
+
+
+def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES) -> int | None:
+    """Fix glibc's mmap threshold at ``nbytes`` for this process; returns the threshold in effect
+    (``MALLOC_MMAP_THRESHOLD_`` when the environment already sets it), None where the C library
+    is not glibc or refuses.
+
+    Why a stream needs it: glibc gives each allocation above the threshold its own mapping,
+    returned to the system when freed, but by default the threshold adapts: each such block
+    freed raises it to the block's size (up to 32 MiB on 64-bit). From then on, buffers of a
+    tick's size (a cloud of a million points is tens of MiB) come from the heap, and freed heap
+    memory stays resident while anything allocated above it lives. Resident memory then climbs to
+    the largest tick seen and stays there, which looks like a leak for the first minutes of a
+    drive. A fixed threshold turns the adaptation off: every large buffer stays a mapping and
+    resident memory follows what the current tick uses."""
+    import ctypes
+    import platform
+
+    if os.environ.get("MALLOC_MMAP_THRESHOLD_", "").isdigit():
+        return int(os.environ["MALLOC_MMAP_THRESHOLD_"])
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return None
+    m_mmap_threshold = -3  # <malloc.h>
+    try:
+        ok = ctypes.CDLL(None).mallopt(ctypes.c_int(m_mmap_threshold), ctypes.c_int(int(nbytes)))
+    except (OSError, AttributeError):
+        return None
+    return int(nbytes) if ok == 1 else None
 
 
 def tick_times(run: Run, opts: StreamOptions) -> np.ndarray:
@@ -190,6 +226,8 @@ class StreamSummary:
     rss_growth: float = 0.0
     """``last tenth's median anonymous resident memory / first tenth's - 1`` (:func:`memory_mb`)."""
     outputs: dict[str, str] = field(default_factory=dict)
+    mmap_threshold: int | None = None
+    """glibc's mmap threshold fixed for the stream (bytes; None: the library's adaptive default)."""
 
 
 def summarise(logs: list[TickLog], rate_hz: float, seconds: float, outputs: dict[str, str]) -> StreamSummary:
@@ -235,10 +273,11 @@ def stream_run(run: Run, completer, out: str | Path, mapper_cfg=None, past_s: fl
         writers.append(RosBagSequence(out / "stream_bag", uncertainty=unc))
     state = _Tick(run, FrameBuffer(run, np.round(run.poses.xyz[0]), past_s),
                   LocalMapper(grid, mapper_cfg, device=device), completer, grid, writers)
+    pinned = pin_mmap_threshold() if opts.pin_malloc else None
     state.warm_up()
     write_config({"stream": asdict(opts), "past_s": past_s, "mapper": to_dict(state.mapper.cfg)}, out / "config.yaml",
                  extra={"command": "dbff stream", "run": run.name, "model": completer.name, "precision": completer.precision,
-                        "device": device, "grid": grid.to_dict(), "ticks": len(ticks),
+                        "device": device, "grid": grid.to_dict(), "ticks": len(ticks), "mmap_threshold": pinned,
                         "dbff_version": __import__("dbff").__version__})
     logs: list[TickLog] = []
     t_wall = time.perf_counter()
@@ -256,6 +295,7 @@ def stream_run(run: Run, completer, out: str | Path, mapper_cfg=None, past_s: fl
         raise
     os.replace(out / ".ticks.jsonl.partial", out / "ticks.jsonl")
     summary = summarise(logs, opts.rate_hz, time.perf_counter() - t_wall, outputs)
+    summary.mmap_threshold = pinned
     from dbff.config import atomic_write_text, json_safe
 
     atomic_write_text(out / "summary.json", json.dumps(json_safe(asdict(summary)), indent=1))
