@@ -108,6 +108,48 @@ def test_onnx_completer_completes_like_the_pytorch_completer(tmp_path):
                                            layers.mask_lidar[:32]))
 
 
+@pytest.mark.parametrize("name", ["bayes-unet-e2"])
+def test_an_uncertainty_head_is_exported_as_a_second_output(name, tmp_path):
+    from dbff.inference.export import OnnxCompleter, export_model
+    from dbff.inference.predict import Completer
+
+    torch.manual_seed(0)
+    kw = {"proximal_px": proximal_px_for(GRID.proximal_cols)} if name.startswith("bayes") else {}
+    model = create_model(name, base_channels=4, uncertainty=True, **kw).eval()
+    torch.nn.init.normal_(model.scale_head.out.weight, std=0.3)  # an untrained head's log-scale is one constant
+    ckpt = fake_checkpoint(tmp_path / "m.ckpt", model, GRID)
+    done = export_model(ckpt, tmp_path / "out")
+    layers, x = _unseen_map()
+    sess = ort.InferenceSession(str(done.path), providers=["CPUExecutionProvider"])
+    y, log_b = sess.run(["y", "log_b"], {"x": x.numpy()})
+    with torch.no_grad():
+        ref_y, ref_lb = (t.numpy() for t in model.forward_with_scale(x))
+    assert ref_lb.std() > 0.05  # the scale varies across cells, so matching it means something
+    assert np.abs(y - ref_y).max() <= 1e-4 and np.abs(log_b - ref_lb).max() <= 1e-4
+    c = done.convention
+    assert c["uncertainty"]["name"] == "log_b" and c["uncertainty"]["shape"] == [1, 4, *GRID.shape]
+    assert c["check"]["log_b"]["max_abs_diff"] <= 1e-4 and "log_b" in (tmp_path / "out" / "README.md").read_text()
+    # The ONNX completer's uncertainty is the PyTorch completer's, and takes the same calibration.
+    onnx, torch_c = OnnxCompleter(done.path), Completer.from_checkpoint(ckpt, precision="32")
+    got, want = onnx(layers), torch_c(layers)
+    assert onnx.has_uncertainty and got.uncertainty.shape == (4, *GRID.shape)
+    assert torch.allclose(got.uncertainty, want.uncertainty, rtol=2e-4, atol=0)
+    cal = tmp_path / "calibration.json"
+    cal.write_text(json.dumps({"scale": {"rgb": 2.0, "height": 0.5}}))
+    again = onnx.load_calibration(cal)(layers)
+    assert torch.allclose(again.uncertainty[:3], 2.0 * got.uncertainty[:3]) and torch.allclose(again.uncertainty[3], 0.5 * got.uncertainty[3])
+    # A model without the head has no second output, and no calibration to take.
+    plain = export_model(fake_checkpoint(tmp_path / "p.ckpt", _model(name), GRID), tmp_path / "plain")
+    assert "uncertainty" not in plain.convention and not OnnxCompleter(plain.path).has_uncertainty
+    with pytest.raises(InputError, match="no uncertainty head"):
+        OnnxCompleter(plain.path).load_calibration(cal)
+    # torch.export returns both outputs too.
+    prog = torch.export.load(str(export_model(ckpt, tmp_path / "pt2", fmt="pt2").path)).module()
+    with torch.no_grad():
+        py, plb = prog(x)
+    assert np.abs(plb.numpy() - ref_lb).max() <= 1e-5 and np.abs(py.numpy() - ref_y).max() <= 1e-5
+
+
 def test_pt2_export_loads_without_dbff_and_matches(tmp_path):
     from dbff.inference.export import export_model
 
@@ -125,7 +167,7 @@ def test_a_failed_check_writes_nothing(tmp_path, monkeypatch):
 
     ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("unet"), GRID)
     real = export._run_exported
-    monkeypatch.setattr(export, "_run_exported", lambda p, f, x: (lambda y, t: (y + 1e-3, t))(*real(p, f, x)))
+    monkeypatch.setattr(export, "_run_exported", lambda p, f, x, n: (lambda ys, t: ([ys[0] + 1e-3, *ys[1:]], t))(*real(p, f, x, n)))
     with pytest.raises(InputError, match="differs from PyTorch by 0.001"):
         export.export_model(ckpt, tmp_path / "out")
     assert not any((tmp_path / "out").iterdir())

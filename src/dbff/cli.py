@@ -408,8 +408,6 @@ def stream(
 
     if (checkpoint is None) == (onnx is None):
         raise InputError("stream: give the model as --ckpt CKPT or --onnx MODEL.onnx (one of them)")
-    if onnx is not None and calibration is not None:
-        raise InputError(f"--calibration {calibration}: an exported model has no uncertainty output to scale; use --ckpt")
     opts = StreamOptions(rate_hz=rate, start_s=start, duration_s=duration, realtime=realtime, bag=bag, pin_malloc=pin_malloc)
     cfg = _settings(preset, set_)
     device = _device(device)
@@ -419,8 +417,8 @@ def stream(
         completer = OnnxCompleter(onnx)
     else:
         completer = Completer.from_checkpoint(checkpoint, device=device, precision=precision)
-        if calibration is not None:
-            completer.load_calibration(calibration)
+    if calibration is not None:
+        completer.load_calibration(calibration)
     src = get_source(source) if source else guess_source(source_path)
     run = open_run(source_path, source=src.name, **cfg.reader_options(src.name))
     summary = stream_run(run, completer, out, mapper_cfg=cfg.mapper, past_s=cfg.fusion.past_s, opts=opts, device=device)

@@ -16,6 +16,11 @@ For ONNX, every GroupNorm is written out as plain means (:class:`StableGroupNorm
 exporter's ``InstanceNormalization`` runs in onnxruntime at a precision that misses 1e-4 on a
 full map.
 
+A model with an uncertainty head (``model.uncertainty``) is exported with a second output,
+``log_b`` ``(1, 4, rows, cols)``: the log of each cell's Laplace scale in model units (what
+``forward_with_scale`` returns), checked against PyTorch like ``y``; :class:`OnnxCompleter` turns
+it into ``CompletedMap.uncertainty`` and takes ``dbff calibrate --fit-on``'s factors.
+
 TorchScript is not offered: ``torch.jit.trace`` is deprecated in current PyTorch releases, and
 ``pt2`` is its successor.
 """
@@ -40,6 +45,7 @@ from dbff.config import atomic_temp, atomic_write_text
 from dbff.dataset.tensors import HEIGHT_SCALE_M, IN_CHANNELS, OUT_CHANNELS, model_input
 from dbff.errors import InputError
 from dbff.inference.checkpoints import LoadedModel
+from dbff.inference.predict import CalibratedScale
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +54,8 @@ FORMATS: tuple[str, ...] = ("onnx", "pt2")
 EXPORT_HINT = "pip install 'dbff[export]'"
 OPSET = 18
 """ONNX opset of the exported graph (onnxruntime >= 1.14 runs it)."""
+OUTPUTS = ("y", "log_b")
+"""Output names: the estimate, and the log-scales of a model with an uncertainty head."""
 ATOL = 1e-4
 """Largest accepted difference from PyTorch, in model units (RGB in [-1, 1], height / 2 m)."""
 
@@ -126,12 +134,26 @@ def export_model(ckpt: str | Path, out: str | Path, fmt: Format = "onnx", data: 
     return export_loaded(load_checkpoint(ckpt, map_location="cpu"), out, fmt, data, shape, atol, source=str(ckpt))
 
 
+class WithScale(torch.nn.Module):
+    """The graph exported for a model with an uncertainty head: ``x -> (y, log_b)``."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.forward_with_scale(x)
+
+
 def export_loaded(loaded: LoadedModel, out: str | Path, fmt: Format = "onnx", data: str | Path | None = None,
                   shape: tuple[int, int] | None = None, atol: float = ATOL, source: str = "") -> Exported:
     """:func:`export_model` for a generator already in memory (``source``: where it came from)."""
     _check_format(fmt)
     ckpt = source or loaded.name
     model = loaded.model.float().eval()
+    head = bool(getattr(model, "has_uncertainty", False))
+    net = WithScale(model).eval() if head else model
+    names = OUTPUTS if head else OUTPUTS[:1]
     grid_shape = _grid_shape(loaded.grid, shape, ckpt)
     x = store_input(data) if data is not None else synthetic_input(grid_shape)
     if tuple(x.shape[-2:]) != grid_shape:
@@ -142,12 +164,17 @@ def export_loaded(loaded: LoadedModel, out: str | Path, fmt: Format = "onnx", da
     path = out / f"model.{fmt}"
     with torch.no_grad():
         t0 = time.perf_counter()
-        ref = model(x)
+        ref = net(x)
         t_torch = time.perf_counter() - t0
-    tmp = _export(model, x, path, fmt)
+    refs = list(ref) if head else [ref]
+    tmp = _export(net, x, path, fmt, names)
     try:
-        got, t_run = _run_exported(tmp, fmt, x)
-        check = _compare(ref, got, atol)
+        got, t_run = _run_exported(tmp, fmt, x, names)
+        check = _compare(refs[0], got[0], atol)
+        if head:
+            check["log_b"] = scale_check = _compare_log_b(refs[1], got[1], atol)
+            check["passed"] = check["passed"] and scale_check["passed"]
+            check["max_abs_diff"] = max(check["max_abs_diff"], scale_check["max_abs_diff"])
         check.update(input="first sample of " + str(data) if data is not None else "synthetic sparse map (seed 0)",
                      seconds_torch=t_torch, seconds_exported=t_run)
         if not check["passed"]:
@@ -156,7 +183,7 @@ def export_loaded(loaded: LoadedModel, out: str | Path, fmt: Format = "onnx", da
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-    convention = describe(loaded, grid_shape, fmt, path, check, source)
+    convention = describe(loaded, grid_shape, fmt, path, check, source, head)
     atomic_write_text(out / "model.json", json.dumps(convention, indent=1))
     atomic_write_text(out / "README.md", readme(convention))
     return Exported(path, convention)
@@ -237,14 +264,14 @@ def _quiet_exporter():
             logging.getLogger(n).setLevel(level)
 
 
-def _export(model: torch.nn.Module, x: torch.Tensor, path: Path, fmt: str) -> str:
+def _export(model: torch.nn.Module, x: torch.Tensor, path: Path, fmt: str, names: tuple[str, ...] = ("y",)) -> str:
     """Write the exported model to a temporary file beside ``path``; returns its name."""
     fd, tmp = atomic_temp(path, suffix=path.suffix)
     os.close(fd)
     try:
         with torch.no_grad(), _quiet_exporter():
             if fmt == "onnx":
-                torch.onnx.export(for_export(model), (x,), tmp, dynamo=True, input_names=["x"], output_names=["y"],
+                torch.onnx.export(for_export(model), (x,), tmp, dynamo=True, input_names=["x"], output_names=list(names),
                                   opset_version=OPSET, external_data=False, verbose=False)
             else:
                 torch.export.save(torch.export.export(model, (x,)), tmp)
@@ -254,17 +281,19 @@ def _export(model: torch.nn.Module, x: torch.Tensor, path: Path, fmt: str) -> st
     return tmp
 
 
-def _run_exported(path: str, fmt: str, x: torch.Tensor) -> tuple[np.ndarray, float]:
+def _run_exported(path: str, fmt: str, x: torch.Tensor, names: tuple[str, ...] = ("y",)) -> tuple[list[np.ndarray], float]:
+    """The exported file's outputs ``names`` on ``x`` and the seconds the run took."""
     if fmt == "onnx":
         sess = onnx_session(path)
         t0 = time.perf_counter()
-        y = sess.run(["y"], {"x": x.numpy()})[0]
-        return y, time.perf_counter() - t0
+        ys = sess.run(list(names), {"x": x.numpy()})
+        return ys, time.perf_counter() - t0
     prog = torch.export.load(path).module()
     with torch.no_grad():
         t0 = time.perf_counter()
-        y = prog(x)
-        return y.numpy(), time.perf_counter() - t0
+        ys = prog(x)
+        ys = list(ys) if isinstance(ys, (tuple, list)) else [ys]
+        return [y.numpy() for y in ys], time.perf_counter() - t0
 
 
 def _compare(ref: torch.Tensor, got: np.ndarray, atol: float) -> dict[str, Any]:
@@ -282,9 +311,24 @@ def _compare(ref: torch.Tensor, got: np.ndarray, atol: float) -> dict[str, Any]:
             "max_height_m": float(d[:, 3].max() * HEIGHT_SCALE_M)}
 
 
-def describe(loaded: LoadedModel, shape: tuple[int, int], fmt: str, path: Path, check: dict[str, Any], ckpt: str | Path) -> dict[str, Any]:
+def _compare_log_b(ref: torch.Tensor, got: np.ndarray, atol: float) -> dict[str, Any]:
+    """Differences of the exported ``log_b`` from PyTorch's (a difference d is a factor e^d on b)."""
+    r = ref.float().numpy()
+    if got.shape != r.shape:
+        return {"passed": False, "max_abs_diff": float("inf"), "shape": list(got.shape)}
+    d = np.abs(got.astype(np.float64) - r)
+    return {"passed": bool(d.max() <= atol), "atol": atol, "max_abs_diff": float(d.max()), "mean_abs_diff": float(d.mean())}
+
+
+def describe(loaded: LoadedModel, shape: tuple[int, int], fmt: str, path: Path, check: dict[str, Any], ckpt: str | Path,
+             head: bool = False) -> dict[str, Any]:
     """The convention written to ``model.json``."""
     rows, cols = shape
+    extra = {"uncertainty": {
+        "name": "log_b", "shape": [1, OUT_CHANNELS, rows, cols], "dtype": "float32", "channels": ["r", "g", "b", "h"],
+        "meaning": "log of the Laplace scale b of each cell's error (model units); the central p interval is "
+                   "y +- b ln(1 / (1 - p))",
+        "decoding": {"b_rgb01": "exp(log_b[:, :3]) / 2", "b_height_m": f"exp(log_b[:, 3]) * {HEIGHT_SCALE_M:g}"}}} if head else {}
     return {
         "format": fmt, "file": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "opset": OPSET if fmt == "onnx" else None,
@@ -300,6 +344,7 @@ def describe(loaded: LoadedModel, shape: tuple[int, int], fmt: str, path: Path, 
         "output": {"name": "y", "shape": [1, OUT_CHANNELS, rows, cols], "dtype": "float32",
                    "channels": ["r", "g", "b", "h"],
                    "decoding": {"rgb01": "clip((y[:, :3] + 1) / 2, 0, 1)", "height_m": f"y[:, 3] * {HEIGHT_SCALE_M:g}"}},
+        **extra,
         "check": check, "torch": torch.__version__, "dbff_version": __import__("dbff").__version__,
     }
 
@@ -307,9 +352,17 @@ def describe(loaded: LoadedModel, shape: tuple[int, int], fmt: str, path: Path, 
 def readme(c: dict[str, Any]) -> str:
     """``README.md`` next to the exported model."""
     i, o, ch = c["input"], c["output"], c["check"]
+    u = c.get("uncertainty")
+    outs = "y, log_b" if u else "y"
     run = ('sess = onnxruntime.InferenceSession("model.onnx", providers=["CPUExecutionProvider"])\n'
-           'y = sess.run(["y"], {"x": x})[0]' if c["format"] == "onnx" else
-           'prog = torch.export.load("model.pt2").module()\ny = prog(torch.from_numpy(x)).numpy()')
+           + (f'{outs} = sess.run(["y", "log_b"], {{"x": x}})' if u else 'y = sess.run(["y"], {"x": x})[0]')
+           if c["format"] == "onnx" else
+           'prog = torch.export.load("model.pt2").module()\n' + f'{outs} = prog(torch.from_numpy(x))')
+    unc = ""
+    if u:
+        udec = "\n".join(f"  - `{k}` = `{v}`" for k, v in u["decoding"].items())
+        unc = (f"## Output `{u['name']}`: {u['dtype']} {u['shape']}\n\nThe {u['meaning']}.\n\n{udec}\n\n"
+               f"Largest difference from PyTorch {ch['log_b']['max_abs_diff']:.3g}.\n\n")
     enc = "\n".join(f"  - `{k}`: {v}" for k, v in i["encoding"].items())
     dec = "\n".join(f"  - `{k}` = `{v}`" for k, v in o["decoding"].items())
     g = c["grid"]
@@ -321,12 +374,12 @@ def readme(c: dict[str, Any]) -> str:
             f"## Input `{i['name']}`: {i['dtype']} {i['shape']}\n\n"
             f"Channels {', '.join(i['channels'])}; {i['layout']}.\n\n{enc}\n\n"
             f"## Output `{o['name']}`: {o['dtype']} {o['shape']}\n\nChannels {', '.join(o['channels'])}.\n\n{dec}\n\n"
-            f"## Run it\n\n```python\n{run}\n```\n\n"
+            f"{unc}## Run it\n\n```python\n{run}\n```\n\n"
             f"## Check\n\nOn {ch['input']}: largest difference from PyTorch {ch['max_abs_diff']:.3g} in model units "
             f"(atol {ch['atol']:g}), {ch['max_rgb_levels']:.3g} colour levels, {ch['max_height_m']:.3g} m of height.\n")
 
 
-class OnnxCompleter:
+class OnnxCompleter(CalibratedScale):
     """Complete maps with an exported ONNX model on onnxruntime's CPU provider: the call of
     :class:`dbff.inference.predict.Completer` (a :class:`~dbff.layers.BevMap` or
     :class:`~dbff.layers.BevLayers` on the exported grid in, a
@@ -334,8 +387,6 @@ class OnnxCompleter:
     ``model.json`` beside the file."""
 
     precision = "32"
-    has_uncertainty = False
-    """The exported graph computes the estimate only (an uncertainty head is not exported yet)."""
 
     def __init__(self, path: str | Path, threads: int | None = None) -> None:
         path = Path(path)
@@ -347,6 +398,9 @@ class OnnxCompleter:
         self.grid: dict = self.convention.get("grid", {})
         self.name = f"{self.convention['model']} (onnx)"
         self.shape = tuple(self.convention["input"]["shape"])
+        self.has_uncertainty = "log_b" in {o.name for o in self.session.get_outputs()}
+        """Whether the exported graph has the uncertainty head's ``log_b`` output."""
+        self.uncertainty_scale = {"rgb": 1.0, "height": 1.0}
 
     def __call__(self, input_map):
         from dbff.inference.predict import as_layers, decode_output
@@ -355,6 +409,7 @@ class OnnxCompleter:
         x = model_input(layers)
         if tuple(x.shape) != self.shape:
             raise InputError(f"{self.name}: exported for input {list(self.shape)}, got {list(x.shape)}")
-        y = self.session.run(["y"], {"x": x.numpy()})[0]
-        return decode_output(torch.from_numpy(y), batched=layers.rgb.dim() == 4)
+        ys = self.session.run(list(OUTPUTS if self.has_uncertainty else OUTPUTS[:1]), {"x": x.numpy()})
+        log_b = torch.from_numpy(ys[1]) if self.has_uncertainty else None
+        return self.scaled(decode_output(torch.from_numpy(ys[0]), batched=layers.rgb.dim() == 4, log_b=log_b))
 

@@ -50,7 +50,40 @@ class CompletedMap:
         return out
 
 
-class Completer:
+class CalibratedScale:
+    """Recalibration shared by the completers: ``uncertainty_scale`` (factors on ``b`` for colour
+    and height), set by :meth:`load_calibration`, applied by :meth:`scaled`. Subclasses define
+    ``has_uncertainty``, ``name`` and ``uncertainty_scale``."""
+
+    uncertainty_scale: dict[str, float]
+    name: str
+    has_uncertainty: bool
+
+    def scaled(self, done: CompletedMap) -> CompletedMap:
+        """``done`` with its uncertainty times the loaded factors (unchanged when they are 1)."""
+        k = self.uncertainty_scale
+        if done.uncertainty is not None and (k["rgb"] != 1.0 or k["height"] != 1.0):
+            factor = torch.tensor([k["rgb"]] * 3 + [k["height"]], dtype=done.uncertainty.dtype, device=done.uncertainty.device)
+            shape = (4, 1, 1) if done.uncertainty.dim() == 3 else (1, 4, 1, 1)
+            done.uncertainty = done.uncertainty * factor.view(shape)
+        return done
+
+    def load_calibration(self, path: str | Path) -> CalibratedScale:
+        """Scale the uncertainty by the factors of a ``calibration.json`` written by ``dbff
+        calibrate --fit-on`` (its ``scale``); returns ``self``."""
+        if not self.has_uncertainty:
+            raise InputError(f"{path}: {self.name} has no uncertainty head to calibrate")
+        try:
+            scale = json.loads(Path(path).read_text())["scale"]
+            self.uncertainty_scale = {m: float(scale[m]) for m in ("rgb", "height")}
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{path}: not a calibration.json with fitted scales (dbff calibrate --fit-on): {e}") from None
+        if not all(math.isfinite(v) and v > 0 for v in self.uncertainty_scale.values()):
+            raise InputError(f"{path}: field 'scale' must hold positive factors, got {scale}")
+        return self
+
+
+class Completer(CalibratedScale):
     """Complete sparse BEV maps with a trained model.
 
     ``Completer.from_checkpoint("runs/train/bayes/last.ckpt")(bev_map)`` takes a
@@ -97,26 +130,7 @@ class Completer:
         x = model_input(layers.to(self.device))
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16-mixed"):
             y, log_b = self.model.forward_with_scale(x)
-        done = decode_output(y, batched, log_b)
-        k = self.uncertainty_scale
-        if done.uncertainty is not None and (k["rgb"] != 1.0 or k["height"] != 1.0):
-            factor = torch.tensor([k["rgb"]] * 3 + [k["height"]], dtype=done.uncertainty.dtype, device=done.uncertainty.device)
-            done.uncertainty = done.uncertainty * factor.view(4, 1, 1)
-        return done
-
-    def load_calibration(self, path: str | Path) -> Completer:
-        """Scale the uncertainty by the factors of a ``calibration.json`` written by ``dbff
-        calibrate --fit-on`` (its ``scale``); returns ``self``."""
-        if not self.has_uncertainty:
-            raise InputError(f"{path}: {self.name} has no uncertainty head to calibrate")
-        try:
-            scale = json.loads(Path(path).read_text())["scale"]
-            self.uncertainty_scale = {m: float(scale[m]) for m in ("rgb", "height")}
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise InputError(f"{path}: not a calibration.json with fitted scales (dbff calibrate --fit-on): {e}") from None
-        if not all(math.isfinite(v) and v > 0 for v in self.uncertainty_scale.values()):
-            raise InputError(f"{path}: field 'scale' must hold positive factors, got {scale}")
-        return self
+        return self.scaled(decode_output(y, batched, log_b))
 
     @property
     def has_uncertainty(self) -> bool:
