@@ -137,7 +137,8 @@ def test_an_uncertainty_head_is_exported_as_a_second_output(name, tmp_path):
     cal = tmp_path / "calibration.json"
     cal.write_text(json.dumps({"scale": {"rgb": 2.0, "height": 0.5}}))
     again = onnx.load_calibration(cal)(layers)
-    assert torch.allclose(again.uncertainty[:3], 2.0 * got.uncertainty[:3]) and torch.allclose(again.uncertainty[3], 0.5 * got.uncertainty[3])
+    assert torch.allclose(again.uncertainty[:3], 2.0 * got.uncertainty[:3])
+    assert torch.allclose(again.uncertainty[3], 0.5 * got.uncertainty[3])
     # A model without the head has no second output, and no calibration to take.
     plain = export_model(fake_checkpoint(tmp_path / "p.ckpt", _model(name), GRID), tmp_path / "plain")
     assert "uncertainty" not in plain.convention and not OnnxCompleter(plain.path).has_uncertainty
