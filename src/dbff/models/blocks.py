@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dbff.errors import InputError
+
 N_STAGES = 5
 """Encoder stages; stage 1 at full resolution, stage 5 at 1/16."""
 STRIDE = 2 ** (N_STAGES - 1)
@@ -258,7 +260,7 @@ class BevModel(nn.Module):
         """Whether the head also predicts a Laplace scale per cell and channel (:meth:`forward_with_scale`)."""
         layout = self.config.get("scale_head", "branch")
         if layout not in SCALE_HEADS:
-            raise ValueError(f"{self.name}: scale_head must be one of {list(SCALE_HEADS)}, got {layout!r}")
+            raise InputError(f"{self.name}: model.scale_head must be one of {list(SCALE_HEADS)}, got {layout!r}")
         self._scale_branch = self.has_uncertainty and layout == "branch"
 
     def _make_decoder(self, skip_channels: Sequence[int], widths: Sequence[int]) -> Decoder:
