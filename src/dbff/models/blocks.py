@@ -293,12 +293,10 @@ class BevModel(nn.Module):
         conf = log_b = raw = None
         if self._head_blend:  # confidences follow the 4 outputs
             conf, extra = torch.sigmoid(extra[:, :2].float()), extra[:, 2:]
-        if not self.has_uncertainty:
-            pass
-        elif not self._scale_branch:
-            raw = extra[:, :SCALE_CHANNELS]
-        elif feats.shape[1]:  # (the ``prior-only`` ablation replaces the network: no features, no scale)
+        if self._scale_branch and feats.shape[1]:  # (``prior-only`` replaces the network: no features, no scale)
             raw = self.scale_head(torch.cat([feats.detach(), xin.detach().to(feats.dtype)], dim=1))
+        elif self.has_uncertainty and not self._scale_branch:
+            raw = extra[:, :SCALE_CHANNELS]
         if raw is not None:
             log_b = (raw.float() + LOG_SCALE_INIT).clamp(*LOG_SCALE_RANGE)[..., :h, :w]
         if prior is not None:
