@@ -387,7 +387,7 @@ def stream(
     duration: Annotated[float | None, typer.Option(help="Replay at most this many seconds (default: to the end).")] = None,
     realtime: Annotated[bool, typer.Option(help="Wait for each tick's source time instead of running ticks back to back.")] = False,
     bag: Annotated[bool, typer.Option(help="Also write a ROS 2 bag (mcap; needs the ros extra).")] = False,
-    pin_malloc: Annotated[bool, typer.Option(help="Fix glibc's mmap threshold (1 MiB) so resident memory follows the current tick.")] = True,
+    pin_malloc: Annotated[bool, typer.Option(help="Fix glibc's mmap threshold per stage (1 MiB mapping, 32 MiB completing) so memory follows the current tick.")] = True,
     source: Annotated[str | None, typer.Option(help="Force a reader instead of guessing from the path.")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
