@@ -92,11 +92,6 @@ MMAP_THRESHOLD_BYTES = {"map": 1 << 20, "complete": 32 << 20}
 changes every tick, are mappings returned when freed); glibc's largest, 32 MiB, while completing
 and writing (the same sizes every tick: reused from the heap instead of faulted in afresh). The
 first alone bounds memory but costs the model its heap reuse (measured: +38 % per tick)."""
-TRIM_THRESHOLD_BYTES = 64 << 20
-"""glibc's trim threshold while the thresholds are fixed: free memory at the heap's top is handed
-back only above 64 MiB (the value glibc's own adaptation reaches). Fixing the mmap threshold
-stops that adaptation and leaves the 128 KiB default, with which the heap shrinks and regrows, and
-faults its pages in afresh, on every model call (measured: +11 % per forward)."""
 
 
 def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES["map"]) -> int | None:
@@ -111,8 +106,7 @@ def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES["map"]) -> int | None:
     memory stays resident while anything allocated above it lives. Resident memory then climbs to
     the largest tick seen and stays there, which looks like a leak for the first minutes of a
     drive. A fixed threshold turns the adaptation off: every large buffer stays a mapping and
-    resident memory follows what the current tick uses. The trim threshold is fixed with it
-    (:data:`TRIM_THRESHOLD_BYTES`)."""
+    resident memory follows what the current tick uses."""
     import ctypes
     import platform
 
@@ -120,11 +114,9 @@ def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES["map"]) -> int | None:
         return int(os.environ["MALLOC_MMAP_THRESHOLD_"])
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return None
-    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    m_mmap_threshold = -3  # <malloc.h>
     try:
-        mallopt = ctypes.CDLL(None).mallopt
-        ok = mallopt(ctypes.c_int(m_mmap_threshold), ctypes.c_int(int(nbytes)))
-        ok = ok and mallopt(ctypes.c_int(m_trim_threshold), ctypes.c_int(TRIM_THRESHOLD_BYTES))
+        ok = ctypes.CDLL(None).mallopt(ctypes.c_int(m_mmap_threshold), ctypes.c_int(int(nbytes)))
     except (OSError, AttributeError):
         return None
     return int(nbytes) if ok == 1 else None
