@@ -64,8 +64,7 @@ class CalibratedScale:
         k = self.uncertainty_scale
         if done.uncertainty is not None and (k["rgb"] != 1.0 or k["height"] != 1.0):
             factor = torch.tensor([k["rgb"]] * 3 + [k["height"]], dtype=done.uncertainty.dtype, device=done.uncertainty.device)
-            shape = (4, 1, 1) if done.uncertainty.dim() == 3 else (1, 4, 1, 1)
-            done.uncertainty = done.uncertainty * factor.view(shape)
+            done.uncertainty = done.uncertainty * factor.view(4, 1, 1)  # (4, H, W) or (B, 4, H, W)
         return done
 
     def load_calibration(self, path: str | Path) -> CalibratedScale:
