@@ -8,7 +8,8 @@ checkpoints and its Table I evaluations are reused. Then, on the held-out worlds
 * ``dbff calibrate`` per world and pooled over the worlds (``dbff.evaluation.uncertainty``):
   coverage of the 50 / 80 / 95 % intervals for RGB and height (bar: 80 % covered within 75-85 %),
   as the head predicts them and with one factor per modality fitted on the validation world
-  (``--fit-on``: held out of training and never scored), and AUSE against a random order's (bar:
+  (``--fit-on``: held out of training and never scored; the maximum-likelihood factor, and the
+  split-conformal one aimed at 80 %, ``--fit-level 0.8``), and AUSE against a random order's (bar:
   at least 30 % lower, ``ause_ratio <= 0.7``);
 * Table I MAE (RGB and height, all label-observed cells of the held-out worlds, pooled by cells)
   of each head model against the same model without the head over the quality benchmark's
@@ -44,9 +45,11 @@ PLAIN = q.VARIANTS[:3]
 WITH_HEAD = tuple(q.Variant(f"{v.label} uncertainty", v.model, (*v.kwargs, *HEAD), seeds=(0,)) for v in PLAIN)
 
 
-def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path], fit_on: list[Path]) -> dict[str, dict]:
+def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path], fit_on: list[Path],
+                    fit_level: float | None = None) -> dict[str, dict]:
     """``label -> {world or "pooled": calibration}`` (``dbff calibrate``'s JSON, with the factors
-    fitted on ``fit_on``, the validation worlds), resumable."""
+    fitted on ``fit_on``, the validation worlds: maximum likelihood, or split conformal at
+    ``fit_level``), resumable."""
     from dbff.evaluation.uncertainty import calibrate
 
     out: dict[str, dict] = {}
@@ -54,11 +57,13 @@ def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path], f
         ckpt = ckpts[(v.label, 0)]
         out[v.label] = {}
         for name, stores in [*((s.stem, [s]) for s in test), ("pooled", test)]:
-            folder = work / "uncertainty" / v.folder / name
+            folder = work / "uncertainty" / v.folder / (name if fit_level is None else f"{name}-at{fit_level:g}")
             done = folder / "calibration.json"
             if not (done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime
-                    and json.loads(done.read_text()).get("fit_on", []) == [str(p) for p in fit_on]):
-                calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False, fit_on=fit_on)
+                    and json.loads(done.read_text()).get("fit_on", []) == [str(p) for p in fit_on]
+                    and json.loads(done.read_text()).get("fit_level") == fit_level):
+                calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False, fit_on=fit_on,
+                          fit_level=fit_level)
             out[v.label][name] = json.loads(done.read_text())
     return out
 
@@ -75,8 +80,10 @@ def pooled_mae(per_world: dict[str, dict], row: str) -> dict[str, float]:
     return out
 
 
-def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.Scale, command: str) -> list[dict]:
-    """The calibration bars, and the MAE bars once ``per_world`` (Table I of every checkpoint) is there."""
+def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.Scale, command: str,
+             cal_level: dict[str, dict] | None = None) -> list[dict]:
+    """The calibration bars (with ``cal_level``, also those of the factor aimed at 80 %), and the
+    MAE bars once ``per_world`` (Table I of every checkpoint) is there."""
     machine, commit = machine_fields(precision="32"), git_commit()
     n_worlds = len(scale.test_worlds)
 
@@ -101,6 +108,14 @@ def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.S
                                0.75 <= rc["coverage"]["80"] <= 0.85, rc["coverage"]["80"], rc["coverage_ci"]["80"],
                                rc["samples"], "in [0.75, 0.85]", per_world=per, factor=k, fit_on=[Path(f).stem for f in pooled["fit_on"]],
                                coverage=rc["coverage"]))
+            if cal_level is not None:
+                lv = cal_level[v.label]
+                k, rc = lv["pooled"]["scale"][m], lv["pooled"]["recalibrated"][m]
+                per = {w: round(c["recalibrated"][m]["coverage"]["80"], 4) for w, c in lv.items() if w != "pooled"}
+                out.append(bar(f"{v.label}: {m} 80 % interval coverage, scales x factor aimed at 80 % on the validation world"
+                               " (split conformal)", 0.75 <= rc["coverage"]["80"] <= 0.85, rc["coverage"]["80"],
+                               rc["coverage_ci"]["80"], rc["samples"], "in [0.75, 0.85]", per_world=per, factor=k,
+                               fit_on=[Path(f).stem for f in lv["pooled"]["fit_on"]], fit_level=0.8, coverage=rc["coverage"]))
             out.append(bar(f"{v.label}: {m} AUSE / random order's AUSE", r["ause_ratio"] <= 0.7, r["ause_ratio"], None,
                            r["samples"], "<= 0.7", ause=r["ause"], ause_random=r["ause_random"]))
         if per_world is None:
@@ -168,11 +183,12 @@ def main() -> None:
     heads = q.stage_train(dataclasses.replace(base, variants=WITH_HEAD), work, train)
     val = train[len(base.train_worlds):]  # the validation worlds: held out of training, not scored
     cal = stage_calibrate(base, work, heads, test, fit_on=val)
-    report = save(work, cal, verdicts(cal, None, base, command), args.results)
+    cal80 = stage_calibrate(base, work, heads, test, fit_on=val, fit_level=0.8)
+    report = save(work, cal, verdicts(cal, None, base, command, cal80), args.results)
     plain = q.stage_train(dataclasses.replace(base, variants=PLAIN), work, train)
     both = dataclasses.replace(base, variants=(*PLAIN, *WITH_HEAD))
     per_world = q.stage_evaluate(both, work, {**plain, **heads}, test)
-    checks = verdicts(cal, per_world, base, command)
+    checks = verdicts(cal, per_world, base, command, cal80)
     report = save(work, cal, checks, args.results)
     for c in checks:
         emit(BENCH, "bar", c["bar"], c["holds"], "", "held-out worlds", c["n_samples"], estimate=c["value"], ci=c["ci"],

@@ -107,6 +107,29 @@ def test_fit_scale_is_the_laplace_maximum_likelihood_factor():
     assert coverage(e, b)["80"] < 0.5 and coverage(e, s * b)["80"] == pytest.approx(0.8, abs=0.01)
 
 
+def test_fit_scale_at_a_level_is_the_split_conformal_factor():
+    import math
+
+    from dbff.evaluation.uncertainty import coverage, fit_scale
+
+    # Hand-computed: ratios |e| / b = 1, 2, 3, 4; at 50 % the ceil(5 * 0.5) = 3rd smallest, over
+    # the 50 % half-width's ln 2.
+    e, b = np.array([2.0, 0.5, 6.0, 12.0]), np.array([0.5, 0.5, 3.0, 4.0])
+    assert fit_scale([(e, b)], 0.5) == pytest.approx(3.0 / math.log(2.0))
+    # Errors heavier-tailed than a Laplace (Student t, 3 dof): the likelihood factor misses 80 %,
+    # the factor aimed at 80 % on one half of the cells covers 80 % of the other half.
+    rng = np.random.default_rng(2)
+    b = rng.uniform(0.02, 1.0, 200_000)
+    err = np.abs(rng.standard_t(3, b.size)) * 0.7 * b
+    fit, held = [(err[::2], b[::2])], (err[1::2], b[1::2])
+    ml, conf = fit_scale(fit), fit_scale(fit, 0.8)
+    assert abs(coverage(held[0], ml * held[1])["80"] - 0.8) > 0.02
+    assert coverage(held[0], conf * held[1])["80"] == pytest.approx(0.8, abs=0.005)
+    assert coverage(fit[0][0], conf * fit[0][1])["80"] >= 0.8
+    with pytest.raises(ValueError, match="level"):
+        fit_scale(fit, 1.0)
+
+
 def test_sparsification_against_a_hand_computed_case():
     from dbff.evaluation.uncertainty import ause, sparsification
 
@@ -181,6 +204,16 @@ def test_calibrate_and_predict_with_a_trained_head(tiny_train_preset, tiny_store
         assert k > 0 and r["cells"] == data[m]["cells"]
         assert r["mean_b"] == pytest.approx(k * data[m]["mean_b"], rel=1e-5)
     assert "b x" in (tmp_path / "fit" / "calibration.md").read_text()
+    # Aimed at 80 % (split conformal) on other cells of the same maps: the 80 % interval covers 80 %.
+    lvl = run_dbff("calibrate", ckpt, "--data", tiny_store, "--fit-on", other, "--fit-level", 0.8, "--out",
+                   tmp_path / "lvl", "--max-samples", 3)
+    assert lvl.returncode == 0, lvl.stderr
+    conf = json.loads((tmp_path / "lvl" / "calibration.json").read_text())
+    assert conf["fit_level"] == 0.8 and "split conformal at 80 %" in (tmp_path / "lvl" / "calibration.md").read_text()
+    for m in ("rgb", "height"):
+        assert conf["recalibrated"][m]["coverage"]["80"] == pytest.approx(0.8, abs=0.03)
+    nofit = run_dbff("calibrate", ckpt, "--data", tiny_store, "--fit-level", 0.8, "--out", tmp_path / "y")
+    assert nofit.returncode == 2 and "--fit-level needs --fit-on" in nofit.stderr
     scaled = Completer.from_checkpoint(ckpt, precision="32").load_calibration(tmp_path / "fit" / "calibration.json")
     again = scaled(BevPairDataset(tiny_store)[0].input)
     want = torch.tensor([data["scale"]["rgb"]] * 3 + [data["scale"]["height"]]).view(4, 1, 1)

@@ -357,6 +357,7 @@ def calibrate(
     device: Annotated[str, typer.Option(help="Torch device (cpu, cuda).")] = "cpu",
     precision: Annotated[str, typer.Option(help="auto, 32 or bf16-mixed.")] = "auto",
     fit_on: Annotated[list[Path] | None, typer.Option("--fit-on", help="Other held-out store(s) to fit one scale factor per modality on (repeat the option); calibration.json keeps it for --calibration.")] = None,
+    fit_level: Annotated[float | None, typer.Option(help="With --fit-on: aim the factor at this interval level (split conformal, e.g. 0.8: the 80 % interval covers 80 % of the --fit-on cells). Default: the maximum-likelihood factor.")] = None,
 ) -> None:
     """How honest is a model's per-cell uncertainty: coverage of its 50 / 80 / 95 % intervals and
     the sparsification curve (AUSE against the oracle and a random order) on held-out maps; with
@@ -364,7 +365,7 @@ def calibrate(
     from dbff.evaluation.uncertainty import calibrate as run_calibrate
 
     res = run_calibrate(checkpoint, data, out, max_samples=max_samples or None, device=_device(device), precision=precision,
-                        fit_on=fit_on or ())
+                        fit_on=fit_on or (), fit_level=fit_level)
     for m in ("rgb", "height"):
         if m in res:
             r = res[m]

@@ -17,7 +17,9 @@ Coverage gets a 95 % bootstrap interval over samples (cells of one map are not i
 
 A head trained on the training worlds' cells can be over- or under-confident elsewhere.
 ``fit_on`` (``dbff calibrate --fit-on``) fits one factor per modality on other held-out maps,
-the maximum-likelihood factor ``s`` for Laplace scales ``s b`` (:func:`fit_scale`), and reports
+the maximum-likelihood factor ``s`` for Laplace scales ``s b`` or, with ``fit_level``
+(``--fit-level 0.8``), the split-conformal factor that makes that one interval level cover its
+share of the fit maps' cells (:func:`fit_scale`), and reports
 the evaluation maps' coverage with the fitted scales beside the raw ones. The sparsification
 curves do not change: a factor keeps the order. The factors go into ``calibration.json``
 (``scale``), which ``Completer.load_calibration`` and ``--calibration`` of ``dbff predict`` /
@@ -99,26 +101,43 @@ def calibration(per_sample: list[tuple[np.ndarray, np.ndarray]], seed: int = 0, 
             "coverage": cov, "coverage_ci": ci, **ause(err, b)}
 
 
-def fit_scale(per_sample: list[tuple[np.ndarray, np.ndarray]]) -> float:
-    """The factor ``s`` that maximises the Laplace likelihood of the errors under scales ``s b``:
-    ``s = mean(|error| / b)`` over all cells (``(abs_err, b)`` per sample)."""
+def fit_scale(per_sample: list[tuple[np.ndarray, np.ndarray]], level: float | None = None) -> float:
+    """One factor ``s`` on the scales ``b`` from ``(abs_err, b)`` per sample.
+
+    ``level=None``: the factor that maximises the Laplace likelihood of the errors under scales
+    ``s b``, ``s = mean(|error| / b)`` over all cells. ``level=p``: the split-conformal factor for
+    the central ``p`` interval, the ``ceil((n + 1) p)``-th smallest of the ``n`` ratios
+    ``|error| / halfwidth(b, p)``: the smallest factor whose ``p`` interval covers at least that
+    many of the cells it is fitted on, so on maps exchangeable with them it covers at least ``p``.
+    It aims at one level; the likelihood factor fits the whole distribution and hits no level
+    exactly when the errors are not Laplace."""
     ratio = np.concatenate([e / np.maximum(b, 1e-12) for e, b in per_sample])
     if ratio.size == 0:
         raise ValueError("fit_scale: no cells")
-    return float(ratio.mean())
+    if level is None:
+        return float(ratio.mean())
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"fit_scale: level must lie in (0, 1), got {level}")
+    rank = min(math.ceil((ratio.size + 1) * level), ratio.size)  # 1-based
+    return float(np.partition(ratio, rank - 1)[rank - 1] / math.log(1.0 / (1.0 - level)))
 
 
 def calibrate(ckpt: str | Path, stores: Sequence[str | Path], out: str | Path, max_samples: int | None = 16,
               cells_per_sample: int = 50_000, device: str = "cpu", precision: str = "auto", progress: bool = True,
-              fit_on: Sequence[str | Path] = ()) -> dict:
+              fit_on: Sequence[str | Path] = (), fit_level: float | None = None) -> dict:
     """Calibration of ``ckpt``'s uncertainty on the label-observed cells of ``stores`` (at most
     ``max_samples`` per store, evenly spread; ``cells_per_sample`` random cells of each map and
     modality): ``out/calibration.json``, ``calibration.md`` and ``sparsification.png``. With
     ``fit_on`` (other held-out stores, sampled the same way) also a factor per modality fitted
-    there (``scale``) and the coverage of ``stores`` with it (``recalibrated``)."""
+    there (``scale``) and the coverage of ``stores`` with it (``recalibrated``): the maximum-likelihood
+    factor, or with ``fit_level`` the split-conformal one for that interval level (:func:`fit_scale`)."""
     from dbff.config import atomic_write_text, json_safe, write_config
     from dbff.inference.predict import Completer
 
+    if fit_level is not None and not fit_on:
+        raise InputError("calibrate: --fit-level needs --fit-on (the maps to fit the factor on)")
+    if fit_level is not None and not 0.0 < fit_level < 1.0:
+        raise InputError(f"calibrate: --fit-level must lie strictly between 0 and 1, got {fit_level}")
     completer = Completer.from_checkpoint(ckpt, device=device, precision=precision)
     if not completer.has_uncertainty:
         raise InputError(f"{ckpt}: {completer.name} has no uncertainty head (train it with model.uncertainty: true)")
@@ -132,8 +151,10 @@ def calibrate(ckpt: str | Path, stores: Sequence[str | Path], out: str | Path, m
               "precision": completer.precision, **{m: calibration(c) for m, c in cells.items() if c}}
     if fit_on:
         fit = _gather(completer, fit_on, max_samples, cells_per_sample, progress, seed=1)
-        scale = {m: fit_scale(c) if c else 1.0 for m, c in fit.items()}
-        result.update(fit_on=[str(p) for p in fit_on], scale=scale, recalibrated={
+        scale = {m: fit_scale(c, fit_level) if c else 1.0 for m, c in fit.items()}
+        if not all(v > 0 for v in scale.values()):
+            raise InputError(f"calibrate: a fitted factor is not positive ({scale}): the --fit-on maps' errors are zero")
+        result.update(fit_on=[str(p) for p in fit_on], scale=scale, fit_level=fit_level, recalibrated={
             m: {k: v for k, v in calibration([(e, b * scale[m]) for e, b in c]).items()
                 if k in ("cells", "samples", "mean_b", "coverage", "coverage_ci")}
             for m, c in cells.items() if c})
@@ -142,7 +163,8 @@ def calibrate(ckpt: str | Path, stores: Sequence[str | Path], out: str | Path, m
     atomic_write_text(out / "calibration.json", json.dumps(json_safe(result), indent=1))
     atomic_write_text(out / "calibration.md", calibration_markdown(result))
     _plot(result, out / "sparsification.png")
-    write_config({"max_samples": max_samples, "cells_per_sample": cells_per_sample, "fit_on": [str(p) for p in fit_on]},
+    write_config({"max_samples": max_samples, "cells_per_sample": cells_per_sample, "fit_on": [str(p) for p in fit_on],
+                  "fit_level": fit_level},
                  out / "config.yaml",
                  extra={"command": "dbff calibrate", "checkpoint": str(ckpt), "stores": [str(p) for p in stores],
                         "device": device, "precision": completer.precision})
@@ -206,8 +228,12 @@ def calibration_markdown(result: dict) -> str:
             "AUSE", "AUSE random", "AUSE / random"]
     fitted = ""
     if "scale" in result:
+        level = result.get("fit_level")
+        how = ("maximum likelihood" if level is None else
+               f"split conformal at {level * 100:g} %: the smallest factor whose {level * 100:g} % interval covers "
+               f"{level * 100:g} % of those cells")
         fitted = (" Rows `b x s`: the scales times the factor fitted on "
-                  f"{', '.join(Path(s).name for s in result['fit_on'])} (maximum likelihood; the order, so AUSE, is unchanged).")
+                  f"{', '.join(Path(s).name for s in result['fit_on'])} ({how}; the order, so AUSE, is unchanged).")
     return (f"# Uncertainty calibration: {result['model']}\n\n{result['checkpoint']} on "
             f"{', '.join(Path(s).name for s in result['stores'])}; label-observed cells (RGB in [0, 1], height in m); "
             "coverage: share of cells inside the central Laplace interval (95 % bootstrap over samples); AUSE: area "
