@@ -54,8 +54,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = p.parse_args()
-    if args.smoke:
-        args.rows, args.cols, args.base, args.repeats = 32, 128, 4, 1
+    if args.smoke:  # a check that the benchmark runs: steps of milliseconds, whose times are noise
+        args.rows, args.cols, args.base, args.repeats = 32, 128, 4, 3
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
