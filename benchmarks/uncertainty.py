@@ -59,9 +59,8 @@ def stage_calibrate(scale: q.Scale, work: Path, ckpts: dict, test: list[Path], f
         for name, stores in [*((s.stem, [s]) for s in test), ("pooled", test)]:
             folder = work / "uncertainty" / v.folder / (name if fit_level is None else f"{name}-at{fit_level:g}")
             done = folder / "calibration.json"
-            if not (done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime
-                    and json.loads(done.read_text()).get("fit_on", []) == [str(p) for p in fit_on]
-                    and json.loads(done.read_text()).get("fit_level") == fit_level):
+            old = json.loads(done.read_text()) if done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime else {}
+            if not (old and old.get("fit_on", []) == [str(p) for p in fit_on] and old.get("fit_level") == fit_level):
                 calibrate(ckpt, stores, folder, max_samples=scale.max_eval_samples, progress=False, fit_on=fit_on,
                           fit_level=fit_level)
             out[v.label][name] = json.loads(done.read_text())
@@ -183,7 +182,7 @@ def main() -> None:
     heads = q.stage_train(dataclasses.replace(base, variants=WITH_HEAD), work, train)
     val = train[len(base.train_worlds):]  # the validation worlds: held out of training, not scored
     cal = stage_calibrate(base, work, heads, test, fit_on=val)
-    cal80 = stage_calibrate(base, work, heads, test, fit_on=val, fit_level=0.8)
+    cal80 = stage_calibrate(base, work, heads, test, fit_on=val, fit_level=0.8) if val else None
     report = save(work, cal, verdicts(cal, None, base, command, cal80), args.results)
     plain = q.stage_train(dataclasses.replace(base, variants=PLAIN), work, train)
     both = dataclasses.replace(base, variants=(*PLAIN, *WITH_HEAD))
