@@ -9,8 +9,9 @@ exactly as ``dbff stream --bag`` does (zarr sequence and ROS 2 mcap bag), then r
 * ``rate_drop``: ``1 - rate of the last tenth of ticks / rate of the first tenth`` (bar: < 5 %);
 * ``rss_growth``: the last tenth's median anonymous resident memory over the first tenth's, minus
   1 (bar: < 5 %), with the medians of every tenth (``per_tenth_mb``), so a warm-up rise and
-  a steady climb look different. File-backed pages (the replayed log's mapped files) are
-  reported apart: a robot fed by its sensors has none (:func:`dbff.inference.stream.memory_mb`).
+  a steady climb look different; and the same for all resident memory, anonymous plus
+  file-backed (``rss_total_growth``, bar: < 5 %), where a reader that maps the replayed log shows
+  it growing by the log's size (:func:`dbff.inference.stream.memory_mb`).
 
 The rate is the replay's own: ticks run back to back (``--realtime`` off), so it measures the
 cost per tick, not the source clock.
@@ -140,6 +141,9 @@ def main() -> None:
         {"bar": "anonymous resident memory growth, first -> last tenth of ticks", "holds": summary.rss_growth < 0.05,
          "value": summary.rss_growth, "ci": None, "want": "< 0.05", "per_tenth_mb": tenths(anon),
          "file_backed_per_tenth_mb": tenths(file_mb)},
+        {"bar": "all resident memory growth (anonymous + file-backed), first -> last tenth of ticks",
+         "holds": summary.rss_total_growth < 0.05, "value": summary.rss_total_growth, "ci": None, "want": "< 0.05",
+         "per_tenth_mb": tenths([a + f for a, f in zip(anon, file_mb)])},
     ]
     bars = [{**b, **common} for b in bars]
     atomic_write_text(args.bars_out, "".join(json.dumps(b) + "\n" for b in bars))

@@ -279,7 +279,16 @@ def test_reader_round_trip(run_dir):
         assert (f.rgb_u8 is not None) == (s.kind == "stereo")
         assert (f.dt_s is not None) == s.name.startswith("velodyne")
         assert run.poses.covers(np.array([f.t]))[0]
-    assert isinstance(run.streams[0].loader.points, np.memmap)  # lazy
+    # Frames are read on demand, equal to np.load's rows, and the run's arrays are never mapped
+    # into the process (a map keeps every page a replay touched resident).
+    folder = run_dir / "streams" / run.streams[0].name
+    points, rgb, offsets = (np.load(folder / f) for f in ("points.npy", "rgb.npy", "offsets.npy"))
+    for i in (0, len(run.streams[0]) - 1):
+        f = run.streams[0].frame(i)
+        np.testing.assert_array_equal(f.xyz, points[offsets[i]:offsets[i + 1]])
+        np.testing.assert_array_equal(f.rgb_u8, rgb[offsets[i]:offsets[i + 1]])
+    with open("/proc/self/maps") as maps:
+        assert str(run_dir) not in maps.read()
     assert run.imu.columns == ("wx", "wy", "wz", "ax", "ay", "az") and run.imu.values.shape[1] == 6
     assert run.shock.values.shape[1] == 4 and run.wheel_speed.values.shape[1] == 4
     assert np.all(np.diff(run.imu.t) > 0)

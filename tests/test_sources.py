@@ -523,3 +523,39 @@ def test_cli_generate_guesses_the_format(tmp_path, synth):
     res = subprocess.run(args + [a for g in grid for a in ("--set", g)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert DatasetStore.open(tmp_path / "s.zarr").array("input/mask_lidar").shape[0] == 2
+
+
+@pytest.mark.parametrize("version", [(1, 0), (2, 0)])
+def test_npy_rows_equal_np_load_and_errors_name_the_file(tmp_path, version):
+    from dbff.sources._common import NpyRows
+
+    rng = np.random.default_rng(0)
+    for name, arr, tail in (("xyz.npy", rng.normal(size=(50, 3)).astype(np.float32), (3,)),
+                            ("rgb.npy", rng.integers(0, 255, (50, 3), dtype=np.uint8), (3,)),
+                            ("dt.npy", rng.random(50), ())):
+        path = tmp_path / name
+        with open(path, "wb") as f:
+            np.lib.format.write_array(f, arr, version=version)
+        rows = NpyRows(path, tail)
+        assert rows.shape == arr.shape and rows.dtype == arr.dtype and len(rows) == 50
+        for a, b in ((0, 50), (7, 19), (49, 50), (10, 10)):
+            got = rows[a:b]
+            np.testing.assert_array_equal(got, arr[a:b])
+            assert got.dtype == arr.dtype and got.flags.writeable
+    np.save(tmp_path / "empty.npy", np.zeros((0,), np.float32))
+    assert NpyRows(tmp_path / "empty.npy", (3,))[0:0].shape == (0, 3)
+    np.save(tmp_path / "four.npy", np.zeros((5, 4), np.float32))
+    with pytest.raises(InputError, match=r"four\.npy: expected an array of shape \(N, 3\)"):
+        NpyRows(tmp_path / "four.npy", (3,))
+    data = (tmp_path / "xyz.npy").read_bytes()
+    (tmp_path / "cut.npy").write_bytes(data[:-7])
+    with pytest.raises(InputError, match=r"cut\.npy: truncated"):
+        NpyRows(tmp_path / "cut.npy", (3,))
+    np.save(tmp_path / "f.npy", np.asfortranarray(np.zeros((4, 3), np.float32)))
+    with pytest.raises(InputError, match=r"f\.npy: .*Fortran"):
+        NpyRows(tmp_path / "f.npy", (3,))
+    (tmp_path / "junk.npy").write_bytes(b"not an array")
+    with pytest.raises(InputError, match=r"junk\.npy: not a readable"):
+        NpyRows(tmp_path / "junk.npy", (3,))
+    with pytest.raises(InputError, match=r"gone\.npy: missing"):
+        NpyRows(tmp_path / "gone.npy", (3,))

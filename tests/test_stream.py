@@ -157,3 +157,17 @@ def test_a_pinned_mmap_threshold_returns_a_freed_tick_buffer():
         res = subprocess.run([sys.executable, "-c", FREED_BUFFER, mode], capture_output=True, text=True, env=env, check=True)
         left[mode] = float(res.stdout.split()[-1])
     assert left["default"] > 6.0 and abs(left["pin"]) < 1.0, left
+
+
+def test_summary_memory_growth_anonymous_and_all_resident_by_hand():
+    from dbff.inference.stream import TickLog, summarise
+
+    def tick(i, anon, file_mb):
+        return TickLog(tick=i, stamp_s=0.5 * i, n_points=1, map_s=0.1, complete_s=0.2, write_s=0.1, total_s=0.4,
+                       rss_anon_mb=anon, rss_file_mb=file_mb, buffer_mb=1.0)
+
+    # 20 ticks: tenths of 2. Anonymous memory flat at 100 MB; file-backed 100 MB -> 300 MB.
+    logs = [tick(i, 100.0, 100.0 if i < 2 else 300.0) for i in range(20)]
+    s = summarise(logs, rate_hz=2.0, seconds=10.0, outputs={})
+    assert s.rss_growth == pytest.approx(0.0) and s.rss_total_growth == pytest.approx(400.0 / 200.0 - 1.0)
+    assert s.rate_drop == pytest.approx(0.0) and s.achieved_hz == pytest.approx(2.5)

@@ -439,7 +439,8 @@ def _print_stream(summary) -> None:
     for stage, v in summary.latency_s.items():
         table.add_row(stage, f"{v['p50'] * 1e3:.1f}", f"{v['p95'] * 1e3:.1f}")
     console.print(table)
-    console.print(f"rate drop first -> last tenth {summary.rate_drop:+.1%}, resident memory {summary.rss_growth:+.1%}; "
+    console.print(f"rate drop first -> last tenth {summary.rate_drop:+.1%}, anonymous memory {summary.rss_growth:+.1%} (all resident "
+                  f"{summary.rss_total_growth:+.1%}); "
                   f"wrote {', '.join(summary.outputs.values())}")
 
 

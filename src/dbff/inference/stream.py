@@ -192,7 +192,7 @@ class TickLog:
     rss_anon_mb: float
     """Anonymous resident memory (see :func:`memory_mb`)."""
     rss_file_mb: float
-    """File-backed resident memory (mapped log files read so far)."""
+    """File-backed resident memory (mapped files: libraries, and logs a reader maps)."""
     buffer_mb: float
 
 
@@ -201,11 +201,12 @@ def memory_mb() -> tuple[float, float]:
     ``/proc/self/status`` on Linux (elsewhere the peak resident size and 0).
 
     The two differ in kind. Anonymous memory is what the process allocated: buffers, tensors,
-    writers' state; growth there is a leak. File-backed pages are parts of memory-mapped files
-    that have been read, such as a simulated run's point files, which readers map rather than
-    copy. They stay counted while the kernel keeps them cached, and it drops them under
-    pressure. A replay that reads a 10-minute log through maps shows them growing by the log's
-    size, which a robot fed by its sensors never does."""
+    writers' state; growth there is a leak. File-backed pages are the parts of memory-mapped
+    files that have been touched: the libraries, and a log a reader maps. They stay counted while
+    the kernel keeps them cached, and it drops them under pressure. A replay that read a
+    10-minute log through maps showed them growing by the log's size (~4.4 GB), which a robot fed
+    by its sensors never does, so the simulated run's reader reads rows instead
+    (:class:`dbff.sources._common.NpyRows`)."""
     try:
         fields = {}
         with open("/proc/self/status") as f:
@@ -235,6 +236,8 @@ class StreamSummary:
     """``1 - last tenth's rate / first tenth's``: positive when the stream slows down."""
     rss_growth: float = 0.0
     """``last tenth's median anonymous resident memory / first tenth's - 1`` (:func:`memory_mb`)."""
+    rss_total_growth: float = 0.0
+    """The same for all resident memory, anonymous and file-backed."""
     outputs: dict[str, str] = field(default_factory=dict)
     mmap_threshold: dict[str, int] | None = None
     """glibc's mmap threshold per stage (bytes; None: the library's adaptive default)."""
@@ -256,7 +259,9 @@ def summarise(logs: list[TickLog], rate_hz: float, seconds: float, outputs: dict
     return StreamSummary(ticks=len(logs), rate_hz_target=rate_hz, seconds=seconds,
                          achieved_hz=len(logs) / max(float(tot.sum()), 1e-12), latency_s=lat, first_tenth=first,
                          last_tenth=last, rate_drop=1.0 - last["hz"] / first["hz"],
-                         rss_growth=last["rss_anon_mb"] / first["rss_anon_mb"] - 1.0, outputs=outputs)
+                         rss_growth=last["rss_anon_mb"] / first["rss_anon_mb"] - 1.0,
+                         rss_total_growth=(last["rss_anon_mb"] + last["rss_file_mb"])
+                         / (first["rss_anon_mb"] + first["rss_file_mb"]) - 1.0, outputs=outputs)
 
 
 def stream_run(run: Run, completer, out: str | Path, mapper_cfg=None, past_s: float = 4.0,

@@ -67,19 +67,13 @@ def check_increasing(t: np.ndarray, where: str | Path, *, allow_equal: bool = Fa
         )
 
 
-def load_npy(path: Path, shape_tail: tuple[int, ...] | None = None, *, what: str = "", mmap: bool = False,
-             dtype=None) -> np.ndarray:
+def load_npy(path: Path, shape_tail: tuple[int, ...] | None = None, *, what: str = "", dtype=None) -> np.ndarray:
     """Load a ``.npy`` array (no pickles) and check its trailing shape, e.g. ``(4,)`` for
     ``(P, 4)``; the error names the file and both shapes."""
     if not path.is_file():
         raise InputError(f"{path}: missing file{f' ({what})' if what else ''}")
     try:
-        try:
-            arr = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-        except ValueError:
-            if not mmap:
-                raise
-            arr = np.load(path, allow_pickle=False)  # an empty array cannot be memory-mapped
+        arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
         raise InputError(f"{path}: not a readable .npy array ({exc})") from exc
     if shape_tail is not None:
@@ -92,6 +86,61 @@ def load_npy(path: Path, shape_tail: tuple[int, ...] | None = None, *, what: str
     if dtype is not None:
         arr = np.asarray(arr, dtype=dtype)
     return arr
+
+
+class NpyRows:
+    """The rows of a C-ordered ``.npy`` file, read on demand: ``rows[a:b]`` is a fresh array read
+    with one file read, and ``shape`` / ``dtype`` come from the header (checked like
+    :func:`load_npy`: trailing shape, and a file long enough for it).
+
+    A memory map would do the same with less code, but every page a map touches stays in the
+    process's resident memory while the machine has memory to spare: replaying a 10-minute run
+    frame by frame grew resident memory by the run's size (~4.4 GB). Reads leave the pages in the
+    page cache only, where the kernel can drop them."""
+
+    def __init__(self, path: Path, shape_tail: tuple[int, ...] = (), *, what: str = "") -> None:
+        if not path.is_file():
+            raise InputError(f"{path}: missing file{f' ({what})' if what else ''}")
+        try:
+            with open(path, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                else:
+                    raise ValueError(f".npy format version {version} (expected 1.0 or 2.0)")
+                self.offset = f.tell()
+        except (OSError, ValueError, EOFError) as exc:
+            raise InputError(f"{path}: not a readable .npy array ({exc})") from exc
+        if dtype.hasobject or (fortran and len(shape) > 1):
+            raise InputError(f"{path}: expected a C-ordered array of numbers, got dtype {dtype}"
+                             f"{' in Fortran order' if fortran else ''}")
+        if len(shape) == 1 and shape[0] == 0 and shape_tail:
+            shape = (0, *shape_tail)  # an empty cloud saved as shape (0,)
+        if shape_tail and (len(shape) != 1 + len(shape_tail) or tuple(shape[1:]) != shape_tail):
+            tail = ", ".join(map(str, shape_tail))
+            raise InputError(f"{path}: expected an array of shape (N, {tail}), got {shape}")
+        self.path, self.shape, self.dtype = path, tuple(shape), dtype
+        self.row_items = int(np.prod(shape[1:], dtype=np.int64))
+        need = self.offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if path.stat().st_size < need:
+            raise InputError(f"{path}: truncated: {path.stat().st_size} bytes, its header says {need}")
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        a, b, step = rows.indices(self.shape[0])
+        if step != 1:
+            raise IndexError("NpyRows: only contiguous row ranges")
+        n = max(b - a, 0)
+        with open(self.path, "rb") as f:
+            f.seek(self.offset + a * self.row_items * self.dtype.itemsize)
+            out = np.fromfile(f, dtype=self.dtype, count=n * self.row_items)
+        if out.size != n * self.row_items:
+            raise InputError(f"{self.path}: rows {a}-{b} lie past the end of the file (it changed while read)")
+        return out.reshape((n, *self.shape[1:]))
 
 
 def repeats_previous(files: list[Path]) -> np.ndarray:

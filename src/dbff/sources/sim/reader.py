@@ -1,6 +1,7 @@
 """Opening a simulated run folder (written by :func:`dbff.sources.sim.simulate`) as a :class:`Run`.
 
-Frames load lazily from memory-mapped ``.npy`` files; the truth raster is read by window from its
+Frames are read on demand, each its rows of the stream's ``.npy`` files (not memory-mapped, so
+a long replay does not keep the run resident); the truth raster is read by window from its
 zarr group when :meth:`SimTruth.sample_bev` is called. Every missing or malformed file is an
 :class:`~dbff.errors.InputError` naming it.
 """
@@ -15,7 +16,7 @@ import numpy as np
 from dbff.errors import InputError
 from dbff.geometry import EgoFrame, Trajectory
 from dbff.grid import BevGrid
-from dbff.sources._common import load_npy
+from dbff.sources._common import NpyRows, load_npy
 from dbff.sources.base import PointFrame, Run, SensorStream, TimeSeries
 from dbff.sources.sim.writer import FORMAT, VERSION
 
@@ -34,33 +35,34 @@ def guess(path: str | Path) -> bool:
         return False
 
 
-def _load(path: Path, mmap: bool = True, shape_tail: tuple[int, ...] | None = None, what: str = "") -> np.ndarray:
-    """A run array (memory-mapped by default); errors name the file."""
-    return load_npy(path, shape_tail, what=what or "of the simulated run", mmap=mmap)
+def _load(path: Path, shape_tail: tuple[int, ...] | None = None, what: str = "") -> np.ndarray:
+    """A run array read whole; errors name the file."""
+    return load_npy(path, shape_tail, what=what or "of the simulated run")
 
 
 def _series(root: Path, meta: dict, key: str) -> TimeSeries:
     info = meta["series"][key]
     cols = tuple(info["columns"])
-    arr = _load(root / info["file"], mmap=False, shape_tail=(1 + len(cols),), what=key)
+    arr = _load(root / info["file"], shape_tail=(1 + len(cols),), what=key)
     return TimeSeries(t=arr[:, 0].copy(), values=arr[:, 1:].copy(), columns=cols, unit=info["unit"])
 
 
 class _FrameLoader:
-    """Loads frame ``i`` of a stream from its memory-mapped arrays."""
+    """Loads frame ``i`` of a stream: its rows of the stream's arrays, read on demand
+    (:class:`~dbff.sources._common.NpyRows`: a long replay does not keep the run resident)."""
 
     def __init__(self, folder: Path, times: np.ndarray, has_rgb: bool, has_dt: bool) -> None:
         self.times = times
-        self.points = _load(folder / "points.npy", shape_tail=(3,))
-        self.offsets = np.asarray(_load(folder / "offsets.npy", mmap=False))
+        self.points = NpyRows(folder / "points.npy", (3,), what="of the simulated run")
+        self.offsets = np.asarray(_load(folder / "offsets.npy"))
         if self.offsets.shape != (times.shape[0] + 1,) or self.offsets[-1] != self.points.shape[0] \
                 or (np.diff(self.offsets) < 0).any():
             raise InputError(
                 f"{folder / 'offsets.npy'}: expected {times.shape[0] + 1} non-decreasing offsets ending at "
                 f"{self.points.shape[0]} (the rows of points.npy)"
             )
-        self.rgb = _load(folder / "rgb.npy", shape_tail=(3,)) if has_rgb else None
-        self.dt = _load(folder / "dt.npy") if has_dt else None
+        self.rgb = NpyRows(folder / "rgb.npy", (3,), what="of the simulated run") if has_rgb else None
+        self.dt = NpyRows(folder / "dt.npy", what="of the simulated run") if has_dt else None
         for name, arr in (("rgb.npy", self.rgb), ("dt.npy", self.dt)):
             if arr is not None and arr.shape[0] != self.points.shape[0]:
                 raise InputError(f"{folder / name}: {arr.shape[0]} rows, points.npy has {self.points.shape[0]}")
@@ -69,9 +71,9 @@ class _FrameLoader:
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
         return PointFrame(
             t=float(self.times[i]),
-            xyz=np.array(self.points[a:b], dtype=np.float32),
-            rgb_u8=None if self.rgb is None else np.array(self.rgb[a:b], dtype=np.uint8),
-            dt_s=None if self.dt is None else np.array(self.dt[a:b], dtype=np.float32),
+            xyz=self.points[a:b].astype(np.float32, copy=False),
+            rgb_u8=None if self.rgb is None else self.rgb[a:b].astype(np.uint8, copy=False),
+            dt_s=None if self.dt is None else self.dt[a:b].astype(np.float32, copy=False),
         )
 
 
@@ -139,14 +141,14 @@ def open_run(path: str | Path, max_gap_s: float = 0.5) -> Run:
     if int(meta.get("version", -1)) > VERSION:
         raise InputError(f"{meta_path}: version {meta.get('version')} is newer than this reader ({VERSION})")
     try:
-        poses = Trajectory.from_array(_load(root / "poses.npy", mmap=False, what="odometry"),
+        poses = Trajectory.from_array(_load(root / "poses.npy", what="odometry"),
                                       max_gap_s=max_gap_s, name=str(root / "poses.npy"))
-        true_poses = Trajectory.from_array(_load(root / "true_poses.npy", mmap=False, what="true poses"),
+        true_poses = Trajectory.from_array(_load(root / "true_poses.npy", what="true poses"),
                                            max_gap_s=max_gap_s, name=str(root / "true_poses.npy"))
         streams = []
         for info in meta["streams"]:
             folder = root / "streams" / info["name"]
-            times = np.asarray(_load(folder / "times.npy", mmap=False), dtype=np.float64)
+            times = np.asarray(_load(folder / "times.npy"), dtype=np.float64)
             if times.ndim != 1 or (np.diff(times) <= 0).any():
                 raise InputError(f"{folder / 'times.npy'}: frame stamps must be a strictly increasing 1-D array")
             T = np.asarray(info["T_vehicle_sensor"], dtype=np.float64)
