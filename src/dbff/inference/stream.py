@@ -92,10 +92,11 @@ MMAP_THRESHOLD_BYTES = {"map": 1 << 20, "complete": 32 << 20}
 changes every tick, are mappings returned when freed); glibc's largest, 32 MiB, while completing
 and writing (the same sizes every tick: reused from the heap instead of faulted in afresh). The
 first alone bounds memory but costs the model its heap reuse (measured on a 10-minute drive:
-+38 % per tick). Per stage, ``benchmarks/bench_stream.py`` measured anonymous memory 414-434 MiB
-and flat (-2.2 % first to last tenth of ticks) against glibc's adaptive 448-514 MiB, for +15 %
-per tick (the model's call still faults in pages glibc's fixed 128 KiB trim threshold handed back;
-a 64 MiB trim threshold removed that cost but let memory grow 32 %)."""
++38 % per tick). Per stage, ``benchmarks/bench_stream.py`` measured anonymous memory within 5 %
+from the first to the last tenth of ticks in both of two runs (-2.2 %, +4.6 %), where glibc's
+adaptive threshold drifted between -1.8 % and +22 % in five, for +6 to +15 % per tick (the
+model's call still faults in pages glibc's fixed 128 KiB trim threshold handed back; a 64 MiB
+trim threshold removed that cost but let memory grow 32 %)."""
 
 
 def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES["map"]) -> int | None:
