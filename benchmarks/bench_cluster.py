@@ -40,8 +40,8 @@ from _common import emit, load_average, median_time, parser  # noqa: E402
 from dbff.downstream.cluster_store import cluster_store
 from dbff.downstream.clustering import ROWS
 from dbff.downstream.kmeans import KMeansModel, cells_of, fit_kmeans
+from dbff.downstream.sections import ClusterConfig
 from dbff.models import create_model  # noqa: E402
-from dbff.sections import ClusterConfig
 
 BENCH = "cluster"
 

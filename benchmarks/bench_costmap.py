@@ -116,8 +116,8 @@ def labels(seeds: list[int], length_m: float, slow_mps: float) -> None:
 
 def timing(smoke: bool) -> None:
     from dbff.downstream.costnet import CostMLP, FrozenEncoder, _fit
+    from dbff.downstream.sections import CostmapConfig
     from dbff.models import create_model, proximal_px_for
-    from dbff.sections import CostmapConfig
 
     torch.set_num_threads(2)
     shapes = [(64, 400)] if smoke else [(400, 1500), (1500, 1500)]
@@ -153,8 +153,8 @@ def timing(smoke: bool) -> None:
 
 def real(store: Path, encoder: Path, models: list[Path], max_samples: int | None) -> None:
     from dbff.downstream.costmap import train_costmap
+    from dbff.downstream.sections import CostmapConfig
     from dbff.downstream.table2 import evaluate_costmap
-    from dbff.sections import CostmapConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

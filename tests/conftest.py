@@ -3,6 +3,7 @@ real command line, for the end-to-end tests."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -44,6 +45,45 @@ def fake_checkpoint(path: Path, model, grid) -> Path:
                 "hyper_parameters": {"model": model.name, "model_config": model.config, "train": {}, "grid": grid.to_dict()}},
                path)
     return path
+
+
+# No test downloads weights (this suite runs where there is no internet too); tests of the download
+# path turn it back on with a local file:// URL.
+os.environ["DBFF_OFFLINE"] = "1"
+
+
+def _core_share() -> int:
+    """Cores per test worker process (pytest-xdist runs several; see pyproject.toml)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, workers))
+
+
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    # Several workers share the cores: each runs torch (and the dbff commands it starts, through
+    # OMP_NUM_THREADS) on its share, and a test asking for more threads gets that share, so
+    # workers never oversubscribe the cores (oversubscribed OpenMP threads spin and slow both).
+    import torch
+
+    _SHARE = _core_share()
+    os.environ.setdefault("OMP_NUM_THREADS", str(_SHARE))
+    _set_num_threads = torch.set_num_threads
+
+    def _capped_set_num_threads(n: int) -> None:
+        _set_num_threads(max(1, min(int(n), _SHARE)))
+
+    torch.set_num_threads = _capped_set_num_threads
+    _set_num_threads(_SHARE)
+
+SLOW_TIMEOUT_S = 1200
+"""Per-test limit of the tests marked slow (the rest get pyproject.toml's ``timeout``)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Slow end-to-end tests get a longer limit of their own, unless they set one."""
+    for item in items:
+        if item.get_closest_marker("slow") and not item.get_closest_marker("timeout"):
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))
 
 
 @pytest.fixture(scope="session")

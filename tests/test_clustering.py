@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -18,9 +19,9 @@ from dbff.dataset.torch_dataset import BevPair
 from dbff.downstream.cluster_store import _cut_pair, band_rows
 from dbff.downstream.clustering import RANDOM, ROWS, FeatureSource, Sample, baseline_methods, cluster_samples
 from dbff.downstream.kmeans import adjusted_rand_index, fit_kmeans, noisy_share, observed_cells, upsample_labels
+from dbff.downstream.sections import ClusterConfig
 from dbff.layers import BevLayers, TruthLayers
 from dbff.models import create_model
-from dbff.sections import ClusterConfig
 
 
 def test_noisy_share_hand_case():
@@ -51,6 +52,9 @@ def test_ari_edge_cases():
     assert adjusted_rand_index(same, same + 10) == pytest.approx(1.0)
     one = torch.zeros(6, dtype=torch.long)
     assert adjusted_rand_index(one, one) == adjusted_rand_score(one.numpy(), one.numpy()) == 1.0
+    # No pair of cells to agree on is no score at all (scikit-learn says 1.0 for it).
+    empty = torch.zeros(0, dtype=torch.long)
+    assert math.isnan(adjusted_rand_index(empty, empty)) and math.isnan(adjusted_rand_index(one[:1], one[:1]))
     x = torch.tensor([0, 1, 0, 1, 2, 2])
     assert adjusted_rand_index(one, x) == pytest.approx(adjusted_rand_score(one.numpy(), x.numpy()))
 

@@ -18,9 +18,12 @@ from dbff.dataset.torch_dataset import BevPairDataset
 from dbff.downstream.costmap import _select_split, _split, load_costmap, train_costmap
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, _fit, predict_costs, prediction_input, speed_features, truth_input
 from dbff.downstream.costs import label_store, labelled_slots, read_costs, speed_bin
+from dbff.downstream.sections import CostmapConfig
 from dbff.downstream.table2 import ORACLE_ROW, RAW_ROW, SPEED_ROW, evaluate_costmap
 from dbff.models import create_model, proximal_px_for
-from dbff.sections import CostmapConfig
+
+# The trained costmap (`trained`, over a minute) is shared: one test worker runs this module.
+pytestmark = pytest.mark.xdist_group("costmap")
 
 torch.set_num_threads(2)
 TINY_CFG = CostmapConfig(steps=60, batch_cells=1024, cells_per_sample=512)
@@ -292,6 +295,15 @@ def test_map_free_baselines_against_hand_computed_bins():
     assert got[0] == pytest.approx(0.8) and got[1] == pytest.approx(b.speed_only(np.array([1.0]))[0])
     again = Baselines.from_dict(json.loads(json.dumps(b.to_dict())))
     assert again.class_oracle(v, cls) == pytest.approx(b.class_oracle(v, cls)) and again.statistic == "median"
+    # The speed-only curve uses only bins of at least MIN_CELLS cells: three cells of cost 5 at
+    # 3.1 m/s do not pull the curve there (it was fitted with every bin).
+    from dbff.downstream.baselines import MIN_CELLS
+
+    v2 = np.concatenate([np.full(MIN_CELLS, 1.2), np.full(MIN_CELLS, 2.2), np.full(3, 3.1)])
+    y2 = np.concatenate([np.full(MIN_CELLS, 0.2), np.full(MIN_CELLS, 0.4), np.full(3, 5.0)])
+    thin = Baselines.fit(v2, y2)
+    assert thin.speed.centres == [1.25, 2.25] and thin.speed_only(np.array([3.1]))[0] == pytest.approx(0.4)
+    assert Baselines.fit(v2[-3:], y2[-3:]).speed.centres == [3.25]  # too thin for any bin: every bin
     # A costmap written before the statistic was a choice holds means under "means".
     old = Baselines.from_dict({"constant": 0.2, "speed": {"centres": [0.25], "means": [0.4]}, "by_class": {}})
     assert old.statistic == "mean" and old.speed_only(np.array([3.0]))[0] == pytest.approx(0.4)
@@ -302,7 +314,7 @@ def test_the_cost_mlp_fits_the_statistic_of_its_loss(loss, target):
     """Costs that carry nothing the features could know (80 % of cells 0.1, 20 % 0.9): an L1 fit
     predicts their median, an MSE fit their mean (0.26), the constants the baselines use."""
     from dbff.downstream.costnet import fit_cost_mlp
-    from dbff.sections import CostmapConfig
+    from dbff.downstream.sections import CostmapConfig
 
     rng = np.random.default_rng(0)
     n = 20000
@@ -337,3 +349,24 @@ def test_each_model_through_its_own_encoder(trained, labelled, tmp_path):
         assert data[name]["sparse_mae"]["speed only"] == pytest.approx(res.sparse["speed only"]["all"]["mae"])
     md = (out / "table2_own.md").read_text()
     assert "each model through its own encoder" in md and "Raw (input), through UNet's encoder" in md
+
+
+def test_sparse_comparisons_resample_whole_stores():
+    """With two stores (one drive each) the interval's unit is the store: its extremes are the
+    two stores' own differences (each drawn twice with probability 1/4); with one store, samples."""
+    from dbff.downstream.table2 import _Acc
+
+    acc = _Acc()
+    for store, err_a, err_b in (("s1", 0.1, 0.3), ("s2", 0.2, 0.2)):
+        for slot in range(3):
+            acc.add("sparse", "mlp", 0, np.full(10, err_a), (store, slot))
+            acc.add("sparse", "speed only", 0, np.full(10, err_b), (store, slot))
+    d = acc.versus("sparse", ["mlp"], ["speed only"])["mlp"]["speed only"]
+    assert d["unit"] == "store (one drive)" and d["n_independent"] == 2 and d["n_samples"] == 6
+    assert d["value"] == pytest.approx(-0.1) and d["ci"] == pytest.approx([-0.2, 0.0])
+    one = _Acc()
+    for slot in range(4):
+        one.add("sparse", "mlp", 0, np.full(10, 0.1 + 0.01 * slot), ("s1", slot))
+        one.add("sparse", "speed only", 0, np.full(10, 0.3), ("s1", slot))
+    d = one.versus("sparse", ["mlp"], ["speed only"])["mlp"]["speed only"]
+    assert d["unit"].startswith("sample") and d["n_independent"] == 4

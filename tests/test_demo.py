@@ -14,6 +14,9 @@ import yaml
 from conftest import TINY_PRESET
 from test_report import render_in_chromium
 
+# The demo (`demo_run`, over a minute) is shared by every test here: one test worker runs them all.
+pytestmark = pytest.mark.xdist_group("demo")
+
 TINY_DEMO = TINY_PRESET + """\
 demo: {train_seed: 3, test_seed: 4, train_length_m: 24.0, test_length_m: 20.0, show_samples: 2, costmap_eval_samples: 2}
 model: {base_channels: 4}
@@ -103,6 +106,43 @@ def test_demo_run_twice_resumes_in_seconds_and_rewrites_nothing(demo_run):
     assert (out / "timings.json").read_text() == timings
     assert "done before" in res.stderr
     assert elapsed < 30, elapsed
+
+
+@pytest.mark.slow
+def test_demo_with_other_settings_is_refused_naming_what_changed(demo_run):
+    """A rerun with another config would report every stage "done before" and keep the old
+    results: it is one line naming the changed keys, and nothing is written."""
+    out, preset, _ = demo_run
+    before = _files(out)
+    res = dbff_in(out.parent, "demo", "--preset", preset.name, "--out", "demo", "--set", "evaluate.fid=true",
+                  "--set", "sim.world.roughness=2.0")
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    line = [ln for ln in res.stderr.splitlines() if ln.startswith("dbff: error:")][0]
+    assert "made with other settings" in line and "evaluate.fid (False -> True)" in line
+    assert "sim.world.roughness (1.0 -> 2.0)" in line and "--overwrite" in line
+    assert _files(out) == before
+
+
+def test_demo_overwrite_empties_only_a_demo_folder(tmp_path):
+    from dbff.demo import _DemoRun
+    from dbff.errors import InputError
+    from dbff.settings import load_settings
+
+    cfg = load_settings("demo", [])
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    with pytest.raises(InputError, match="is not a `dbff demo` folder"):
+        _DemoRun(cfg, mine, False).check_settings(overwrite=True)
+    assert (mine / "notes.txt").read_text() == "keep"
+    old = tmp_path / "old"
+    (old / "train").mkdir(parents=True)
+    (old / "config.yaml").write_text(yaml.safe_dump({"command": "dbff demo", **load_settings("demo", ["sim.seed=7"]).sections()}))
+    with pytest.raises(InputError, match=r"sim.seed \(7 -> 0\)"):
+        _DemoRun(cfg, old, False).check_settings(overwrite=False)
+    _DemoRun(cfg, old, False).check_settings(overwrite=True)
+    assert old.is_dir() and not any(old.iterdir())
+    _DemoRun(cfg, old, False).check_settings(overwrite=False)  # an empty folder is a fresh start
 
 
 @pytest.mark.slow

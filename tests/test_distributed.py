@@ -52,7 +52,11 @@ def _arrays(path: Path | str) -> dict[str, bytes]:
 
 
 def _attrs(path: Path | str) -> dict:
-    return dict(DatasetStore.open(path).attrs)
+    """The store's attributes without its identity (``store_uid``: every store gets its own, so
+    predict and train --resume can tell a store rebuilt in place from the one they read)."""
+    attrs = dict(DatasetStore.open(path).attrs)
+    assert len(attrs.pop("store_uid")) == 32
+    return attrs
 
 
 @pytest.fixture(scope="module")
@@ -178,6 +182,7 @@ def test_ray_store_is_byte_identical_to_the_serial_one(ray_session, serial_store
     meta = DatasetStore.open(out).read_meta()
     assert sorted(set(meta["run_index"].tolist())) == [0, 1, 2]
     assert _attrs(out) == _attrs(ref)
+    assert DatasetStore.open(out).attrs["store_uid"] != DatasetStore.open(ref).attrs["store_uid"]
     assert not list(out.rglob("*.partial"))
 
 

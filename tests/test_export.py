@@ -18,6 +18,9 @@ from dbff.grid import BevGrid
 from dbff.layers import BevLayers
 from dbff.models import create_model, proximal_px_for
 
+# Exports are shared between tests (the `exported` fixture): one test worker runs them all.
+pytestmark = pytest.mark.xdist_group("export")
+
 ort = pytest.importorskip("onnxruntime", reason="the export extra is not installed")
 
 # 64 x 96 cells at 25 cm: a 16 m forward by 24 m lateral map; Bayes-UNet/e2's proximal 6 m is 24 columns.
@@ -30,6 +33,25 @@ def _model(name: str) -> torch.nn.Module:
     return create_model(name, base_channels=4, **kw).eval()
 
 
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """``exported(name)``: (model, checkpoint, export result) of one ONNX export per model, shared
+    by the tests that only read the files (exporting Bayes-UNet/e2 takes half a minute on 2 cores)."""
+    from dbff.inference.export import export_model
+
+    done: dict[str, tuple] = {}
+
+    def get(name: str) -> tuple:
+        if name not in done:
+            d = tmp_path_factory.mktemp(f"export-{name}")
+            model = _model(name)
+            ckpt = fake_checkpoint(d / "m.ckpt", model, GRID)
+            done[name] = (model, ckpt, export_model(ckpt, d / "out"))
+        return done[name]
+
+    return get
+
+
 def _unseen_map() -> tuple[BevLayers, torch.Tensor]:
     """A map unlike the exporter's check input: uniform noise, random masks, seed 99."""
     g = torch.Generator().manual_seed(99)
@@ -40,13 +62,10 @@ def _unseen_map() -> tuple[BevLayers, torch.Tensor]:
 
 
 @pytest.mark.parametrize("name", ["unet", "unet-e2", "bayes-unet-e2"])
-def test_onnx_export_runs_in_onnxruntime_like_pytorch(name, tmp_path):
-    from dbff.inference.export import export_model
-
-    model = _model(name)
-    ckpt = fake_checkpoint(tmp_path / "m.ckpt", model, GRID)
-    done = export_model(ckpt, tmp_path / "out")
-    assert done.path == tmp_path / "out" / "model.onnx"
+def test_onnx_export_runs_in_onnxruntime_like_pytorch(name, exported):
+    model, _, done = exported(name)
+    out = done.path.parent
+    assert done.path.name == "model.onnx" and out.name == "out"
     layers, x = _unseen_map()
     sess = ort.InferenceSession(str(done.path), providers=["CPUExecutionProvider"])
     (y,) = sess.run(None, {"x": x.numpy()})
@@ -55,13 +74,13 @@ def test_onnx_export_runs_in_onnxruntime_like_pytorch(name, tmp_path):
     assert y.shape == ref.shape == (1, 4, *GRID.shape)
     assert 0.01 < np.abs(ref).max() < 100  # a sane model, so 1e-4 means something
     assert np.abs(y - ref).max() <= 1e-4, np.abs(y - ref).max()
-    c = json.loads((tmp_path / "out" / "model.json").read_text())
+    c = json.loads((out / "model.json").read_text())
     assert c == json.loads(json.dumps(done.convention))
     assert c["input"]["shape"] == [1, 6, *GRID.shape] and c["output"]["shape"] == [1, 4, *GRID.shape]
     assert c["sha256"] == hashlib.sha256(done.path.read_bytes()).hexdigest()
     assert c["model"] == name and c["check"]["passed"] and c["check"]["max_abs_diff"] <= 1e-4
     assert [i.name for i in sess.get_inputs()] == ["x"] and [o.name for o in sess.get_outputs()] == ["y"]
-    assert "float32 [1, 6, 64, 96]" in (tmp_path / "out" / "README.md").read_text()
+    assert "float32 [1, 6, 64, 96]" in (out / "README.md").read_text()
 
 
 def test_stable_group_norm_is_group_norm():
@@ -91,12 +110,11 @@ def test_the_documented_encoding_is_the_models_input():
     assert np.array_equal(x.numpy(), by_hand.astype(np.float32))
 
 
-def test_onnx_completer_completes_like_the_pytorch_completer(tmp_path):
-    from dbff.inference.export import OnnxCompleter, export_model
+def test_onnx_completer_completes_like_the_pytorch_completer(exported):
+    from dbff.inference.export import OnnxCompleter
     from dbff.inference.predict import Completer
 
-    ckpt = fake_checkpoint(tmp_path / "m.ckpt", _model("bayes-unet-e2"), GRID)
-    done = export_model(ckpt, tmp_path / "out")
+    _, ckpt, done = exported("bayes-unet-e2")
     layers, _ = _unseen_map()
     got, want = OnnxCompleter(done.path)(layers), Completer.from_checkpoint(ckpt, precision="32")(layers)
     assert got.rgb_u8.shape == want.rgb_u8.shape == (3, *GRID.shape)
@@ -109,7 +127,7 @@ def test_onnx_completer_completes_like_the_pytorch_completer(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["bayes-unet-e2"])
-def test_an_uncertainty_head_is_exported_as_a_second_output(name, tmp_path):
+def test_an_uncertainty_head_is_exported_as_a_second_output(name, tmp_path, exported):
     from dbff.inference.export import OnnxCompleter, export_model
     from dbff.inference.predict import Completer
 
@@ -140,7 +158,7 @@ def test_an_uncertainty_head_is_exported_as_a_second_output(name, tmp_path):
     assert torch.allclose(again.uncertainty[:3], 2.0 * got.uncertainty[:3])
     assert torch.allclose(again.uncertainty[3], 0.5 * got.uncertainty[3])
     # A model without the head has no second output, and no calibration to take.
-    plain = export_model(fake_checkpoint(tmp_path / "p.ckpt", _model(name), GRID), tmp_path / "plain")
+    plain = exported(name)[2]
     assert "uncertainty" not in plain.convention and not OnnxCompleter(plain.path).has_uncertainty
     with pytest.raises(InputError, match="no uncertainty head"):
         OnnxCompleter(plain.path).load_calibration(cal)
@@ -174,7 +192,7 @@ def test_a_failed_check_writes_nothing(tmp_path, monkeypatch):
     assert not any((tmp_path / "out").iterdir())
 
 
-def test_export_errors_name_the_problem(tmp_path, monkeypatch):
+def test_export_errors_name_the_problem(tmp_path, monkeypatch, exported):
     import builtins
 
     from dbff.inference.export import OnnxCompleter, export_model
@@ -184,7 +202,7 @@ def test_export_errors_name_the_problem(tmp_path, monkeypatch):
         export_model(ckpt, tmp_path / "o", fmt="tflite")
     with pytest.raises(InputError, match=r"shape must be two sizes"):
         export_model(ckpt, tmp_path / "o", shape=(4, 4))
-    exported = export_model(ckpt, tmp_path / "ok").path
+    onnx_file = exported("unet")[2].path
     real_import = builtins.__import__
 
     def no_onnxruntime(name, *a, **k):
@@ -196,7 +214,7 @@ def test_export_errors_name_the_problem(tmp_path, monkeypatch):
     with pytest.raises(InputError, match=r"onnxruntime is missing\): pip install 'dbff\[export\]'"):
         export_model(ckpt, tmp_path / "o")
     with pytest.raises(InputError, match=r"running an ONNX model needs onnxruntime"):
-        OnnxCompleter(exported)
+        OnnxCompleter(onnx_file)
 
 
 def test_export_command(tmp_path):

@@ -17,7 +17,8 @@ def test_completer_matches_the_model(tiny_ckpt, tiny_store):
     from dbff.inference.checkpoints import load_checkpoint
     from dbff.inference.predict import Completer
 
-    completer = Completer.from_checkpoint(tiny_ckpt)
+    # fp32, as the reference forward runs (precision auto is bf16 on a CPU with native bf16)
+    completer = Completer.from_checkpoint(tiny_ckpt, precision="32")
     model = load_checkpoint(tiny_ckpt).model
     pair = BevPairDataset(tiny_store)[0]
     with torch.no_grad():

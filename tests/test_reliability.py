@@ -359,10 +359,16 @@ def test_a_folder_of_empty_or_nan_clouds_is_an_error(tmp_path):
     for f in (root / "clouds").rglob("*.npy"):
         a = np.load(f)
         np.save(f, np.full_like(a, np.nan))
-    res = invoke("generate", root, "--out", tmp_path / "x.zarr", "--set", "grid.length_m=8", "--set", "grid.width_m=8",
-                 "--set", "grid.res_m=0.1", "--set", "grid.proximal_m=2", "--set", "fusion.past_s=1",
-                 "--set", "fusion.future_m=2", "--set", "fusion.sample_every_frames=10")
-    assert_one_line_error(res, "samples is empty: no point landed in any map")
+    args = ["generate", root, "--out", tmp_path / "x.zarr", "--set", "grid.length_m=8", "--set", "grid.width_m=8",
+            "--set", "grid.res_m=0.1", "--set", "grid.proximal_m=2", "--set", "fusion.past_s=1",
+            "--set", "fusion.future_m=2", "--set", "fusion.sample_every_frames=10"]
+    assert_one_line_error(invoke(*args), "samples is empty: no point landed in any map")
+    # The refused samples are not left marked complete: a rerun refuses again, and nothing trains on them.
+    from dbff.dataset.store import DatasetStore
+
+    assert not DatasetStore.open(tmp_path / "x.zarr").complete_mask().any()
+    assert_one_line_error(invoke(*args), "samples is empty: no point landed in any map")
+    assert_one_line_error(invoke("train", "--data", tmp_path / "x.zarr", "--out", tmp_path / "t"), "no complete samples")
 
 
 # ---------------------------------------------------------------------------- training
@@ -425,5 +431,5 @@ def test_ctrl_c_during_training_says_how_to_resume(tiny_store, tiny_train_preset
         proc.wait(timeout=120)
     stderr = log_path.read_text()
     assert proc.returncode == 130, stderr[-2000:]
-    assert "interrupted; rerun the same command to resume" in stderr
+    assert "interrupted; rerun the same command with --resume to go on from the last checkpoint" in stderr
     assert "Traceback" not in stderr

@@ -67,7 +67,7 @@ def test_stream_command_writes_every_tick_and_a_bag_rosbags_reads(tiny_run, tiny
     out = tmp_path / "stream"
     res = run_dbff("stream", tiny_run, "--ckpt", tiny_ckpt, "--out", out, "--rate", 4, "--bag", "--preset", tiny_preset)
     assert res.returncode == 0, res.stderr
-    assert "Hz achieved" in res.stderr and "p95" in res.stderr
+    assert "Hz delivered" in res.stderr and "back to back" in res.stderr and "p95" in res.stderr
     seq = zarr.open_group(str(out / "stream.zarr"), mode="r")
     stamps = seq["stamp_s"][:]
     n = len(stamps)
@@ -171,3 +171,5 @@ def test_summary_memory_growth_anonymous_and_all_resident_by_hand():
     s = summarise(logs, rate_hz=2.0, seconds=10.0, outputs={})
     assert s.rss_growth == pytest.approx(0.0) and s.rss_total_growth == pytest.approx(400.0 / 200.0 - 1.0)
     assert s.rate_drop == pytest.approx(0.0) and s.achieved_hz == pytest.approx(2.5)
+    # 20 ticks over 10 s of wall time (a realtime replay at 2 Hz): 2 Hz delivered, 2.5 Hz back to back.
+    assert s.delivered_hz == pytest.approx(2.0)

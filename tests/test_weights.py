@@ -158,3 +158,81 @@ def test_find_weights_order_and_explicit_paths(torch_home, tmp_path, monkeypatch
     assert find_weights(VGG16_FILE, hub_file.parent) == hub_file  # a folder holding the file
     with pytest.raises(InputError, match="nowhere.pth"):
         find_weights(VGG16_FILE, tmp_path / "nowhere.pth")
+
+
+# ---------------------------------------------------------------------- download where allowed
+
+
+def _published(tmp_path: Path, name_stem: str, content: bytes) -> tuple[str, str]:
+    """A "published" file on a local mirror: its name carries its real sha256 prefix, as the
+    published files' names do; returns (file name, file:// URL)."""
+    import hashlib
+
+    name = f"{name_stem}-{hashlib.sha256(content).hexdigest()[:8]}.pth"
+    mirror = tmp_path / "mirror"
+    mirror.mkdir(exist_ok=True)
+    (mirror / name).write_bytes(content)
+    return name, (mirror / name).as_uri()
+
+
+def test_a_missing_file_is_downloaded_once_checked_and_then_found(torch_home, tmp_path, monkeypatch):
+    from dbff.models import weights
+
+    monkeypatch.delenv("DBFF_OFFLINE")
+    data = torch.zeros(3)
+    buf = tmp_path / "w.pth"
+    torch.save({"w": data}, buf)
+    name, url = _published(tmp_path, "tiny", buf.read_bytes())
+    got = weights.find_or_fetch(name, url=url)
+    assert got == weights.search_dirs()[0] / name and got.read_bytes() == buf.read_bytes()
+    assert not list(got.parent.glob("*.part"))
+    (tmp_path / "mirror" / name).unlink()  # found in the cache from now on: no second download
+    assert weights.find_or_fetch(name, url=url) == got
+
+
+def test_a_download_with_the_wrong_checksum_is_refused_by_name_and_not_kept(torch_home, tmp_path, monkeypatch):
+    from dbff.models import weights
+
+    monkeypatch.delenv("DBFF_OFFLINE")
+    name, url = _published(tmp_path, "tiny", b"the published bytes")
+    (tmp_path / "mirror" / name).write_bytes(b"other bytes")  # the mirror now serves something else
+    with pytest.raises(InputError, match=rf"weights file {name}: the download from file:.* not the published"):
+        weights.find_or_fetch(name, url=url)
+    assert not list(weights.search_dirs()[0].glob("*"))
+
+
+def test_offline_or_unreachable_falls_back_saying_where_to_put_the_file(torch_home, tmp_path, monkeypatch, caplog):
+    from dbff.models import weights
+
+    name, url = _published(tmp_path, "tiny", b"bytes")
+    with caplog.at_level("WARNING"):
+        assert weights.find_or_fetch(name, url=url) is None  # DBFF_OFFLINE=1 (the suite's setting)
+    assert "downloads are off" in caplog.text and str(weights.search_dirs()[0] / name) in caplog.text
+    assert not (weights.search_dirs()[0] / name).exists()
+    monkeypatch.delenv("DBFF_OFFLINE")
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert weights.find_or_fetch(name, url=(tmp_path / "nowhere.pth").as_uri()) is None
+    assert "could not download" in caplog.text and "put the published file at" in caplog.text
+
+
+def test_the_published_files_carry_their_checksums():
+    from dbff.models import weights
+    from dbff.models.inception import WEIGHT_FILES
+
+    assert {VGG16_FILE, *WEIGHT_FILES} <= set(weights.PUBLISHED)
+    assert weights.published_hash(VGG16_FILE) == "397923af"
+    assert {weights.published_hash(f) for f in WEIGHT_FILES} == {"6726825d"}
+    assert all(url.startswith("https://") and url.endswith(name) for name, url in weights.PUBLISHED.items())
+
+
+def test_cli_offline_flag_sets_the_environment(monkeypatch):
+    import os
+
+    from typer.testing import CliRunner
+
+    from dbff.cli import app
+
+    monkeypatch.delenv("DBFF_OFFLINE")
+    CliRunner().invoke(app, ["--offline", "show", "--help"])
+    assert os.environ.get("DBFF_OFFLINE") == "1"

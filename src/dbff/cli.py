@@ -41,38 +41,49 @@ CalibrationOpt = Annotated[
 _STATE = {"debug": False}
 
 
-def _user_errors(func):
-    """Print user errors (bad input, missing extras) as one line and exit 2; --debug re-raises."""
+def _user_errors(func, interrupted: str = "rerun the same command to resume"):
+    """Print user errors (bad input, missing extras) as one line and exit 2; --debug re-raises.
+    ``interrupted``: what Ctrl+C's one line tells the user to do."""
     import functools
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        from dbff.errors import InputError, MissingDependencyError
+        from dbff.errors import InputError, MissingDependencyError, WorkerDied
 
         try:
             return func(*args, **kwargs)
         except (InputError, MissingDependencyError, FileExistsError, FileNotFoundError) as exc:
             if _STATE["debug"]:
                 raise
-            print(f"dbff: error: {exc}", file=sys.stderr)
-            raise typer.Exit(2) from None
+            _fail(f"error: {exc}", 2)
+        except WorkerDied as exc:  # not the input's fault: exit code 1
+            if _STATE["debug"]:
+                raise
+            _fail(f"error: {exc}", 1)
         except OSError as exc:  # permissions, a full disk, a read-only filesystem
             if _STATE["debug"]:
                 raise
-            print(f"dbff: error: {os_error_line(exc)}", file=sys.stderr)
-            raise typer.Exit(2) from None
+            out = kwargs.get("out")
+            _fail(f"error: {os_error_line(exc, f'{out} (writing under it)' if out else None)}", 2)
         except KeyboardInterrupt:
-            print("dbff: interrupted; rerun the same command to resume", file=sys.stderr)
-            raise typer.Exit(130) from None
+            _fail(f"interrupted; {interrupted}", 130)
 
     return wrapper
 
 
-def os_error_line(exc: OSError) -> str:
-    """One line for an operating-system error: the file, what went wrong, and what to do."""
+def _fail(line: str, code: int) -> None:
+    """Print ``dbff: <line>`` and exit with ``code`` (no traceback)."""
+    _STATE["failed"] = True
+    print(f"dbff: {line}", file=sys.stderr)
+    raise typer.Exit(code)
+
+
+def os_error_line(exc: OSError, where_else: str | None = None) -> str:
+    """One line for an operating-system error: the file (or ``where_else`` when the error names
+    none, as zarr's asynchronous writes do), what went wrong, and what to do."""
     import errno
 
-    where = exc.filename or "a file"
+    where = exc.filename or where_else or "a file"
     what = exc.strerror or str(exc)
     hint = {
         errno.EACCES: "choose an output folder you can write to",
@@ -84,11 +95,11 @@ def os_error_line(exc: OSError) -> str:
     return f"{where}: {what}" + (f" ({hint})" if hint else "")
 
 
-def command(*args, **kwargs):
+def command(*args, interrupted: str = "rerun the same command to resume", **kwargs):
     """``app.command`` with the user-error handling above."""
 
     def deco(func):
-        return app.command(*args, **kwargs)(_user_errors(func))
+        return app.command(*args, **kwargs)(_user_errors(func, interrupted))
 
     return deco
 
@@ -97,18 +108,28 @@ def command(*args, **kwargs):
 def _root(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log more detail.")] = False,
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
+    offline: Annotated[bool, typer.Option("--offline", help="Never download the published VGG16 / Inception weights "
+                                          "(also DBFF_OFFLINE=1); look only in the torch hub cache.")] = False,
 ) -> None:
     """Build future-fusion BEV datasets from off-road logs (or the built-in world) and look at them."""
+    import os
+
     from rich.console import Console
     from rich.logging import RichHandler
 
     _STATE["debug"] = debug
+    if offline:
+        os.environ["DBFF_OFFLINE"] = "1"  # read where weights are looked for (dbff.models.weights)
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(message)s",
         handlers=[RichHandler(console=Console(stderr=True), show_path=False, rich_tracebacks=debug)],
         force=True,
     )
+    # After a command failed (its one line printed), zarr's event loop may still hold the write
+    # tasks of the failed sample; at exit asyncio logs each of them ("Task was destroyed but it is
+    # pending!", hundreds of lines after a full disk). They say nothing the one line did not.
+    logging.getLogger("asyncio").addFilter(lambda record: _STATE["debug"] or not _STATE.get("failed"))
 
 
 def _settings(preset: str | None, overrides: list[str] | None, *extra: str):
@@ -169,8 +190,13 @@ def simulate(
     """Simulate a drive through the built-in off-road world: poses, stereo, LiDARs, IMU, shocks."""
     extra = [*([f"sim.seed={seed}"] if seed is not None else []), *([f"sim.length_m={length}"] if length is not None else [])]
     cfg = _settings(preset, set_, *extra)
+    import dataclasses
+
+    from dbff.sources.sim import SimConfig
     from dbff.sources.sim import simulate as run_sim
 
+    if cfg.sim.name == SimConfig.name:  # not named by the preset or --set: the folder names the run,
+        cfg.sim = dataclasses.replace(cfg.sim, name=Path(out).name)  # so runs of one preset stay apart
     run_sim(cfg.sim, out, overwrite=overwrite, progress=True)
     _record(cfg, out, "simulate")
     log.info("wrote run [bold]%s[/bold]", out, extra={"markup": True})
@@ -185,6 +211,7 @@ def generate(
     set_: SetOpt = None,
     device: Annotated[str, typer.Option(help="Torch device for the mapper (cpu, cuda, cuda:1).")] = "cpu",
     overwrite: Annotated[bool, typer.Option(help="Replace an existing store instead of resuming it.")] = False,
+    verify: Annotated[bool, typer.Option(help="Read every complete sample back first; generate again those that fail.")] = False,
     workers: Annotated[int | None, typer.Option(help="Generate the runs in parallel on this many Ray workers (implies --ray).")] = None,
     ray: Annotated[bool, typer.Option("--ray", help="Generate with Ray on a local cluster (one worker per core unless --workers).")] = False,
     ray_address: Annotated[str | None, typer.Option(help="Join this Ray cluster (e.g. auto, ray://head:10001; implies --ray).")] = None,
@@ -199,6 +226,13 @@ def generate(
     """
     cfg = _settings(preset, set_)
     if ray or workers is not None or ray_address:
+        if verify and not overwrite:
+            from dbff.dataset.layout import is_unfinished
+            from dbff.dataset.location import where_of
+            from dbff.dataset.store import DatasetStore
+
+            if where_of(out).exists() and not is_unfinished(out):
+                DatasetStore.open(out, mode="r+").verify(progress=True)
         _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_address)
         return
     from dbff.fusion.generate import generate as run_generate
@@ -218,6 +252,7 @@ def generate(
         store_cfg=cfg.store,
         device=device,
         overwrite=overwrite,
+        verify=verify,
         progress=True,
     )
     _record_run_paths(out, runs)
@@ -432,7 +467,8 @@ def _print_stream(summary) -> None:
     from rich.table import Table
 
     console = Console(stderr=True)
-    console.print(f"{summary.ticks} ticks: {summary.achieved_hz:.2f} Hz achieved (target {summary.rate_hz_target:g} Hz)")
+    console.print(f"{summary.ticks} ticks in {summary.seconds:.1f} s: {summary.delivered_hz:.2f} Hz delivered (target "
+                  f"{summary.rate_hz_target:g} Hz); {summary.achieved_hz:.2f} Hz back to back (processing alone)")
     table = Table()
     for col in ("stage", "p50 (ms)", "p95 (ms)"):
         table.add_column(col, justify="right" if col != "stage" else "left")
@@ -449,20 +485,22 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for everything the demo makes.")] = Path("demo"),
     preset: Annotated[str, typer.Option("--preset", "-p", help="Preset name or YAML file (default: demo).")] = "demo",
     set_: SetOpt = None,
+    overwrite: Annotated[bool, typer.Option(help="Start OUT again when it was made with other settings.")] = False,
 ) -> None:
     """The whole pipeline on the built-in world: simulate, generate, train the three models
     briefly, evaluate (Table I), draw panels, cost labels, costmap (Table II), clustering, and one
-    report (OUT/report/index.html), with a table of time per stage (resumable)."""
+    report (OUT/report/index.html), with a table of time per stage (resumable with the same
+    settings; other settings are refused unless --overwrite)."""
     cfg = _settings(preset, set_)
     from dbff.demo import print_timings, run_demo
 
-    stages = run_demo(cfg, out)
+    stages = run_demo(cfg, out, overwrite=overwrite)
     print_timings(stages)
     log.info("demo output in [bold]%s[/bold]; open the report: %s", out, (out / "report" / "index.html").resolve(),
              extra={"markup": True})
 
 
-@command()
+@command(interrupted="rerun the same command with --resume to go on from the last checkpoint")
 def train(
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: config.yaml, last.ckpt, step-N.ckpt, tb/ logs.")],
     stores: Annotated[
@@ -592,13 +630,17 @@ def ablate(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for ablation.md, ablation.json and config.yaml.")] = Path("ablate"),
     max_samples: Annotated[int | None, typer.Option(help="At most N samples per store, evenly spread.")] = None,
     device: Annotated[str | None, typer.Option(help="Torch device (cpu, cuda, cuda:1).")] = None,
+    distal_keep: Annotated[float | None, typer.Option(help="Withhold the measurement: keep this fraction of the observed input cells beyond the proximal split (0-1).")] = None,
+    cut_m: Annotated[float | None, typer.Option(help="Withhold the measurement: no input cell beyond this forward distance (m).")] = None,
     preset: PresetOpt = None,
     set_: SetOpt = None,
 ) -> None:
     """What each part of a trained model contributes: MAE by distance bin with the part removed
     (Bayes-UNet/e2: psi, chi, the distal skips; every model: the fill prior), each compared with
-    the intact model, paired over the held-out samples with a 95 % interval."""
-    root = _with_options(_settings(preset, set_), "evaluate", {"max_samples": max_samples, "device": device})
+    the intact model, paired over the held-out samples with a 95 % interval. With --distal-keep /
+    --cut-m, on an input whose far measurement is thinned or cut (draw a dose curve)."""
+    root = _with_options(_settings(preset, set_), "evaluate", {"max_samples": max_samples, "device": device,
+                                                              "distal_keep": distal_keep, "cut_m": cut_m})
     from rich.console import Console
     from rich.markdown import Markdown
 

@@ -236,6 +236,32 @@ def resolve_preset(path_or_preset: str | Path) -> Path:
     raise InputError(f"--preset {text}: config file not found")
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key given twice in one mapping (plain YAML keeps the
+    last one silently, so a second ``sim:`` section would replace the first)."""
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        line = key_node.start_mark.line + 1
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} appears twice (lines {seen[key]} and {line}); the second would replace the first",
+                key_node.start_mark)
+        seen[key] = line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def safe_load_unique(text: str) -> Any:
+    """``yaml.safe_load`` that refuses duplicate keys (:class:`_UniqueKeyLoader`)."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+
+
 def load_yaml(path_or_preset: str | Path | None) -> dict[str, Any]:
     """A preset by name (``paper``, ``demo``, ``small``...) or a YAML file path (see
     :func:`resolve_preset`); None gives {}."""
@@ -243,7 +269,10 @@ def load_yaml(path_or_preset: str | Path | None) -> dict[str, Any]:
         return {}
     p = resolve_preset(path_or_preset)
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = safe_load_unique(p.read_text()) or {}
+    except yaml.constructor.ConstructorError as exc:
+        where = f"line {exc.problem_mark.line + 1}: " if exc.problem_mark else ""
+        raise InputError(f"{p}: {where}{exc.problem}") from exc
     except yaml.YAMLError as exc:
         first = str(exc).strip().splitlines()[0]
         raise InputError(f"{p}: not valid YAML ({first})") from exc

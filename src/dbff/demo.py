@@ -28,10 +28,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import multiprocessing as mp
 import time
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,7 +84,7 @@ def _simulate(args: tuple[dict, str]) -> str:
     torch.set_num_threads(1)
     from dbff.sources.sim import SimConfig, simulate
 
-    simulate(from_dict(SimConfig, sim, "sim"), Path(out), progress=False, overwrite=True)
+    simulate(from_dict(SimConfig, sim, "sim"), Path(out), progress=False, overwrite=True, workers=1)
     return out
 
 
@@ -98,10 +96,12 @@ def _fresh(outputs: list[Path], inputs: list[Path]) -> bool:
     return all(p.stat().st_mtime <= oldest for p in inputs if p.exists())
 
 
-def run_demo(cfg: DbffConfig, out: Path, progress: bool = True) -> Stages:
+def run_demo(cfg: DbffConfig, out: Path, progress: bool = True, overwrite: bool = False) -> Stages:
     """Run every stage into ``out``; ``cfg`` is the loaded preset (with overrides applied), checked
-    whole before anything runs."""
+    whole before anything runs. A rerun resumes (finished stages are kept); ``out`` made with other
+    settings is refused, unless ``overwrite``, which starts it again from nothing."""
     run = _DemoRun(cfg, Path(out), progress)
+    run.check_settings(overwrite)
     run.start()
     run.simulate()
     run.generate()
@@ -130,6 +130,37 @@ class _DemoRun:
         self.run_dirs = {k: self.out / "runs" / f"sim{seed}" for k, (seed, _) in self.drives.items()}
         self.stores = {k: self.out / "data" / f"{k}.zarr" for k in self.drives}
 
+    def check_settings(self, overwrite: bool) -> None:
+        """Finished stages are reused only with the settings that made them: another config is an
+        error naming what changed (or, with ``overwrite``, the folder is emptied first)."""
+        import shutil
+
+        import yaml
+
+        from dbff.errors import InputError
+
+        path = self.out / "config.yaml"
+        if not self.out.exists() or (self.out.is_dir() and not any(self.out.iterdir())):
+            return
+        try:
+            old = yaml.safe_load(path.read_text()) if path.is_file() else None
+        except (OSError, yaml.YAMLError):
+            old = None
+        if not isinstance(old, dict) or old.get("command") != "dbff demo":
+            raise InputError(f"{self.out}: exists and is not a `dbff demo` folder (no config.yaml of the demo); "
+                             "choose another --out")
+        want = yaml.safe_load(yaml.safe_dump(self.cfg.sections(), sort_keys=False))
+        changed = _changed_keys({k: v for k, v in old.items() if k in want}, want)
+        if not changed:
+            return
+        if not overwrite:
+            shown = ", ".join(f"{k} ({a!r} -> {b!r})" for k, a, b in changed[:4]) + (" ..." if len(changed) > 4 else "")
+            raise InputError(f"{self.out}: made with other settings ({shown}); rerun with those settings to resume, "
+                             "pass --overwrite to start it again, or choose another --out")
+        log.info("%s: other settings (%d changed): starting it again", self.out, len(changed))
+        for p in self.out.iterdir():
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+
     def start(self) -> None:
         from dbff.hardware import resolve_precision
 
@@ -147,8 +178,9 @@ class _DemoRun:
             todo = [({**sim, "seed": seed, "length_m": length, "name": f"sim{seed}"}, str(self.run_dirs[k]))
                     for k, (seed, length) in self.drives.items() if not (self.run_dirs[k] / "config.yaml").exists()]
             if todo:
-                with ProcessPoolExecutor(len(todo), mp_context=mp.get_context("spawn")) as ex:
-                    list(ex.map(_simulate, todo))
+                from dbff.workers import map_ordered
+
+                list(map_ordered(_simulate, todo, workers=len(todo), what="demo: simulate"))
             st.skipped = not todo
 
     def generate(self) -> None:
@@ -215,6 +247,18 @@ class _DemoRun:
         else:
             with self.stages("report") as st:
                 st.skipped = True
+
+
+def _changed_keys(old: dict, new: dict, prefix: str = "") -> list[tuple[str, object, object]]:
+    """``(dotted key, old value, new value)`` wherever two nested configs differ."""
+    out = []
+    for k in sorted(set(old) | set(new), key=str):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed_keys(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append((f"{prefix}{k}", a, b))
+    return out
 
 
 def _write_if_changed(path: Path, data: dict, extra: dict) -> None:

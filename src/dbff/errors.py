@@ -21,3 +21,8 @@ def require(module: str, extra: str):
         raise MissingDependencyError(
             f"{module!r} is needed for this feature: pip install 'dbff[{extra}]'"
         ) from exc
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended before its task did (killed, out of memory); the message names the
+    command and how the worker ended. Nothing half-written is kept: rerunning the command resumes."""

@@ -36,6 +36,13 @@ if TYPE_CHECKING:  # torch is imported where a method needs it: configs load wit
     import torch
 
 
+MAX_CELLS = 25_000_000
+"""Most cells a map may have (5000 x 5000: 100 m x 100 m at 2 cm; the paper's map has 2.25 M), so a
+typo in ``res_m`` is an error before any work, not an allocation that runs out of memory."""
+BYTES_PER_CELL = 64
+"""Rough working memory per cell of one (input, label) pair while it is mapped and written."""
+
+
 @dataclass(frozen=True)
 class BevGrid:
     """A forward-looking BEV grid in the ego frame (defaults: the paper's 30 m x 30 m at 2 cm)."""
@@ -64,6 +71,13 @@ class BevGrid:
                 raise ValueError(
                     f"BevGrid.{name}={extent} is not a whole number of cells of res_m={self.res_m}"
                 )
+        cells = round(self.length_m / self.res_m) * round(self.width_m / self.res_m)
+        if cells > MAX_CELLS:
+            raise ValueError(
+                f"BevGrid: {round(self.width_m / self.res_m)} x {round(self.length_m / self.res_m)} cells "
+                f"({cells / 1e6:.0f} M) is more than the {MAX_CELLS / 1e6:.0f} M a map may have (one pair would need "
+                f"about {cells * BYTES_PER_CELL / 2**30:.0f} GiB); choose a coarser res_m or a smaller extent"
+            )
 
     @property
     def inv_res(self) -> float:

@@ -38,6 +38,9 @@ model:
 loss:
   warmup_steps: 24
   d_base_channels: 4
+  # Discriminator feature matching, not VGG16: the published VGG16 is a 528 MB download on first
+  # use and several times slower per step on a CPU than the 6 adversarial steps it would serve.
+  perceptual: feature-matching
 train:
   val_fraction: 0   # scored on the held-out drive instead (a gapped validation split would drop half of a 60 m drive)
   lr_g: 1.0e-3

@@ -57,6 +57,7 @@ import json
 import logging
 import os
 import shutil
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,7 +68,17 @@ import yaml
 
 import dbff
 from dbff.config import to_dict
-from dbff.dataset.layout import FORMAT_VERSION, META, clear_for_create, create_arrays, is_unfinished, layer_arrays
+from dbff.dataset.layout import (  # noqa: F401 (StoreConfig: re-exported)
+    FORMAT_VERSION,
+    META,
+    StoreConfig,
+    clear_for_create,
+    create_arrays,
+    is_unfinished,
+    layer_arrays,
+    plan_fingerprint,
+    refuse_difference,
+)
 from dbff.dataset.location import store_path, where_of
 from dbff.errors import InputError
 from dbff.grid import BevGrid
@@ -79,26 +90,6 @@ if TYPE_CHECKING:
     from dbff.sections import FusionConfig, MapperConfig
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class StoreConfig:
-    """Chunking and compression of the dataset store."""
-
-    compressor: Literal["zstd", "blosc-zstd", "blosc-lz4", "none"] = "zstd"
-    """Codec for every array (blosc variants shuffle bytes, bits for 1-byte types, first). On
-    simulated 1500 x 1500 label maps zstd level 1 was the best trade: 2.5x faster than blosc-zstd
-    level 3 and 10 % smaller; blosc-lz4 is faster still but 40 % larger."""
-    level: int = 1
-    """Compression level (1 fast ... 9 small)."""
-    rows_per_chunk: int = 250
-    """Lateral rows per chunk (full forward width): 250 rows = 5 m at 2 cm."""
-
-    def __post_init__(self) -> None:
-        if self.rows_per_chunk < 1:
-            raise InputError(f"store.rows_per_chunk must be >= 1, got {self.rows_per_chunk}")
-        if not 0 <= self.level <= 9:
-            raise InputError(f"store.level must be in [0, 9], got {self.level}")
 
 
 @dataclass
@@ -145,12 +136,6 @@ class PlannedSample(Protocol):
     t_end: float
 
 
-def plan_fingerprint(plan: Sequence[PlannedSample]) -> str:
-    """sha256 of the plan's sample ids and windows: a rerun must plan exactly the same samples."""
-    rows = [[p.slot, p.run_name, p.index, repr(p.t), repr(p.t_start), repr(p.t_end)] for p in plan]
-    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
-
-
 def _jsonable(x: Any) -> Any:
     """Config data as plain JSON (tuples to lists), for comparing with stored attributes."""
     return json.loads(json.dumps(to_dict(x)))
@@ -174,6 +159,15 @@ class DatasetStore:
         self.n = int(attrs["n_samples"])
         self.with_truth = bool(attrs["with_truth"])
         self._arrays: dict[str, zarr.Array] = {}
+
+    @property
+    def identity(self) -> str:
+        """This store's own id (made at creation, so a store regenerated at the same path has another
+        one); stores from before it use their plan's fingerprint and run names."""
+        uid = self.attrs.get("store_uid")
+        if uid:
+            return str(uid)
+        return hashlib.sha256(json.dumps([self.attrs.get("plan_sha256"), self.run_names]).encode()).hexdigest()[:32]
 
     @property
     def run_paths(self) -> list[str]:
@@ -228,7 +222,9 @@ class DatasetStore:
         clear_for_create(path, where, overwrite)
         n = len(plan)
         H, W = grid.shape
-        root = zarr.open_group(str(path), mode="w", zarr_format=3)
+        # The format version goes in with the group's first write: a store killed from here on is
+        # recognisably a dbff store still being created (``initialized`` comes last) and is recreated.
+        root = zarr.open_group(str(path), mode="w", zarr_format=3, attributes={"format_version": FORMAT_VERSION})
         create_arrays(root, n, grid, store_cfg, with_truth)
         attrs = {
             "format_version": FORMAT_VERSION,
@@ -242,6 +238,7 @@ class DatasetStore:
             "with_truth": bool(with_truth),
             "plan_sha256": plan_fingerprint(plan),
             "every_chunk_written": True,
+            "store_uid": uuid.uuid4().hex,
         }
         root.attrs.update(attrs)
         # Only the config sections, so the file doubles as a preset (``--preset <store>/config.yaml``);
@@ -314,16 +311,9 @@ class DatasetStore:
             "with_truth": bool(with_truth),
             "plan_sha256": plan_fingerprint(plan),
         }
-        diff = [k for k, v in want.items() if store.attrs.get(k) != v]
-        if diff:
-            have, now = _flat({k: store.attrs.get(k) for k in diff}), _flat({k: want[k] for k in diff})
-            keys = [k for k in dict.fromkeys([*have, *now]) if have.get(k) != now.get(k)]
-            named = [k for k in keys if k.split(".")[0] not in ("n_samples", "plan_sha256")] or keys
-            detail = "; ".join(f"{k}: stored {have.get(k)!r}, now {now.get(k)!r}" for k in named[:4])
-            raise InputError(
-                f"{path}: existing store was made with a different {', '.join(_what(diff))} ({detail}); "
-                "pass overwrite=True (--overwrite) to replace it, or write to another path"
-            )
+        if "checksum" not in store.attrs.get("store", {}):  # a store from before checksums: its arrays decide
+            want["store"] = {k: v for k, v in want["store"].items() if k != "checksum"}
+        refuse_difference(path, dict(store.attrs), want)
         store.remove_partials()
         store.repair()
         return store
@@ -342,6 +332,15 @@ class DatasetStore:
     def complete_mask(self) -> np.ndarray:
         """``(N,)`` bool: which samples are completely written."""
         return np.asarray(self.array("complete")[:], dtype=bool)
+
+    def warn_if_unfinished(self, what: str) -> int:
+        """Log that ``what`` (e.g. "training") uses only the complete samples of a store whose
+        generation did not finish; returns how many samples are missing."""
+        missing = int(self.n - self.complete_mask().sum())
+        if missing:
+            log.warning("%s: %d of %d samples are not generated (an unfinished `dbff generate`; rerun it to complete "
+                        "the store); %s uses the %d complete ones", self.path, missing, self.n, what, self.n - missing)
+        return missing
 
     def complete_indices(self) -> np.ndarray:
         """Slots of the complete samples, ascending."""
@@ -435,6 +434,24 @@ class DatasetStore:
             raise InputError(f"{self.path}: damaged store: sample {slot} lacks chunk file {files[0]}{more}{others}; "
                              "rerun `dbff generate` with the same arguments to repair it")
 
+    def verify(self, progress: bool = False) -> list[int]:
+        """Read every complete sample back (each chunk decoded, checksums checked); mark those that
+        fail incomplete, so generation rewrites them; returns their slots."""
+        from rich.progress import track
+
+        bad = []
+        for slot in track(self.complete_indices().tolist(), description="verify", disable=not progress):
+            try:
+                for section in ("input", "label", *(("truth",) if self.with_truth else ())):
+                    self.read_layers(section, slot)
+                self.read_meta(slot)
+            except InputError as e:
+                log.warning("%s", e)
+                bad.append(slot)
+        for slot in bad:
+            self.array("complete")[slot] = False
+        return bad
+
     def repair(self) -> list[int]:
         """Mark complete samples with missing chunk files incomplete, so generation rewrites them;
         returns their slots."""
@@ -478,22 +495,3 @@ class DatasetStore:
             names += [f"truth/{la.stored_as}" for la in TRUTH_LAYERS]
         names += [f"meta/{n}" for n in META] + ["complete"]
         return sorted(names)
-
-
-def _what(keys: list[str]) -> list[str]:
-    """Attribute names as a user reads them (the plan's two attributes are one thing)."""
-    names = {"n_samples": "sample plan", "plan_sha256": "sample plan", "runs": "run list", "with_truth": "truth setting"}
-    return list(dict.fromkeys(names.get(k, k) for k in keys))
-
-
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested mapping -> ``{"fusion.past_s": 4.0, ...}``."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-

@@ -84,7 +84,10 @@ class Baselines:
     @classmethod
     def fit(cls, speed_mps: np.ndarray, cost: np.ndarray, classes: np.ndarray | None = None,
             statistic: Statistic = "median") -> Baselines:
-        speed = SpeedCurve.fit(speed_mps, cost, min_cells=1, statistic=statistic)
+        # Bins of at least MIN_CELLS cells, as for the classes (a bin of 3 cells would set the curve
+        # on a whole speed range); only training data too thin for any such bin uses every bin.
+        speed = (SpeedCurve.fit(speed_mps, cost, statistic=statistic)
+                 or SpeedCurve.fit(speed_mps, cost, min_cells=1, statistic=statistic))
         if speed is None:
             raise ValueError("Baselines.fit: no training cells with a finite speed and cost")
         by_class: dict[int, SpeedCurve] = {}

@@ -14,8 +14,8 @@ import torch
 
 from dbff.config import atomic_write_text, to_dict, write_config
 from dbff.downstream.clustering import RANDOM, ROWS, ClusterResult, Sample, baseline_methods, cluster_samples, reconstruction_input
+from dbff.downstream.sections import ClusterConfig
 from dbff.errors import InputError
-from dbff.sections import ClusterConfig
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,9 @@ def cluster_store(
         first = _cut_pair(ds[pick[0]], band)
         with torch.no_grad():
             recon = reconstruction_input(loaded.model, model_input(first.input).to(device))[0].cpu()
+    if result.ari_cells and not any(n for masks in result.ari_cells.values() for n in masks.values()):
+        raise InputError(f"{store_path}: no cell of a known class was observed in the {len(pick)} samples clustered; "
+                         "there is nothing to score the clusters on")
     result.model = loaded.name
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

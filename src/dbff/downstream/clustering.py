@@ -69,8 +69,8 @@ from dbff.downstream.kmeans import (
     observed_cells,
     upsample_labels,
 )
+from dbff.downstream.sections import ClusterConfig
 from dbff.errors import InputError
-from dbff.sections import ClusterConfig
 
 log = logging.getLogger(__name__)
 

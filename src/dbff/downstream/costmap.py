@@ -57,8 +57,8 @@ from dbff.dataset.tensors import model_input
 from dbff.downstream.baselines import STATISTIC_OF_LOSS, Baselines, Statistic
 from dbff.downstream.costnet import CostMLP, FrozenEncoder, fit_cost_mlp, mae_or_none, observed, predict_costs
 from dbff.downstream.costs import labelled_slots, read_costs, require_costs
+from dbff.downstream.sections import CostmapConfig
 from dbff.errors import InputError
-from dbff.sections import CostmapConfig
 
 log = logging.getLogger(__name__)
 

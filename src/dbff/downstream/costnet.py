@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from dbff.dataset.tensors import HEIGHT_SCALE_M
-from dbff.sections import CostmapConfig
+from dbff.downstream.sections import CostmapConfig
 
 SPEED_SCALE_MPS = 20.0
 """HDIF's speed normalisation: ``s = clamp(|v| / 20, 0, 1)``."""

@@ -112,14 +112,15 @@ def noisy_share(input_labels: torch.Tensor, label_labels: torch.Tensor, k: int,
 
 def adjusted_rand_index(a: torch.Tensor, b: torch.Tensor) -> float:
     """Adjusted Rand index of two labelings of the same cells (any integer ids, any shape), from
-    their contingency table (Hubert and Arabie 1985); 1.0 when both put every cell in one group."""
+    their contingency table (Hubert and Arabie 1985); 1.0 when both put every cell in one group,
+    NaN for fewer than two cells (no pair to agree on: not a perfect score)."""
     a = a.reshape(-1)
     b = b.reshape(-1)
     if a.shape != b.shape:
         raise ValueError(f"labelings differ in size: {a.numel()} vs {b.numel()}")
     n = a.numel()
     if n < 2:
-        return 1.0
+        return float("nan")
     _, ia = torch.unique(a, return_inverse=True)
     _, ib = torch.unique(b, return_inverse=True)
     nb = int(ib.max()) + 1

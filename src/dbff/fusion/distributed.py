@@ -473,7 +473,7 @@ def _finish(summary: DistributedSummary, tally: _Tally, joined: _Joined, store: 
                         "above one sample's label window", joined.names[k], n, fusion_cfg.cache_mb)
     for f in failures:
         log.error("%s", f.describe())
-    check_not_empty(joined.names, summary)
+    check_not_empty(joined.names, summary, store)
     summary.finish(time.perf_counter() - t_start)
     log.info("%s: wrote %d pairs in %.1f s on %d workers (%.2f pairs/s, %.2e points/s); %d runs failed",
              store.path, summary.written, summary.elapsed_s, summary.workers, summary.pairs_per_s,

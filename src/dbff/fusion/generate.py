@@ -82,6 +82,7 @@ def generate(
     *,
     overwrite: bool = False,
     device: str = "cpu",
+    verify: bool = False,
 ) -> GenerateSummary:
     """Write the (input, label) pairs of one or several runs to a zarr store; resumable.
 
@@ -90,7 +91,8 @@ def generate(
     Samples already marked complete in an existing store with the same plan and configs are
     skipped; any other sample is rewritten in full before its complete flag is set. A store with a
     different grid, configs or plan is refused unless ``overwrite``. The effective config is
-    written to ``<store>/config.yaml``.
+    written to ``<store>/config.yaml``. ``verify``: first read every complete sample back (their
+    chunks' checksums included) and generate again those that fail.
     """
     from dbff.dataset.store import DatasetStore, StoreConfig
     from dbff.fusion.mapping import LocalMapper
@@ -107,17 +109,20 @@ def generate(
         store_cfg=store_cfg or StoreConfig(), with_truth=all(r.truth is not None and r.true_poses is not None for r in runs),
         overwrite=overwrite,
     )
+    if verify:
+        store.verify(progress=progress)
     done = store.complete_mask()
     summary = GenerateSummary(planned=len(planned.samples), skipped_existing=int(done.sum()),
                               skipped_no_past=planned.skipped_no_past, skipped_no_future=planned.skipped_no_future)
     todo = [p for p in planned.samples if not done[p.slot]]
     log.info(
-        "%s: %d samples planned (%d already complete; skipped %d poses without %.1f s of past and "
+        "%s: %d samples planned (%d already complete%s; skipped %d poses without %.1f s of past and "
         "%d without %.0f m of future path)", store_path, summary.planned, summary.skipped_existing,
+        ", read back whole" if verify else ", not read back: --verify reads them" if summary.skipped_existing else "",
         planned.skipped_no_past, fusion_cfg.past_s, planned.skipped_no_future, fusion_cfg.future_m,
     )
     _write_pairs(todo, runs, store, LocalMapper(grid, mapper_cfg, device=device), fusion_cfg, summary, progress)
-    check_not_empty(names, summary)
+    check_not_empty(names, summary, store)
     summary.finish(time.perf_counter() - t_start)
     log.info(
         "%s: wrote %d pairs in %.1f s (%.2f pairs/s, %.2e points/s); %d frames skipped (no pose)",
@@ -127,9 +132,12 @@ def generate(
     return summary
 
 
-def check_not_empty(names: Sequence[str], summary: GenerateSummary) -> None:
-    """Refuse a generation whose every written sample is empty (no point landed in any map)."""
+def check_not_empty(names: Sequence[str], summary: GenerateSummary, store: DatasetStore | None = None) -> None:
+    """Refuse a generation whose every written sample is empty (no point landed in any map). The
+    samples are left incomplete in ``store``, so nothing trains on them and a rerun refuses again."""
     if summary.written and not summary.label_cells_observed and not summary.skipped_existing:
+        if store is not None:
+            store.array("complete")[:] = False
         raise InputError(
             f"{', '.join(names)}: every one of the {summary.written} samples is empty: no point landed in "
             f"any map ({summary.points_mapped} points mapped, {summary.points_nonfinite} of the frames' points NaN or "

@@ -127,7 +127,8 @@ def join_plans(run_names: Sequence[str], plans: Sequence[Plan], cfg: FusionConfi
     names = list(run_names)
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
-        raise InputError(f"run names must be unique within a store; repeated: {', '.join(dupes)}")
+        raise InputError(f"run names must be unique within a store; repeated: {', '.join(dupes)} (give each run its "
+                         "own name: sim.name for simulated runs, whose default is the run folder's name)")
     if cfg.future_m < grid.length_m:
         log.warning(
             "fusion.future_m=%.1f m is shorter than the grid's %.1f m: the label's far end will "

@@ -89,7 +89,12 @@ def onnx_session(path: str | Path, threads: int | None = None) -> Any:
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = threads
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...) for a bad file
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"{path}: onnxruntime cannot load it ({first[:200]}); not a whole model.onnx of `dbff "
+                         "export`: export the model again") from None
 
 
 def synthetic_input(shape: tuple[int, int], seed: int = 0) -> torch.Tensor:
@@ -131,7 +136,14 @@ def export_model(ckpt: str | Path, out: str | Path, fmt: Format = "onnx", data: 
     from dbff.inference.checkpoints import load_checkpoint
 
     _check_format(fmt)
+    _check_atol(atol)
     return export_loaded(load_checkpoint(ckpt, map_location="cpu"), out, fmt, data, shape, atol, source=str(ckpt))
+
+
+def _check_atol(atol: float) -> None:
+    """A tolerance no export could meet (or a NaN) is refused before the export, not after it."""
+    if not atol > 0:
+        raise InputError(f"--atol {atol}: the largest accepted difference must be > 0 (model units; default {ATOL:g})")
 
 
 class WithScale(torch.nn.Module):
@@ -149,6 +161,7 @@ def export_loaded(loaded: LoadedModel, out: str | Path, fmt: Format = "onnx", da
                   shape: tuple[int, int] | None = None, atol: float = ATOL, source: str = "") -> Exported:
     """:func:`export_model` for a generator already in memory (``source``: where it came from)."""
     _check_format(fmt)
+    _check_atol(atol)
     ckpt = source or loaded.name
     model = loaded.model.float().eval()
     head = bool(getattr(model, "has_uncertainty", False))
@@ -393,11 +406,15 @@ class OnnxCompleter(CalibratedScale):
         meta = path.with_name("model.json")
         if not path.is_file() or not meta.is_file():
             raise InputError(f"{path}: an exported model and its model.json (written by `dbff export`) are needed")
-        self.convention = json.loads(meta.read_text())
+        try:
+            self.convention = json.loads(meta.read_text())
+            self.grid: dict = self.convention.get("grid", {})
+            self.name = f"{self.convention['model']} (onnx)"
+            self.shape = tuple(int(v) for v in self.convention["input"]["shape"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+            raise InputError(f"{meta}: not the model.json `dbff export` writes ({type(e).__name__}: {e}); export the "
+                             "model again") from None
         self.session = onnx_session(path, threads)
-        self.grid: dict = self.convention.get("grid", {})
-        self.name = f"{self.convention['model']} (onnx)"
-        self.shape = tuple(self.convention["input"]["shape"])
         self.has_uncertainty = "log_b" in {o.name for o in self.session.get_outputs()}
         """Whether the exported graph has the uncertainty head's ``log_b`` output."""
         self.uncertainty_scale = {"rgb": 1.0, "height": 1.0}

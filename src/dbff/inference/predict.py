@@ -73,12 +73,17 @@ class CalibratedScale:
         if not self.has_uncertainty:
             raise InputError(f"{path}: {self.name} has no uncertainty head to calibrate")
         try:
-            scale = json.loads(Path(path).read_text())["scale"]
+            data = json.loads(Path(path).read_text())
+            scale = data["scale"]
             self.uncertainty_scale = {m: float(scale[m]) for m in ("rgb", "height")}
-        except (OSError, ValueError, KeyError, TypeError) as e:
+            fitted = {m: int(n) for m, n in (data.get("fit_cells") or {}).items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
             raise InputError(f"{path}: not a calibration.json with fitted scales (dbff calibrate --fit-on): {e}") from None
         if not all(math.isfinite(v) and v > 0 for v in self.uncertainty_scale.values()):
             raise InputError(f"{path}: field 'scale' must hold positive factors, got {scale}")
+        if any(n < 1 for n in fitted.values()):
+            raise InputError(f"{path}: field 'fit_cells' says a factor was fitted on no cells ({fitted}); fit it on "
+                             "stores with labelled cells")
         return self
 
 
@@ -207,7 +212,7 @@ def predict_store(
         log.warning("%s: %s; predictions on %s will be poor", ckpt, mismatch, store_path)
     out = Path(out)
     source = {"checkpoint": str(Path(ckpt).resolve()), "checkpoint_mtime": Path(ckpt).stat().st_mtime,
-              "store": str(Path(store_path).resolve()), "precision": completer.precision,
+              "store": str(Path(store_path).resolve()), "store_id": store.identity, "precision": completer.precision,
               "uncertainty_scale": completer.uncertainty_scale}
     _clear_other_prediction(out, source)
     (out / "maps").mkdir(parents=True, exist_ok=True)

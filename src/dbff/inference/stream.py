@@ -230,6 +230,9 @@ class StreamSummary:
     rate_hz_target: float
     seconds: float
     achieved_hz: float
+    """Ticks per second of processing alone (map, complete, write): the rate back to back."""
+    delivered_hz: float = 0.0
+    """Ticks per wall-clock second of the whole replay (with ``realtime``, the waits included)."""
     latency_s: dict[str, dict[str, float]] = field(default_factory=dict)
     first_tenth: dict[str, float] = field(default_factory=dict)
     last_tenth: dict[str, float] = field(default_factory=dict)
@@ -258,7 +261,8 @@ def summarise(logs: list[TickLog], rate_hz: float, seconds: float, outputs: dict
 
     first, last = tenth(logs[:k]), tenth(logs[-k:])
     return StreamSummary(ticks=len(logs), rate_hz_target=rate_hz, seconds=seconds,
-                         achieved_hz=len(logs) / max(float(tot.sum()), 1e-12), latency_s=lat, first_tenth=first,
+                         achieved_hz=len(logs) / max(float(tot.sum()), 1e-12), delivered_hz=len(logs) / max(seconds, 1e-12),
+                         latency_s=lat, first_tenth=first,
                          last_tenth=last, rate_drop=1.0 - last["hz"] / first["hz"],
                          rss_growth=last["rss_anon_mb"] / first["rss_anon_mb"] - 1.0,
                          rss_total_growth=(last["rss_anon_mb"] + last["rss_file_mb"])

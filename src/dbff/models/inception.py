@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dbff.errors import InputError
-from dbff.models.weights import describe_search, find_weights, load_checked
+from dbff.models.weights import describe_search, find_or_fetch, find_weights, load_checked
 
 log = logging.getLogger(__name__)
 
@@ -320,4 +320,4 @@ def _locate(weights: str | os.PathLike | None) -> Path | None:
         found = find_weights(name)
         if found is not None:
             return found
-    return None
+    return find_or_fetch(WEIGHT_FILES[1])  # torch-fidelity's copy: its whole sha256 is published

@@ -1,14 +1,19 @@
-"""Pretrained weight files: where to find them and how to load them with every key and shape checked.
+"""Pretrained weight files: where to find them, how to fetch them, and how to load them with every
+key and shape checked.
 
-Nothing is downloaded: the perceptual net (VGG16) and the FID feature extractor (InceptionV3) read
-the published files under their standard names from an explicit path or the torch hub cache, the
-same places ``torch.hub`` would have saved them on a machine with internet access.
+The perceptual net (VGG16) and the FID feature extractor (InceptionV3) read the published files
+under their standard names from an explicit path or the torch hub cache (the places ``torch.hub``
+saves them). A file that is in neither is downloaded once from its published address
+(:data:`PUBLISHED`) into the first cache folder, checked against the published checksum (the
+sha256 prefix in its name, as torch.hub checks it) and renamed into place only then. Setting
+``DBFF_OFFLINE=1`` (``dbff --offline``) refuses downloads; the messages say where to put the file.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -54,6 +59,88 @@ def find_weights(filename: str, explicit: str | os.PathLike | None = None) -> Pa
         if path.is_file():
             return path
     return None
+
+
+PUBLISHED = {
+    "vgg16-397923af.pth": "https://download.pytorch.org/models/vgg16-397923af.pth",
+    "weights-inception-2015-12-05-6726825d.pth":
+        "https://github.com/toshas/torch-fidelity/releases/download/v0.2.0/weights-inception-2015-12-05-6726825d.pth",
+    "pt_inception-2015-12-05-6726825d.pth":
+        "https://github.com/mseitzer/pytorch-fid/releases/download/fid_weights/pt_inception-2015-12-05-6726825d.pth",
+}
+"""Where each weight file is published (torchvision; torch-fidelity and pytorch-fid for the FID
+Inception, the same weights)."""
+OFFLINE_ENV = "DBFF_OFFLINE"
+DOWNLOAD_TIMEOUT_S = 30.0
+
+
+def offline() -> bool:
+    """Whether downloads are refused (``DBFF_OFFLINE`` set to 1 / true / yes)."""
+    return os.environ.get(OFFLINE_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def published_hash(filename: str) -> str:
+    """The checksum a published file's name carries: the leading hex digits of its sha256
+    (``vgg16-397923af.pth`` -> ``397923af``)."""
+    m = re.search(r"-([0-9a-f]{6,})\.[a-z0-9]+$", filename)
+    if not m:
+        raise ValueError(f"{filename}: no published checksum in the name")
+    return m.group(1)
+
+
+def fetch(filename: str, url: str, folder: Path | None = None) -> Path:
+    """Download ``url`` to ``folder/filename`` (default: the first cache folder) and keep it only if
+    its sha256 starts with the checksum in ``filename``; a partial or wrong download leaves nothing.
+    ``file://`` URLs work too (a local mirror)."""
+    import hashlib
+    import tempfile
+    import urllib.request
+
+    want = published_hash(filename)
+    folder = folder or search_dirs()[0]
+    folder.mkdir(parents=True, exist_ok=True)
+    dst = folder / filename
+    fd, tmp = tempfile.mkstemp(prefix=f".{filename}.", suffix=".part", dir=folder)
+    digest = hashlib.sha256()
+    try:
+        log.info("downloading %s to %s", url, dst)
+        with os.fdopen(fd, "wb") as f, urllib.request.urlopen(url, timeout=DOWNLOAD_TIMEOUT_S) as r:  # noqa: S310
+            while chunk := r.read(1 << 20):
+                digest.update(chunk)
+                f.write(chunk)
+        got = digest.hexdigest()
+        if not got.startswith(want):
+            raise InputError(f"weights file {filename}: the download from {url} has sha256 {got[:16]}..., not the "
+                             f"published {want}...; it was not kept (a damaged download or another file)")
+        os.replace(tmp, dst)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return dst
+
+
+def find_or_fetch(filename: str, explicit: str | os.PathLike | None = None, url: str | None = None) -> Path | None:
+    """:func:`find_weights`, then a download from the published address where downloads are
+    allowed; ``None`` (with a warning saying where to put the file) when it is nowhere and cannot
+    be fetched. A download whose checksum is wrong is an error."""
+    path = find_weights(filename, explicit)
+    if path is not None or explicit is not None:
+        return path
+    url = url or PUBLISHED.get(filename)
+    if url is None:
+        return None
+    where = search_dirs()[0] / filename
+    if offline():
+        log.warning("%s not found and downloads are off (%s=1 / --offline): put the published file at %s", filename,
+                    OFFLINE_ENV, where)
+        return None
+    import urllib.error
+
+    try:
+        return fetch(filename, url)
+    except (urllib.error.URLError, OSError, TimeoutError) as e:
+        log.warning("%s: could not download %s (%s); put the published file at %s", filename, url,
+                    getattr(e, "reason", e), where)
+        return None
 
 
 def describe_search(filename: str) -> str:

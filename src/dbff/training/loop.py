@@ -43,6 +43,7 @@ import dataclasses
 import logging
 import os
 from collections.abc import Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import lightning as L
@@ -105,6 +106,47 @@ def train(
     log.info("precision: %s", precision.describe())
     grid = _common_grid(stores)
     out_dir = Path(out_dir)
+    with _only_writer(out_dir):
+        return _train_into(cfg, stores, out_dir, grid, precision, devices, num_nodes, accelerator, resume, callbacks)
+
+
+LOCK_FILE = ".train.lock"
+
+
+@contextmanager
+def _only_writer(out_dir: Path):
+    """Hold ``out_dir/.train.lock`` while training: a second ``dbff train`` into the same folder
+    would interleave its checkpoints with this one's, so it is refused at once. Only the launching
+    process locks (DDP's other ranks have ``LOCAL_RANK`` set); a no-op where there is no ``fcntl``."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    if int(os.environ.get("LOCAL_RANK", "0") or 0) != 0:
+        yield
+        return
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / LOCK_FILE, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(f"{out_dir}: another `dbff train` is writing into this folder; wait for it to finish "
+                             "or choose another --out") from None
+        try:
+            yield
+        finally:
+            # A run refused before it wrote anything (a damaged store, say) leaves no folder behind.
+            if created and [p.name for p in out_dir.iterdir()] == [LOCK_FILE]:
+                (out_dir / LOCK_FILE).unlink()
+                out_dir.rmdir()
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _train_into(cfg: TrainConfig, stores: list[Path], out_dir: Path, grid: BevGrid, precision, devices: int,
+                num_nodes: int, accelerator: str, resume: bool, callbacks: Sequence[Callback]) -> Path:
+    """:func:`train` with the folder held (see :func:`_only_writer`)."""
     last = out_dir / LAST_CKPT
     start_step = resume_step(last, resume, cfg, grid, stores)
     if start_step >= cfg.max_steps:
@@ -196,6 +238,24 @@ def _fit(trainer: L.Trainer, module: DbffModule, data: DbffDataModule, ckpt_path
             signal.signal(signal.SIGINT, signal.default_int_handler)
             raise KeyboardInterrupt from None
         raise
+    except RuntimeError as exc:  # torch names a DataLoader worker that died (killed, out of memory)
+        if "DataLoader worker" not in str(exc):
+            raise
+        from dbff.errors import WorkerDied
+
+        first = str(exc).strip().splitlines()[0].rstrip(".")
+        raise WorkerDied(f"train: {first}; the checkpoints written so far are kept, rerun the same "
+                         "command with --resume") from exc
+    except (ConnectionError, EOFError) as exc:
+        # A worker killed while it hands over a batch (its tensors' shared memory travels over a
+        # socket) resets the connection before torch sees the worker gone.
+        if data.cfg.num_workers == 0 or trainer.world_size > 1:
+            raise
+        from dbff.errors import WorkerDied
+
+        raise WorkerDied(f"train: DataLoader worker connection lost while reading a batch ({type(exc).__name__}: "
+                         f"{exc}): a worker died (killed, or out of memory?); the checkpoints written so far "
+                         "are kept, rerun the same command with --resume") from exc
     if trainer.interrupted:
         raise KeyboardInterrupt
 

@@ -44,7 +44,7 @@ from dbff.dataset.tensors import OUT_CHANNELS, ModelBatch, image_units
 from dbff.errors import InputError
 from dbff.models.discriminator import UNetDiscriminator
 from dbff.models.perceptual import VGG16_FILE, VGGPerceptual, feature_matching, load_vgg16, masked_mean
-from dbff.models.weights import describe_search, find_weights
+from dbff.models.weights import describe_search, find_or_fetch
 from dbff.sections import LossConfig
 
 log = logging.getLogger(__name__)
@@ -112,7 +112,7 @@ class GanLoss(nn.Module):
             return "feature-matching", "discriminator feature matching (chosen)"
         where = "loss.perceptual_weights"
         try:
-            path = find_weights(VGG16_FILE, cfg.perceptual_weights)
+            path = find_or_fetch(VGG16_FILE, cfg.perceptual_weights)
         except InputError as exc:
             raise InputError(f"config {where}: {exc}") from exc
         if path is None:

@@ -102,7 +102,8 @@ def resume_step(last: Path, resume: bool, cfg: TrainConfig, grid: BevGrid, store
     return step
 
 
-ADDED_LATER = {("train", "val_max_overlap"): 1.0}
+ADDED_LATER = {("train", "val_max_overlap"): 1.0, ("train", "measurement_dropout"): 0.0,
+               ("train", "measurement_keep"): [0.0, 1.0], ("train", "input_cut_m"): None}
 """Settings added after checkpoints were first written, and the value that reproduces what the
 older code did (no validation gap): a checkpoint without the key resumes under that value."""
 
@@ -124,6 +125,15 @@ def check_resumable(path: Path, cfg: TrainConfig, grid: BevGrid, stores: Sequenc
         if sorted(trained_on) != sorted(now):
             raise InputError(f"{path}: cannot resume on other data (trained on {trained_on}, now {now}); "
                              "use the same --data or another --out")
+        ids = hp.get("data_ids")
+        if ids is not None:
+            from dbff.dataset.store import DatasetStore
+
+            by_path = dict(zip(trained_on, ids))
+            for p in stores:
+                if by_path.get(str(Path(p).resolve())) != DatasetStore.open(p).identity:
+                    raise InputError(f"{path}: cannot resume: {p} is another store than the one this run trained on "
+                                     "(regenerated at the same path); use another --out")
     old, new = hp["train"], cfg.sections()
     if cfg.val_runs is not None:
         free.add("val_max_overlap")  # whole validation runs: the gap does not change the split

@@ -131,6 +131,7 @@ def split_stores(stores: Sequence[Path], val_fraction: float, val_runs: Sequence
     dropped = 0
     for path in stores:
         store = DatasetStore.open(path)
+        store.warn_if_unfinished("training")
         slots = store.complete_indices()
         run_index = np.asarray(store.array("meta/run_index")[:])[slots]
         frame_index = np.asarray(store.array("meta/frame_index")[:])[slots]

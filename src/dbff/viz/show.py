@@ -49,12 +49,11 @@ def show_store(
     device: str = "cpu",
 ) -> list[Path]:
     """Draw sample ``index`` and the store-wide range profile; see the module docstring."""
-    from rich.progress import track
-
     from dbff.dataset.store import DatasetStore
     from dbff.viz import figures
-    from dbff.viz.profile import paper_problem_summary, range_profile
 
+    if max_samples < 1:
+        raise InputError(f"--max-samples {max_samples}: the range profile needs at least 1 sample")
     store = DatasetStore.open(store_path)
     grid = store.grid
     out = Path(out)
@@ -68,22 +67,18 @@ def show_store(
     written.append(figures.save_panels(maps, grid, out / f"panels_{index}.png", title=title))
     written.append(figures.save_zoom(maps, grid, out / f"zoom_{index}.png"))
 
-    done = store.complete_indices()
-    pick = done[np.unique(np.linspace(0, len(done) - 1, min(max_samples, len(done))).round().astype(int))]
-    profile = range_profile(
-        (read_sample(store, int(i)) for i in track(pick, description="range profile", transient=True)), grid
-    )
-    written.append(figures.save_range_profile(
-        profile, out / "range_profile.png", title=str(store_path), proximal_m=grid.proximal_m
-    ))
-    summary = paper_problem_summary(profile, grid)
-    atomic_write_text(out / "range_profile.json", json.dumps({"summary": summary, "per_bin": profile.to_dict()}, indent=1))
-    written.append(out / "range_profile.json")
+    pick, profile_files = _store_range_profile(store, store_path, out, max_samples)
+    written.extend(profile_files)
 
     run_paths = store.run_paths
     src = run_path or (Path(run_paths[int(meta["run_index"])]) if run_paths else None)
     if src is not None and Path(src).exists():
-        written.append(_attribution(store, index, Path(src), maps.get("truth"), out, device))
+        try:
+            written.append(_attribution(store, index, Path(src), maps.get("truth"), out, device))
+        except InputError as e:
+            if run_path is not None:  # the user named this run: say it is the wrong one
+                raise
+            log.warning("attribution figure skipped: the recorded source run has changed: %s", e)
     else:
         log.warning("attribution figure skipped: source run %s not found (pass --run)", src)
 
@@ -95,6 +90,27 @@ def show_store(
     )
     written.append(out / "config.yaml")
     return written
+
+
+def _store_range_profile(store, store_path: Path, out: Path, max_samples: int) -> tuple[np.ndarray, list[Path]]:
+    """The range profile of up to ``max_samples`` complete samples, evenly spread: its figure and
+    JSON under ``out``; returns the sample indices used and the files written."""
+    from rich.progress import track
+
+    from dbff.viz import figures
+    from dbff.viz.profile import paper_problem_summary, range_profile
+
+    grid = store.grid
+    done = store.complete_indices()
+    pick = done[np.unique(np.linspace(0, len(done) - 1, min(max_samples, len(done))).round().astype(int))]
+    profile = range_profile(
+        (read_sample(store, int(i)) for i in track(pick, description="range profile", transient=True)), grid
+    )
+    figure = figures.save_range_profile(profile, out / "range_profile.png", title=str(store_path),
+                                        proximal_m=grid.proximal_m)
+    summary = paper_problem_summary(profile, grid)
+    atomic_write_text(out / "range_profile.json", json.dumps({"summary": summary, "per_bin": profile.to_dict()}, indent=1))
+    return pick, [figure, out / "range_profile.json"]
 
 
 def attribution_maps(
@@ -122,6 +138,13 @@ def attribution_maps(
     sample = plan.get(int(meta["frame_index"]))
     if sample is None:
         raise InputError(f"{run_path}: sample {index} (clock index {int(meta['frame_index'])}) is not in this run's plan")
+    from dbff.fusion.pairs import pose7
+
+    here, stored = pose7(run.poses, sample.t), np.asarray(meta["pose"], float)
+    if not np.allclose(here[:3], stored[:3], atol=1e-3):
+        raise InputError(f"{run_path}: not the run sample {index} of {store.path} was made from (its pose there is "
+                         f"{np.round(here[:3], 3).tolist()} m, the store's {np.round(stored[:3], 3).tolist()} m); pass --run "
+                         "with the run the store was generated from")
     builder = PairBuilder(run, LocalMapper(store.grid, base_cfg, device=device), fusion_cfg)
     clouds = builder.clouds(sample)
     cloud = clouds.label if which == "label" else clouds.input

@@ -276,3 +276,16 @@ class SimConfig:
             raise ValueError(f"length_m must be positive, got {self.length_m}")
         if not self.poses_hz > 0:
             raise ValueError(f"poses_hz must be positive, got {self.poses_hz}")
+        w = self.world
+        if not 0 < w.res_m <= min(0.5, w.half_width_m / 4):
+            raise ValueError(f"world.res_m: the truth raster's cell must lie in (0, {min(0.5, w.half_width_m / 4):g}] m, "
+                             f"got {w.res_m}")
+        for key, value in (("stereo.decimation", self.stereo.decimation), ("velodyne.n_azimuth", self.velodyne.n_azimuth),
+                           ("livox.points_per_frame", self.livox.points_per_frame)):
+            if value < 1:
+                raise ValueError(f"{key}: must be >= 1, got {value}")
+        for key, sensor in (("velodyne", self.velodyne), ("livox", self.livox)):
+            if not 0 <= sensor.min_range_m < sensor.max_range_m:
+                raise ValueError(f"{key}: expected 0 <= min_range_m < max_range_m, got {sensor.min_range_m}, {sensor.max_range_m}")
+        if not self.stereo.max_range_m > 0:
+            raise ValueError(f"stereo.max_range_m: must be > 0, got {self.stereo.max_range_m}")

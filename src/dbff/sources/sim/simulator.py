@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -192,8 +193,16 @@ SWEEP_POSES = 51
 _WORKER_RENDERER: _FrameRenderer | None = None
 
 
-def _worker_init() -> None:
+def _worker_init(cfg: SimConfig) -> None:
+    """Build the world in the worker from its config (the same world: it depends on the seed only),
+    so workers start from a fork server instead of forking the caller."""
+    global _WORKER_RENDERER
     torch.set_num_threads(1)
+    _WORKER_RENDERER = _FrameRenderer(World(cfg))
+
+
+def _worker_ready() -> None:
+    """A no-op task: submitting one per worker starts them (and their world builds) at once."""
 
 
 def _worker_frame(k: int):
@@ -201,25 +210,32 @@ def _worker_frame(k: int):
     return _WORKER_RENDERER(k)
 
 
-def _frame_results(renderer: _FrameRenderer, frames: range, workers: int):
-    """Frame results in order, rendered in ``workers`` forked processes (or in-process for 1).
-    Workers inherit the world copy-on-write; results come back as arrays, written here in order."""
-    if workers <= 1 or len(frames) < 4:
+def _frame_results(world: World, frames: range, pool):
+    """``(k, result)`` for every frame in order, rendered on ``pool`` (a :class:`~dbff.workers.WorkerPool`
+    whose workers built the same world) or in-process when it is None; results come back as
+    arrays and the caller writes them in order. A dead worker raises
+    :class:`~dbff.errors.WorkerDied` within a second."""
+    if pool is None:
+        renderer = _FrameRenderer(world)
         for k in frames:
-            yield renderer(k)
-        return
-    import multiprocessing as mp
-
-    global _WORKER_RENDERER
-    _WORKER_RENDERER = renderer
-    try:
-        with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
-            yield from pool.imap(_worker_frame, frames, chunksize=2)
-    finally:
-        _WORKER_RENDERER = None
+            yield k, renderer(k)
+    else:
+        yield from zip(frames, pool.map_ordered(_worker_frame, frames))
 
 
 def _simulate_into(cfg: SimConfig, root: Path, progress: bool, workers: int) -> dict:
+    with contextlib.ExitStack() as stack:
+        pool = None
+        if workers > 1:
+            from dbff.workers import WorkerPool
+
+            pool = stack.enter_context(WorkerPool(workers, "simulate", initializer=_worker_init, initargs=(cfg,)))
+            for _ in range(workers):  # start them now: they build their worlds while this process builds its own
+                pool.submit(_worker_ready)
+        return _simulate_with(cfg, root, progress, pool)
+
+
+def _simulate_with(cfg: SimConfig, root: Path, progress: bool, pool) -> dict:
     world = World(cfg)
     drive, terrain = world.drive, world.terrain
     write_config(cfg, root / "config.yaml")
@@ -229,8 +245,7 @@ def _simulate_into(cfg: SimConfig, root: Path, progress: bool, workers: int) -> 
     np.save(root / "shock.npy", drive.shock)
     np.save(root / "wheel_speed.npy", drive.wheel_speed)
 
-    renderer = _FrameRenderer(world)
-    mounts = renderer.mounts
+    mounts = sensor_mounts(cfg)
     writers = {name: StreamWriter(root, name, rgb=name == "stereo", dt=name.startswith("velodyne"))
                for name in mounts}
     frames = range(1, len(world.pose_times) - 1)  # sweeps need poses half a period either side
@@ -239,12 +254,13 @@ def _simulate_into(cfg: SimConfig, root: Path, progress: bool, workers: int) -> 
     columns = (TextColumn("simulating sensors"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar:
         task = bar.add_task("frames", total=len(frames))
-        for k, result in zip(frames, _frame_results(renderer, frames, workers)):
+        for k, result in _frame_results(world, frames, pool):
             t = float(world.pose_times[k])
             for name, (xyz, rgb, dt) in result.items():
                 writers[name].add(t, xyz, rgb, dt)
             bar.advance(task)
-    # After the frame loop: zarr starts an event-loop thread, which must not exist when forking.
+    if pool is not None:
+        pool.close()  # the workers' worlds are not needed any more
     write_truth(root, terrain)
     streams = []
     for name, w in writers.items():
