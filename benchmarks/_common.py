@@ -1,7 +1,8 @@
 """Shared helpers for the benchmark scripts: one JSON line per measurement, a ``--smoke`` flag.
 
 Every benchmark accepts ``--smoke`` (tiny sizes, a few seconds, so CI can run it and it cannot
-rot) and prints lines with the fields ``bench, impl, metric, value, unit, timed_region, n`` and
+rot) and prints lines with the fields ``bench, impl, metric, value, unit, timed_region, n``, the
+code that measured them (``commit``, ``dirty``: whether the tree differed from that commit) and
 the machine they were measured on: ``cpu`` (model), ``cpu_ext`` (avx2 / avx512f / avx512_bf16 /
 amx_bf16 ...), ``isa_limit`` (``ONEDNN_MAX_CPU_ISA`` / ``ATEN_CPU_CAPABILITY`` when set),
 ``torch_threads``, ``torch``, ``device`` and ``precision`` (resolved: ``32`` or ``bf16-mixed``;
@@ -47,9 +48,21 @@ def emit(bench: str, impl: str, metric: str, value: Any, unit: str, timed_region
     rec.update(extra)
     machine = machine_fields(str(rec.get("device", "cpu")), str(rec.get("precision", "32")))
     rec.update({k: v for k, v in machine.items() if k not in ("device", "precision")})
+    rec.setdefault("commit", _code()["commit"])
+    rec.setdefault("dirty", _code()["dirty"])
     rec["device"], rec["precision"] = machine["device"], machine["precision"]
     sys.stdout.write(json.dumps(rec) + "\n")
     sys.stdout.flush()
+
+
+_CODE: dict[str, Any] = {}
+
+
+def _code() -> dict[str, Any]:
+    """This process's commit and dirty flag, read once (the code does not change under a running benchmark)."""
+    if not _CODE:
+        _CODE.update(commit=git_commit(), dirty=git_dirty())
+    return _CODE
 
 
 def git_commit() -> str:
@@ -62,6 +75,29 @@ def git_commit() -> str:
                               cwd=Path(__file__).resolve().parent).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def git_dirty() -> bool:
+    """Whether the checkout differs from its commit: a tracked file changed, or an untracked file
+    under src/, benchmarks/ or configs/ (code the commit does not hold). True outside git."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        tracked = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                 text=True, check=True, cwd=root).stdout.strip()
+        untracked = subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "--", "src", "benchmarks", "configs"],
+                                   capture_output=True, text=True, check=True, cwd=root).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return True
+    return bool(tracked or untracked)
+
+
+def provenance() -> dict[str, Any]:
+    """The commit this code is at, whether the tree is dirty, and when (UTC): what a stage output
+    records about the code that computed it."""
+    return {"commit": git_commit(), "dirty": git_dirty(), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def machine_fields(device: str = "cpu", precision: str = "32") -> dict[str, Any]:

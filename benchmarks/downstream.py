@@ -29,13 +29,12 @@ import json
 import logging
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, git_commit, machine_fields, parser  # noqa: E402
+from _common import emit, machine_fields, parser, provenance  # noqa: E402
 from quality import SCALES as QUALITY_SCALES  # noqa: E402
 from quality import _make_world  # noqa: E402
 
@@ -44,14 +43,22 @@ ROAM = ("sim.vehicle.route=roam", "sim.vehicle.stop_every_m=80")
 log = logging.getLogger("downstream")
 
 
+SEALED = (269146, 399530, 416545, 449308, 709347, 733289, 795953, 967692)
+"""Sealed test worlds: seeds drawn once (2026-12-19, ``secrets.randbelow``, away from every seed
+used before), for the final numbers only (``--split test``)."""
+DEV_WORLDS = (931, 932, 933)
+"""The held-out worlds of earlier rounds: the costmap's L1 loss was chosen on them, so they are
+development worlds."""
+
+
 @dataclass(frozen=True)
 class Scale:
     preset: str | None
     train_worlds: tuple[int, ...] = (31, 32, 33, 34)
-    test_worlds: tuple[int, ...] = (931, 932, 933)
-    """Held-out worlds: seeds used nowhere else in dbff."""
+    dev_worlds: tuple[int, ...] = DEV_WORLDS
+    test_worlds: tuple[int, ...] = SEALED
     train_length_m: float = 150.0
-    test_length_m: float = 120.0
+    test_length_m: float = 80.0
     overrides: tuple[str, ...] = ()
     max_eval_samples: int | None = 16
     min_class_cells: int = 500
@@ -61,7 +68,7 @@ class Scale:
 SCALES = {
     # Clustering on as many samples per world as Table II, so its intervals span samples.
     "science": Scale("science", overrides=(*ROAM, "cluster.max_samples=16")),
-    "smoke": Scale(None, train_worlds=(31,), test_worlds=(931,), train_length_m=45.0, test_length_m=45.0,
+    "smoke": Scale(None, train_worlds=(31,), dev_worlds=(931,), test_worlds=(932, 933), train_length_m=45.0, test_length_m=45.0,
                    max_eval_samples=3,
                    overrides=(*ROAM, *QUALITY_SCALES["smoke"].overrides, *QUALITY_SCALES["smoke"].sim_overrides,
                               "costmap.steps=20", "costmap.val_fraction=0", "costmap.batch_cells=256",
@@ -77,21 +84,24 @@ def settings(scale: Scale):
     return load_settings(scale.preset, list(scale.overrides))
 
 
-def stage_data(scale: Scale, work: Path, workers: int) -> tuple[list[Path], list[Path]]:
-    """Every world's run and store, then cost labels with statistics fitted on all training runs."""
+def stage_data(scale: Scale, work: Path, workers: int, split: str = "dev") -> tuple[list[Path], list[Path]]:
+    """Every world's run and store (the training worlds and those of ``split``: ``dev`` or
+    ``test``), then cost labels with statistics fitted on all training runs."""
+    scored = scale.dev_worlds if split == "dev" else scale.test_worlds
     jobs, stores = [], {}
     for seed, length in [*((s, scale.train_length_m) for s in scale.train_worlds),
-                         *((s, scale.test_length_m) for s in scale.test_worlds)]:
+                         *((s, scale.test_length_m) for s in scored)]:
         run, store = work / "runs" / f"sim{seed}", work / "data" / f"sim{seed}.zarr"
         stores[seed] = store
         if not (store / "zarr.json").is_file():
             jobs.append((scale.preset or "", seed, length, str(run), str(store), list(scale.overrides)))
     if jobs:
-        with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
-            for info in ex.map(_make_world, jobs):
-                log.info("world %s", info)
+        from dbff.workers import map_ordered
+
+        for info in map_ordered(_make_world, jobs, workers=min(workers, len(jobs)), what="downstream: simulate + generate"):
+            log.info("world %s", info)
     train = [stores[s] for s in scale.train_worlds]
-    test = [stores[s] for s in scale.test_worlds]
+    test = [stores[s] for s in scored]
     _label(scale, work, train, test)
     return train, test
 
@@ -175,14 +185,16 @@ def portable_command(args) -> str:
     return " ".join([*parts, f"--workers {args.workers}"])
 
 
-def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dict[str, dict], command: str) -> list[dict]:
+def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dict[str, dict], command: str,
+             split: str = "dev") -> list[dict]:
     machine = machine_fields("cpu", "auto")
-    commit = git_commit()
-    n_worlds = len(scale.test_worlds)
+    code = provenance()
+    n_worlds = len(classes)
 
-    def bar(name: str, holds: bool, value: Any, ci: list | None, n_samples: int, want: str) -> dict:
+    def bar(name: str, holds: bool, value: Any, ci: list | None, n_samples: int, want: str, **extra: Any) -> dict:
         return {"bar": name, "holds": bool(holds), "value": value, "ci": ci, "n_samples": n_samples, "n_worlds": n_worlds,
-                "cpu": machine["cpu"], "precision": machine["precision"], "command": command, "commit": commit, "want": want}
+                **extra, "split": split, "sealed": split == "test", "cpu": machine["cpu"], "precision": machine["precision"],
+                "command": command, "commit": code["commit"], "dirty": code["dirty"], "want": want}
 
     from dbff.downstream.table2 import LABEL_ROW as label_row
 
@@ -195,12 +207,16 @@ def verdicts(scale: Scale, table2: dict, classes: dict[str, dict], clusters: dic
         cells = sum(c["classes"].get(cls, {}).get("all", {}).get("cells", 0) for c in classes.values())
         out.append(bar(f"labelled held-out cells driven over {cls}", cells >= scale.min_class_cells, cells, None,
                        sum(c["samples"] for c in classes.values()), f">= {scale.min_class_cells}"))
-    for row, refs in table2["sparse_vs_baselines"].items():
+    # The deployable rows (features of maps a robot has: its completions, its raw input) first, the
+    # label row (the future-fusion label: not available on a robot) after them.
+    rows = sorted(table2["sparse_vs_baselines"].items(), key=lambda kv: kv[0] == label_row)
+    for row, refs in rows:
         for ref in ("speed only", "constant"):
             if (d := refs.get(ref)) and (row == label_row or ref == "speed only"):
-                what = "label features" if row == label_row else f"{row} features"
+                what = "label features: not available on a robot" if row == label_row else f"{row} features: deployable"
                 out.append(bar(f"cost MLP ({what}) - {ref}, MAE on held-out sparse labels", d["lower"], d["value"],
-                               d["ci"], d["n_samples"], "< 0"))
+                               d["ci"], d["n_samples"], "< 0", unit=d.get("unit", "sample"),
+                               n_independent=d.get("n_independent", d["n_samples"])))
     out += _class_bars(bar, classes)
     out += _cluster_bars(bar, clusters)
     return out
@@ -243,7 +259,8 @@ def _cluster_bars(bar, clusters: dict[str, dict]) -> list[dict]:
         for row, refs in (data.get("ari_common_vs") or {}).items():
             for ref, d in refs.items():
                 out.append(bar(f"{world} {row} row: stage-1 ARI trained - {ref} (common cells)", d["ci"][0] > 0,
-                               d["value"], d["ci"], d["n_samples"], "> 0 (reported either way)"))
+                               d["value"], d["ci"], d["n_samples"], "> 0 (reported either way)",
+                               unit="sample (maps of one drive overlap: too narrow)", n_independent=d["n_samples"]))
     return out
 
 
@@ -253,8 +270,13 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=None)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--encoder", type=Path, default=None, help="encoder checkpoint (default: train one here)")
-    p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) here")
+    p.add_argument("--results", type=Path, default=None,
+                   help="also write the verdicts (JSON lines) here: test split only, from a clean tree")
+    p.add_argument("--split", choices=("dev", "test"), default="dev",
+                   help="score the development worlds (default) or the sealed test worlds (final numbers, once)")
     args = p.parse_args()
+    if args.results is not None and (args.split != "test" or args.smoke or provenance()["dirty"]):
+        raise SystemExit("--results: the sealed test worlds' numbers (--split test), from a clean tree")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     name = "smoke" if args.smoke else args.scale
     scale = SCALES[name]
@@ -262,11 +284,11 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     command = portable_command(args)
     t0 = time.perf_counter()
-    train, test = stage_data(scale, work, args.workers)
+    train, test = stage_data(scale, work, args.workers, args.split)
     encoder = stage_encoder(scale, work, train, args.encoder)
     table2 = stage_costmap(scale, work, encoder, train, test)
     clusters = stage_cluster(scale, work, encoder, test)
-    checks = verdicts(scale, table2, class_cells(test), clusters, command)
+    checks = verdicts(scale, table2, class_cells(test), clusters, command, args.split)
     from dbff.config import atomic_write_text
 
     text = "".join(json.dumps(c) + "\n" for c in checks)

@@ -13,8 +13,9 @@ checkpoints and its Table I evaluations are reused. Then, on the held-out worlds
   at least 30 % lower, ``ause_ratio <= 0.7``);
 * Table I MAE (RGB and height, all label-observed cells of the held-out worlds, pooled by cells)
   of each head model against the same model without the head over the quality benchmark's
-  training seeds. Bar: the head model's MAE minus the plain seeds' mean is at most the plain
-  seeds' spread (max - min).
+  training seeds the head model does not share (its estimate is bit for bit the plain model of its
+  own seed, so that seed cannot tell). Bar: the head model's MAE minus those plain seeds' mean is
+  within their spread (max - min).
 
 One JSON line per bar in ``<quality work>/uncertainty/verdicts.jsonl`` (and ``--results``), plus
 ``uncertainty.md``. Resumable stage by stage (training resumes checkpoint by checkpoint).
@@ -36,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import quality as q  # noqa: E402
-from _common import emit, git_commit, machine_fields, parser  # noqa: E402
+from _common import emit, machine_fields, parser, provenance  # noqa: E402
 
 BENCH = "uncertainty"
 HEAD = (("uncertainty", True),)
@@ -83,13 +84,15 @@ def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.S
              cal_level: dict[str, dict] | None = None) -> list[dict]:
     """The calibration bars (with ``cal_level``, also those of the factor aimed at 80 %), and the
     MAE bars once ``per_world`` (Table I of every checkpoint) is there."""
-    machine, commit = machine_fields(precision="32"), git_commit()
-    n_worlds = len(scale.test_worlds)
+    machine, code = machine_fields(precision="32"), provenance()
+    n_worlds = len(next(iter(cal.values()))) - 1  # the worlds, and "pooled"
 
     def bar(name, holds, value, ci, n, want, **extra):
+        # Coverage intervals resample samples, which overlap along each drive: said in the line.
+        unit = {"unit": "sample (maps of one drive overlap: too narrow)", "n_independent": n} if ci is not None else {}
         return {"bar": name, "holds": bool(holds), "value": value, "ci": ci, "n_samples": n, "n_worlds": n_worlds,
-                "n_seeds": extra.pop("n_seeds", 1), "cpu": machine["cpu"], "precision": machine["precision"],
-                "command": command, "commit": commit, "want": want, **extra}
+                "n_seeds": extra.pop("n_seeds", 1), **unit, "cpu": machine["cpu"], "precision": machine["precision"],
+                "command": command, "commit": code["commit"], "dirty": code["dirty"], "want": want, **extra}
 
     out = []
     for v, plain in zip(WITH_HEAD, PLAIN):
@@ -119,16 +122,32 @@ def verdicts(cal: dict[str, dict], per_world: dict[str, dict] | None, scale: q.S
                            r["samples"], "<= 0.7", ause=r["ause"], ause_random=r["ause_random"]))
         if per_world is None:
             continue
-        head = pooled_mae(per_world, f"{v.label} #0")
-        seeds = [pooled_mae(per_world, f"{plain.label} #{s}") for s in scale.seeds]
-        for m in ("rgb", "height"):
-            vals = [s[m] for s in seeds]
-            spread = max(vals) - min(vals)
-            diff = head[m] - float(np.mean(vals))
-            out.append(bar(f"{v.label}: {m} MAE minus {plain.label}'s mean over seeds", diff <= spread, diff, None,
-                           per_world[next(iter(per_world))]["tables"]["label"]["samples"] * n_worlds,
-                           "<= the seeds' spread (max - min)", spread=spread, head_mae=head[m], seed_maes=vals,
-                           n_seeds=len(vals)))
+        out += mae_bars(v, plain, per_world, scale, bar)
+    return out
+
+
+def mae_bars(v: q.Variant, plain: q.Variant, per_world: dict[str, dict], scale: q.Scale, bar) -> list[dict]:
+    """Head model vs the plain model, Table I MAE: the head's seeds against plain seeds it does not
+    share. With the default ``branch`` head, a head model's estimate is bit for bit the plain model
+    of the same seed, so comparing with that seed could not fail; the other seeds say whether the
+    head model is within the seed-to-seed spread. Needs two other seeds; with fewer the bar is
+    reported as not measured (``holds`` false, ``value`` None)."""
+    head_seeds = set(v.seeds or scale.seeds)
+    others = [s for s in scale.seeds if s not in head_seeds]
+    n = per_world[next(iter(per_world))]["tables"]["label"]["samples"] * len(per_world)
+    out = []
+    for m in ("rgb", "height"):
+        name = f"{v.label}: {m} MAE minus {plain.label}'s mean over seeds {sorted(others)} (not the head's {sorted(head_seeds)})"
+        if len(others) < 2:
+            out.append(bar(name, False, None, None, n, "<= the seeds' spread (max - min)", n_seeds=len(others),
+                           note=f"not measured: needs two plain seeds other than the head's, has {others}"))
+            continue
+        head = float(np.mean([pooled_mae(per_world, f"{v.label} #{s}")[m] for s in sorted(head_seeds)]))
+        vals = [pooled_mae(per_world, f"{plain.label} #{s}")[m] for s in others]
+        spread = max(vals) - min(vals)
+        diff = head - float(np.mean(vals))
+        out.append(bar(name, abs(diff) <= spread, diff, None, n, "|diff| <= the seeds' spread (max - min)",
+                       spread=spread, head_mae=head, seed_maes=vals, n_seeds=len(vals), compared_seeds=others))
     return out
 
 
@@ -139,7 +158,8 @@ def write_report(work: Path, cal: dict[str, dict], checks: list[dict]) -> Path:
     lines = ["# Uncertainty: calibration of the head on the held-out worlds", ""]
     for c in checks:
         ci = f" [{c['ci'][0]:.3f}, {c['ci'][1]:.3f}]" if c["ci"] else ""
-        lines.append(f"- {'holds' if c['holds'] else 'FAILS'}: {c['bar']} = {c['value']:.4f}{ci} (want {c['want']})")
+        value = "not measured" if c["value"] is None else f"{c['value']:.4f}"
+        lines.append(f"- {'holds' if c['holds'] else 'FAILS'}: {c['bar']} = {value}{ci} (want {c['want']})")
     for label, per in cal.items():
         lines += ["", calibration_markdown(per["pooled"]).split("\n", 1)[1].replace("# ", f"## {label} (pooled) ")]
     path = work / "uncertainty" / "uncertainty.md"
@@ -166,7 +186,11 @@ def main() -> None:
     p.add_argument("--results", type=Path, default=None, help="also write the verdicts (JSON lines) here")
     p.add_argument("--seeds", type=int, nargs="+", default=None,
                    help="training seeds of the plain models to compare with (default the quality benchmark's)")
+    p.add_argument("--split", choices=("dev", "test"), default="dev",
+                   help="score the quality benchmark's development worlds (default) or its sealed test worlds")
     args = p.parse_args()
+    if args.results is not None and (args.split != "test" or args.smoke or provenance()["dirty"]):
+        raise SystemExit("--results: the sealed test worlds' numbers (--split test), from a clean tree")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     name = "smoke" if args.smoke else args.scale
     base = q.SCALES[name]
@@ -176,7 +200,7 @@ def main() -> None:
     command = (f"python benchmarks/uncertainty.py {'--smoke' if args.smoke else '--scale ' + args.scale} --work QUALITY_WORK"
                + (f" --seeds {' '.join(map(str, args.seeds))}" if args.seeds else ""))
     t0 = time.perf_counter()
-    train, test = q.stage_data(base, work, args.workers)
+    train, test = q.stage_data(base, work, args.workers, args.split)
     # The head models and their calibration first: those bars need nothing else, and a long run
     # interrupted after them has already measured them (verdicts written at each step).
     heads = q.stage_train(dataclasses.replace(base, variants=WITH_HEAD), work, train)

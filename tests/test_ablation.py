@@ -155,3 +155,40 @@ def test_a_part_matters_only_where_removing_it_costs_at_least_one_percent():
             "per_sample": {"label": {"intact": {"rgb_mae": {"all": [[9.0, 100], [11.0, 100]]}}}}}
     rows = {line.split("|")[1].strip(): line for line in render_markdown(data).splitlines() if line.startswith("| ")}
     assert "(matters)" not in rows["tiny"] and "(matters)" in rows["real"] and "(matters)" not in rows["unsure"]
+
+
+# Every option the benchmarks train (benchmarks/quality.py's variants and the uncertainty models).
+_GRID = [
+    (name, opts)
+    for name in ("unet", "unet-e2", "bayes-unet-e2")
+    for opts in ({}, {"input_blend": True}, {"fill_prior": False}, {"input_blend": True, "uncertainty": True},
+                 {"input_blend": True, "uncertainty": True, "scale_head": "shared"})
+] + [
+    ("bayes-unet-e2", {"input_blend": True, "update": "residual", "distal_skip_dropout": 0.5}),
+    ("bayes-unet-e2", {"input_blend": True, "update": "residual", "distal_skip_dropout": 0.5, "distal_skip_gate": True}),
+]
+
+
+@pytest.mark.parametrize("name, opts", _GRID, ids=[f"{n}-{'-'.join(f'{k}={v}' for k, v in o.items()) or 'plain'}"
+                                                    for n, o in _GRID])
+@torch.no_grad()
+def test_every_ablation_runs_on_every_trained_configuration(name, opts):
+    """Each ablation that applies runs, changes nothing once it is undone, and ``prior-only`` is
+    exactly the hole fill of the input (the fill's own cells, the input's cells where it observed)."""
+    torch.manual_seed(0)
+    kw = {"latent_dim": 8, "proximal_px": 64} if name == "bayes-unet-e2" else {}
+    model = create_model(name, base_channels=4, **kw, **opts).eval()
+    x = _input()
+    intact = model(x)
+    for abl in ablations_for(model):
+        with ablated(model, abl):
+            y = model(x)
+        assert y.shape == intact.shape and torch.isfinite(y).all(), abl
+        if abl == "prior-only":
+            xp = pad_to_stride(x)
+            want = fill_prior(xp, model._fill_regions(xp.shape[-1]))[..., :SHAPE[2], :SHAPE[3]]
+            torch.testing.assert_close(y, want, rtol=0, atol=1e-6)
+            seen = x[:, 5:6] > 0.5  # the prior keeps the input's observed heights
+            torch.testing.assert_close(y[:, 3:4][seen], x[:, 3:4][seen], rtol=0, atol=1e-6)
+        assert torch.equal(model(x), intact), abl
+    assert ("prior-only" in ablations_for(model)) == model.config.get("fill_prior", True)

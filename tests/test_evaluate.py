@@ -82,7 +82,7 @@ class FirstFeatures(torch.nn.Module):
 
 
 def test_evaluate_writes_table_i_with_every_row(tiny_store, tmp_path):
-    cfg = EvalConfig(max_samples=2, fid_tile=80, fid_max_tiles_per_map=1)
+    cfg = EvalConfig(max_samples=2, fid_tile=80, fid_max_tiles_per_map=1, fills=["nn"])
     methods = [Method("identity", lambda x: x[:, :4].clone()), Method("oracle", _oracle(tiny_store, 2))]
     out = tmp_path / "eval"
     fx = FidExtractor(FirstFeatures(), "InceptionV3 first 64 pool features, RANDOM init", None, False)

@@ -94,3 +94,179 @@ def test_evaluation_resumes_checkpoint_by_checkpoint(quality, recorder, tmp_path
     got = quality.stage_evaluate(dataclasses.replace(scale, variants=(b,)), tmp_path, {("B x", 0): ck[("B x", 0)]}, [store])
     assert len(recorder) == 3
     assert rows(got) == {ev.INPUT_ROW: "input", ev.FILL_ROW: "fill", "B x #0": "b0"}
+
+
+# ---------------------------------------------------------------------------------- verdicts
+
+
+def _per_sample(values: list[float], cells: int = 100) -> list[list[float]]:
+    return [[v * cells, cells] for v in values]
+
+
+def _table_row(rgb: list[float], height: list[float], observed: list[float] | None = None) -> dict:
+    groups = lambda v: {"all": _per_sample(v), "0-6m": _per_sample(v), "20-30m": _per_sample(v),  # noqa: E731
+                        "input_observed": _per_sample(observed or v), "input_unobserved": _per_sample(v)}
+    return {"per_sample": {"rgb_mae": groups(rgb), "height_mae": groups(height),
+                           "ssim": {"rgb": [[0.5, 1]] * len(rgb), "height": [[0.6, 1]] * len(rgb)}}}
+
+
+def _tiny_tables() -> dict[str, dict]:
+    """Two worlds, two samples each: the input, two fills (NN best on RGB, pull-push on height),
+    UNet/e2 with two seeds and Bayes-UNet/e2 with one."""
+    worlds = {}
+    for w, shift in (("w1", 0.0), ("w2", 0.02)):
+        rows = {ev.INPUT_ROW: _table_row([0.3 + shift] * 2, [0.5 + shift] * 2, observed=[0.1 + shift] * 2),
+                "Baseline (NN fill)": _table_row([0.10 + shift] * 2, [0.30 + shift] * 2, observed=[0.1 + shift] * 2),
+                "Baseline (pull-push fill)": _table_row([0.12 + shift] * 2, [0.20 + shift] * 2, observed=[0.1 + shift] * 2),
+                "UNet/e2 #0": _table_row([0.08 + shift] * 2, [0.15 + shift] * 2, observed=[0.09 + shift] * 2),
+                "UNet/e2 #1": _table_row([0.06 + shift] * 2, [0.25 + shift] * 2, observed=[0.09 + shift] * 2),
+                "Bayes-UNet/e2 #0": _table_row([0.07 + shift] * 2, [0.18 + shift] * 2, observed=[0.12 + shift] * 2)}
+        worlds[w] = {"tables": {t: {"samples": 2, "rows": rows} for t in ("label", "truth")}}
+    return worlds
+
+
+def test_verdicts_compare_each_model_with_the_best_fill_of_each_column(quality):
+    scale = dataclasses.replace(quality.SCALES["smoke"], variants=quality.VARIANTS[1:3])
+    checks = {c["bar"]: c for c in quality.verdicts(_tiny_tables(), {}, scale, {"commit": "c", "dirty": False})}
+    # RGB: the NN fill is the best fill (0.11 pooled against pull-push's 0.13); UNet/e2's pooled
+    # RGB MAE is the mean of its seeds' (0.08 + 0.06) / 2 + 0.01 = 0.08: -0.03.
+    c = checks["UNet/e2 - best classical fill (NN fill), RGB MAE, overall, label"]
+    assert c["value"] == pytest.approx(-0.03) and c["holds"] is (c["ci"][1] < 0) and c["reference"] == "Baseline (NN fill)"
+    # Height: pull-push is best (0.21): UNet/e2 (0.15 + 0.25) / 2 + 0.01 = 0.21: a tie, which cannot hold.
+    c = checks["UNet/e2 - best classical fill (pull-push fill), height MAE, overall, label"]
+    assert c["value"] == pytest.approx(0.0, abs=1e-9) and not c["holds"]
+    # Worlds shift every method alike and seeds 0 / 1 differ by -0.02 / +0.1: the interval is the seeds' draws.
+    assert c["ci"] == pytest.approx([-0.05, 0.05], abs=1e-9)
+    assert c["unit"] == "world x seed" and c["n_independent"] == 2 and c["n_seeds"] == [2, 1] and c["n_samples"] == 4
+    assert c["fills"] == {"NN fill": pytest.approx(0.31), "pull-push fill": pytest.approx(0.21)}
+    # Against the truth, also the cells the input did not observe; denoising: model / input < 1.
+    assert "Bayes-UNet/e2 - best classical fill (pull-push fill), height MAE, cells the input did not observe, truth" in checks
+    d = checks["Bayes-UNet/e2 / input, RGB MAE on cells the input observed, truth"]
+    assert d["value"] == pytest.approx((0.12 + 0.14) / (0.1 + 0.12)) and d["want"] == "< 1" and not d["holds"]
+    d = checks["UNet/e2 / input, RGB MAE on cells the input observed, truth"]
+    assert d["value"] == pytest.approx((0.09 + 0.11) / (0.1 + 0.12)) and d["holds"] is (d["ci"][1] < 1)
+    b = checks["Bayes-UNet/e2 - UNet/e2, RGB MAE 20-30m, label"]
+    assert b["value"] == pytest.approx(0.08 - 0.08) and b["n_seeds"] == [1, 2]
+    assert all(c["commit"] == "c" and c["dirty"] is False for c in checks.values())
+
+
+def test_psi_verdicts_pool_seeds_paired_and_resample_worlds(quality):
+    # Two seeds, two worlds (one sample each): psi=0 raises the far error by 10 % everywhere.
+    def ablation(intact):
+        rows = {"intact": {"rgb_mae": {"20-30m": _per_sample(intact)}, "height_mae": {"20-30m": _per_sample(intact)}},
+                "psi=0": {"rgb_mae": {"20-30m": _per_sample([1.1 * v for v in intact])},
+                          "height_mae": {"20-30m": _per_sample([1.1 * v for v in intact])}}}
+        return {"per_sample": {"label": rows}, "samples": {"/d/sim1.zarr": 1, "/d/sim2.zarr": 1}}
+
+    out = quality.psi_verdicts("Bayes-UNet/e2", {0: ablation([0.1, 0.2]), 1: ablation([0.3, 0.1])}, "20-30m", "label", {})
+    assert [c["bar"] for c in out] == ["Bayes-UNet/e2 with psi=0 / intact, RGB MAE 20-30m, label",
+                                       "Bayes-UNet/e2 with psi=0 / intact, height MAE 20-30m, label"]
+    for c in out:
+        assert c["value"] == pytest.approx(1.1) and c["ci"] == pytest.approx([1.1, 1.1])
+        assert c["holds"] and c["unit"] == "world x seed" and c["n_independent"] == 2 and c["worlds"] == ["sim1", "sim2"]
+
+
+def test_a_second_scoring_of_sealed_worlds_at_another_commit_is_refused(quality, tmp_path):
+    from dbff.errors import InputError
+
+    ledger = tmp_path / "sealed.json"
+    entry = quality.check_sealed("science", (5, 6), "aaa", ledger)
+    quality.record_sealed("science", entry, ledger)
+    assert quality.check_sealed("science", (5, 6), "aaa", ledger)["commit"] == "aaa"  # a resumed run of the same code
+    with pytest.raises(InputError, match="were scored at commit aaa"):
+        quality.check_sealed("science", (5, 6), "bbb", ledger)
+    assert quality.check_sealed("science", (7, 8), "bbb", ledger)["worlds"] == [7, 8]  # newly drawn worlds
+
+
+def test_every_scale_keeps_its_test_worlds_apart():
+    spec = importlib.util.spec_from_file_location("quality_scales", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    try:
+        spec.loader.exec_module(mod)
+    finally:
+        del sys.modules[spec.name]
+    for name, scale in mod.SCALES.items():
+        used = set(scale.train_worlds) | set(scale.val_worlds)
+        assert not used & set(scale.test_worlds) and not used & set(scale.dev_worlds), name
+        assert not set(scale.dev_worlds) & set(scale.test_worlds), name
+    assert len(mod.SCALES["science"].test_worlds) >= 8 and len(mod.SCALES["paper"].test_worlds) >= 3
+    assert len(mod.SCALES["science"].seeds) >= 3 and len(mod.SCALES["paper"].seeds) >= 2
+
+
+def test_uncertainty_mae_bar_compares_with_seeds_the_head_does_not_share(quality):
+    spec = importlib.util.spec_from_file_location("uncertainty_bench_under_test", BENCH.parent / "uncertainty.py")
+    unc = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = unc
+    try:
+        spec.loader.exec_module(unc)
+    finally:
+        del sys.modules[spec.name]
+    head, plain = unc.WITH_HEAD[0], unc.PLAIN[0]
+    rows = {f"{plain.label} #0": _table_row([0.10], [0.2]), f"{plain.label} #1": _table_row([0.12], [0.2]),
+            f"{plain.label} #2": _table_row([0.16], [0.3]), f"{head.label} #0": _table_row([0.10], [0.1])}
+    per_world = {"w": {"tables": {"label": {"samples": 1, "rows": rows}}}}
+
+    def bar(name, holds, value, ci, n, want, **extra):
+        return {"bar": name, "holds": holds, "value": value, **extra}
+
+    scale = dataclasses.replace(unc.q.SCALES["science"], seeds=(0, 1, 2))
+    rgb, height = unc.mae_bars(head, plain, per_world, scale, bar)
+    # The head shares seed 0 (identical by construction): it is compared with seeds 1 and 2 only.
+    assert rgb["compared_seeds"] == [1, 2] and rgb["value"] == pytest.approx(0.10 - 0.14)
+    assert rgb["spread"] == pytest.approx(0.04) and rgb["holds"]  # |-0.04| <= 0.04
+    assert height["value"] == pytest.approx(0.1 - 0.25) and height["spread"] == pytest.approx(0.1)
+    assert not height["holds"]  # |-0.15| > 0.1
+    two = unc.mae_bars(head, plain, per_world, dataclasses.replace(scale, seeds=(0, 1)), bar)
+    assert all(b["value"] is None and not b["holds"] and "not measured" in b["note"] for b in two)
+
+
+def test_evaluation_with_other_settings_is_scored_again(quality, recorder, tmp_path):
+    """A cached Table I is reused only under the settings it was made with (another fill list, or
+    the measurement withheld, is scored again)."""
+    a = quality.Variant("A", "unet")
+    store = tmp_path / "data" / "w1.zarr"
+    ck = {("A", 0): _ckpt(tmp_path / "a0.ckpt", "a0")}
+    scale = dataclasses.replace(quality.SCALES["smoke"], variants=(a,))
+    quality.stage_evaluate(scale, tmp_path, ck, [store])
+    quality.stage_evaluate(scale, tmp_path, ck, [store])
+    assert len(recorder) == 1
+    quality.stage_evaluate(scale, tmp_path, ck, [store], changes={"fills": ["nn"]})
+    assert len(recorder) == 2
+    quality.stage_evaluate(scale, tmp_path, ck, [store], sub="dose/dev/keep-0.5", changes={"distal_keep": 0.5})
+    assert recorder[2:] == [("w1", ["A #0"])] and (tmp_path / "dose" / "dev" / "keep-0.5" / "w1" / "table1.json").is_file()
+
+
+@pytest.fixture()
+def near_far(quality):
+    import near_far  # benchmarks/ is on the path the quality fixture set
+
+    return near_far
+
+
+def test_doses_thin_then_cut_and_end_with_the_near_field_only(near_far):
+    names = [n for n, _ in near_far.doses(30.0, 6.0)]
+    assert names == ["keep 0.5", "keep 0.25", "keep 0.1", "keep 0.03", "keep 0", "cut 20 m", "cut 12 m", "cut 6 m"]
+    assert dict(near_far.doses(30.0, 6.0))["cut 6 m"] == {"cut_m": 6.0}
+    assert [n for n, _ in near_far.doses(12.0, 2.4)][-2:] == ["keep 0", "cut 2.4 m"]  # 20 m and 12 m: not inside
+
+
+def test_near_far_bars_by_hand(quality, near_far):
+    """Bayes-UNet/e2 - UNet/e2 at 20-30 m under each dose, and the proximal-only bars against the
+    best fill, on the tiny tables: height 20-30 m, Bayes (0.18, 0.20) -> 0.19; UNet/e2 seeds
+    (0.15, 0.25) and (0.17, 0.27) -> 0.21; pull-push, the best fill there, (0.20, 0.22) -> 0.21."""
+    scale = dataclasses.replace(quality.SCALES["smoke"], variants=(quality.Variant("UNet/e2", "unet-e2"),
+                                                                    quality.Variant("Bayes-UNet/e2", "bayes-unet-e2")))
+    tables = _tiny_tables()
+    bars = near_far.verdicts(scale, {"keep 0.1": (tables, {}), "cut 6 m": (tables, {})}, (tables, {}), {},
+                             {"rgb": 0.5, "height": 0.4}, quality.psi_verdicts)
+    by = {b["bar"]: b for b in bars}
+    for dose in ("full input", "keep 0.1", "cut 6 m"):
+        b = by[f"Bayes-UNet/e2 - UNet/e2, height MAE 20-30m, {dose}, truth"]
+        assert b["value"] == pytest.approx(-0.02) and b["dose"] == dose and b["distal_observed"]["height"] == 0.4
+        assert b["unit"] == "world x seed" and b["n_worlds"] == 2
+    e2 = by["proximal only: UNet/e2 - best classical extrapolation (pull-push fill), height MAE 20-30m, label"]
+    assert e2["value"] == pytest.approx(0.0) and not e2["holds"] and e2["reference"] == "Baseline (pull-push fill)"
+    bayes = by["proximal only: Bayes-UNet/e2 - best classical extrapolation (pull-push fill), height MAE 20-30m, label"]
+    assert bayes["value"] == pytest.approx(-0.02)
+    assert not any(b["bar"].startswith("proximal only") and "keep" in b["bar"] for b in bars)

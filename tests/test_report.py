@@ -39,7 +39,7 @@ CLUSTERS_MD = """# Stage-wise clustering: bayes-unet-e2, k = 10, samples [0]
 """
 
 
-def table1_json(shift_height: float = -0.01) -> dict:
+def table1_json(shift_height: float = -0.01, pull_push: tuple[float, float] | None = None) -> dict:
     """A ``table1.json`` by hand: 4 samples, the NN fill, and a model whose per-cell error differs
     from the fill's by the same amount on every sample (so its interval has no spread)."""
     cells = [1000, 1200, 900, 1100]
@@ -55,6 +55,8 @@ def table1_json(shift_height: float = -0.01) -> dict:
 
     rows = {"Baseline (input)": row(0.2, 0.3), "Baseline (NN fill)": row(0.1, 0.05),
             "Bayes-UNet/e2": row(0.08, 0.05 + shift_height, 2_100_000)}
+    if pull_push is not None:
+        rows = {**dict(list(rows.items())[:2]), "Baseline (pull-push fill)": row(*pull_push), "Bayes-UNet/e2": rows["Bayes-UNet/e2"]}
     return {"tables": {"label": {"target": "label", "samples": 4, "fid_tiles": {"rgb": 12}, "fid_feature_dim": 2048,
                                  "rows": rows}}}
 
@@ -235,12 +237,19 @@ def test_headline_says_who_beats_the_fill_with_intervals():
 
     better = headline(table1_json(-0.01))
     # A constant per-cell shift: the paired interval is exactly the shift.
-    assert "Lowest RGB MAE of the models: **Bayes-UNet/e2** (0.0800; NN fill 0.1000)" in better
-    assert "-0.0200 [-0.0200, -0.0200]: beats the fill" in better and "-0.0100 [-0.0100, -0.0100]: beats the fill" in better
+    assert "Lowest RGB MAE of the models: **Bayes-UNet/e2** (0.0800; best classical fill NN fill 0.1000)" in better
+    assert "-0.0200 [-0.0200, -0.0200] vs NN fill: beats the fill" in better
+    assert "-0.0100 [-0.0100, -0.0100] vs NN fill: beats the fill" in better
     assert "4 of 4 model x MAE comparisons are won" in better
     worse = headline(table1_json(+0.02))
-    assert "+0.0200 [+0.0200, +0.0200]: worse than the fill" in worse and "2 of 4" in worse
-    assert "Lowest height MAE of the models: **Bayes-UNet/e2** (0.0700; NN fill 0.0500)" in worse
+    assert "+0.0200 [+0.0200, +0.0200] vs NN fill: worse than the fill" in worse and "2 of 4" in worse
+    assert "Lowest height MAE of the models: **Bayes-UNet/e2** (0.0700; best classical fill NN fill 0.0500)" in worse
+    # Each column's reference is the best fill of that column: pull-push for RGB, NN for height.
+    mixed = headline(table1_json(-0.01, pull_push=(0.09, 0.06)))
+    assert "best classical fill pull-push fill 0.0900" in mixed and "best classical fill NN fill 0.0500" in mixed
+    assert "-0.0100 [-0.0100, -0.0100] vs pull-push fill: beats the fill" in mixed
+    assert "-0.0100 [-0.0100, -0.0100] vs NN fill: beats the fill" in mixed
+    assert "-0.0200" not in mixed  # the weaker fill of a column is not the bar
 
 
 def test_the_mae_by_range_plot_is_written(tmp_path):

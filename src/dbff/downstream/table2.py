@@ -75,8 +75,10 @@ class _Acc:
             self.samples.setdefault(key, set()).add(sample)
 
     def versus(self, table: str, rows: Sequence[str], references: Sequence[str]) -> dict[str, dict[str, Any]]:
-        """``row - reference`` pooled MAE with a 95 % paired bootstrap interval over the samples
-        both were scored on (the same cells), per row and reference."""
+        """``row - reference`` pooled MAE with a 95 % paired bootstrap interval, per row and
+        reference, on the samples both were scored on (the same cells). With two or more stores the
+        unit is a whole store (one drive each: its maps overlap, so they are summed and resampled
+        together); with one, the samples, which overlap (the interval is then too narrow, and says so)."""
         from dbff.evaluation.stats import paired_difference
 
         out: dict[str, dict[str, Any]] = {}
@@ -87,10 +89,19 @@ class _Acc:
                 common = [k for k in a if k in b]
                 if len(common) < 2 or (table, ref) == (table, row):
                     continue
-                iv = paired_difference(np.array([[a[k][0] for k in common]]), np.array([[b[k][0] for k in common]]),
-                                       np.array([a[k][1] for k in common], float))
-                out.setdefault(row, {})[ref] = {"value": iv.value, "ci": [iv.low, iv.high], "n_samples": iv.n_samples,
-                                                "cells": int(sum(a[k][1] for k in common)), "lower": iv.high < 0}
+                stores = sorted({k[0] for k in common})
+                if len(stores) >= 2:
+                    units = [[k for k in common if k[0] == st] for st in stores]
+                    unit = "store (one drive)"
+                else:
+                    units, unit = [[k] for k in common], "sample (maps of one drive overlap: too narrow)"
+                sa = np.array([[sum(a[k][0] for k in u) for u in units]])
+                sb = np.array([[sum(b[k][0] for k in u) for u in units]])
+                cells = np.array([sum(a[k][1] for k in u) for u in units], float)
+                iv = paired_difference(sa, sb, cells)
+                out.setdefault(row, {})[ref] = {"value": iv.value, "ci": [iv.low, iv.high], "n_samples": len(common),
+                                                "unit": unit, "n_independent": len(units),
+                                                "cells": int(cells.sum()), "lower": iv.high < 0}
         return out
 
     def table(self, table: str, rows: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -380,13 +391,17 @@ def _verdict(result: CostmapResult) -> list[str]:
         flag = ["", "**The cost MLP does not beat the speed-only predictor on held-out sparse labels, even on the label "
                     "map's features: the rows of Table II may differ by what their maps say about speed, not about "
                     "the ground.**"]
-    rows = [[row, ref, f"{d['value']:+.4f}", f"[{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]", str(d["n_samples"]),
-             "yes" if d["lower"] else "NO"] for row, refs in result.sparse_vs_baselines.items() for ref, d in refs.items()]
+    rows = [[row + (" (not available on a robot)" if row == LABEL_ROW else ""), ref, f"{d['value']:+.4f}",
+             f"[{d['ci'][0]:+.4f}, {d['ci'][1]:+.4f}]", f"{d.get('n_independent', d['n_samples'])} {d.get('unit', 'sample')}",
+             str(d["n_samples"]), "yes" if d["lower"] else "NO"]
+            for row, refs in result.sparse_vs_baselines.items() for ref, d in refs.items()]
     return ["", "## Do the map features carry cost information?", "",
             "MAE of the MLP on each row's features minus that of a map-free predictor, on the held-out sparse labels; "
-            "95 % paired bootstrap over samples. Lower (interval below 0) means the features add something the "
-            "predictor lacks.", "",
-            md_table(["features", "vs", "MAE difference", "95 % interval", "samples", "lower"], rows), *flag]
+            "95 % paired bootstrap whose unit is a whole store (one drive: its maps overlap) when there are several, "
+            "else a sample. Lower (interval below 0) means the features add something the predictor lacks. The label "
+            "row reads the future-fusion label, which a robot does not have; the rows of completed maps are what it "
+            "can deploy.", "",
+            md_table(["features", "vs", "MAE difference", "95 % interval", "units", "samples", "lower"], rows), *flag]
 
 
 def print_tables(result: CostmapResult, console=None) -> None:

@@ -79,7 +79,9 @@ def ablated(model: torch.nn.Module, name: str) -> Iterator[torch.nn.Module]:
             model.config["input_blend"] = False
         elif name == "prior-only":
             saved_forward = model._forward_padded
-            model._forward_padded = lambda x: torch.zeros(x.shape[0], model.out_channels, *x.shape[-2:],
+            # Zeros on every head channel: the residual is 0, and with ``input_blend`` the
+            # confidences are 0.5 for a blend of the input with a prior that equals it there.
+            model._forward_padded = lambda x: torch.zeros(x.shape[0], model.head_channels, *x.shape[-2:],
                                                           dtype=x.dtype, device=x.device)
         elif name == "psi=0":
             handles.append(model.prediction.register_forward_hook(lambda m, i, out: torch.zeros_like(out)))
@@ -121,9 +123,10 @@ def _zero_distal_skips(proximal_px: int):
 # ------------------------------------------------------------------------------------ scoring
 
 
-def ablation_methods(ckpt: str | Path, device: str = "cpu", precision: str = "auto") -> tuple[list, str]:
-    """``Method`` rows for ``ckpt``: the intact model, then one per applicable ablation; and the
-    model's name."""
+def ablation_methods(ckpt: str | Path, device: str = "cpu", precision: str = "auto",
+                     only: Sequence[str] | None = None) -> tuple[list, str]:
+    """``Method`` rows for ``ckpt``: the intact model, then one per applicable ablation (those of
+    ``only`` that apply, when given); and the model's name."""
     from dbff.evaluation.scoring import Method, checkpoint_methods
     from dbff.models import DISPLAY_NAMES
 
@@ -138,7 +141,7 @@ def ablation_methods(ckpt: str | Path, device: str = "cpu", precision: str = "au
 
     rows = [Method(INTACT, intact.predict, intact.parameters, intact.source)]
     rows += [Method(name, run_without(name), intact.parameters, f"{intact.source} with {name}")
-             for name in ablations_for(model)]
+             for name in ablations_for(model) if only is None or name in only]
     return rows, DISPLAY_NAMES.get(model.name, model.name)
 
 
@@ -147,11 +150,12 @@ INTACT = "intact"
 
 
 def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, cfg: EvalConfig | None = None,
-           progress: bool = True) -> dict[str, Any]:
+           progress: bool = True, only: Sequence[str] | None = None) -> dict[str, Any]:
     """Score ``ckpt`` intact and with each part removed on ``stores`` (MAE by distance bin, RGB
     and height, against the label and, on simulated stores, the truth) and compare every ablation
     with the intact model, paired over the samples; writes ``ablation.md``, ``ablation.json`` and
-    ``config.yaml`` into ``out_dir`` and returns the JSON data."""
+    ``config.yaml`` into ``out_dir`` and returns the JSON data. ``only``: just these ablations
+    (of those that apply to the model)."""
     import dataclasses
 
     from dbff.config import atomic_write_text, json_safe, to_dict, write_config
@@ -162,11 +166,11 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
 
     cfg = dataclasses.replace(cfg or EvalConfig(), fid=False)
     precision = resolve_precision(cfg.precision, cfg.device)
-    methods, model_name = ablation_methods(ckpt, cfg.device, precision.value)
+    methods, model_name = ablation_methods(ckpt, cfg.device, precision.value, only)
     result = score_methods(methods, stores, cfg, progress=progress)
     data: dict[str, Any] = {"checkpoint": str(ckpt), "model": model_name, "stores": [str(s) for s in stores],
                             "samples": result.samples_per_store, "precision": precision.describe(), "tables": {},
-                            "per_sample": {}}
+                            "withheld": result.withheld, "per_sample": {}}
     for target, table in result.tables.items():
         rows = {name: {mod: r["mae_splits"][mod] | {"all": r[f"{mod}_mae" if mod == "rgb" else "height_mae_m"]}
                        for mod in ("rgb", "height")} for name, r in table.rows.items()}
@@ -182,7 +186,7 @@ def ablate(ckpt: str | Path, stores: Sequence[str | Path], out_dir: str | Path, 
     atomic_write_text(out / "ablation.json", json.dumps(json_safe(data), indent=1))
     atomic_write_text(out / "ablation.md", render_markdown(data))
     write_config({"evaluate": {**to_dict(cfg), "precision": precision.value}, "checkpoint": str(ckpt),
-                  "stores": [str(s) for s in stores]}, out / "config.yaml",
+                  "stores": [str(s) for s in stores], "only": list(only) if only is not None else None}, out / "config.yaml",
                  extra={"command": "dbff ablate", "precision": precision.describe()})
     return data
 
@@ -194,7 +198,8 @@ def render_markdown(data: dict[str, Any]) -> str:
     parts = [f"# Ablations of {data['model']}", "",
              f"Checkpoint `{data['checkpoint']}`; {n} samples of {', '.join(f'`{s}`' for s in data['stores'])}; "
              f"precision {data['precision']}. Each row removes one part at inference (see `dbff.evaluation.ablation`). "
-             "RGB MAE in [0, 1] units, height in m; lower is better."]
+             "RGB MAE in [0, 1] units, height in m; lower is better."
+             + (f" The input's measurement was withheld: {data['withheld']}." if data.get("withheld") else "")]
     for target, table in data["tables"].items():
         first = next(iter(table["mae"].values()))
         groups = [g for g in first["rgb"] if g not in ("input_observed", "input_unobserved")]

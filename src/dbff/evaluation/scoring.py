@@ -1,8 +1,9 @@
 """Table I: MAE, FID and SSIM of RGB and height, for two baselines and every trained model.
 
 Rows: the input map itself (:func:`input_baseline`: holes are 0 in normalised units, i.e. mid-grey
-RGB and height 0 m = ego ground level), a non-learned fill (:func:`nn_fill`: every hole takes the
-value of the nearest cell the input observed, per layer) and each checkpoint. Metrics and their
+RGB and height 0 m = ego ground level), the classical fills of ``evaluate.fills``
+(:mod:`dbff.evaluation.fills`: nearest neighbour, pull-push, normalised convolution, biharmonic
+inpainting) and each checkpoint. Metrics and their
 mask handling are those of :mod:`dbff.evaluation.metrics`; the target is the future-fusion label and, for
 stores with truth (simulated runs), also the true terrain (scored where the true height is
 finite: truth is NaN outside the simulated corridor).
@@ -30,6 +31,7 @@ from dbff.dataset.store import DatasetStore
 from dbff.dataset.tensors import HEIGHT_SCALE_M, model_input, model_target
 from dbff.dataset.torch_dataset import BevPair, BevPairDataset, collate_pairs, spread_evenly
 from dbff.errors import InputError
+from dbff.evaluation.fills import DEFAULT_FILLS, FILL_ROWS, FILLS, check_fills, nearest_fill  # noqa: F401 (nearest_fill: re-exported)
 from dbff.evaluation.metrics import (
     MODALITIES,
     FidSet,
@@ -53,7 +55,9 @@ Predictor = Callable[[torch.Tensor], torch.Tensor]
 """``x (B, 6, H, W) -> y (B, 4, H, W)``, model units (:mod:`dbff.dataset.tensors`)."""
 
 INPUT_ROW = "Baseline (input)"
-FILL_ROW = "Baseline (NN fill)"
+FILL_ROW = FILLS["nn"].row
+BASELINE_ROWS = frozenset({INPUT_ROW, *FILL_ROWS})
+"""Rows that are not trained models."""
 
 
 @dataclass
@@ -73,38 +77,18 @@ def input_baseline(x: torch.Tensor) -> torch.Tensor:
     return x[:, :4].clone()
 
 
-def nearest_fill(values: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
-    """``values`` (C, H, W) with each cell where ``observed`` (H, W) is False set to the value of the
-    nearest observed cell (Euclidean distance in cells; scipy's ``distance_transform_edt`` picks
-    among equally near ones). Unchanged when no cell, or every cell, was observed."""
-    from scipy.ndimage import distance_transform_edt
-
-    obs = observed.detach().cpu().numpy().astype(bool)
-    if obs.all() or not obs.any():
-        return values.clone()
-    rows, cols = distance_transform_edt(~obs, return_distances=False, return_indices=True)
-    r = torch.from_numpy(rows).to(values.device)
-    c = torch.from_numpy(cols).to(values.device)
-    return values[:, r, c]
-
-
 def nn_fill(x: torch.Tensor) -> torch.Tensor:
     """Nearest-neighbour fill of the input's holes, per layer: RGB from the cells the stereo mask
     (channel 4) observed, height from the cells the LiDAR mask (channel 5) observed."""
-    out = []
-    for b in range(x.shape[0]):
-        rgb = nearest_fill(x[b, :3], x[b, 4] > 0.5)
-        h = nearest_fill(x[b, 3:4], x[b, 5] > 0.5)
-        out.append(torch.cat([rgb, h], dim=0))
-    return torch.stack(out)
+    return FILLS["nn"](x)
 
 
-def baselines() -> list[Method]:
-    """The two non-learned rows."""
-    return [
-        Method(INPUT_ROW, input_baseline, None, "the input map; holes 0 in normalised units (mid-grey, 0 m)"),
-        Method(FILL_ROW, nn_fill, None, "nearest input-observed cell per layer (scipy distance_transform_edt)"),
-    ]
+def baselines(fills: Sequence[str] = DEFAULT_FILLS) -> list[Method]:
+    """The non-learned rows: the input itself, then each classical fill of ``fills``
+    (:data:`dbff.evaluation.fills.FILLS` names)."""
+    check_fills(list(fills))
+    return [Method(INPUT_ROW, input_baseline, None, "the input map; holes 0 in normalised units (mid-grey, 0 m)"),
+            *(Method(FILLS[f].row, FILLS[f], None, FILLS[f].describe) for f in fills)]
 
 
 @dataclass
@@ -136,6 +120,8 @@ class EvalResult:
     window: str
     """``full maps`` or the strip size."""
     seconds: float = 0.0
+    withheld: str = ""
+    """How the input's measurement was withheld (empty: the whole input)."""
 
 
 class _Target:
@@ -246,12 +232,19 @@ def score_methods(methods: Sequence[Method], stores: Sequence[str | Path], cfg: 
     columns = (TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress) as bar, torch.inference_mode():
         task = bar.add_task("evaluate", total=sum(len(ds.indices) for ds in datasets))
-        for ds in datasets:
+        for d, ds in enumerate(datasets):
             for i in ds.indices:
-                _score_pair(collate_pairs([ds.dataset[i]]), ds.distance_m, methods, targets, device)
+                withheld = None
+                if cfg.distal_keep < 1.0 or cfg.cut_m is not None:  # the same cells for every method
+                    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + d * 100_003 + int(i))
+                    withheld = (ds.proximal_m, cfg.distal_keep, cfg.cut_m, gen)
+                _score_pair(collate_pairs([ds.dataset[i]]), ds.distance_m, methods, targets, device, withheld)
                 bar.advance(task)
     window = f"lateral strips of {cfg.strip_rows} rows (all columns)" if cfg.strip_rows else "full maps"
+    parts = ([f"each observed cell beyond the proximal split kept with probability {cfg.distal_keep:g}"]
+             if cfg.distal_keep < 1.0 else []) + ([f"no cell beyond {cfg.cut_m:g} m"] if cfg.cut_m is not None else [])
     return EvalResult(
+        withheld="; ".join(parts),
         tables={k: t.result(methods) for k, t in targets.items()},
         fid_extractor=extractor_name,
         stores=[ds.path for ds in datasets],
@@ -271,12 +264,14 @@ class _EvalDataset:
     indices: list[int]
     distance_m: torch.Tensor
     with_truth: bool
+    proximal_m: float = 0.0
 
 
 def _eval_dataset(store_path: str | Path, cfg: EvalConfig) -> _EvalDataset:
     """Open ``store_path`` for scoring (strips if ``cfg.strip_rows``; truth where asked and stored),
     checked before any sample is scored."""
     store = DatasetStore.open(store_path)
+    store.warn_if_unfinished("evaluation")
     with_truth = cfg.truth and store.with_truth
     crop = ("strip", cfg.strip_rows) if cfg.strip_rows else None
     if crop is not None and cfg.strip_rows > store.grid.n_rows:
@@ -285,16 +280,22 @@ def _eval_dataset(store_path: str | Path, cfg: EvalConfig) -> _EvalDataset:
     if len(ds) == 0:
         raise InputError(f"{store_path}: no complete samples to evaluate")
     return _EvalDataset(str(store_path), ds, sample_indices(len(ds), cfg.max_samples),
-                        torch.from_numpy(store.grid.col_distance_m()), with_truth)
+                        torch.from_numpy(store.grid.col_distance_m()), with_truth, store.grid.proximal_m)
 
 
 def _score_pair(pair: Any, distance_m: torch.Tensor, methods: Sequence[Method], targets: dict[str, _Target],
-                device: torch.device) -> None:
-    """Every method's prediction of one (batched) pair against the label, and the truth where there is one."""
+                device: torch.device, withheld: tuple | None = None) -> None:
+    """Every method's prediction of one (batched) pair against the label, and the truth where there
+    is one; ``withheld``: ``(from_m, keep, cut_m, generator)`` of :func:`dbff.dataset.withhold.withhold`."""
     x = model_input(pair.input).to(device)
     y, mask = model_target(pair.label)
     col0 = int(pair.meta.col0[0])
     dist = distance_m[col0:col0 + x.shape[-1]].to(device)
+    if withheld is not None:
+        from dbff.dataset.withhold import withhold
+
+        from_m, keep, cut_m, gen = withheld
+        x = withhold(x, dist, from_m, keep, cut_m, gen)
     inp_rgb, inp_h = x[:, 4] > 0.5, x[:, 5] > 0.5
     targets["label"].begin(y.to(device), Scored(mask[:, 0].bool().to(device), mask[:, 3].bool().to(device),
                                                 inp_rgb, inp_h, dist))

@@ -16,6 +16,7 @@ import numpy as np
 from dbff.config import atomic_write_text, json_safe, to_dict, write_config
 from dbff.dataset.store import DatasetStore
 from dbff.dataset.tensors import HEIGHT_RANGE_M
+from dbff.evaluation.fills import FILLS
 from dbff.evaluation.metrics import (
     FILL,
     MODALITIES,
@@ -23,7 +24,16 @@ from dbff.evaluation.metrics import (
     SSIM_KERNEL,
     SSIM_SIGMA,
 )
-from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW, EvalResult, Method, TableRows, baselines, checkpoint_methods, score_methods
+from dbff.evaluation.scoring import (
+    BASELINE_ROWS,
+    FILL_ROWS,
+    EvalResult,
+    Method,
+    TableRows,
+    baselines,
+    checkpoint_methods,
+    score_methods,
+)
 from dbff.sections import EvalConfig
 from dbff.viz.markdown import md_table
 
@@ -47,7 +57,7 @@ def evaluate(ckpts: Sequence[str | Path], stores: Sequence[str | Path], out_dir:
     grids = [DatasetStore.open(s).grid.to_dict() for s in stores]
     precision = resolve_precision(cfg.precision, cfg.device)
     log.info("precision: %s", precision.describe())
-    rows = [*baselines(), *checkpoint_methods(ckpts, cfg.device, grids, precision.value), *(methods or [])]
+    rows = [*baselines(cfg.fills), *checkpoint_methods(ckpts, cfg.device, grids, precision.value), *(methods or [])]
     result = score_methods(rows, stores, cfg, progress=progress, extractor=extractor)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "table1.md", render_markdown(result))
@@ -73,39 +83,71 @@ HEADLINE = (("RGB MAE", "RGB MAE, overall"), ("RGB MAE, far bin", "RGB MAE, far 
             ("height MAE (m)", "height MAE, overall"), ("height MAE, far bin (m)", "height MAE, far bin"))
 
 
+def fill_rows(table: TableRows) -> list[str]:
+    """The classical-fill rows of ``table``, in table order."""
+    return [n for n in table.rows if n in FILL_ROWS]
+
+
+def best_fill(table: TableRows, record: str, group: str) -> str | None:
+    """The classical fill with the lowest pooled MAE in one column (``record`` ``rgb_mae`` /
+    ``height_mae``, ``group`` as in :data:`PAIRED`; for SSIM the highest), or None."""
+    def pooled(name: str) -> float:
+        per = table.rows[name]["per_sample"][record]
+        key = group_key(per, group)
+        a = np.asarray(per[key], float) if key is not None else np.zeros((0, 2))
+        return float(a[:, 0].sum() / a[:, 1].sum()) if a.size and a[:, 1].sum() > 0 else math.nan
+
+    scores = {n: pooled(n) for n in fill_rows(table)}
+    scores = {n: v for n, v in scores.items() if math.isfinite(v)}
+    if not scores:
+        return None
+    return (max if record == "ssim" else min)(scores, key=scores.get)
+
+
 def headline(data: dict[str, Any], target: str = "label") -> str:
     """The verdict of a ``table1.json`` in a few lines of Markdown: which model is best on each MAE
-    and whether each beats the NN fill, with the paired 95 % interval of the difference."""
+    and whether each beats the best classical fill of that column, with the paired 95 % interval
+    of the difference."""
     tables = tables_from_json(data)
     table = tables.get(target) or next(iter(tables.values()))
-    models = [n for n in table.rows if n not in (INPUT_ROW, FILL_ROW)]
-    if not models or FILL_ROW not in table.rows:
+    models = [n for n in table.rows if n not in BASELINE_ROWS]
+    if not models or not fill_rows(table):
         return "No trained model was scored."
     lines = [f"Scored {_TARGET_TITLE[table.target]}, {table.samples} held-out samples, one training seed per "
-             "checkpoint; intervals: paired 95 % bootstrap over the samples."]
+             "checkpoint; intervals: paired 95 % bootstrap over the samples (maps of one drive overlap, so "
+             "these are narrower than intervals over independent drives)."]
     for record, title in (("rgb_mae", "RGB MAE"), ("height_mae_m", "height MAE")):
         best = min(models, key=lambda n: table.rows[n][record])
-        fill = table.rows[FILL_ROW][record]
-        lines.append(f"- Lowest {title} of the models: **{best}** ({table.rows[best][record]:.4f}; NN fill {fill:.4f}).")
+        fill = min(fill_rows(table), key=lambda n: table.rows[n][record])
+        lines.append(f"- Lowest {title} of the models: **{best}** ({table.rows[best][record]:.4f}; best classical "
+                     f"fill {_short(fill)} {table.rows[fill][record]:.4f}).")
     if table.samples < 2:
         return "\n".join(lines)
-    intervals = paired_intervals(table, FILL_ROW)
-    header = ["model - NN fill", *[t for _, t in HEADLINE]]
+    header = ["model - best classical fill", *[t for _, t in HEADLINE]]
+    refs = {title: best_fill(table, record, group) for title, record, group, _ in PAIRED}
+    intervals = {ref: paired_intervals(table, ref) for ref in set(refs.values()) if ref is not None}
     rows = []
     for name in models:
         cells = [name]
         for key, _ in HEADLINE:
-            iv = intervals[name].get(key)
+            iv = intervals[refs[key]][name].get(key) if refs.get(key) else None
             if iv is None:
                 cells.append("n/a")
                 continue
             verdict = "beats the fill" if iv.high < 0 else ("worse than the fill" if iv.low > 0 else "no clear difference")
-            cells.append(f"{iv.value:+.4f} [{iv.low:+.4f}, {iv.high:+.4f}]: {verdict}")
+            cells.append(f"{iv.value:+.4f} [{iv.low:+.4f}, {iv.high:+.4f}] vs {_short(refs[key])}: {verdict}")
         rows.append(cells)
-    wins = sum(1 for name in models for key, _ in HEADLINE if (iv := intervals[name].get(key)) is not None and iv.high < 0)
-    total = sum(1 for name in models for key, _ in HEADLINE if intervals[name].get(key) is not None)
-    lines.append(f"- Against the NN fill: {wins} of {total} model x MAE comparisons are won with the interval excluding 0.")
+    got = [(name, key) for name in models for key, _ in HEADLINE if refs.get(key)
+           and (iv := intervals[refs[key]][name].get(key)) is not None]
+    wins = sum(1 for name, key in got if intervals[refs[key]][name][key].high < 0)
+    lines.append(f"- Against the best classical fill of each column: {wins} of {len(got)} model x MAE comparisons are "
+                 "won with the interval excluding 0.")
     return "\n".join([*lines, "", md_table(header, rows)])
+
+
+def _short(row: str) -> str:
+    """``Baseline (pull-push fill)`` -> ``pull-push fill``."""
+    return row.removeprefix("Baseline (").removesuffix(")")
 
 
 def plot_mae_by_range(data: dict[str, Any], path: Path, target: str = "label") -> Path | None:
@@ -120,7 +162,7 @@ def plot_mae_by_range(data: dict[str, Any], path: Path, target: str = "label") -
     if not bins:
         return None
     series = {name: {mod: [r["mae_splits"][mod].get(b) for b in bins] for mod in MODALITIES} for name, r in table.rows.items()}
-    return save_mae_by_range(series, bins, {INPUT_ROW, FILL_ROW}, path,
+    return save_mae_by_range(series, bins, set(BASELINE_ROWS), path,
                              f"MAE by range, {_TARGET_TITLE[table.target]} ({table.samples} samples)")
 
 
@@ -139,12 +181,14 @@ def conventions(result: EvalResult) -> dict[str, str]:
                 "from the map edge (scikit-image's crop), cell-weighted over the dataset",
         "height_units": f"height for SSIM and FID: metres relative to the ego z mapped to [0, 1] over [{lo:g}, {hi:g}] m "
                         "(clipped)",
-        "fid": f"feature extractor: {result.fid_extractor}; square tiles evenly covering the map, kept with at "
-               f"least the configured fraction of target-observed cells; target-unobserved cells set to {FILL} in "
-               "real and predicted tiles alike; height replicated to 3 channels",
+        "fid": f"square tiles evenly covering the map, kept with at least the configured fraction of target-observed "
+               f"cells; target-unobserved cells set to {FILL} in real and predicted tiles alike; height replicated to 3 "
+               "channels",
         "input_baseline": "the input map itself, holes as 0 in normalised units (mid-grey RGB, height 0 m)",
-        "fill_baseline": "each input hole takes the value of the nearest input-observed cell, per layer",
+        "fill_baseline": "classical fills of the input's holes, per layer (observed cells kept): "
+                         + "; ".join(f"{f.row}: {f.describe}" for f in FILLS.values() if f.row in result.methods),
         "window": result.window,
+        "withheld": result.withheld or "nothing: the whole input",
     }
 
 
@@ -290,7 +334,9 @@ def render_markdown(result: EvalResult) -> str:
         "# Table I: map completion",
         "",
         f"Stores: {', '.join(f'`{s}` ({k} samples)' for s, k in result.samples_per_store.items())}; {n} samples, "
-        f"{result.window}. Lower MAE / FID and higher SSIM are better.",
+        f"{result.window}. Lower MAE / FID and higher SSIM are better."
+        + (f" **The input's measurement was withheld: {result.withheld}** (every method saw the same cells)."
+           if result.withheld else ""),
         "",
         f"- FID feature extractor: {result.fid_extractor}.",
         f"- FID tiles: {conv['fid']}.",
@@ -298,7 +344,7 @@ def render_markdown(result: EvalResult) -> str:
         f"- Height range: {conv['height_units']}.",
         f"- Scored cells: {conv['scored_cells']}.",
         f"- MAE: {conv['mae']}. Splits: {conv['mae_splits']}.",
-        f"- Input baseline: {conv['input_baseline']}. NN-fill baseline: {conv['fill_baseline']}.",
+        f"- Input baseline: {conv['input_baseline']}. Fill baselines: {conv['fill_baseline']}.",
         "- Methods: " + "; ".join(f"{k}: {v}" for k, v in result.methods.items()) + ".",
     ]
     for key, table in result.tables.items():
@@ -308,11 +354,14 @@ def render_markdown(result: EvalResult) -> str:
                   md_table(MAIN_COLUMNS, main_rows(table)), *(["", note] if note else []), "",
                   "MAE splits (RGB in [0, 1] units, height in m):", "",
                   md_table(split_columns(table), split_rows(table))]
-        if FILL_ROW in table.rows and len(table.rows) > 1 and table.samples >= 2:
-            header, rows = paired_rows(table, FILL_ROW)
-            parts += ["", f"Each method against the NN fill, paired over the {table.samples} samples: the "
-                          "difference of the pooled means and its 95 % bootstrap interval (2000 draws; one "
-                          "training seed per checkpoint). **(better)** / (worse): the interval excludes 0.", "",
+        ref = best_fill(table, "rgb_mae", "all")
+        if ref is not None and len(table.rows) > 1 and table.samples >= 2:
+            header, rows = paired_rows(table, ref)
+            parts += ["", f"Each method against the {_short(ref)} (the classical fill with the lowest RGB MAE here), "
+                          f"paired over the {table.samples} samples: the difference of the pooled means and its 95 % "
+                          "bootstrap interval (2000 draws; one training seed per checkpoint; maps of one drive "
+                          "overlap, so the interval is narrower than one over independent drives). **(better)** / "
+                          "(worse): the interval excludes 0.", "",
                       md_table(header, rows)]
     return "\n".join(parts) + "\n"
 

@@ -150,11 +150,8 @@ def calibrate(ckpt: str | Path, stores: Sequence[str | Path], out: str | Path, m
     result = {"checkpoint": str(ckpt), "model": completer.name, "stores": [str(p) for p in stores],
               "precision": completer.precision, **{m: calibration(c) for m, c in cells.items() if c}}
     if fit_on:
-        fit = _gather(completer, fit_on, max_samples, cells_per_sample, progress, seed=1)
-        scale = {m: fit_scale(c, fit_level) if c else 1.0 for m, c in fit.items()}
-        if not all(v > 0 for v in scale.values()):
-            raise InputError(f"calibrate: a fitted factor is not positive ({scale}): the --fit-on maps' errors are zero")
-        result.update(fit_on=[str(p) for p in fit_on], scale=scale, fit_level=fit_level, recalibrated={
+        scale, fit_cells = fit_factors(completer, fit_on, max_samples, cells_per_sample, progress, fit_level)
+        result.update(fit_on=[str(p) for p in fit_on], scale=scale, fit_cells=fit_cells, fit_level=fit_level, recalibrated={
             m: {k: v for k, v in calibration([(e, b * scale[m]) for e, b in c]).items()
                 if k in ("cells", "samples", "mean_b", "coverage", "coverage_ci")}
             for m, c in cells.items() if c})
@@ -169,6 +166,23 @@ def calibrate(ckpt: str | Path, stores: Sequence[str | Path], out: str | Path, m
                  extra={"command": "dbff calibrate", "checkpoint": str(ckpt), "stores": [str(p) for p in stores],
                         "device": device, "precision": completer.precision})
     return result
+
+
+def fit_factors(completer, fit_on: Sequence[str | Path], max_samples: int | None, cells_per_sample: int, progress: bool,
+                fit_level: float | None) -> tuple[dict[str, float], dict[str, int]]:
+    """One factor per modality fitted on the ``fit_on`` stores' maps (:func:`fit_scale`), and the
+    cells each was fitted on; a modality without any labelled cell there is an error (a factor
+    fitted on nothing would be a made-up 1.0)."""
+    fit = _gather(completer, fit_on, max_samples, cells_per_sample, progress, seed=1)
+    fit_cells = {m: int(sum(e.size for e, _ in c)) for m, c in fit.items()}
+    empty = [m for m, n in fit_cells.items() if n == 0]
+    if empty:
+        raise InputError(f"calibrate: the --fit-on stores ({', '.join(map(str, fit_on))}) have no label-observed "
+                         f"{' or '.join(empty)} cells to fit a factor on")
+    scale = {m: fit_scale(c, fit_level) for m, c in fit.items()}
+    if not all(v > 0 for v in scale.values()):
+        raise InputError(f"calibrate: a fitted factor is not positive ({scale}): the --fit-on maps' errors are zero")
+    return scale, fit_cells
 
 
 def _gather(completer, stores: Sequence[str | Path], max_samples: int | None, n: int, progress: bool,

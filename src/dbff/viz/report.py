@@ -92,9 +92,25 @@ class _Gather:
         self.images.append(dst)
         return Block("img", f"{IMG_DIR}/{quote(rel.as_posix())}", caption)
 
-    def md_file(self, path: Path) -> Block:
-        """A Markdown file, its headings demoted below the section's own."""
-        return Block("md", re.sub(r"^(#+)", r"\1##", path.read_text(), flags=re.M))
+    def md_file(self, path: Path, title: str | None = None) -> Block:
+        """A Markdown file, its headings demoted below the section's own; a first heading equal to
+        the section's ``title`` is dropped (it would repeat it)."""
+        text = path.read_text()
+        first, _, rest = text.partition("\n")
+        if title is not None and first.lstrip("# ").strip() == title:
+            text = rest.lstrip("\n")
+        return Block("md", re.sub(r"^(#+)", r"\1##", text, flags=re.M))
+
+    def json(self, path: Path) -> dict:
+        """A JSON file of the run folder; a damaged one is a one-line error naming it."""
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise InputError(f"{path}: not readable JSON ({type(e).__name__}: {str(e)[:120]}); rerun the command that "
+                             "wrote it, or remove it to leave that part out of the report") from None
+        if not isinstance(data, dict):
+            raise InputError(f"{path}: expected a JSON object, got {type(data).__name__}")
+        return data
 
     def missing(self, what: str, expected: str, how: str) -> Block:
         return Block("missing", f"{what} was not run: no `{expected}` in this folder ({how}).")
@@ -105,7 +121,7 @@ class _Gather:
         if md.is_file():
             s.blocks.append(self.md_file(md))
         elif js.is_file():
-            data = json.loads(js.read_text())
+            data = self.json(js)
             rows = [f"| {k} | {v} |" for k, v in data.get("stages_s", {}).items()]
             s.blocks.append(Block("md", "\n".join(["| stage | seconds |", "|---|---:|", *rows,
                                                    f"| **total** | **{data.get('total_s', '')}** |"])))
@@ -120,15 +136,39 @@ class _Gather:
         s = Section("Verdict", anchor="verdict")
         path = self.run / "eval" / "table1.json"
         if path.is_file():
-            s.blocks.append(Block("md", headline(json.loads(path.read_text()))))
+            try:
+                s.blocks.append(Block("md", headline(self.json(path))))
+            except (KeyError, TypeError, AttributeError, IndexError, ValueError, StopIteration) as e:
+                if isinstance(e, InputError):
+                    raise
+                raise InputError(f"{path}: not the table1.json `dbff evaluate` writes ({type(e).__name__} {e}); "
+                                 "rerun it") from None
+            note = self.demo_note()
+            if note:
+                s.blocks.append(Block("md", note))
         else:
             s.blocks.append(self.missing("Evaluation", "eval/table1.json", "`dbff evaluate CKPT... --data STORE --out eval`"))
         return s
 
+    def demo_note(self) -> str | None:
+        """For a `dbff demo` folder: how briefly its models trained, and where real numbers are."""
+        cfg = self.run / "config.yaml"
+        try:
+            data = yaml.safe_load(cfg.read_text()) if cfg.is_file() else None
+        except (OSError, yaml.YAMLError):
+            return None
+        if not isinstance(data, dict) or data.get("command") != "dbff demo":
+            return None
+        steps = (data.get("train") or {}).get("max_steps")
+        return (f"These models trained {steps} steps each (the demo's schedule: minutes on a CPU), so the verdict shows "
+                "the pipeline working, not what the models can do. The numbers of models trained to a plateau, with "
+                "intervals over independent worlds and training seeds, are the quality benchmark's results, published "
+                "with dbff's source.")
+
     def table1(self) -> Section:
         s = Section("Table I: map completion", anchor="table1")
         path = self.run / "eval" / "table1.md"
-        s.blocks.append(self.md_file(path) if path.is_file()
+        s.blocks.append(self.md_file(path, s.title) if path.is_file()
                         else self.missing("Evaluation", "eval/table1.md", "`dbff evaluate CKPT... --data STORE --out eval`"))
         plot = self.run / "eval" / "mae_by_range.png"
         if plot.is_file():
@@ -189,7 +229,7 @@ class _Gather:
         found = sorted({*base.glob("clusters.json"), *base.glob("*/clusters.json")}) if base.is_dir() else []
         for js in found:
             folder = js.parent
-            data = json.loads(js.read_text())
+            data = self.json(js)
             verdict = _ari_verdict(data)
             if verdict:
                 s.blocks.append(Block("md", verdict))
@@ -210,7 +250,7 @@ class _Gather:
             return s
         prof = show / "range_profile.json"
         if prof.is_file():
-            summary = json.loads(prof.read_text()).get("summary", {})
+            summary = self.json(prof).get("summary", {})
             if summary:
                 rows = [f"| {k} | {_fmt(v)} |" for k, v in summary.items()]
                 s.blocks.append(Block("md", "\n".join(["| range profile summary | value |", "|---|---:|", *rows])))
