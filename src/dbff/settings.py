@@ -27,9 +27,10 @@ from typing import Any
 from dbff.config import apply_overrides, from_dict, load_yaml, to_dict
 from dbff.dataset.store import StoreConfig
 from dbff.downstream.bandpower import CostConfig
+from dbff.downstream.sections import ClusterConfig, CostmapConfig
 from dbff.errors import InputError
 from dbff.grid import BevGrid
-from dbff.sections import ClusterConfig, CostmapConfig, DemoConfig, EvalConfig, FusionConfig, MapperConfig, TrainConfig
+from dbff.sections import DemoConfig, EvalConfig, FusionConfig, MapperConfig, TrainConfig
 from dbff.sources.sim.config import SimConfig
 
 SECTIONS = ("grid", "sim", "mapper", "fusion", "store", "model", "loss", "train", "evaluate", "demo", "costs",

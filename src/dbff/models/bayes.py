@@ -67,26 +67,20 @@ Design choices (the paper leaves these open):
   distal skip (stages 1-4) is multiplied by ``sigmoid(G_k(fused distal latent))``, upsampled to
   the skip's resolution, so the detail of the measurement reaches the decoder only where the
   filter's output lets it. ``input_blend``: see
-  :class:`~dbff.models.blocks.BevModel`. ``benchmarks/quality.py`` compares the paper's design
-  (three training seeds) with the residual update plus skip dropout (one) and ablates both
-  (``dbff ablate``); what it measured is under "Measured" below.
-- Measured (``benchmarks/quality.py``, 8 cm science scale, 3 training seeds, 36 held-out samples
-  from 3 worlds, 95 % paired intervals; ``benchmarks/results/quality.jsonl``): the paper's
-  design beats the NN fill (height MAE -0.014 m overall, -0.022 m at 20-30 m) but not UNet/e2
-  (20-30 m height -0.0025 m [-0.0093, +0.0039], RGB -0.0003 [-0.0033, +0.0028]), and the filter
-  is not used: ``psi=0``, ``chi=0`` and ``distal-latent=0`` each change the MAE by at most 0.4 %,
-  while ``distal-skips=0`` doubles the height MAE. The residual update with skip dropout (one
-  seed) leans less on the skips (x1.14 instead of x2.2) but its ``psi=0`` moves the far height
-  MAE by 0.2 %, and it is worse than the paper's design on height. Adding the gated distal skips
-  (one seed) makes the decoder read the filter's output (``distal-latent=0`` now raises the
-  MAE by 4.5 % RGB and 5 % height, 6.5 % RGB at 20-30 m) but still not the prediction
-  (``psi=0``: 1.000), and it is worse than UNet/e2 on height at 20-30 m (+0.009 m [+0.004,
-  +0.014]). So the default stays the paper's design; the candidates are options so the
-  comparison can be rerun.
+  :class:`~dbff.models.blocks.BevModel`. The quality benchmark (``benchmarks/quality.py`` in the
+  source tree) compares the paper's design with UNet/e2 and the classical fills over whole
+  held-out worlds and training seeds; the candidates are options so that comparison can be rerun.
+- Chosen on development worlds (8 cm science scale, earlier rounds, intervals that treated
+  overlapping maps as independent, so narrower than they should be): the filter was not used
+  by any design: ``psi=0``, ``chi=0`` and ``distal-latent=0`` each moved the paper's design's
+  MAE by at most 0.4 %, while ``distal-skips=0`` doubled its height MAE; skip dropout made the
+  decoder lean less on the skips (x1.14 instead of x2.2) and the gated skips made it read the
+  filter's output (``distal-latent=0``: +4.5 % RGB MAE), but ``psi=0`` stayed at 1.000 in every
+  design, and neither candidate beat the paper's design. So the default stays the paper's design.
 - Cost: the two encoder passes cover the same padded area as UNet/e2's single pass; the
   recurrence, the attention and the fusion run at 1/16 resolution (1-3 % of a full-map
   forward on the CPU), so full-map inference costs about 1.0-1.1x UNet/e2
-  (``benchmarks/bench_models.py``; the issue's bar is 1.3x).
+  (``benchmarks/bench_models.py`` measures it; the target was at most 1.3x).
 - ``encode`` returns the encoders' features (proximal | distal along the forward axis), stage 5
   included, before fusion, so the clustering tool compares like with like across models.
 """

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -16,6 +17,7 @@ from torch.utils.data import DataLoader
 
 import dbff
 from dbff.config import to_dict
+from dbff.dataset.store import DatasetStore
 from dbff.dataset.tensors import ModelBatch, image_units, model_batch
 from dbff.dataset.torch_dataset import BevPairDataset, collate_pairs
 from dbff.errors import InputError
@@ -26,6 +28,7 @@ from dbff.sections import TrainConfig
 from dbff.training.losses import GanLoss, masked_l1_sums
 from dbff.training.resume import rng_state, set_rng_state
 from dbff.training.sampler import EpochConcatDataset, StreamSampler, split_stores
+from dbff.workers import start_method
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +65,9 @@ class DbffDataModule(L.LightningDataModule):
         return DataLoader(
             dataset, batch_size=batch, sampler=sampler, num_workers=w, collate_fn=collate_batch,
             persistent_workers=w > 0,
+            # Workers start from a fork server, never forked from this process (its torch, Lightning
+            # and zarr threads may hold locks a forked child would wait on forever).
+            multiprocessing_context=start_method() if w > 0 else None,
             # Worker seeds come from this generator, not the global RNG (whose state a resume restores).
             generator=torch.Generator().manual_seed(self.cfg.seed),
         )
@@ -125,9 +131,33 @@ class DbffModule(L.LightningModule):
             "loss": self.loss.describe(),
             "dbff_version": dbff.__version__,
             "data": [str(Path(p).resolve()) for p in stores],
+            "data_ids": [DatasetStore.open(p).identity for p in stores],
         })
         self._val_sums: dict[str, list[torch.Tensor]] = {}
         self._t_last, self._step_last = time.perf_counter(), self.step
+        withholds = cfg.measurement_dropout > 0 or cfg.input_cut_m is not None
+        if withholds and cfg.crop is not None and cfg.crop[0] != "strip":
+            raise InputError(f"config train.crop={list(cfg.crop)}: withholding the measurement needs the forward "
+                             "distance of every column; use [strip, rows] or null")
+        self._col_dist_m = torch.from_numpy(grid.col_distance_m()).float() if withholds else None
+
+    def _input(self, x: torch.Tensor, training: bool) -> torch.Tensor:
+        """The network input: ``x`` with the measurement withheld as ``train.input_cut_m`` and (in
+        training) ``train.measurement_dropout`` say (:mod:`dbff.dataset.withhold`). Its random draws
+        come from a generator of their own, seeded by the seed and the step, so they leave the
+        training's random stream (and an exact resume) alone."""
+        if self._col_dist_m is None:
+            return x
+        from dbff.dataset.withhold import withhold
+
+        cfg = self.cfg
+        keep: torch.Tensor | float = 1.0
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
+        if training and cfg.measurement_dropout > 0:
+            lo, hi = cfg.measurement_keep
+            picked = torch.rand(x.shape[0], generator=gen) < cfg.measurement_dropout
+            keep = torch.where(picked, lo + (hi - lo) * torch.rand(x.shape[0], generator=gen), torch.ones(x.shape[0]))
+        return withhold(x, self._col_dist_m[: x.shape[-1]], self.grid.proximal_m, keep, cfg.input_cut_m, gen)
 
     def configure_optimizers(self):
         opt_g = torch.optim.Adam(self.model.parameters(), lr=self.cfg.lr_g, betas=self.cfg.betas)
@@ -137,6 +167,8 @@ class DbffModule(L.LightningModule):
     def training_step(self, batch: ModelBatch, batch_idx: int) -> None:
         opt_g, opt_d = self.optimizers()
         step = self.step
+        if self._col_dist_m is not None:
+            batch = dataclasses.replace(batch, x=self._input(batch.x, training=True))
         pred, log_b = self.model.forward_with_scale(batch.x)
         g_loss, logs = self.loss.generator_loss(pred, batch, step, log_b)
         opt_g.zero_grad(set_to_none=True)
@@ -184,7 +216,7 @@ class DbffModule(L.LightningModule):
         self._val_sums = {name: [zero, zero] for name in ("rgb", "height", "all")}
 
     def validation_step(self, batch: ModelBatch, batch_idx: int) -> None:
-        pred = self.model(batch.x)
+        pred = self.model(self._input(batch.x, training=False))
         for name, ch in (("rgb", slice(0, 3)), ("height", slice(3, 4)), ("all", slice(0, 4))):
             err, cnt = masked_l1_sums(pred[:, ch], batch.y[:, ch], batch.mask[:, ch], torch.float64)
             acc = self._val_sums[name]
