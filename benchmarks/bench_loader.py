@@ -29,6 +29,7 @@ user's measurement, not this benchmark's).
 
     python benchmarks/bench_loader.py                    # synthetic store, paper grid, 128-row strips
     python benchmarks/bench_loader.py --store runs.zarr  # your own store
+    python benchmarks/bench_loader.py --rows-per-chunk 32  # chunks shaped for the crop
     python benchmarks/bench_loader.py --smoke            # 8 m x 8 m at 4 cm, seconds
 """
 
@@ -55,9 +56,9 @@ from dbff.workers import start_method  # noqa: E402
 BENCH = "loader"
 
 
-def _synthetic_store(tmp: Path, smoke: bool) -> Path:
+def _synthetic_store(tmp: Path, smoke: bool, rows_per_chunk: int) -> Path:
     """A store generated (untimed) from ``bench_generate.py``'s synthetic runs at the paper's grid
-    (smoke: 8 m x 8 m at 4 cm)."""
+    (smoke: 8 m x 8 m at 4 cm), ``rows_per_chunk`` lateral rows per chunk."""
     from bench_generate import _synthetic_runs
     from dbff.dataset.store import StoreConfig
     from dbff.fusion.generate import generate
@@ -73,7 +74,8 @@ def _synthetic_store(tmp: Path, smoke: bool) -> Path:
         grid, fusion = BevGrid(), FusionConfig(sample_every_frames=10)
     paths = _synthetic_runs(tmp, smoke, 1 if smoke else 2)
     store = tmp / "store.zarr"
-    generate([open_run(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(), progress=False)
+    generate([open_run(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(rows_per_chunk=rows_per_chunk),
+             progress=False)
     return store
 
 
@@ -122,9 +124,15 @@ def main() -> None:
     p.add_argument("--items", type=int, default=96, help="strips per timed region")
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="DataLoader worker counts to time")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the calling process")
+    p.add_argument("--rows-per-chunk", type=int, default=None,
+                   help="the synthetic store's store.rows_per_chunk (default: the store default, 250); not with --store")
     p.add_argument("--gpu-step-s", type=float, default=None,
                    help="your GPU's training step time at --batch (s): prints workers_for_step")
     args = p.parse_args()
+    if args.rows_per_chunk is not None and args.store is not None:
+        p.error("--rows-per-chunk shapes the synthetic store; a --store keeps its own chunks")
+    if args.rows_per_chunk is not None and args.rows_per_chunk < 1:
+        p.error(f"--rows-per-chunk must be >= 1, got {args.rows_per_chunk}")
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
     if args.smoke:
@@ -134,8 +142,12 @@ def main() -> None:
         if args.store is not None:
             path, impl = args.store, f"BevPairDataset[{args.store.name}]"
         else:
-            path = _synthetic_store(Path(tmp_s), args.smoke)
-            impl = "BevPairDataset[synthetic: bench_generate.py runs" + (", smoke]" if args.smoke else "]")
+            from dbff.dataset.store import StoreConfig
+
+            rows_per_chunk = args.rows_per_chunk or StoreConfig().rows_per_chunk
+            path = _synthetic_store(Path(tmp_s), args.smoke, rows_per_chunk)
+            impl = (f"BevPairDataset[synthetic: bench_generate.py runs, {rows_per_chunk}-row chunks"
+                    + (", smoke]" if args.smoke else "]"))
         store = DatasetStore.open(path)
         H, W = store.grid.shape
         rows = min(args.strip_rows, H)
