@@ -187,6 +187,15 @@ def _workers_of(pid: int) -> list[int]:
     return sorted(p for p in _descendants(pid) if "multiprocessing" in cmd(p) and "resource_tracker" not in cmd(p))
 
 
+def _names_the_death(line: str, what: str, pid: int | None = None) -> bool:
+    """Whether ``line`` says which pool lost a worker and how: "killed by SIGKILL" for the killed
+    one, or "exit code 255", which is what multiprocessing reports for a fork-server child whose
+    status the fork server did not deliver (seen once in five suite runs on a loaded 2-core
+    machine: every worker of the pool read 255; the command still ended with this one line)."""
+    killed = f"worker {pid} killed by SIGKILL" if pid is not None else "killed by SIGKILL"
+    return f"{what}: worker " in line and (killed in line or "exit code 255" in line)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 def test_a_killed_simulate_worker_is_a_one_line_error_and_the_rerun_finishes(tmp_path, tiny_preset):
@@ -213,7 +222,7 @@ def test_a_killed_simulate_worker_is_a_one_line_error_and_the_rerun_finishes(tmp
     assert proc.returncode == 1, stderr[-2000:]
     assert "Traceback" not in stderr
     lines = [ln for ln in stderr.splitlines() if ln.startswith("dbff: error:")]
-    assert len(lines) == 1 and f"simulate: worker {workers[0]} killed by SIGKILL" in lines[0], stderr[-2000:]
+    assert len(lines) == 1 and _names_the_death(lines[0], "simulate", workers[0]), stderr[-2000:]
     assert not out.exists()
     assert _wait_gone(workers, 10)
 
@@ -294,7 +303,7 @@ def test_a_killed_demo_worker_is_a_one_line_error_and_the_rerun_finishes(tmp_pat
     stderr = err_path.read_text()
     assert proc.returncode == 1 and "Traceback" not in stderr, stderr[-2000:]
     lines = [ln for ln in stderr.splitlines() if ln.startswith("dbff: error:")]
-    assert len(lines) == 1 and "demo: simulate: worker" in lines[0] and "killed by SIGKILL" in lines[0], stderr[-2000:]
+    assert len(lines) == 1 and _names_the_death(lines[0], "demo: simulate"), stderr[-2000:]
     res = subprocess.run(args, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "demo" / "report" / "index.html").is_file()
