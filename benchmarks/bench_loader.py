@@ -11,7 +11,9 @@ samples in a seeded shuffled order):
 
 * ``one process``: ``dataset[i]`` then ``collate_batch`` (model units, as training's DataLoader
   does) in the calling process, i.e. the work of one DataLoader worker with nothing else;
-  ``strips_per_s_per_worker`` and ``batch_s_per_worker`` (``--batch`` strips) come from it.
+  ``strips_per_s_per_worker`` and ``batch_s_per_worker`` (``--batch`` strips) come from it, and
+  ``cpu_s_per_strip`` (the process's CPU time, all threads, with ``cpu_per_wall``: above 1 would
+  mean a worker used more than one core).
 * ``DataLoader(num_workers=w)``: for each ``w`` of ``--workers``, the loader training builds
   (fork-server workers, ``collate_batch``), timed from the first batch (worker start-up, which
   training pays once, excluded) to the last: ``strips_per_s`` and ``strips_per_s_per_worker``.
@@ -30,6 +32,7 @@ user's measurement, not this benchmark's).
     python benchmarks/bench_loader.py                    # synthetic store, paper grid, 128-row strips
     python benchmarks/bench_loader.py --store runs.zarr  # your own store
     python benchmarks/bench_loader.py --rows-per-chunk 32  # chunks shaped for the crop
+    python benchmarks/bench_loader.py --format 1         # the store format before format 2
     python benchmarks/bench_loader.py --smoke            # 8 m x 8 m at 4 cm, seconds
 """
 
@@ -56,9 +59,9 @@ from dbff.workers import start_method  # noqa: E402
 BENCH = "loader"
 
 
-def _synthetic_store(tmp: Path, smoke: bool, rows_per_chunk: int) -> Path:
+def _synthetic_store(tmp: Path, smoke: bool, rows_per_chunk: int, fmt: int) -> Path:
     """A store generated (untimed) from ``bench_generate.py``'s synthetic runs at the paper's grid
-    (smoke: 8 m x 8 m at 4 cm), ``rows_per_chunk`` lateral rows per chunk."""
+    (smoke: 8 m x 8 m at 4 cm), ``rows_per_chunk`` lateral rows per chunk, format ``fmt``."""
     from bench_generate import _synthetic_runs
     from dbff.dataset.store import StoreConfig
     from dbff.fusion.generate import generate
@@ -74,8 +77,8 @@ def _synthetic_store(tmp: Path, smoke: bool, rows_per_chunk: int) -> Path:
         grid, fusion = BevGrid(), FusionConfig(sample_every_frames=10)
     paths = _synthetic_runs(tmp, smoke, 1 if smoke else 2)
     store = tmp / "store.zarr"
-    generate([open_run(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(rows_per_chunk=rows_per_chunk),
-             progress=False)
+    generate([open_run(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(rows_per_chunk=rows_per_chunk,
+                                                                                        format=fmt), progress=False)
     return store
 
 
@@ -126,9 +129,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads of the calling process")
     p.add_argument("--rows-per-chunk", type=int, default=None,
                    help="the synthetic store's store.rows_per_chunk (default: the store default, 250); not with --store")
+    p.add_argument("--format", type=int, choices=(1, 2), default=None,
+                   help="the synthetic store's store.format (default: the store default, 2); not with --store")
     p.add_argument("--gpu-step-s", type=float, default=None,
                    help="your GPU's training step time at --batch (s): prints workers_for_step")
     args = p.parse_args()
+    if args.format is not None and args.store is not None:
+        p.error("--format applies to the synthetic store; an existing --store keeps its own format")
     if args.rows_per_chunk is not None and args.store is not None:
         p.error("--rows-per-chunk shapes the synthetic store; a --store keeps its own chunks")
     if args.rows_per_chunk is not None and args.rows_per_chunk < 1:
@@ -145,8 +152,9 @@ def main() -> None:
             from dbff.dataset.store import StoreConfig
 
             rows_per_chunk = args.rows_per_chunk or StoreConfig().rows_per_chunk
-            path = _synthetic_store(Path(tmp_s), args.smoke, rows_per_chunk)
-            impl = (f"BevPairDataset[synthetic: bench_generate.py runs, {rows_per_chunk}-row chunks"
+            fmt = args.format or StoreConfig().format
+            path = _synthetic_store(Path(tmp_s), args.smoke, rows_per_chunk, fmt)
+            impl = (f"BevPairDataset[synthetic: bench_generate.py runs, {rows_per_chunk}-row chunks, format {fmt}"
                     + (", smoke]" if args.smoke else "]"))
         store = DatasetStore.open(path)
         H, W = store.grid.shape
@@ -160,11 +168,11 @@ def main() -> None:
             data[i]
 
         read = decoded = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for start in range(0, len(order), args.batch):
             items = [data[int(i)] for i in order[start:start + args.batch]]
             collate_batch(items)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         for i in order:  # untimed bookkeeping: which chunks each strip touched
             row0, _ = data.window_of(int(i))
             r, d = _chunk_bytes(store, int(data.slots[int(i)]), row0, rows)
@@ -176,6 +184,10 @@ def main() -> None:
         rate = n / wall
         emit(BENCH, impl, "strips_per_s_per_worker", rate, "strips/s", region, n, load_average=round(load_average(), 2))
         emit(BENCH, impl, "batch_s_per_worker", args.batch / rate, "s", f"{args.batch} strips; {region}", n)
+        # zarr decodes a strip's chunks concurrently: the process's CPU time says whether one worker
+        # used more than one core for it (cpu_per_wall > 1) or waited (< 1).
+        emit(BENCH, impl, "cpu_s_per_strip", cpu / n, "s", f"process CPU time (all threads); {region}", n,
+             cpu_per_wall=round(cpu / wall, 3))
         emit(BENCH, impl, "read_mb_per_s", read / wall / 1e6, "MB/s", f"compressed chunk bytes read; {region}", n)
         emit(BENCH, impl, "bytes_read_per_strip", read / n, "bytes", "compressed input + label chunk files a strip touches", n)
         emit(BENCH, impl, "bytes_decoded_per_strip", decoded / n, "bytes", "those chunks decompressed", n)

@@ -242,7 +242,7 @@ def test_failed_runs_are_reported_the_rest_complete_and_a_rerun_resumes(ray_sess
 
     cloud.write_bytes(good_bytes)
     # A killed writer's temporary chunk file: the driver removes it before any worker starts.
-    leftover = out / "label" / "height" / "c.0.0.0.0123456789abcdef.partial"
+    leftover = out / "label" / "height_mm" / "c.0.0.0.0123456789abcdef.partial"
     leftover.write_bytes(b"torn")
     second = generate_distributed(runs, out, SMALL_GRID, MAPPER, FUSION, STORE, progress=False, workers=2)
     assert [f.stage for f in second.failures] == ["open"]

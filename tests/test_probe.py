@@ -273,12 +273,12 @@ def test_flipped_bytes_in_a_chunk_fail_to_read_instead_of_decoding_to_wrong_heig
 
     out = tmp_path / "s.zarr"
     assert invoke("generate", tiny_run, "--preset", tiny_preset, "--out", out).exit_code == 0
-    zarr_json = json.loads((out / "label" / "height" / "zarr.json").read_text())
+    zarr_json = json.loads((out / "label" / "height_mm" / "zarr.json").read_text())
     assert {"name": "zstd", "configuration": {"level": 1, "checksum": True}} in zarr_json["codecs"]
     assert any(c["name"] == "crc32c" for c in json.loads((out / "meta" / "pose" / "zarr.json").read_text())["codecs"])
-    chunk = max((out / "label" / "height").glob("c.2.*"), key=lambda p: p.stat().st_size)
+    chunk = max((out / "label" / "height_mm").glob("c.2.*"), key=lambda p: p.stat().st_size)
     _flip_bytes(chunk)
-    assert_one_line_error(invoke("show", out, "--out", tmp_path / "f", "--index", 2), "sample 2: cannot read label/height")
+    assert_one_line_error(invoke("show", out, "--out", tmp_path / "f", "--index", 2), "sample 2: cannot read label/height_mm")
     # --verify reads the complete samples back and generates the damaged one again.
     res = invoke("generate", tiny_run, "--preset", tiny_preset, "--out", out, "--verify")
     assert res.exit_code == 0, res.stderr
@@ -301,12 +301,14 @@ def test_generate_says_complete_samples_were_not_read_back_and_verify_finds_a_tr
 
 
 def test_a_store_from_before_checksums_still_opens_and_resumes(tmp_path, tiny_run, tiny_preset):
-    """Stores written without checksums (every store before this change) read as before, and
-    resuming one keeps its codecs rather than refusing its store config."""
+    """Stores written without checksums, in format 1 (every store before those changes) read as
+    before, and resuming one keeps its codecs and its format rather than refusing its store config."""
     out = tmp_path / "old.zarr"
-    assert invoke("generate", tiny_run, "--preset", tiny_preset, "--out", out, "--set", "store.checksum=false").exit_code == 0
+    assert invoke("generate", tiny_run, "--preset", tiny_preset, "--out", out, "--set", "store.checksum=false",
+                  "--set", "store.format=1").exit_code == 0
     attrs = json.loads((out / "zarr.json").read_text())["attributes"]
-    attrs["store"].pop("checksum")  # as an older dbff wrote it
+    attrs["store"].pop("checksum")  # as an older dbff wrote it (before checksums and format 2)
+    attrs["store"].pop("format")
     root = json.loads((out / "zarr.json").read_text())
     root["attributes"] = attrs
     (out / "zarr.json").write_text(json.dumps(root))
@@ -314,6 +316,7 @@ def test_a_store_from_before_checksums_still_opens_and_resumes(tmp_path, tiny_ru
     assert res.exit_code == 0, res.stderr
     codecs = json.loads((out / "label" / "height" / "zarr.json").read_text())["codecs"]
     assert {"name": "zstd", "configuration": {"level": 1, "checksum": False}} in codecs
+    assert not (out / "label" / "height_mm").exists()
 
 
 # ------------------------------------------------------------------------------- training

@@ -243,7 +243,7 @@ def store_copy(tiny_store, tmp_path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("array", ["label/height", "complete", "meta/pose", "input/mask_stereo"])
+@pytest.mark.parametrize("array", ["label/height_mm", "complete", "meta/pose", "input/count_stereo"])
 def test_a_missing_array_is_named(store_copy, tmp_path, tiny_train_preset, array):
     shutil.rmtree(store_copy / array)
     assert_one_line_error(invoke("show", store_copy, "--out", tmp_path / "f"), str(store_copy),
@@ -267,7 +267,7 @@ def test_removed_chunk_files_are_refused_then_repaired(store_copy, tiny_store, t
     res = invoke("generate", tiny_run, "--preset", tiny_preset, "--out", store_copy)
     assert res.exit_code == 0, res.stderr
     fixed, ref = zarr.open_group(str(store_copy), mode="r"), zarr.open_group(str(tiny_store), mode="r")
-    for name in ("label/rgb", "input/rgb", "label/height", "complete"):
+    for name in ("label/rgb", "input/rgb", "label/height_mm", "complete"):
         np.testing.assert_array_equal(fixed[name][:], ref[name][:], err_msg=name)
     assert invoke("show", store_copy, "--out", tmp_path / "f").exit_code == 0
 

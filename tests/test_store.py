@@ -33,6 +33,8 @@ FUSION = FusionConfig(sample_every_frames=5, future_m=6.0)
 MAPPER = MapperConfig()
 STORE = StoreConfig(rows_per_chunk=64)
 SPARSE = dict(n_stereo=300, n_lidar=300)  # the store tests need content, not density
+HALF_MM = 0.0005 + 1e-6
+"""Format 2's height: nearest millimetre (plus float32 rounding of the decoded value)."""
 
 
 def _all_arrays(path: Path) -> dict[str, bytes]:
@@ -72,12 +74,14 @@ def test_round_trip_matches_the_maps_and_metadata(reference):
     for section, m in (("input", maps.input), ("label", maps.label)):
         got = store.read_layers(section, k)
         np.testing.assert_array_equal(got["rgb_u8"], m.rgb_u8.numpy())
-        np.testing.assert_array_equal(got["height_m"], m.height_m.numpy())
+        # Format 2 (the default) keeps the height to the millimetre (see the format tests below).
+        np.testing.assert_allclose(got["height_m"], m.height_m.numpy(), rtol=0, atol=HALF_MM)
+        assert got["height_m"].dtype == np.float32
         np.testing.assert_array_equal(got["mask_stereo"], m.mask_stereo.numpy())
         np.testing.assert_array_equal(got["mask_lidar"], m.mask_lidar.numpy())
         np.testing.assert_array_equal(got["count_lidar"], m.count_lidar.numpy())
     truth = run.truth.sample_bev(SMALL_GRID, run.true_poses.ego_frame(plan[k].t))
-    np.testing.assert_array_equal(store.read_layers("truth", k)["height_m"], truth["height_m"])
+    np.testing.assert_allclose(store.read_layers("truth", k)["height_m"], truth["height_m"], rtol=0, atol=HALF_MM)
     meta = store.read_meta(k)
     assert meta["frame_index"] == plan[k].index and meta["time"] == plan[k].t and meta["run_index"] == 0
     rot, xyz = run.poses.interpolate(np.array([plan[k].t]))
@@ -85,7 +89,7 @@ def test_round_trip_matches_the_maps_and_metadata(reference):
     assert meta["speed"] == pytest.approx(2.0, rel=0.01)
     # Chunks: one sample per chunk, rows_per_chunk lateral rows x the full forward width.
     assert store.group["input/rgb"].chunks == (1, 3, 64, SMALL_GRID.n_cols)
-    assert store.group["label/height"].chunks == (1, 64, SMALL_GRID.n_cols)
+    assert store.group["label/height_mm"].chunks == (1, 64, SMALL_GRID.n_cols)
     assert store.group["complete"].chunks == (1,)
 
 
@@ -105,7 +109,7 @@ def test_incomplete_sample_is_rewritten_in_full(reference, tmp_path):
     shutil.copytree(ref, path)
     store = DatasetStore.open(path, mode="r+")
     store.group["complete"][3] = False
-    store.group["input/height"][3] = 99.0
+    store.group["input/height_mm"][3] = 99
     store.group["label/rgb"][3] = 1
     store.group["meta/time"][3] = -5.0
     summary = generate(make_run(duration_s=12.0, **SPARSE), path, SMALL_GRID, MAPPER, FUSION, STORE, progress=False)

@@ -4,17 +4,20 @@ Layout (``N`` samples, maps ``H x W`` = ``(lateral rows, forward cols)``, see :m
 the layers, their units and their stored names are the schema of :mod:`dbff.layers`)::
 
     input/rgb           (N, 3, H, W) uint8    field rgb_u8
-    input/height        (N, H, W)    float32  field height_m: metres relative to the ego z; 0 where unobserved
-    input/mask_stereo   (N, H, W)    bool     a stereo point landed in the cell
-    input/mask_lidar    (N, H, W)    bool     a LiDAR point landed in the cell
-    input/count_stereo  (N, H, W)    uint16   points per cell, saturated at 65535
-    input/count_lidar   (N, H, W)    uint16
-    label/...           the same six layers
-    truth/rgb, truth/height, truth/cls        simulated runs only (cls uint8)
+    input/height_mm     (N, H, W)    int16    field height_m in millimetres relative to the ego z; 0 where unobserved
+    input/count_stereo  (N, H, W)    uint16   points per cell, saturated at 65535 (field mask_stereo: count > 0)
+    input/count_lidar   (N, H, W)    uint16   (field mask_lidar: count > 0)
+    label/...           the same four arrays
+    truth/rgb, truth/height_mm, truth/cls     simulated runs only (cls uint8; height -32768 = NaN)
     meta/time (N,) float64 s, meta/pose (N, 7) float64 x y z qx qy qz qw (estimated),
     meta/pose_true (N, 7) (NaN without truth), meta/yaw (N,) float64 rad, meta/speed (N,) float32
     m/s, meta/frame_index (N,) int64 (clock index), meta/run_index (N,) int32
     complete            (N,) bool     written LAST for each sample
+
+That is format 2, the default; format 1 (``store.format: 1``, and every store written before
+format 2) stores ``height`` as float32 metres and ``mask_stereo`` / ``mask_lidar`` as bool arrays
+beside the counts. :mod:`dbff.dataset.layout` says what each format stores and what the height's
+fixed point costs (at most 0.5 mm); both read back as the same fields.
 
 Root attributes hold the grid, the mapper, fusion and store configs, the run names (``runs``; a
 sample's run is ``runs[meta/run_index]``), a fingerprint of the sample plan, the dbff version and
@@ -61,7 +64,7 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, NoReturn, Protocol
 
 import numpy as np
 import yaml
@@ -69,15 +72,19 @@ import yaml
 import dbff
 from dbff.config import to_dict
 from dbff.dataset.layout import (  # noqa: F401 (StoreConfig: re-exported)
+    DERIVED,
     FORMAT_VERSION,
+    FORMAT_VERSIONS,
     META,
     StoreConfig,
+    StoredLayer,
     clear_for_create,
     create_arrays,
     is_unfinished,
     layer_arrays,
     plan_fingerprint,
     refuse_difference,
+    stored_layers,
 )
 from dbff.dataset.location import store_path, where_of
 from dbff.errors import InputError
@@ -158,6 +165,10 @@ class DatasetStore:
         self.run_names: list[str] = list(attrs["runs"])
         self.n = int(attrs["n_samples"])
         self.with_truth = bool(attrs["with_truth"])
+        self.format = int(attrs.get("format_version", 1))
+        """Format version (:mod:`dbff.dataset.layout`): how the layers lie on disk."""
+        self._stored = {"input": stored_layers(self.format, MAP_LAYERS), "label": stored_layers(self.format, MAP_LAYERS),
+                        "truth": stored_layers(self.format, TRUTH_LAYERS)}
         self._arrays: dict[str, zarr.Array] = {}
 
     @property
@@ -224,10 +235,10 @@ class DatasetStore:
         H, W = grid.shape
         # The format version goes in with the group's first write: a store killed from here on is
         # recognisably a dbff store still being created (``initialized`` comes last) and is recreated.
-        root = zarr.open_group(str(path), mode="w", zarr_format=3, attributes={"format_version": FORMAT_VERSION})
+        root = zarr.open_group(str(path), mode="w", zarr_format=3, attributes={"format_version": store_cfg.format})
         create_arrays(root, n, grid, store_cfg, with_truth)
         attrs = {
-            "format_version": FORMAT_VERSION,
+            "format_version": store_cfg.format,
             "dbff_version": dbff.__version__,
             "grid": grid.to_dict(),
             "mapper": _jsonable(mapper_cfg),
@@ -263,10 +274,11 @@ class DatasetStore:
         except Exception as exc:  # zarr raises several types for a damaged group
             raise InputError(f"{path}: cannot open as a zarr v3 group: {exc}") from exc
         attrs = dict(group.attrs)
-        if attrs.get("format_version") != FORMAT_VERSION or not attrs.get("initialized"):
+        if attrs.get("format_version") not in FORMAT_VERSIONS or not attrs.get("initialized"):
+            versions = " or ".join(map(str, FORMAT_VERSIONS))
             raise InputError(
                 f"{path}: not a complete dbff dataset store (format_version "
-                f"{attrs.get('format_version')!r}, expected {FORMAT_VERSION})"
+                f"{attrs.get('format_version')!r}, expected {versions})"
             )
         store = cls(path, group)
         where = where_of(path)
@@ -311,8 +323,9 @@ class DatasetStore:
             "with_truth": bool(with_truth),
             "plan_sha256": plan_fingerprint(plan),
         }
-        if "checksum" not in store.attrs.get("store", {}):  # a store from before checksums: its arrays decide
-            want["store"] = {k: v for k, v in want["store"].items() if k != "checksum"}
+        for key in ("checksum", "format"):  # a store from before the option: its arrays decide, it resumes as it is
+            if key not in store.attrs.get("store", {}):
+                want["store"] = {k: v for k, v in want["store"].items() if k != key}
         refuse_difference(path, dict(store.attrs), want)
         store.remove_partials()
         store.repair()
@@ -360,8 +373,17 @@ class DatasetStore:
                 raise ValueError(f"{self.path}: store has truth layers but sample {rec.slot} has none")
             sections.append(("truth", rec.truth, TRUTH_LAYERS))
         for section, arrays, layers in sections:
-            checked = check_layers(arrays, layers, H, W, section)
-            values.update({f"{section}/{la.stored_as}": checked[la.name] for la in layers})
+            where = f"{self.path}: sample {rec.slot}: {section}"
+            checked = check_layers(arrays, layers, H, W, where)
+            for sl in self._stored[section]:
+                if sl.array is not None:
+                    values[f"{section}/{sl.array}"] = sl.encode(checked[sl.layer.name], f"{where}/{sl.layer.name}")
+                else:  # derived on reading: refuse a mask the count would not give back
+                    count = DERIVED[sl.layer.name]
+                    differ = int(np.count_nonzero(checked[sl.layer.name] != (checked[count] > 0)))
+                    if differ:
+                        raise ValueError(f"{where}/{sl.layer.name}: differs from {count} > 0 in {differ} cell(s); a "
+                                         f"format-{self.format} store derives it from the count (store.format: 1 stores both)")
         m = rec.meta
         meta = {
             "time": m.time, "pose": np.asarray(m.pose, np.float64), "pose_true": np.asarray(m.pose_true, np.float64),
@@ -381,9 +403,34 @@ class DatasetStore:
     def read_layers(self, section: str, slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> dict[str, np.ndarray]:
         """The layers of ``section`` (``input``, ``label``, ``truth``) of one sample, cropped, keyed by
         field name (:mod:`dbff.layers`)."""
-        layers = TRUTH_LAYERS if section == "truth" else MAP_LAYERS
-        return {la.name: self._read(f"{section}/{la.stored_as}", (slot, slice(None), rows, cols) if la.channels
-                                    else (slot, rows, cols), slot) for la in layers}
+        return self.read_sections((section,), slot, rows, cols)[section]
+
+    def read_sections(self, sections: Sequence[str], slot: int, rows: slice = slice(None),
+                      cols: slice = slice(None)) -> dict[str, dict[str, np.ndarray]]:
+        """:meth:`read_layers` of several sections of one sample at once: every array is read
+        concurrently on zarr's event loop (one round trip instead of one per array, which is what a
+        training strip spends most of its time on), then decoded. A chunk that cannot be read names
+        the store, sample and array."""
+        from zarr.core.sync import sync
+
+        wanted = [(section, sl) for section in sections for sl in self._stored[section] if sl.array is not None]
+        selections = [(slot, slice(None), rows, cols) if sl.layer.channels else (slot, rows, cols) for _, sl in wanted]
+        arrays = [self.array(f"{section}/{sl.array}").async_array for section, sl in wanted]
+
+        async def read_all() -> list[Any]:
+            return await asyncio.gather(*(a.getitem(sel) for a, sel in zip(arrays, selections)), return_exceptions=True)
+
+        got = sync(read_all())
+        out: dict[str, dict[str, np.ndarray]] = {section: {} for section in sections}
+        for (section, sl), value in zip(wanted, got):
+            if isinstance(value, BaseException):
+                if not isinstance(value, Exception):
+                    raise value
+                self._read_error(f"{section}/{sl.array}", slot, value)
+            out[section][sl.layer.name] = sl.decode(np.asarray(value))
+        return {section: {sl.layer.name: out[section][sl.layer.name] if sl.array is not None
+                          else out[section][DERIVED[sl.layer.name]] > 0 for sl in self._stored[section]}
+                for section in sections}
 
     def read_meta(self, slot: int | slice | np.ndarray = slice(None)) -> dict[str, np.ndarray]:
         """Metadata arrays (all samples by default)."""
@@ -394,9 +441,12 @@ class DatasetStore:
         try:
             return self.array(name)[selection]
         except Exception as exc:  # zarr and the codecs raise many types for a damaged chunk
-            which = f"sample {slot}" if isinstance(slot, (int, np.integer)) else "samples"
-            raise InputError(f"{self.path}: {which}: cannot read {name} ({type(exc).__name__}: {exc}); the store "
-                             "is damaged: regenerate it (`dbff generate ... --overwrite`)") from exc
+            self._read_error(name, slot, exc)
+
+    def _read_error(self, name: str, slot: Any, exc: Exception) -> NoReturn:
+        which = f"sample {slot}" if isinstance(slot, (int, np.integer)) else "samples"
+        raise InputError(f"{self.path}: {which}: cannot read {name} ({type(exc).__name__}: {exc}); the store "
+                         "is damaged: regenerate it (`dbff generate ... --overwrite`)") from exc
 
     # ---------------------------------------------------------------------------------- damage
 
@@ -490,8 +540,7 @@ class DatasetStore:
 
     def array_names(self) -> list[str]:
         """Paths of every array in the store (e.g. ``input/rgb``), sorted."""
-        names = [f"{s}/{la.stored_as}" for s in ("input", "label") for la in MAP_LAYERS]
-        if self.with_truth:
-            names += [f"truth/{la.stored_as}" for la in TRUTH_LAYERS]
+        sections = ("input", "label", "truth") if self.with_truth else ("input", "label")
+        names = [f"{s}/{sl.array}" for s in sections for sl in self._stored[s] if sl.array is not None]
         names += [f"meta/{n}" for n in META] + ["complete"]
         return sorted(names)

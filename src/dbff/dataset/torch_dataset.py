@@ -125,6 +125,9 @@ class BevPairDataset(Dataset):
             slots = slots[np.isin(run_index[slots], keep)]
         store.check_chunks(slots)  # a damaged sample is named now, not read as zeros later
         self.slots = slots
+        # The metadata of every used sample, read once (seven tiny arrays: reading them per item cost
+        # more than a strip's map layers).
+        self._meta = {k: np.asarray(v)[slots] for k, v in store.read_meta().items()}
         self._store: DatasetStore | None = None
         self._pid: int | None = None
 
@@ -161,10 +164,11 @@ class BevPairDataset(Dataset):
         row0, col0 = self.window_of(i)
         h, w = self.window
         rows, cols = slice(row0, row0 + h), slice(col0, col0 + w)
-        inp = BevLayers.from_arrays(store.read_layers("input", slot, rows, cols))
-        lab = BevLayers.from_arrays(store.read_layers("label", slot, rows, cols))
-        truth = TruthLayers.from_arrays(store.read_layers("truth", slot, rows, cols)) if self.with_truth else None
-        m = store.read_meta(slot)
+        got = store.read_sections(("input", "label", "truth") if self.with_truth else ("input", "label"), slot, rows, cols)
+        inp = BevLayers.from_arrays(got["input"])
+        lab = BevLayers.from_arrays(got["label"])
+        truth = TruthLayers.from_arrays(got["truth"]) if self.with_truth else None
+        m = {k: v[i] for k, v in self._meta.items()}
         meta = PairMeta(
             slot=torch.tensor(slot),
             run_index=torch.tensor(int(m["run_index"])),
