@@ -215,6 +215,7 @@ def generate(
     workers: Annotated[int | None, typer.Option(help="Generate the runs in parallel on this many Ray workers (implies --ray).")] = None,
     ray: Annotated[bool, typer.Option("--ray", help="Generate with Ray on a local cluster (one worker per core unless --workers).")] = False,
     ray_address: Annotated[str | None, typer.Option(help="Join this Ray cluster (e.g. auto, ray://head:10001; implies --ray).")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Write nothing: plan the pairs, build a few into a temporary store and print the pairs, the time and the bytes the whole generation would take here.")] = False,
 ) -> None:
     """Future fusion: per sampled pose, an input map (past points) and a label map (past + future).
 
@@ -225,6 +226,9 @@ def generate(
     serial result); a run that fails is reported, the others finish, and the exit code is 1.
     """
     cfg = _settings(preset, set_)
+    if dry_run:
+        _generate_dry_run(runs, out, source, cfg, _device(device), workers)
+        return
     if ray or workers is not None or ray_address:
         if verify and not overwrite:
             from dbff.dataset.layout import is_unfinished
@@ -258,6 +262,44 @@ def generate(
     _record_run_paths(out, runs)
     _record(cfg, out, "generate")
     _print_summary(summary)
+
+
+def _generate_dry_run(runs, out, source, cfg, device, workers) -> None:
+    """`dbff generate --dry-run`: what the generation would take, measured on a few pairs here."""
+    from dbff.fusion.generate import estimate
+    from dbff.sources import get_source, guess_source, open_run
+
+    opened = []
+    for p in runs:
+        src = get_source(source) if source else guess_source(p)
+        opened.append(open_run(p, source=src.name, **cfg.reader_options(src.name)))
+    est = estimate(opened, out, cfg.grid, cfg.mapper, cfg.fusion, cfg.store, device=device)
+    typer.echo(f"dry run (nothing written): {est.planned} pairs planned, {est.to_write} to write into {out}")
+    typer.echo(f"measured on {est.probe_pairs} pairs here ({device}, {_torch_threads()} torch threads): "
+               f"{est.s_per_pair:.2f} s and {est.bytes_per_pair / 1e6:.2f} MB per pair (store format {est.store_format}, "
+               f"truth layers {'included' if est.with_truth else 'none'})")
+    line = f"estimate: {_duration(est.seconds)} in one process, {est.bytes / 1e9:.2f} GB on disk"
+    if workers and workers > 1:
+        line += (f"; with --workers {workers}, about {_duration(est.seconds / workers)} if they scale linearly "
+                 "(each worker a core; benchmarks/bench_generate.py measures how Ray scales here)")
+    typer.echo(line)
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def _duration(s: float) -> str:
+    """Seconds as a reader says them (``45 s``, ``12 min``, ``3.4 h``, ``2.1 days``)."""
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 90 * 60:
+        return f"{s / 60:.0f} min"
+    if s < 48 * 3600:
+        return f"{s / 3600:.1f} h"
+    return f"{s / 86400:.1f} days"
 
 
 def _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_address) -> None:

@@ -175,3 +175,100 @@ def _close_builder(b: PairBuilder | None, summary: GenerateSummary, fusion_cfg: 
     if b.cache.reloads:
         log.warning("run %s: %d frames were registered more than once; raise fusion.cache_mb (now %g MiB) above one "
                     "sample's label window", b.run.name, b.cache.reloads, fusion_cfg.cache_mb)
+
+
+@dataclass
+class GenerateEstimate:
+    """What a generation would cost, from pairs built here and now (:func:`estimate`)."""
+
+    planned: int
+    """Pairs the runs plan (the store's sample axis)."""
+    to_write: int
+    """Of those, the ones an existing store at the path does not hold yet (all of them otherwise)."""
+    probe_pairs: int
+    """Pairs built and written (into a temporary store) to measure the two rates below."""
+    s_per_pair: float
+    """Seconds per pair in one process on this machine (build + write; the median of the probes
+    after the first, which also registers the frames later pairs share)."""
+    bytes_per_pair: float
+    """Compressed bytes per pair on disk (every array of the store, truth layers included when the
+    runs have truth)."""
+    with_truth: bool
+    store_format: int
+
+    @property
+    def seconds(self) -> float:
+        """Estimated wall time of the missing pairs in one process."""
+        return self.s_per_pair * self.to_write
+
+    @property
+    def bytes(self) -> float:
+        """Estimated size of the whole store."""
+        return self.bytes_per_pair * self.planned
+
+    def to_dict(self) -> dict[str, float | int | bool]:
+        return {**dataclasses.asdict(self), "seconds": self.seconds, "bytes": self.bytes}
+
+
+def estimate(
+    run: Run | Sequence[Run],
+    store_path: str | Path | None,
+    grid: BevGrid,
+    mapper_cfg: MapperConfig,
+    fusion_cfg: FusionConfig,
+    store_cfg: StoreConfig | None = None,
+    *,
+    probe_pairs: int = 3,
+    device: str = "cpu",
+) -> GenerateEstimate:
+    """Plan the runs and build ``probe_pairs`` consecutive pairs from the middle of the longest
+    run into a temporary store with ``store_cfg``: pairs planned, seconds and bytes per pair, so a
+    user knows beforehand what :func:`generate` will take here. Nothing is written at
+    ``store_path`` (an existing store there only says which pairs are still missing)."""
+    import statistics
+    import tempfile
+
+    from dbff.dataset.layout import is_unfinished, plan_fingerprint
+    from dbff.dataset.location import where_of
+    from dbff.dataset.store import DatasetStore, StoreConfig
+    from dbff.fusion.mapping import LocalMapper
+
+    store_cfg = store_cfg or StoreConfig()
+    runs = [run] if isinstance(run, Run) else list(run)
+    if not runs:
+        raise InputError("generate: no runs given")
+    names = [r.name for r in runs]
+    planned = plan_runs(runs, fusion_cfg, grid)
+    check_plan(names, planned, fusion_cfg)
+    samples = planned.samples
+    to_write = len(samples)
+    if store_path is not None and where_of(store_path).exists() and not is_unfinished(store_path):
+        try:
+            existing = DatasetStore.open(store_path)
+        except InputError:
+            existing = None
+        if existing is not None and existing.attrs.get("plan_sha256") == plan_fingerprint(samples):
+            to_write = int(len(samples) - existing.complete_mask().sum())
+    by_run = [[s for s in samples if s.run_index == i] for i in range(len(runs))]
+    longest = max(range(len(runs)), key=lambda i: len(by_run[i]))
+    mid = by_run[longest]
+    k = max(1, min(probe_pairs, len(mid)))
+    start = max(0, len(mid) // 2 - k // 2)
+    probes = mid[start:start + k]
+    with_truth = all(r.truth is not None and r.true_poses is not None for r in runs)
+    with tempfile.TemporaryDirectory(prefix="dbff_estimate_") as tmp:
+        path = Path(tmp) / "probe.zarr"
+        renumbered = [dataclasses.replace(p, slot=i) for i, p in enumerate(probes)]
+        store = DatasetStore.create(path, plan=renumbered, run_names=names, grid=grid, mapper_cfg=mapper_cfg,
+                                    fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=with_truth)
+        builder = PairBuilder(runs[longest], LocalMapper(grid, mapper_cfg, device=device), fusion_cfg)
+        times = []
+        for p in renumbered:
+            t0 = time.perf_counter()
+            store.write_sample(sample_record(p, builder.build(p), runs[longest]))
+            times.append(time.perf_counter() - t0)
+        size = sum(f.stat().st_size for f in path.rglob("c.*") if f.is_file())
+    steady = times[1:] or times
+    return GenerateEstimate(planned=len(samples), to_write=to_write, probe_pairs=len(probes),
+                            s_per_pair=float(statistics.median(steady)), bytes_per_pair=size / len(probes),
+                            with_truth=with_truth, store_format=store_cfg.format)
