@@ -522,7 +522,7 @@ def test_cli_generate_guesses_the_format(tmp_path, synth):
     args = [sys.executable, "-m", "dbff", "generate", str(tmp_path / "run"), "--out", str(tmp_path / "s.zarr")]
     res = subprocess.run(args + [a for g in grid for a in ("--set", g)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert DatasetStore.open(tmp_path / "s.zarr").array("input/mask_lidar").shape[0] == 2
+    assert DatasetStore.open(tmp_path / "s.zarr").array("input/count_lidar").shape[0] == 2
 
 
 @pytest.mark.parametrize("version", [(1, 0), (2, 0)])

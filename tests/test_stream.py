@@ -39,7 +39,10 @@ def test_streamed_maps_equal_the_stored_input_maps(tiny_run, tiny_store, tiny_pr
         got = mapper(buffer.cloud(footprint_bbox(store.grid, local)), local).arrays()
         want = store.read_layers("input", int(slot))
         for name, arr in want.items():
-            np.testing.assert_array_equal(got[name], arr, err_msg=f"slot {slot} {name}")
+            if name == "height_m":  # the store keeps it to the nearest millimetre (format 2)
+                np.testing.assert_allclose(got[name], arr, rtol=0, atol=0.0005 + 1e-6, err_msg=f"slot {slot} {name}")
+            else:
+                np.testing.assert_array_equal(got[name], arr, err_msg=f"slot {slot} {name}")
     # The buffer holds no frame older than past_s.
     assert min(f.t_min for _, _, f in buffer.frames) >= float(meta["time"][order[-1]]) - cfg.fusion.past_s
 
