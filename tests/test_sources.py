@@ -29,7 +29,7 @@ from _formats import (
     write_tartandrive,
 )
 from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run
-from dbff.dataset.store import DatasetStore
+from dbff.dataset.store import DatasetStore, StoreConfig
 from dbff.errors import InputError
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import LocalMapper, MapperConfig
@@ -101,10 +101,11 @@ def assert_same_maps(expected, got, *, mask_frac: float = 0.0, height_atol: floa
 
 def assert_same_generation(run, got, tmp_path, fusion) -> None:
     """``fusion.generate`` of the original and the read-back run give the same stores: identical
-    masks and colours, heights within float32 rounding."""
+    masks and colours, heights within float32 rounding (format-1 stores: float32 heights, masks
+    stored)."""
     stores = {}
     for name, r in (("orig", run), ("read", got)):
-        generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), fusion, progress=False)
+        generate(r, tmp_path / f"{name}.zarr", SMALL_GRID, MapperConfig(), fusion, StoreConfig(format=1), progress=False)
         stores[name] = DatasetStore.open(tmp_path / f"{name}.zarr")
     for layer in ("input/rgb", "input/mask_stereo", "input/mask_lidar", "label/rgb", "label/mask_lidar"):
         np.testing.assert_array_equal(stores["orig"].array(layer)[:], stores["read"].array(layer)[:], err_msg=layer)

@@ -71,6 +71,7 @@ import yaml
 
 import dbff
 from dbff.config import to_dict
+from dbff.dataset.damage import StoreChecks
 from dbff.dataset.layout import (  # noqa: F401 (StoreConfig: re-exported)
     DERIVED,
     FORMAT_VERSION,
@@ -152,7 +153,7 @@ RUN_PATHS_ATTR = "run_paths"
 """Root attribute listing the source path of each run (written by ``dbff generate``)."""
 
 
-class DatasetStore:
+class DatasetStore(StoreChecks):
     """A zarr v3 group of (input, label) pairs; see the module docstring for the layout."""
 
     def __init__(self, path: Path | str, group: zarr.Group) -> None:
@@ -447,72 +448,6 @@ class DatasetStore:
         which = f"sample {slot}" if isinstance(slot, (int, np.integer)) else "samples"
         raise InputError(f"{self.path}: {which}: cannot read {name} ({type(exc).__name__}: {exc}); the store "
                          "is damaged: regenerate it (`dbff generate ... --overwrite`)") from exc
-
-    # ---------------------------------------------------------------------------------- damage
-
-    def missing_chunks(self, slots: Sequence[int] | np.ndarray | None = None) -> dict[int, list[str]]:
-        """Chunk files (``<array>/c.<slot>...``) that samples ``slots`` (default: every complete one)
-        should have and lack. Only a local store written with every chunk (the
-        ``every_chunk_written`` attribute) can tell; elsewhere this is always empty."""
-        if not isinstance(self.path, Path) or not self.attrs.get("every_chunk_written"):
-            return {}
-        slots = self.complete_indices() if slots is None else np.asarray(slots, dtype=np.int64)
-        missing: dict[int, list[str]] = {}
-        for name in self.array_names():
-            a = self.array(name)
-            try:
-                present = {e.name for e in os.scandir(self.path / name)}
-            except FileNotFoundError:
-                present = set()
-            per_sample = [range((n + c - 1) // c) for n, c in zip(a.shape[1:], a.chunks[1:])]
-            tails = [".".join(str(i) for i in idx) for idx in np.ndindex(*[len(r) for r in per_sample])] if per_sample else [""]
-            for slot in slots.tolist():
-                for tail in tails:
-                    key = f"c.{slot}.{tail}" if tail else f"c.{slot}"
-                    if key not in present:
-                        missing.setdefault(int(slot), []).append(f"{name}/{key}")
-        return missing
-
-    def check_chunks(self, slots: Sequence[int] | np.ndarray | None = None) -> None:
-        """Raise a one-line :class:`InputError` naming the first damaged sample among ``slots``."""
-        missing = self.missing_chunks(slots)
-        if missing:
-            slot = min(missing)
-            files = missing[slot]
-            more = f" and {len(files) - 1} more" if len(files) > 1 else ""
-            others = f"; {len(missing) - 1} other sample(s) too" if len(missing) > 1 else ""
-            raise InputError(f"{self.path}: damaged store: sample {slot} lacks chunk file {files[0]}{more}{others}; "
-                             "rerun `dbff generate` with the same arguments to repair it")
-
-    def verify(self, progress: bool = False) -> list[int]:
-        """Read every complete sample back (each chunk decoded, checksums checked); mark those that
-        fail incomplete, so generation rewrites them; returns their slots."""
-        from rich.progress import track
-
-        bad = []
-        for slot in track(self.complete_indices().tolist(), description="verify", disable=not progress):
-            try:
-                for section in ("input", "label", *(("truth",) if self.with_truth else ())):
-                    self.read_layers(section, slot)
-                self.read_meta(slot)
-            except InputError as e:
-                log.warning("%s", e)
-                bad.append(slot)
-        for slot in bad:
-            self.array("complete")[slot] = False
-        return bad
-
-    def repair(self) -> list[int]:
-        """Mark complete samples with missing chunk files incomplete, so generation rewrites them;
-        returns their slots."""
-        bad = sorted(self.missing_chunks())
-        if bad:
-            log.warning("%s: %d complete sample(s) lack chunk files (e.g. %s); they will be generated again",
-                        self.path, len(bad), self.missing_chunks([bad[0]])[bad[0]][0])
-            complete = self.array("complete")
-            for slot in bad:
-                complete[slot] = False
-        return bad
 
     def create_sample_group(self, name: str, layers: Sequence[Layer], attrs: dict[str, Any], fill_value: float = 0,
                             write_empty_chunks: bool = True) -> zarr.Group:

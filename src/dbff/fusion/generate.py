@@ -226,12 +226,10 @@ def estimate(
     user knows beforehand what :func:`generate` will take here. Nothing is written at
     ``store_path`` (an existing store there only says which pairs are still missing)."""
     import statistics
-    import tempfile
 
     from dbff.dataset.layout import is_unfinished, plan_fingerprint
     from dbff.dataset.location import where_of
     from dbff.dataset.store import DatasetStore, StoreConfig
-    from dbff.fusion.mapping import LocalMapper
 
     store_cfg = store_cfg or StoreConfig()
     runs = [run] if isinstance(run, Run) else list(run)
@@ -253,22 +251,33 @@ def estimate(
     longest = max(range(len(runs)), key=lambda i: len(by_run[i]))
     mid = by_run[longest]
     k = max(1, min(probe_pairs, len(mid)))
-    start = max(0, len(mid) // 2 - k // 2)
-    probes = mid[start:start + k]
+    probes = mid[max(0, len(mid) // 2 - k // 2):][:k]
     with_truth = all(r.truth is not None and r.true_poses is not None for r in runs)
-    with tempfile.TemporaryDirectory(prefix="dbff_estimate_") as tmp:
-        path = Path(tmp) / "probe.zarr"
-        renumbered = [dataclasses.replace(p, slot=i) for i, p in enumerate(probes)]
-        store = DatasetStore.create(path, plan=renumbered, run_names=names, grid=grid, mapper_cfg=mapper_cfg,
-                                    fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=with_truth)
-        builder = PairBuilder(runs[longest], LocalMapper(grid, mapper_cfg, device=device), fusion_cfg)
-        times = []
-        for p in renumbered:
-            t0 = time.perf_counter()
-            store.write_sample(sample_record(p, builder.build(p), runs[longest]))
-            times.append(time.perf_counter() - t0)
-        size = sum(f.stat().st_size for f in path.rglob("c.*") if f.is_file())
+    times, size = _probe(runs, longest, probes, grid, mapper_cfg, fusion_cfg, store_cfg, with_truth, device)
     steady = times[1:] or times
     return GenerateEstimate(planned=len(samples), to_write=to_write, probe_pairs=len(probes),
                             s_per_pair=float(statistics.median(steady)), bytes_per_pair=size / len(probes),
                             with_truth=with_truth, store_format=store_cfg.format)
+
+
+def _probe(runs: list[Run], r: int, probes: list[SamplePlan], grid: BevGrid, mapper_cfg: MapperConfig,
+           fusion_cfg: FusionConfig, store_cfg: StoreConfig, with_truth: bool, device: str) -> tuple[list[float], int]:
+    """Build and write ``probes`` (samples of run ``r``) into a temporary store: each pair's
+    seconds and the store's chunk bytes."""
+    import tempfile
+
+    from dbff.dataset.store import DatasetStore
+    from dbff.fusion.mapping import LocalMapper
+
+    with tempfile.TemporaryDirectory(prefix="dbff_estimate_") as tmp:
+        path = Path(tmp) / "probe.zarr"
+        renumbered = [dataclasses.replace(p, slot=i) for i, p in enumerate(probes)]
+        store = DatasetStore.create(path, plan=renumbered, run_names=[x.name for x in runs], grid=grid,
+                                    mapper_cfg=mapper_cfg, fusion_cfg=fusion_cfg, store_cfg=store_cfg, with_truth=with_truth)
+        builder = PairBuilder(runs[r], LocalMapper(grid, mapper_cfg, device=device), fusion_cfg)
+        times = []
+        for p in renumbered:
+            t0 = time.perf_counter()
+            store.write_sample(sample_record(p, builder.build(p), runs[r]))
+            times.append(time.perf_counter() - t0)
+        return times, sum(f.stat().st_size for f in path.rglob("c.*") if f.is_file())
