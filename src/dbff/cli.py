@@ -240,13 +240,9 @@ def generate(
         _generate_ray(runs, out, source, cfg, device, overwrite, workers, ray_address)
         return
     from dbff.fusion.generate import generate as run_generate
-    from dbff.sources import get_source, guess_source, open_run
 
     device = _device(device)
-    opened = []
-    for p in runs:
-        src = get_source(source) if source else guess_source(p)
-        opened.append(open_run(p, source=src.name, **cfg.reader_options(src.name)))
+    opened = _open_runs(runs, source, cfg)
     summary = run_generate(
         opened if len(opened) > 1 else opened[0],
         out,
@@ -264,15 +260,23 @@ def generate(
     _print_summary(summary)
 
 
-def _generate_dry_run(runs, out, source, cfg, device, workers) -> None:
-    """`dbff generate --dry-run`: what the generation would take, measured on a few pairs here."""
-    from dbff.fusion.generate import estimate
+def _open_runs(paths: list[Path], source: str | None, cfg):
+    """Open each path with the forced reader or the one its path suggests, with that reader's
+    options from the settings."""
     from dbff.sources import get_source, guess_source, open_run
 
     opened = []
-    for p in runs:
+    for p in paths:
         src = get_source(source) if source else guess_source(p)
         opened.append(open_run(p, source=src.name, **cfg.reader_options(src.name)))
+    return opened
+
+
+def _generate_dry_run(runs, out, source, cfg, device, workers) -> None:
+    """`dbff generate --dry-run`: what the generation would take, measured on a few pairs here."""
+    from dbff.fusion.generate import estimate
+
+    opened = _open_runs(runs, source, cfg)
     est = estimate(opened, out, cfg.grid, cfg.mapper, cfg.fusion, cfg.store, device=device)
     typer.echo(f"dry run (nothing written): {est.planned} pairs planned, {est.to_write} to write into {out}")
     typer.echo(f"measured on {est.probe_pairs} pairs here ({device}, {_torch_threads()} torch threads): "
@@ -482,7 +486,6 @@ def stream(
     from dbff.errors import InputError
     from dbff.inference.predict import Completer
     from dbff.inference.stream import StreamOptions, stream_run
-    from dbff.sources import get_source, guess_source, open_run
 
     if (checkpoint is None) == (onnx is None):
         raise InputError("stream: give the model as --ckpt CKPT or --onnx MODEL.onnx (one of them)")
@@ -497,8 +500,7 @@ def stream(
         completer = Completer.from_checkpoint(checkpoint, device=device, precision=precision)
     if calibration is not None:
         completer.load_calibration(calibration)
-    src = get_source(source) if source else guess_source(source_path)
-    run = open_run(source_path, source=src.name, **cfg.reader_options(src.name))
+    run = _open_runs([source_path], source, cfg)[0]
     summary = stream_run(run, completer, out, mapper_cfg=cfg.mapper, past_s=cfg.fusion.past_s, opts=opts, device=device)
     _record(cfg, out, "stream")
     _print_stream(summary)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 from dbff.errors import InputError
 from dbff.fusion.pairs import PairBuilder, sample_record
-from dbff.fusion.plan import SamplePlan, check_plan, plan_runs
+from dbff.fusion.plan import Plan, SamplePlan, check_plan, plan_runs
 from dbff.grid import BevGrid
 from dbff.sections import FusionConfig
 from dbff.sources.base import Run
@@ -98,12 +98,7 @@ def generate(
     from dbff.fusion.mapping import LocalMapper
 
     t_start = time.perf_counter()
-    runs = [run] if isinstance(run, Run) else list(run)
-    if not runs:
-        raise InputError("generate: no runs given")
-    names = [r.name for r in runs]
-    planned = plan_runs(runs, fusion_cfg, grid)
-    check_plan(names, planned, fusion_cfg)
+    runs, names, planned = _plan(run, grid, fusion_cfg)
     store = DatasetStore.open_or_create(
         store_path, plan=planned.samples, run_names=names, grid=grid, mapper_cfg=mapper_cfg, fusion_cfg=fusion_cfg,
         store_cfg=store_cfg or StoreConfig(), with_truth=all(r.truth is not None and r.true_poses is not None for r in runs),
@@ -130,6 +125,18 @@ def generate(
         summary.frames_skipped,
     )
     return summary
+
+
+def _plan(run: Run | Sequence[Run], grid: BevGrid, fusion_cfg: FusionConfig) -> tuple[list[Run], list[str], Plan]:
+    """The runs as a list, their names and their checked plan (what :func:`generate` and
+    :func:`estimate` both start from)."""
+    runs = [run] if isinstance(run, Run) else list(run)
+    if not runs:
+        raise InputError("generate: no runs given")
+    names = [r.name for r in runs]
+    planned = plan_runs(runs, fusion_cfg, grid)
+    check_plan(names, planned, fusion_cfg)
+    return runs, names, planned
 
 
 def check_not_empty(names: Sequence[str], summary: GenerateSummary, store: DatasetStore | None = None) -> None:
@@ -232,12 +239,7 @@ def estimate(
     from dbff.dataset.store import DatasetStore, StoreConfig
 
     store_cfg = store_cfg or StoreConfig()
-    runs = [run] if isinstance(run, Run) else list(run)
-    if not runs:
-        raise InputError("generate: no runs given")
-    names = [r.name for r in runs]
-    planned = plan_runs(runs, fusion_cfg, grid)
-    check_plan(names, planned, fusion_cfg)
+    runs, _, planned = _plan(run, grid, fusion_cfg)
     samples = planned.samples
     to_write = len(samples)
     if store_path is not None and where_of(store_path).exists() and not is_unfinished(store_path):
