@@ -316,6 +316,34 @@ def test_truth_sample_bev_matches_nearest_cell(run_dir):
     assert abs(np.median(bev["height_m"][:, :10])) < 0.15
 
 
+def test_truth_sample_bev_reuses_its_window_exactly(run_dir):
+    """Consecutive poses share the decompressed block: every cell still equals the nearest cell of
+    the whole raster held in memory (the reference), also where the map leaves the raster."""
+    run = open_run(run_dir)
+    h, cls, rgb = (np.asarray(a[...]) for a in (run.truth.height, run.truth.cls, run.truth.rgb))
+    ny, nx = h.shape
+    grid = BevGrid(length_m=6.0, width_m=4.0, res_m=0.1, proximal_m=1.0)
+    x, y = grid.cell_centers()
+    poses = run.true_poses.to_array()
+    picks = [*range(20), *range(20, len(poses), max(1, len(poses) // 12))]
+    egos = [EgoFrame.from_pose(poses[k, 1:4], poses[k, 4:8]) for k in picks]
+    # in order, so most calls reuse the block; then a map that reaches past the raster's corner
+    egos.append(EgoFrame(np.array([run.truth.x0 + 1.0, run.truth.y0 + 1.0, 0.0]), 1.25 * np.pi))
+    for ego in egos:
+        bev = run.truth.sample_bev(grid, ego)
+        wx = ego.xyz[0] + np.cos(ego.yaw) * x - np.sin(ego.yaw) * y
+        wy = ego.xyz[1] + np.sin(ego.yaw) * x + np.cos(ego.yaw) * y
+        i = np.floor((wy - run.truth.y0) / run.truth.res_m).astype(int)
+        j = np.floor((wx - run.truth.x0) / run.truth.res_m).astype(int)
+        ok = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+        ic, jc = np.clip(i, 0, ny - 1), np.clip(j, 0, nx - 1)
+        want_h = np.where(ok, h[ic, jc] - np.float32(ego.xyz[2]), np.nan).astype(np.float32)
+        np.testing.assert_array_equal(bev["height_m"], want_h)
+        np.testing.assert_array_equal(bev["cls"], np.where(ok, cls[ic, jc], 255))
+        np.testing.assert_array_equal(bev["rgb_u8"], np.where(ok, np.moveaxis(rgb[ic, jc], -1, 0), 0))
+    assert ok.any() and not ok.all()
+
+
 def test_missing_and_corrupt_files_are_named(run_dir, tmp_path):
     broken = tmp_path / "broken"
     shutil.copytree(run_dir, broken)

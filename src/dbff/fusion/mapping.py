@@ -212,7 +212,8 @@ class LocalMapper:
     span chunks), thinned, and then attributed.
 
     The mapper keeps its scratch buffers between calls (about 40 bytes per point of the largest
-    chunk, on its device): fresh ones each call would cost more than the arithmetic, because
+    chunk, plus the largest float32 cloud's coordinates in float64, 24 bytes per point, on its
+    device): fresh ones each call would cost more than the arithmetic, because
     every new page must be faulted in. :meth:`release` frees them. A mapper is not
     thread-safe; use one per thread or process.
     """
@@ -269,7 +270,10 @@ class LocalMapper:
                 "the cloud in parts or voxel-downsample it first"
             )
         cloud = cloud.to(self.device)
-        xyz, rng, src = cloud.xyz.to(torch.float64), cloud.range_m, cloud.source
+        rng, src = cloud.range_m, cloud.source
+        # float64 coordinates in a reused buffer: a fresh (P, 3) float64 tensor per call costs more
+        # in page faults than the conversion itself (the exact same values either way)
+        xyz = cloud.xyz if cloud.xyz.dtype == torch.float64 else self._buf("xyz", (P, 3), torch.float64).copy_(cloud.xyz)
         check_range = _check_cloud(rng, src)
         A, b, lim, z0 = self._to_cells(ego)
         acc = Accumulators(self, cfg, n_cells, cloud, xyz, z0)

@@ -9,6 +9,7 @@ zarr group when :meth:`SimTruth.sample_bev` is called. Every missing or malforme
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,10 @@ class _FrameLoader:
         )
 
 
+WINDOW_MARGIN = 0.25
+"""How far past a truth request the block read for it reaches, in parts of the request's size."""
+
+
 class SimTruth:
     """The true terrain of a simulated run (implements :class:`dbff.sources.base.TerrainTruth`)."""
 
@@ -108,22 +113,39 @@ class SimTruth:
         c, s = np.cos(ego.yaw), np.sin(ego.yaw)
         wx = ego.xyz[0] + c * x - s * y
         wy = ego.xyz[1] + s * x + c * y
-        j = np.floor((wx - self.x0) / self.res_m).astype(np.int64)
-        i = np.floor((wy - self.y0) / self.res_m).astype(np.int64)
+        j = np.floor((wx - self.x0) / self.res_m).astype(np.int64).ravel()
+        i = np.floor((wy - self.y0) / self.res_m).astype(np.int64).ravel()
         ny, nx = self.shape
         inside = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
         H, W = grid.shape
-        rgb = np.zeros((3, H, W), np.uint8)
-        height = np.full((H, W), np.nan, np.float32)
-        cls = np.full((H, W), OUTSIDE_CLS, np.uint8)
-        if inside.any():
-            i0, i1 = int(i[inside].min()), int(i[inside].max()) + 1
-            j0, j1 = int(j[inside].min()), int(j[inside].max()) + 1
-            ii, jj = i[inside] - i0, j[inside] - j0
-            height[inside] = np.asarray(self.height[i0:i1, j0:j1])[ii, jj] - np.float32(ego.xyz[2])
-            cls[inside] = np.asarray(self.cls[i0:i1, j0:j1])[ii, jj]
-            rgb[:, inside] = np.asarray(self.rgb[i0:i1, j0:j1])[ii, jj].T
-        return {"rgb_u8": rgb, "height_m": height, "cls": cls}
+        rgb = np.zeros((3, H * W), np.uint8)
+        height = np.full(H * W, np.nan, np.float32)
+        cls = np.full(H * W, OUTSIDE_CLS, np.uint8)
+        every = bool(inside.all())
+        if every or inside.any():
+            if not every:
+                i, j = i[inside], j[inside]
+            (wi, wj), (h, k, c) = self._window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
+            flat = (i - wi) * h.shape[1] + (j - wj)
+            at = slice(None) if every else inside
+            height[at] = h.ravel().take(flat) - np.float32(ego.xyz[2])
+            cls[at] = k.ravel().take(flat)
+            rgb[:, at] = c.reshape(-1, 3).take(flat, axis=0).T
+        return {"rgb_u8": rgb.reshape(3, H, W), "height_m": height.reshape(H, W), "cls": cls.reshape(H, W)}
+
+    def _window(self, i0: int, i1: int, j0: int, j1: int) -> tuple[tuple[int, int], tuple[np.ndarray, ...]]:
+        """A decompressed block of the raster holding rows ``[i0, i1)`` and columns ``[j0, j1)``:
+        its origin and its height, class and colour arrays. The block read last is reused while it
+        holds the request, and a new one reaches ``WINDOW_MARGIN`` of the request's size past it on
+        every side, so consecutive samples of a drive share their reads."""
+        w = getattr(self, "_win", None)
+        if w is None or not (w[0] <= i0 and i1 <= w[1] and w[2] <= j0 and j1 <= w[3]):
+            mi, mj = math.ceil((i1 - i0) * WINDOW_MARGIN), math.ceil((j1 - j0) * WINDOW_MARGIN)
+            ny, nx = self.shape
+            a0, a1, b0, b1 = max(0, i0 - mi), min(ny, i1 + mi), max(0, j0 - mj), min(nx, j1 + mj)
+            arrays = tuple(np.asarray(arr[a0:a1, b0:b1]) for arr in (self.height, self.cls, self.rgb))
+            w = self._win = (a0, a1, b0, b1, arrays)
+        return (w[0], w[2]), w[4]
 
 
 def open_run(path: str | Path, max_gap_s: float = 0.5) -> Run:
