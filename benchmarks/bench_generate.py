@@ -24,12 +24,19 @@ Ray workers use 1 torch thread each; the serial path is timed at ``--threads`` a
 cost more than they give. Each Ray store is checked
 byte-identical to the serial one (the benchmark fails otherwise). ``--repeats N`` times each path N
 times, interleaved (serial, 1 worker, 2 workers, serial, ...), and reports the medians (every wall
-time is in ``walls_s``); peak RSS and store size come from the first serial call.
+time is in ``walls_s``); peak RSS and store size come from the first serial call. The serial
+path at 1 thread is also reported as ``pairs_per_s_per_core``.
+
+``--profile`` first builds every pair once more, serially, timing its stages (``profile_s[...]``:
+the frames, the input map, the label map, the truth layers, the record and its writes; medians,
+with each stage's share). ``--no-truth`` opens the runs without their truth layers, as a real
+log is (the store then holds none).
 
     python benchmarks/bench_generate.py                      # default 30 m x 30 m grid at 2 cm
     python benchmarks/bench_generate.py --run runs/sim0      # an existing run
     python benchmarks/bench_generate.py --synthetic --runs 3 # synthetic runs at the default grid
     python benchmarks/bench_generate.py --smoke              # synthetic, 8 m x 8 m at 4 cm, seconds
+    python benchmarks/bench_generate.py --run runs/sim0 --no-ray --threads 1 --no-truth --profile
 
 ``--smoke`` always uses the synthetic runs: simulating even a short run takes minutes.
 """
@@ -94,12 +101,59 @@ def _synthetic_runs(tmp: Path, smoke: bool, n: int) -> list[Path]:
 
 def _serial(paths: list[Path], grid, fusion, store: Path, device: str):
     """One serial ``generate()`` into a fresh store: (wall s, summary)."""
-    from dbff.sources import open_run
-
     t0 = time.perf_counter()
-    summary = generate([open_run(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(),
+    summary = generate([_open(p) for p in paths], store, grid, MapperConfig(), fusion, StoreConfig(),
                        progress=False, device=device)
     return time.perf_counter() - t0, summary
+
+
+NO_TRUTH = False
+"""``--no-truth``: open every run without its truth layers (what a real log gives)."""
+
+
+def _open(path: Path):
+    import dataclasses
+
+    from dbff.sources import open_run
+
+    run = open_run(path)
+    return dataclasses.replace(run, truth=None, true_poses=None) if NO_TRUTH else run
+
+
+def _profile(paths: list[Path], grid, fusion, tmp: Path, impl: str) -> None:
+    """Where one pair's time goes, serial, at the current torch threads: per pair, the frames
+    (loading, registration, selection and concatenation), the input map, the label map, the truth
+    layers, and the record (compression and the zarr writes); medians over the pairs after the
+    first of each run (which registers the frames later pairs share)."""
+    from dbff.dataset.store import DatasetStore
+    from dbff.fusion.generate import _plan
+    from dbff.fusion.mapping import LocalMapper
+    from dbff.fusion.pairs import PairBuilder, sample_record
+
+    runs = [_open(p) for p in paths]
+    _, names, planned = _plan(runs, grid, fusion)
+    store = DatasetStore.open_or_create(tmp / "profile.zarr", plan=planned.samples, run_names=names, grid=grid,
+                                        mapper_cfg=MapperConfig(), fusion_cfg=fusion, store_cfg=StoreConfig(),
+                                        with_truth=all(r.truth is not None and r.true_poses is not None for r in runs))
+    mapper, builder = LocalMapper(grid, MapperConfig()), None
+    parts: dict[str, list[float]] = {k: [] for k in ("frames", "input map", "label map", "truth", "record and write")}
+    for smp in planned.samples:
+        run = runs[smp.run_index]
+        first = builder is None or builder.run is not run
+        builder = PairBuilder(run, mapper, fusion) if first else builder
+        t = [time.perf_counter()]
+        maps = builder.build(smp, stamps=t)
+        store.write_sample(sample_record(smp, maps, run))
+        t.append(time.perf_counter())
+        if not first:
+            for v, a, b in zip(parts.values(), t, t[1:]):
+                v.append(b - a)
+    region = f"one pair, serial, {torch.get_num_threads()} torch threads, grid {grid.n_rows}x{grid.n_cols}"
+    total = sum(statistics.median(v) for v in parts.values() if v)
+    for name, v in parts.items():
+        if v:
+            med = statistics.median(v)
+            emit(BENCH, impl, f"profile_s[{name}]", med, "s", region, len(v), share=round(med / total, 3))
 
 
 def _distributed(paths: list[Path], grid, fusion, store: Path, workers: int):
@@ -153,6 +207,8 @@ def _emit_rates(impl: str, region: str, walls: list[float], loads: list[float], 
     wall, n = statistics.median(walls), summary.written
     emit(BENCH, impl, "pairs_per_s", n / wall, "pairs/s", region, n, walls_s=[round(w, 3) for w in walls],
          load_average=[round(x, 2) for x in loads])
+    if region.endswith(" 1 torch threads"):  # one process on one thread: one core's rate
+        emit(BENCH, impl, "pairs_per_s_per_core", n / wall, "pairs/s/core", region, n)
     emit(BENCH, impl, "s_per_pair", wall / max(n, 1), "s", region, n)
     emit(BENCH, impl, "points_per_s", summary.points_mapped / wall, "points/s", region, summary.points_mapped)
     return wall
@@ -168,7 +224,11 @@ def main() -> None:
     p.add_argument("--runs", type=int, default=2, help="number of synthetic runs")
     p.add_argument("--repeats", type=int, default=1, help="timed calls per path, interleaved; medians reported")
     p.add_argument("--no-ray", action="store_true", help="serial path only")
+    p.add_argument("--no-truth", action="store_true", help="open the runs without their truth layers (as real logs)")
+    p.add_argument("--profile", action="store_true", help="also time each stage of a pair (serial)")
     args = p.parse_args()
+    global NO_TRUTH
+    NO_TRUTH = args.no_truth
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
 
@@ -189,6 +249,10 @@ def main() -> None:
             why = "smoke" if args.smoke else ("--synthetic" if args.synthetic else "simulator not importable")
             impl = f"dbff.generate[synthetic x{len(paths)}: tests/_synthetic.py, {why}]"
 
+        if args.no_truth:
+            impl += " no truth"
+        if args.profile:
+            _profile(paths, grid, fusion, tmp, impl)
         ref = tmp / "serial.zarr"
         with RssPeak() as rss:
             wall, summary = _serial(paths, grid, fusion, ref, args.device)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -350,14 +351,20 @@ class PairBuilder:
         lab = frames_cloud(self._frames(sample.t_start, sample.t_end, footprint))
         return PairClouds(inp, lab, ego_local)
 
-    def build(self, sample: SamplePlan) -> PairMaps:
-        """Input, label (and truth) maps of one planned sample."""
+    def build(self, sample: SamplePlan, stamps: list[float] | None = None) -> PairMaps:
+        """Input, label (and truth) maps of one planned sample. ``stamps``: a list to append the
+        ``time.perf_counter()`` after each stage to (clouds, input map, label map, truth), for profiles."""
+        mark = stamps.append if stamps is not None else (lambda _: None)
         clouds = self.clouds(sample)
+        mark(time.perf_counter())
         inp = self.mapper(clouds.input, clouds.ego)
+        mark(time.perf_counter())
         lab = self.mapper(clouds.label, clouds.ego)
+        mark(time.perf_counter())
         truth = None
         if self.run.truth is not None and self.run.true_poses is not None:
             truth = self.run.truth.sample_bev(self.grid, self.run.true_poses.ego_frame(sample.t))
+        mark(time.perf_counter())
         ego = EgoFrame(clouds.ego.xyz + self.origin, clouds.ego.yaw)
         return PairMaps(inp, lab, truth, ego, len(clouds.input) + len(clouds.label))
 
