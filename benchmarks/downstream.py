@@ -16,7 +16,10 @@ Stages (each resumable; outputs under ``--work``, default ``bench_out/downstream
 4. ``cluster``: stage-wise clustering of each held-out store, with raw-channel and random-encoder
    baselines on one common cell set;
 5. ``verdicts``: the bars of the issue, one JSON line each (``bar, holds, value, ci, n_samples,
-   n_worlds, cpu, precision, command, commit``), into ``<work>/downstream.jsonl`` and ``--results``.
+   n_worlds, cpu, precision, command, commit, dirty``, ``wall_s``: this invocation's wall time,
+   stages reused from an earlier one not counted), into ``<work>/downstream.jsonl`` and ``--results``.
+   ``--results`` (the sealed test worlds, a clean tree) also records the scoring in
+   ``benchmarks/results/sealed.json`` and refuses a second one at another commit.
 
     python benchmarks/downstream.py --encoder WORK_Q/train/bayes-unete2-s0/last.ckpt
     python benchmarks/downstream.py --smoke                       # tiny pipeline check
@@ -36,7 +39,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, machine_fields, parser, provenance  # noqa: E402
 from quality import SCALES as QUALITY_SCALES  # noqa: E402
-from quality import _make_world  # noqa: E402
+from quality import _make_world, check_sealed, record_sealed  # noqa: E402
 
 BENCH = "downstream"
 ROAM = ("sim.vehicle.route=roam", "sim.vehicle.stop_every_m=80")
@@ -277,6 +280,14 @@ def main() -> None:
     args = p.parse_args()
     if args.results is not None and (args.split != "test" or args.smoke or provenance()["dirty"]):
         raise SystemExit("--results: the sealed test worlds' numbers (--split test), from a clean tree")
+    sealed = None
+    if args.results is not None:  # scored before at another commit: refused before any work
+        from dbff.errors import InputError
+
+        try:
+            sealed = check_sealed("downstream " + args.scale, SCALES[args.scale].test_worlds, provenance()["commit"])
+        except InputError as e:
+            raise SystemExit(str(e)) from None
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     name = "smoke" if args.smoke else args.scale
     scale = SCALES[name]
@@ -289,6 +300,8 @@ def main() -> None:
     table2 = stage_costmap(scale, work, encoder, train, test)
     clusters = stage_cluster(scale, work, encoder, test)
     checks = verdicts(scale, table2, class_cells(test), clusters, command, args.split)
+    wall_s = round(time.perf_counter() - t0, 1)
+    checks = [{**c, "wall_s": wall_s, "scored_once": sealed is not None} for c in checks]
     from dbff.config import atomic_write_text
 
     text = "".join(json.dumps(c) + "\n" for c in checks)
@@ -296,6 +309,7 @@ def main() -> None:
     if args.results:
         args.results.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.results, text)
+        record_sealed("downstream " + args.scale, sealed)
     for c in checks:
         emit(BENCH, "bar", c["bar"], c["holds"], "", "held-out worlds", c["n_samples"], estimate=c["value"], ci=c["ci"],
              want=c["want"])
