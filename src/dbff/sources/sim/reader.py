@@ -101,6 +101,8 @@ class SimTruth:
         except (KeyError, ValueError, OSError, FileNotFoundError) as exc:
             raise InputError(f"{path}: not a valid truth raster ({exc})") from exc
         self.path = path
+        self._win: tuple | None = None
+        """The block :meth:`_window` read last: row and column bounds and its arrays."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -125,12 +127,12 @@ class SimTruth:
         if every or inside.any():
             if not every:
                 i, j = i[inside], j[inside]
-            (wi, wj), (h, k, c) = self._window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
+            (wi, wj), (h, k, col) = self._window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
             flat = (i - wi) * h.shape[1] + (j - wj)
             at = slice(None) if every else inside
             height[at] = h.ravel().take(flat) - np.float32(ego.xyz[2])
             cls[at] = k.ravel().take(flat)
-            rgb[:, at] = c.reshape(-1, 3).take(flat, axis=0).T
+            rgb[:, at] = col.reshape(-1, 3).take(flat, axis=0).T
         return {"rgb_u8": rgb.reshape(3, H, W), "height_m": height.reshape(H, W), "cls": cls.reshape(H, W)}
 
     def _window(self, i0: int, i1: int, j0: int, j1: int) -> tuple[tuple[int, int], tuple[np.ndarray, ...]]:
@@ -138,7 +140,7 @@ class SimTruth:
         its origin and its height, class and colour arrays. The block read last is reused while it
         holds the request, and a new one reaches ``WINDOW_MARGIN`` of the request's size past it on
         every side, so consecutive samples of a drive share their reads."""
-        w = getattr(self, "_win", None)
+        w = self._win
         if w is None or not (w[0] <= i0 and i1 <= w[1] and w[2] <= j0 and j1 <= w[3]):
             mi, mj = math.ceil((i1 - i0) * WINDOW_MARGIN), math.ceil((j1 - j0) * WINDOW_MARGIN)
             ny, nx = self.shape
