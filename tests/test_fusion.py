@@ -13,7 +13,7 @@ from _synthetic import SMALL_GRID, T_VEH_LIDAR, T_VEH_STEREO, make_run, to_senso
 from dbff.errors import InputError
 from dbff.fusion.generate import generate
 from dbff.fusion.mapping import LocalMapper, MapperConfig
-from dbff.fusion.pairs import PairBuilder, register_frame
+from dbff.fusion.pairs import PairBuilder, footprint_bbox, frames_cloud, register_frame
 from dbff.fusion.plan import SamplePlan, plan_runs, plan_samples
 from dbff.geometry import Trajectory, make_T
 from dbff.sections import FusionConfig
@@ -184,6 +184,31 @@ def test_uncovered_frames_and_nonfinite_points_are_counted_not_fatal(tmp_path):
     assert summary.frames_skipped == 1
     assert summary.points_nonfinite == 2
     assert summary.written == summary.planned > 0
+
+
+def test_label_map_continues_the_input_map():
+    """build() maps the input's points once: its maps are, bit for bit, the mapper's maps of the
+    two clouds; the label cloud is the input's frames, then the future frames."""
+    run = make_run(duration_s=10.0, curve_radius=15.0)
+    cfg = FusionConfig(future_m=6.0)
+    builder = PairBuilder(run, LocalMapper(SMALL_GRID), cfg)
+    for sample in plan_samples(run, cfg, SMALL_GRID)[1:4]:
+        maps = builder.build(sample)
+        clouds = builder.clouds(sample)
+        n = len(clouds.input)
+        assert 0 < n < len(clouds.label)
+        assert torch.equal(clouds.label.xyz[:n], clouds.input.xyz)
+        for got, cloud in ((maps.input, clouds.input), (maps.label, clouds.label)):
+            want = LocalMapper(SMALL_GRID)(cloud, clouds.ego)
+            assert got.stats == want.stats
+            for name in ("rgb_u8", "height_m", "count_stereo", "count_lidar", "mask_stereo", "mask_lidar"):
+                assert torch.equal(getattr(got, name), getattr(want, name)), name
+        # the same points as every frame of the label window in capture order, reordered
+        window = frames_cloud(builder._frames(sample.t_start, sample.t_end, footprint_bbox(SMALL_GRID, clouds.ego)))
+        def points(c):
+            return np.sort(np.concatenate([c.xyz.numpy(), c.range_m.numpy()[:, None]], 1).view("f4,f4,f4,f4"), axis=0)
+
+        np.testing.assert_array_equal(points(clouds.label), points(window))
 
 
 def test_label_matches_truth_on_synthetic_world(tmp_path):

@@ -234,6 +234,63 @@ def test_property_against_reference(data, strategy, rgb_source, height_source, c
     assert_maps_equal(got, reference_map(POW2, cfg, cloud, ego), cfg)
 
 
+def assert_same_map(got: BevMap, want: BevMap) -> None:
+    """Every layer bit for bit (height included) and the same statistics."""
+    assert got.stats == want.stats
+    a, b = got.numpy(), want.numpy()
+    for name in ("rgb_u8", "height_m", "mask_stereo", "mask_lidar", "count_stereo", "count_lidar"):
+        assert a[name].dtype == b[name].dtype, name
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31),
+    P=st.integers(0, 300),
+    cut=st.floats(0.0, 1.0),
+    strategy=st.sampled_from(STRATEGIES),
+    rgb_source=st.sampled_from(SOURCES),
+    height_source=st.sampled_from(SOURCES),
+    chunk=st.integers(1, 64),
+    voxel=st.booleans(),
+    snap=st.booleans(),
+)
+def test_map_pair_is_mapping_each_part(seed, P, cut, strategy, rgb_source, height_source, chunk, voxel, snap):
+    """map_pair(cloud, n) against two separate calls on fresh mappers, bit for bit, and the slow
+    reference; bad points, ties and chunk boundaries included, the same mapper reused."""
+    rng = np.random.default_rng(seed)
+    ego = EgoFrame(np.zeros(3), 0.0) if snap else EgoFrame(np.array([3.0, -2.0, 0.7]), 0.4)
+    cloud = random_cloud(rng, P, POW2, ego, snap=snap)
+    if P:
+        cloud.range_m[rng.integers(0, P, max(1, P // 20))] = math.nan
+        cloud.xyz[rng.integers(0, P, max(1, P // 20)), 1] = math.inf
+    n = int(round(cut * P))
+    cfg = MapperConfig(strategy, rgb_source, strategy, height_source, voxel_downsample=voxel, idw_d_min_m=0.7)
+    mapper = LocalMapper(POW2, cfg, chunk_points=chunk)
+    marks = []
+    for _ in range(2):  # a second call on the same mapper: reused buffers hold nothing over
+        first, whole = mapper.map_pair(cloud, n, ego, mark=lambda: marks.append(1))
+        assert_same_map(first, LocalMapper(POW2, cfg, chunk_points=chunk)(cloud.head(n), ego))
+        assert_same_map(whole, LocalMapper(POW2, cfg)(cloud, ego))
+    assert marks == [1, 1]
+    assert_maps_equal(first, reference_map(POW2, cfg, cloud.head(n), ego), cfg)
+    assert_maps_equal(whole, reference_map(POW2, cfg, cloud, ego), cfg)
+
+
+def test_map_pair_paper_grid_cloud():
+    """A cloud of the paper's size class at the default grid, split as a pair's is: a few
+    hundred thousand points, several of them per cell, both maps bit for bit."""
+    grid = BevGrid(length_m=30.0, width_m=30.0, res_m=0.02, proximal_m=6.0)
+    rng = np.random.default_rng(11)
+    ego = EgoFrame(np.array([10.0, 5.0, 1.0]), 0.3)
+    cloud = random_cloud(rng, 400_000, grid, ego, snap=False)
+    first, whole = LocalMapper(grid).map_pair(cloud, 150_000, ego)
+    assert_same_map(first, LocalMapper(grid)(cloud.head(150_000), ego))
+    assert_same_map(whole, LocalMapper(grid)(cloud, ego))
+    with pytest.raises(InputError, match="n_first"):
+        LocalMapper(grid).map_pair(cloud, 400_001, ego)
+
+
 # -- hand-computed cases ---------------------------------------------------------------------
 
 

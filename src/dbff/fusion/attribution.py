@@ -65,6 +65,17 @@ class Accumulators:
                 state = (sums, wsum)
             self.layers[layer] = state
 
+    def copy(self, n_points: int) -> Accumulators:
+        """An independent copy of the sums, minima and counts so far, finishing as a map of the
+        cloud's first ``n_points`` (the points accumulated so far; the columns are shared)."""
+        out = object.__new__(Accumulators)
+        out.__dict__.update(self.__dict__)
+        out.P = n_points
+        out.count = {k: v.clone() for k, v in self.count.items()}
+        out.layers = {k: v.clone() if isinstance(v, torch.Tensor) else tuple(None if t is None else t.clone() for t in v)
+                      for k, v in self.layers.items()}
+        return out
+
     def _groups(self, parts: dict, source: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [parts[source]] if source != "all" else [parts["stereo"], parts["lidar"]]
 

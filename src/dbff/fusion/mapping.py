@@ -48,7 +48,7 @@ clamped to +-2**15 voxels (655 m at 2 cm).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,6 +165,11 @@ class PointCloud:
             )
         return PointCloud(xyz, rng, rgb, src)
 
+    def head(self, n: int) -> PointCloud:
+        """The first ``n`` points (views, no copy)."""
+        return PointCloud(self.xyz[:n], self.range_m[:n], None if self.rgb_u8 is None else self.rgb_u8[:n],
+                          self.source[:n])
+
     def to(self, device: str | torch.device) -> PointCloud:
         """The same cloud on ``device`` (no copy if already there)."""
         return PointCloud(
@@ -260,6 +265,30 @@ class LocalMapper:
 
     def __call__(self, cloud: PointCloud, ego: EgoFrame) -> BevMap:
         """Map ``cloud`` (any device; moved to the mapper's) in the ego frame ``ego``."""
+        return self._map(cloud, ego, ((0, len(cloud)),))[0]
+
+    def map_pair(self, cloud: PointCloud, n_first: int, ego: EgoFrame,
+                 mark: Callable[[], None] | None = None) -> tuple[BevMap, BevMap]:
+        """The maps of the cloud's first ``n_first`` points and of the whole cloud, mapping every
+        point once: the whole cloud's sums and minima continue from a copy of the first part's.
+        Bit-identical to ``(self(cloud.head(n_first), ego), self(cloud, ego))``: the reductions see
+        the same values in the same order (a future fusion pair: the input's points first, then
+        the label's future points). ``mark`` is called once the first map is done (profiles).
+        With voxel downsampling (a voxel may take points from both parts) it maps both clouds."""
+        if not 0 <= n_first <= len(cloud):
+            raise InputError(f"LocalMapper.map_pair: n_first must be in [0, {len(cloud)}], got {n_first}")
+        if self.cfg.voxel_downsample:
+            first = self(cloud.head(n_first), ego)
+            if mark is not None:
+                mark()
+            return first, self(cloud, ego)
+        first, whole = self._map(cloud, ego, ((0, n_first), (n_first, len(cloud))), mark)
+        return first, whole
+
+    def _map(self, cloud: PointCloud, ego: EgoFrame, parts_of: tuple[tuple[int, int], ...],
+             mark: Callable[[], None] | None = None) -> list[BevMap]:
+        """One map per ``(begin, end)`` of ``parts_of`` (consecutive, from 0), each of the points
+        before its ``end``; voxel downsampling with one part only."""
         cfg = self.cfg
         H, W = self.grid.shape
         n_cells = H * W
@@ -279,26 +308,34 @@ class LocalMapper:
         acc = Accumulators(self, cfg, n_cells, cloud, xyz, z0)
         n_nonfinite = n_used = 0
         collected: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {"stereo": [], "lidar": []}
-        for start in range(0, P, self.chunk_points):
-            end = min(P, start + self.chunk_points)
-            parts, bad = self._bin_chunk(xyz[start:end], rng[start:end], src[start:end], start, A, b, lim, check_range)
-            n_nonfinite += bad
-            for name, (idx, cell) in parts.items():
-                n_used += idx.numel()
-                if cfg.voxel_downsample:
-                    collected[name].append((idx.clone(), cell.clone()))
-            if not cfg.voxel_downsample:
+        maps = []
+        for k, (begin, end) in enumerate(parts_of):
+            for start in range(begin, end, self.chunk_points):
+                stop = min(end, start + self.chunk_points)
+                parts, bad = self._bin_chunk(xyz[start:stop], rng[start:stop], src[start:stop], start, A, b, lim,
+                                             check_range)
+                n_nonfinite += bad
+                for name, (idx, cell) in parts.items():
+                    n_used += idx.numel()
+                    if cfg.voxel_downsample:
+                        collected[name].append((idx.clone(), cell.clone()))
+                if not cfg.voxel_downsample:
+                    acc.add(parts)
+            n_voxel_dropped = 0
+            if cfg.voxel_downsample:  # (one part only: map_pair maps each cloud on its own)
+                parts = self._voxel_parts(collected, xyz, rng, z0)
+                n_kept = sum(p[0].numel() for p in parts.values())
+                n_voxel_dropped, n_used = n_used - n_kept, n_kept
                 acc.add(parts)
-        n_outside = P - n_nonfinite - n_used
-        n_voxel_dropped = 0
-        if cfg.voxel_downsample:
-            parts = self._voxel_parts(collected, xyz, rng, z0)
-            n_kept = sum(p[0].numel() for p in parts.values())
-            n_voxel_dropped, n_used = n_used - n_kept, n_kept
-            acc.add(parts)
-        stats = {"n_in": P, "n_nonfinite": n_nonfinite, "n_outside": n_outside, "n_voxel_dropped": n_voxel_dropped,
-                 "n_used": n_used}
-        return acc.finish(H, W, stats)
+            stats = {"n_in": end, "n_nonfinite": n_nonfinite, "n_outside": end - n_nonfinite - n_used - n_voxel_dropped,
+                     "n_voxel_dropped": n_voxel_dropped, "n_used": n_used}
+            if k == len(parts_of) - 1:
+                maps.append(acc.finish(H, W, stats))
+            else:  # an earlier part's map from a copy: the sums and minima go on in acc
+                maps.append(acc.copy(end).finish(H, W, stats))
+                if mark is not None:
+                    mark()
+        return maps
 
     def _to_cells(self, ego: EgoFrame) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
         """The ego transform and the grid's scale as one affine map to continuous cell coordinates

@@ -9,7 +9,10 @@ For each sampled pose time ``t`` (every ``k`` clock ticks or every ``d`` metres 
   are poses less than ``past_s`` after the trajectory start (``require_full_past``);
 
 both rasterised by :class:`~dbff.fusion.mapping.LocalMapper` in the ego frame of the *estimated* pose at
-``t``. Truth layers (simulated runs) are sampled at the *true* ego frame at ``t``.
+``t``. Truth layers (simulated runs) are sampled at the *true* ego frame at ``t``. The label's cloud
+is the input's frames followed by the future frames (each part in capture order), so the label map
+continues the input map's sums and minima (:meth:`~dbff.fusion.mapping.LocalMapper.map_pair`) and
+every input point is mapped once; Closest's exact ties go to the earlier point of that order.
 
 A frame belongs to a window when its whole capture span lies inside it: the span is the frame stamp
 plus the range of its per-point offsets ``dt_s`` (a spinning LiDAR sweep), so no input point was
@@ -343,13 +346,15 @@ class PairBuilder:
 
     def clouds(self, sample: SamplePlan) -> PairClouds:
         """The input and label clouds of one planned sample, with the ego frame to map them in
-        (all in the run-local world frame): e.g. to map them again with other strategies."""
+        (all in the run-local world frame): e.g. to map them again with other strategies. The label
+        cloud is the input's frames, then the future frames; the input cloud is its first points."""
         ego = self.run.poses.ego_frame(sample.t)
         ego_local = EgoFrame(ego.xyz - self.origin, ego.yaw)
         footprint = footprint_bbox(self.grid, ego_local)
-        inp = frames_cloud(self._frames(sample.t_start, sample.t, footprint))
-        lab = frames_cloud(self._frames(sample.t_start, sample.t_end, footprint))
-        return PairClouds(inp, lab, ego_local)
+        past = self._frames(sample.t_start, sample.t, footprint)
+        future = [f for f in self._frames(sample.t_start, sample.t_end, footprint) if f.t_max > sample.t]
+        lab = frames_cloud(past + future)
+        return PairClouds(lab.head(sum(len(f.range_m) for f in past)), lab, ego_local)
 
     def build(self, sample: SamplePlan, stamps: list[float] | None = None) -> PairMaps:
         """Input, label (and truth) maps of one planned sample. ``stamps``: a list to append the
@@ -357,9 +362,8 @@ class PairBuilder:
         mark = stamps.append if stamps is not None else (lambda _: None)
         clouds = self.clouds(sample)
         mark(time.perf_counter())
-        inp = self.mapper(clouds.input, clouds.ego)
-        mark(time.perf_counter())
-        lab = self.mapper(clouds.label, clouds.ego)
+        # the label's sums continue from the input's: the input's points are mapped once
+        inp, lab = self.mapper.map_pair(clouds.label, len(clouds.input), clouds.ego, lambda: mark(time.perf_counter()))
         mark(time.perf_counter())
         truth = None
         if self.run.truth is not None and self.run.true_poses is not None:
