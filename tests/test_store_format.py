@@ -138,3 +138,35 @@ def test_a_format_1_store_resumes_in_format_1_and_is_refused_for_format_2_by_nam
         generate(run, path, SMALL_GRID, MapperConfig(), FUSION, StoreConfig(rows_per_chunk=64), progress=False)
     summary = generate(run, path, SMALL_GRID, MapperConfig(), FUSION, StoreConfig(rows_per_chunk=64, format=1), progress=False)
     assert summary.written == 0 and DatasetStore.open(path).format == 1
+
+
+def test_compare_stores_counts_equal_elements_and_the_worst_difference(tmp_path, monkeypatch, capsys):
+    """benchmarks/compare_stores.py on two hand-made groups: one colour element off by 3 levels,
+    one NaN in both (equal), metadata identical."""
+    import importlib.util
+    import json
+    import sys
+
+    import zarr
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_stores.py"
+    spec = importlib.util.spec_from_file_location("compare_stores_under_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    spec.loader.exec_module(mod)
+    rgb = np.arange(2 * 3 * 4 * 5, dtype=np.uint8).reshape(2, 3, 4, 5)
+    h = np.full((2, 4, 5), 0.5, np.float32)
+    h[1, 2, 3] = np.nan
+    for name, bump in (("a.zarr", 0), ("b.zarr", 3)):
+        g = zarr.open_group(str(tmp_path / name), mode="w")
+        x = rgb.copy()
+        x[1, 2, 0, 4] += bump
+        g.create_group("label").create_array("rgb", data=x)
+        g.create_group("meta").create_array("h", data=h)
+    monkeypatch.setattr(sys, "argv", ["compare_stores.py", str(tmp_path / "a.zarr"), str(tmp_path / "b.zarr")])
+    mod.main()
+    lines = {(d["impl"], d["metric"]): d["value"] for d in map(json.loads, capsys.readouterr().out.splitlines())}
+    assert lines["label/rgb", "equal_fraction"] == (rgb.size - 1) / rgb.size
+    assert lines["label/rgb", "max_abs_diff"] == 3.0
+    assert lines["meta/h", "equal_fraction"] == 1.0 and lines["meta/h", "max_abs_diff"] == 0.0
+    assert lines["all", "arrays_identical"] == 1
