@@ -1,6 +1,6 @@
 """Two dataset stores of the same plan, array by array: how much of each is equal, and by how much
-the rest differs. For a change of the generation code: run ``bench_generate.py --keep DIR`` (or
-``dbff generate``) before and after it on the same run, then compare the two stores.
+the rest differs. For a change of the generation code: run ``dbff generate`` before and after it
+on the same run (e.g. from two git worktrees), then compare the two stores.
 
 Per stored array (``input/rgb``, ``label/height_mm``, ..., metadata included), one JSON line each
 for ``equal_fraction`` (elements equal, NaN equal to NaN) and ``max_abs_diff`` (in the stored unit:
