@@ -86,6 +86,38 @@ def test_normalised_convolution_matches_a_cell_by_cell_reference():
     assert np.array_equal(got[:, obs], v[:, obs])
 
 
+@pytest.mark.parametrize("sigma", [8.0, 20.0, 100.0])
+def test_wide_gaussians_by_fft_are_scipys_direct_filter(sigma):
+    """From FFT_MIN_SIGMA on the blur is an FFT convolution: the same truncated kernel and zero
+    edges as scipy's direct filter (a kernel wider than the map included), and exactly 0 where no
+    nonzero cell lies within the window."""
+    from scipy.ndimage import gaussian_filter
+
+    from dbff.evaluation import fills
+
+    rng = np.random.default_rng(int(sigma))
+    img = np.where(rng.random((2, 90, 130)) < 0.1, rng.normal(size=(2, 90, 130)), 0.0)
+    img[:, :, 70:] = 0.0  # a hole wider than 3 sigma for the narrow scales
+    want = gaussian_filter(img, sigma=(0, sigma, sigma), mode="constant", cval=0.0, truncate=3.0)
+    got = fills._gaussian(img, sigma)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert np.array_equal(got == 0, want == 0)
+
+
+def test_normalised_convolution_by_fft_equals_the_direct_filter(monkeypatch):
+    """A map with holes that need the FFT scales: the fill equals the all-direct one."""
+    from dbff.evaluation import fills
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(3, 120, 200))
+    obs = rng.random((120, 200)) < 0.02
+    obs[:, 90:] = False
+    got = normalized_convolution(torch.from_numpy(v), torch.from_numpy(obs)).numpy()
+    monkeypatch.setattr(fills, "FFT_MIN_SIGMA", float("inf"))
+    want = normalized_convolution(torch.from_numpy(v), torch.from_numpy(obs)).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-11)
+
+
 def test_biharmonic_is_scikit_images_per_channel_and_coarsens_large_maps():
     """Full resolution: scikit-image's inpainting of each channel on its own (the observed cells
     kept). Coarsened (a 4x smaller grid): close to the full solve on a smooth plane, but not it."""

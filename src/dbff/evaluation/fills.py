@@ -13,7 +13,7 @@ cells the stereo mask observed, height from the cells the LiDAR mask observed (m
 * ``normconv``: multi-scale normalised convolution (Knutsson and Westin): a Gaussian-weighted
   mean of the observed cells, ``G * (v m) / G * m``, taken at the finest scale (sigma 1, 2, 4, ...
   cells) where at least :data:`NORMCONV_MIN_CERTAINTY` of the window's weight lies on observed
-  cells;
+  cells (scales from :data:`FFT_MIN_SIGMA` on by FFT, equal to the direct filter to ~1e-12);
 * ``biharmonic``: smooth inpainting, scikit-image's ``restoration.inpaint_biharmonic`` (the
   biharmonic equation solved over each hole with the observed cells as boundary values). Its
   sparse solve grows faster than the map, so maps of more than ``max_cells`` cells are inpainted
@@ -71,11 +71,28 @@ def pull_push(values: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
     return torch.where(observed[None], values, filled)  # observed cells exactly, whatever the dtype
 
 
-def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
-    from scipy.ndimage import gaussian_filter
+FFT_MIN_SIGMA = 8.0
+"""Gaussians this wide or wider are applied by FFT (the direct filter's cost grows with the width:
+at 2 cm the widest scales of a 1500 x 1500 map took minutes)."""
 
-    # Zero outside the map: beyond the edge nothing is observed (weights and values alike).
-    return gaussian_filter(img, sigma=(0, sigma, sigma), mode="constant", cval=0.0, truncate=3.0)
+
+def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
+    """``img`` (C, H, W) blurred over H and W by scipy's truncated Gaussian (3 sigma), zero outside
+    the map: beyond the edge nothing is observed (weights and values alike)."""
+    from scipy.ndimage import gaussian_filter
+    from scipy.signal import fftconvolve
+
+    if sigma < FFT_MIN_SIGMA:
+        return gaussian_filter(img, sigma=(0, sigma, sigma), mode="constant", cval=0.0, truncate=3.0)
+    radius = int(3.0 * sigma + 0.5)  # scipy's kernel: the same taps, normalised the same way
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    k /= k.sum()
+    out = fftconvolve(img, k[None, None, :], mode="same", axes=2)  # symmetric: convolution = correlation
+    out = fftconvolve(out, k[None, :, None], mode="same", axes=1)
+    # FFT rounding leaves ~1e-17 where no observed cell is within the window: those are exactly 0
+    out[np.abs(out) < 1e-12 * max(float(np.abs(img).max()), 1.0)] = 0.0
+    return out
 
 
 def normalized_convolution(values: torch.Tensor, observed: torch.Tensor,
