@@ -351,6 +351,18 @@ def _usable_inputs(out: Path, name: str, key: str) -> set[str]:
     return set(files)
 
 
+def portable_command(argv: list[str]) -> str:
+    """The command line with this machine's work folder as the placeholder ``WORK``."""
+    out, it = [], iter(argv)
+    for a in it:
+        if a == "--work":
+            out += [a, "WORK"]
+            next(it, None)
+        else:
+            out.append("--work=WORK" if a.startswith("--work=") else a)
+    return " ".join(["python benchmarks/quality.py", *out])
+
+
 def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path],
                    sub: str = "eval", changes: dict[str, Any] | None = None) -> dict[str, dict]:
     """Table I of every checkpoint on each held-out world; returns world -> the ``table1.json``
@@ -734,7 +746,7 @@ def main() -> None:
                 raise SystemExit(str(e)) from None
     work = work_of(args, name)
     work.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/quality.py " + " ".join(sys.argv[1:])
+    command = portable_command(sys.argv[1:])
     t0 = time.perf_counter()
     emit(BENCH, "setup", "load_average", round(load_average(), 2), "", "start", 1, scale=dataclasses.asdict(scale),
          split=args.split, precision=settings(scale).train.precision)

@@ -270,3 +270,11 @@ def test_near_far_bars_by_hand(quality, near_far):
     bayes = by["proximal only: Bayes-UNet/e2 - best classical extrapolation (pull-push fill), height MAE 20-30m, label"]
     assert bayes["value"] == pytest.approx(-0.02)
     assert not any(b["bar"].startswith("proximal only") and "keep" in b["bar"] for b in bars)
+
+
+def test_the_recorded_command_names_no_machine_folder(quality):
+    """A results line's command holds ``WORK`` where this machine's work folder was (either spelling)."""
+    argv = ["--scale", "paper", "--split", "test", "--work", "/work/x/paper", "--results", "r.jsonl"]
+    assert quality.portable_command(argv) == \
+        "python benchmarks/quality.py --scale paper --split test --work WORK --results r.jsonl"
+    assert quality.portable_command(["--work=/tmp/a", "--smoke"]) == "python benchmarks/quality.py --work=WORK --smoke"
