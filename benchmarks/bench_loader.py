@@ -32,7 +32,7 @@ user's measurement, not this benchmark's).
     python benchmarks/bench_loader.py                    # synthetic store, paper grid, 128-row strips
     python benchmarks/bench_loader.py --store runs.zarr  # your own store
     python benchmarks/bench_loader.py --rows-per-chunk 32  # chunks shaped for the crop
-    python benchmarks/bench_loader.py --format 1         # the store format before format 2
+    python benchmarks/bench_loader.py --format 2         # the store format before format 3
     python benchmarks/bench_loader.py --smoke            # 8 m x 8 m at 4 cm, seconds
 """
 
@@ -129,8 +129,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads of the calling process")
     p.add_argument("--rows-per-chunk", type=int, default=None,
                    help="the synthetic store's store.rows_per_chunk (default: the store default, 250); not with --store")
-    p.add_argument("--format", type=int, choices=(1, 2), default=None,
-                   help="the synthetic store's store.format (default: the store default, 2); not with --store")
+    p.add_argument("--format", type=int, choices=(1, 2, 3), default=None,
+                   help="the synthetic store's store.format (default: the store default, 3); not with --store")
     p.add_argument("--gpu-step-s", type=float, default=None,
                    help="your GPU's training step time at --batch (s): prints workers_for_step")
     args = p.parse_args()

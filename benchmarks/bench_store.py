@@ -1,21 +1,22 @@
-"""Store size per pair, format 1 against format 2, on the same maps: bytes per pair (with and
-without the truth layers), bytes per layer, the height's quantisation error, and what writing and
-reading a pair costs in each format.
+"""Store size per pair, formats 1, 2 and 3 on the same maps: bytes per pair (with and without the
+truth layers), bytes per layer, the height's quantisation error, and what writing and reading a
+pair costs in each format.
 
 Source: ``--run PATH`` (a run folder, e.g. from ``dbff simulate``; simulated runs carry truth), else
 (``--smoke``) a synthetic run of the test-suite at 8 m x 8 m. The pairs are generated once, untimed,
 into a format-1 store (``dbff generate``'s code path, the default 30 m x 30 m grid at 2 cm unless
 ``--grid``); each sample is then read back and written into a fresh store of each format
 (:meth:`DatasetStore.write_sample`: encoding, compression, the writes). The format-1 copy is
-checked to read back exactly the generated store's arrays, and the format-2 copy the same fields
-(height within half a millimetre), so both sizes describe exactly what the mapper computed.
+checked to read back exactly the generated store's arrays, the format-2 copy the same fields
+(height within half a millimetre) and the format-3 copy exactly the format-2 copy's fields, so
+every size describes what the mapper computed.
 
-Reported per format (``impl`` = ``format 1`` / ``format 2``): ``store_bytes_per_pair`` (chunk bytes
+Reported per format (``impl`` = ``format 1`` / ``2`` / ``3``): ``store_bytes_per_pair`` (chunk bytes
 of the input and label layers and the metadata: no truth, what a real log gives),
 ``store_bytes_per_pair_with_truth``, ``layer_bytes_per_pair`` (one line per array),
 ``write_s_per_pair`` and ``read_s_per_pair`` (medians over the pairs: a whole input + label pair
-read back and decoded); for format 2, ``height_quantisation_max_m`` and ``..._rms_m`` (against the
-mapper's float32, over every observed cell of input, label and truth).
+read back and decoded); for format 2 (and so 3), ``height_quantisation_max_m`` and ``..._rms_m``
+(against the mapper's float32, over every observed cell of input, label and truth).
 
     python benchmarks/bench_store.py --run runs/sim11               # 30 m x 30 m at 2 cm
     python benchmarks/bench_store.py --run runs/sim11 --max-pairs 8
@@ -139,7 +140,7 @@ def main() -> None:
                       grid=grid.to_dict(), level=args.level, with_truth=ref.with_truth, generate_s=round(gen_s, 1),
                       load_average=load0)
         stores = {}
-        for fmt in (1, 2):
+        for fmt in (1, 2, 3):
             out = tmp / f"f{fmt}.zarr"
             if out.exists():
                 shutil.rmtree(out)
@@ -157,13 +158,16 @@ def main() -> None:
                  **common)
             emit(BENCH, impl, "read_s_per_pair", round(statistics.median(reads), 4), "s", walls_s=[round(w, 4) for w in reads],
                  **common)
-        # The format-1 copy is the generated store, byte for byte; format 2 reads the same fields.
-        f1, f2 = stores[1], stores[2]
+        # The format-1 copy is the generated store, byte for byte; format 2 reads the same fields, 3 as 2.
+        f1, f2, f3 = stores[1], stores[2], stores[3]
         errs = []
         for slot in f1.complete_indices().tolist():
             for section in ("input", "label", *(("truth",) if f1.with_truth else ())):
                 a, b, g = f1.read_layers(section, slot), f2.read_layers(section, slot), ref.read_layers(section, slot)
+                c = f3.read_layers(section, slot)
                 for name in a:
+                    if not np.array_equal(b[name], c[name], equal_nan=b[name].dtype.kind == "f"):
+                        raise SystemExit(f"format 3 differs from format 2: {section}/{name}, sample {slot}")
                     if not np.array_equal(a[name], g[name], equal_nan=a[name].dtype.kind == "f"):
                         raise SystemExit(f"format-1 copy differs from the generated store: {section}/{name}, sample {slot}")
                     if name == "height_m":

@@ -273,8 +273,10 @@ def test_flipped_bytes_in_a_chunk_fail_to_read_instead_of_decoding_to_wrong_heig
 
     out = tmp_path / "s.zarr"
     assert invoke("generate", tiny_run, "--preset", tiny_preset, "--out", out).exit_code == 0
-    zarr_json = json.loads((out / "label" / "height_mm" / "zarr.json").read_text())
-    assert {"name": "zstd", "configuration": {"level": 1, "checksum": True}} in zarr_json["codecs"]
+    assert {"name": "zstd", "configuration": {"level": 1, "checksum": True}} in \
+        json.loads((out / "label" / "rgb" / "zarr.json").read_text())["codecs"]
+    # The height is byte-shuffled by blosc (format 3), which has no checksum of its own: a CRC32C after it.
+    assert any(c["name"] == "crc32c" for c in json.loads((out / "label" / "height_mm" / "zarr.json").read_text())["codecs"])
     assert any(c["name"] == "crc32c" for c in json.loads((out / "meta" / "pose" / "zarr.json").read_text())["codecs"])
     chunk = max((out / "label" / "height_mm").glob("c.2.*"), key=lambda p: p.stat().st_size)
     _flip_bytes(chunk)

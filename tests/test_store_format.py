@@ -124,17 +124,17 @@ def test_a_mask_that_is_not_count_above_zero_is_refused_by_format_2(tmp_path):
 
 
 def test_an_unknown_format_is_refused_by_name(tmp_path):
-    with pytest.raises(InputError, match="store.format must be one of 1, 2, got 3"):
-        StoreConfig(format=3)
+    with pytest.raises(InputError, match="store.format must be one of 1, 2, 3, got 4"):
+        StoreConfig(format=4)
 
 
-def test_a_format_1_store_resumes_in_format_1_and_is_refused_for_format_2_by_name(both, tmp_path):
+def test_a_format_1_store_resumes_in_format_1_and_is_refused_for_the_default_format_by_name(both, tmp_path):
     import shutil
 
     f1, _ = both
     path = Path(shutil.copytree(f1.path, tmp_path / "f1.zarr"))
     run = make_run(duration_s=8.0)
-    with pytest.raises(InputError, match=r"different store \(store.format: stored 1, now 2\)"):
+    with pytest.raises(InputError, match=r"different store \(store.format: stored 1, now 3\)"):
         generate(run, path, SMALL_GRID, MapperConfig(), FUSION, StoreConfig(rows_per_chunk=64), progress=False)
     summary = generate(run, path, SMALL_GRID, MapperConfig(), FUSION, StoreConfig(rows_per_chunk=64, format=1), progress=False)
     assert summary.written == 0 and DatasetStore.open(path).format == 1

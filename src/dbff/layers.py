@@ -14,9 +14,10 @@ Every map in dbff is a set of layers on one :class:`~dbff.grid.BevGrid` in one e
 the true terrain of simulated runs: ``rgb_u8``, ``height_m`` (NaN outside the simulated corridor)
 and ``cls`` (uint8 terrain class id); and the traversal-cost labels: ``cost``, ``speed_mps``,
 ``dt_s`` (float32, NaN where not driven over). ``stored as`` is the array name in a dataset
-store of format 1 (unchanged, so every store written before still opens); format 2 stores the
-height as ``height_mm`` (int16 millimetres) and derives the masks from the counts
-(:mod:`dbff.dataset.layout`), and both read back as these fields.
+store of format 1 (unchanged, so every store written before still opens); formats 2 and 3 store
+the height as ``height_mm`` (int16 millimetres) and derive the masks from the counts, and format 3
+packs each chunk's observed colour and height ahead of the rest (:mod:`dbff.dataset.layout`);
+all read back as these fields.
 
 The same schema travels in three forms, one per stage boundary:
 

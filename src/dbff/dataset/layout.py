@@ -3,7 +3,7 @@ block, the metadata, the flags), extra groups laid out the same way, the codecs,
 version stores each layer, and what an unfinished store looks like; see :mod:`dbff.dataset.store`
 for why chunks are cut this way.
 
-Two format versions (root attribute ``format_version``; new stores get ``store.format``, default 2):
+Three format versions (root attribute ``format_version``; new stores get ``store.format``, default 3):
 
 * **1**: every layer as the mapper returns it (:data:`dbff.layers.MAP_LAYERS`: height float32,
   the masks as bool arrays beside the counts that imply them), one codec for all.
@@ -13,8 +13,20 @@ Two format versions (root attribute ``format_version``; new stores get ``store.f
   the truth's "outside the corridor"); no mask arrays (a mask is exactly ``count > 0``, which
   :meth:`~dbff.dataset.store.DatasetStore.write_sample` checks); counts bit-shuffled ahead of the
   compressor (their high bits are almost all zero, so uint16 then costs no more than uint8 and never
-  saturates at 255). Colour stays uint8 as it was (lossless). Readers decode both versions to the
-  same fields, so nothing above the store knows which it reads.
+  saturates at 255). Colour stays uint8 as it was (lossless).
+* **3**: format 2's values (so the same fields, bit for bit), with the colour and height of the
+  input and label maps *packed*: within each chunk (``rows_per_chunk`` rows x the full width) the
+  values of the cells the layer's source observed (its count > 0: :data:`PACKED_BY`, by the
+  mapper's ``rgb_source`` / ``height_source``) come first, in row-major order, and the chunk's
+  remaining cells are zero. The compressor then never sees the unobserved cells interleaved with
+  the observed ones (at 2 cm most cells of an input are unobserved, and the values are close to
+  their order-0 entropy, so that interleaving is what zstd paid for); packed heights are
+  byte-shuffled as well. The truth layers lie as in format 2. A layer that is not zero where its
+  source saw nothing is refused (the mapper never writes one). Readers read whole chunks, count
+  the observed cells of the rows before the wanted ones (from the counts, which they read anyway)
+  and unpack only the wanted rows.
+
+Readers decode every version to the same fields, so nothing above the store knows which it reads.
 """
 
 from __future__ import annotations
@@ -35,16 +47,20 @@ from dbff.layers import MAP_LAYERS, TRUTH_LAYERS, Layer
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSIONS = (1, 2)
+FORMAT_VERSIONS = (1, 2, 3)
 """Format versions this layout reads and writes (root attribute ``format_version``)."""
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 """The format of new stores unless ``store.format`` says otherwise."""
 HEIGHT_STEP_M = 0.001
 """Format 2: one step of the stored height (``height_mm``, int16)."""
 HEIGHT_NAN = int(np.iinfo(np.int16).min)
 """Format 2: the stored height that means NaN (values saturate at +/-32767 steps, so it is never a height)."""
 DERIVED = {"mask_stereo": "count_stereo", "mask_lidar": "count_lidar"}
-"""Format 2: fields that are not stored, and the count each is ``> 0`` of."""
+"""Formats 2 and 3: fields that are not stored, and the count each is ``> 0`` of."""
+SOURCE_COUNTS = {"stereo": ("count_stereo",), "lidar": ("count_lidar",), "all": ("count_stereo", "count_lidar")}
+"""The counts whose cells a map layer of each source (``mapper.rgb_source`` ...) can be non-zero in."""
+PACKED_BY = {"rgb_u8": "rgb_source", "height_m": "height_source"}
+"""Format 3: the map layers stored packed, and the mapper setting that names their source."""
 CHUNK_KEYS = {"name": "default", "separator": "."}
 """Flat chunk names (``c.12.0.0``) rather than nested folders: one folder per array instead of one
 per sample and row block; creating and deleting them dominated small writes."""
@@ -75,9 +91,10 @@ class StoreConfig:
     """A checksum in every chunk (zstd's frame checksum; a CRC32C after the blosc and raw codecs),
     so a damaged chunk fails to read instead of decoding to wrong values."""
     format: int = FORMAT_VERSION
-    """Format version of a new store (module docstring): 2 (height in int16 millimetres, masks
-    derived from the counts, counts bit-shuffled) or 1 (every layer as the mapper returns it, for
-    readers of older dbff versions). An existing store resumes in its own format."""
+    """Format version of a new store (module docstring): 3 (format 2 with each chunk's observed
+    colour and height packed ahead of its unobserved cells), 2 (height in int16 millimetres, masks
+    derived from the counts, counts bit-shuffled) or 1 (every layer as the mapper returns it), the
+    older ones for readers of older dbff versions. An existing store resumes in its own format."""
 
     def __post_init__(self) -> None:
         if self.format not in FORMAT_VERSIONS:
@@ -97,37 +114,97 @@ class StoredLayer:
     """Array name inside its section (None: not stored, derived on reading, see :data:`DERIVED`)."""
     dtype: type
     """Stored dtype."""
-    bitshuffle: bool = False
-    """Bit-shuffled ahead of the compressor, whatever ``store.compressor`` says."""
+    shuffle: Literal["", "bit", "byte"] = ""
+    """Bit- or byte-shuffled ahead of the compressor, whatever ``store.compressor`` says."""
+    packed_by: tuple[str, ...] = ()
+    """Format 3: stored packed (:func:`pack`) over the cells where any of these counts is > 0."""
 
     def encode(self, a: np.ndarray, where: str) -> np.ndarray:
-        """The field's values (already its own dtype) as stored."""
+        """The field's values (already its own dtype) as stored (before packing)."""
         if self.dtype is np.int16 and self.layer.name == "height_m":
             return encode_height(a, where)
         return a
 
     def decode(self, a: np.ndarray) -> np.ndarray:
-        """Stored values as the field's values."""
+        """Stored values (unpacked) as the field's values."""
         if self.dtype is np.int16 and self.layer.name == "height_m":
             return decode_height(a)
         return a
 
+    def cells(self, fields: dict[str, np.ndarray]) -> np.ndarray:
+        """The cells a packed layer stores, from the counts in ``fields`` (field name -> array)."""
+        mask = fields[self.packed_by[0]] > 0
+        for name in self.packed_by[1:]:
+            mask = mask | (fields[name] > 0)
+        return mask
 
-def stored_layers(fmt: int, layers: Sequence[Layer]) -> tuple[StoredLayer, ...]:
-    """How ``layers`` (map, truth or extra layers) lie in a store of format ``fmt``."""
+
+def stored_layers(fmt: int, layers: Sequence[Layer], sources: dict[str, Any] | None = None) -> tuple[StoredLayer, ...]:
+    """How ``layers`` (map, truth or extra layers) lie in a store of format ``fmt``; ``sources``:
+    the store's mapper settings (format 3 packs the map layers of :data:`PACKED_BY` by the counts of
+    their source; None, e.g. for the truth: nothing is packed)."""
     if fmt not in FORMAT_VERSIONS:
         raise InputError(f"store format_version {fmt!r} is not one this dbff reads ({', '.join(map(str, FORMAT_VERSIONS))})")
     if fmt == 1:
         return tuple(StoredLayer(la, la.stored_as, la.dtype) for la in layers)
     out = []
     for la in layers:
+        packed = SOURCE_COUNTS[sources.get(PACKED_BY[la.name], "all")] \
+            if fmt >= 3 and sources is not None and la.name in PACKED_BY else ()
         if la.name in DERIVED:
             out.append(StoredLayer(la, None, la.dtype))
         elif la.name == "height_m":
-            out.append(StoredLayer(la, "height_mm", np.int16))
+            out.append(StoredLayer(la, "height_mm", np.int16, "byte" if packed else "", packed))
         else:
-            out.append(StoredLayer(la, la.stored_as, la.dtype, bitshuffle=la.name in DERIVED.values()))
+            out.append(StoredLayer(la, la.stored_as, la.dtype, "bit" if la.name in DERIVED.values() else "", packed))
     return tuple(out)
+
+
+def pack(a: np.ndarray, cells: np.ndarray, rows: int, where: str) -> np.ndarray:
+    """``a`` (..., H, W) as format 3 stores it: in each block of ``rows`` rows, the values of the
+    block's ``cells`` (H, W) in row-major order first, then zeros. Values outside ``cells`` must be
+    zero (they could not be given back): a one-line error naming ``where`` otherwise."""
+    outside = np.count_nonzero(np.any(a != 0, axis=tuple(range(a.ndim - 2))) & ~cells)
+    if outside:
+        raise ValueError(f"{where}: {outside} cell(s) are non-zero where the layer's source observed nothing; "
+                         "format 3 stores only the observed cells (store.format: 2 stores every cell)")
+    out = np.zeros_like(a)
+    lead, W = a.shape[:-2], a.shape[-1]
+    for r0 in range(0, a.shape[-2], rows):
+        m = cells[r0:r0 + rows]
+        values = a[..., r0:r0 + rows, :][..., m]
+        block = np.zeros((*lead, m.size), a.dtype)
+        block[..., :values.shape[-1]] = values
+        out[..., r0:r0 + rows, :] = block.reshape(*lead, m.shape[0], W)
+    return out
+
+
+def unpack(p: np.ndarray, cells: np.ndarray, rows: int, want: slice = slice(None)) -> np.ndarray:
+    """The inverse of :func:`pack` for whole blocks of ``rows`` rows (``p`` and ``cells`` start at a
+    block's first row), only the rows ``want`` of them: a block's values are in row-major order, so
+    the wanted rows' values are one run of it, found by counting the cells of the rows before."""
+    start, stop, step = want.indices(p.shape[-2])
+    if step != 1:
+        return unpack(p, cells, rows)[..., want, :]
+    stop = max(stop, start)
+    out = np.zeros((*p.shape[:-2], stop - start, p.shape[-1]), p.dtype)
+    for r0 in range(start // rows * rows, stop, rows):
+        a, b = max(start, r0), min(stop, r0 + rows)
+        off = np.count_nonzero(cells[r0:a])
+        m = cells[a:b]
+        values = p[..., r0:r0 + rows, :].reshape(*p.shape[:-2], -1)[..., off:off + np.count_nonzero(m)]
+        out[..., a - start:b - start, :][..., m] = values
+    return out
+
+
+def block_rows(rows: slice, H: int, block: int) -> tuple[slice, slice]:
+    """The whole blocks of ``block`` rows that ``rows`` (a slice of ``range(H)``) lies in, and where
+    ``rows`` lies inside them."""
+    start, stop, step = rows.indices(H)
+    stop = max(stop, start)
+    r0 = start // block * block
+    r1 = min(-(-stop // block) * block, H) if stop > start else r0
+    return slice(r0, r1), slice(start - r0, stop - r0, step)
 
 
 def encode_height(h: np.ndarray, where: str = "height") -> np.ndarray:
@@ -155,16 +232,17 @@ def decode_height(q: np.ndarray) -> np.ndarray:
     return h
 
 
-def _codecs(cfg: StoreConfig, dtype: type, bitshuffle: bool = False) -> Any:
+def _codecs(cfg: StoreConfig, dtype: type, shuffle_as: str = "") -> Any:
     from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec, ZstdCodec
 
     crc = [Crc32cCodec()] if cfg.checksum else []
     if cfg.compressor == "none":
         return crc or None
     itemsize = np.dtype(dtype).itemsize
-    if cfg.compressor == "zstd" and not bitshuffle:
+    if cfg.compressor == "zstd" and not shuffle_as:
         return [ZstdCodec(level=cfg.level, checksum=cfg.checksum)]
-    shuffle = BloscShuffle.bitshuffle if bitshuffle or itemsize == 1 else BloscShuffle.shuffle
+    byte = shuffle_as == "byte" or (not shuffle_as and itemsize > 1)
+    shuffle = BloscShuffle.shuffle if byte else BloscShuffle.bitshuffle
     cname = "lz4" if cfg.compressor == "blosc-lz4" else "zstd"
     return [BloscCodec(cname=cname, clevel=cfg.level, shuffle=shuffle, typesize=itemsize), *crc]
 
@@ -188,24 +266,28 @@ def layer_arrays(g: Any, layers: Sequence[Layer] | Sequence[StoredLayer], n: int
         if sl.array is None:
             continue
         la = sl.layer
-        attrs = {"field": la.name, "unit": "mm", "nan": HEIGHT_NAN} if sl.array == "height_mm" else None
+        attrs = {"field": la.name, "unit": "mm", "nan": HEIGHT_NAN} if sl.array == "height_mm" else {}
+        if sl.packed_by:
+            attrs.update(packed_by=list(sl.packed_by), packed_rows=rows)
         g.create_array(sl.array, shape=(n, *la.shape(H, W)), dtype=sl.dtype, chunks=(1, *la.shape(rows, W)),
-                       chunk_key_encoding=CHUNK_KEYS, compressors=_codecs(store_cfg, sl.dtype, sl.bitshuffle),
-                       fill_value=fill_value, attributes=attrs, config={"write_empty_chunks": write_empty_chunks})
+                       chunk_key_encoding=CHUNK_KEYS, compressors=_codecs(store_cfg, sl.dtype, sl.shuffle),
+                       fill_value=fill_value, attributes=attrs or None, config={"write_empty_chunks": write_empty_chunks})
     if flags:
         g.create_array("complete", shape=(n,), dtype=np.bool_, chunks=(1,), chunk_key_encoding=CHUNK_KEYS,
                        compressors=_plain(store_cfg), fill_value=False, config={"write_empty_chunks": write_empty_chunks})
 
 
-def create_arrays(root: Any, n: int, grid: BevGrid, store_cfg: StoreConfig, with_truth: bool) -> None:
+def create_arrays(root: Any, n: int, grid: BevGrid, store_cfg: StoreConfig, with_truth: bool,
+                  sources: dict[str, Any] | None = None) -> None:
     """Every array of a store of ``n`` samples: the map layers (one chunk per sample and row block),
-    the metadata and the ``complete`` flags (one chunk per sample)."""
+    the metadata and the ``complete`` flags (one chunk per sample); ``sources``: the mapper's
+    settings (which counts a format-3 store packs each map layer by)."""
     # Chunks equal to the fill value are written too: a missing chunk file then always means a
     # damaged store (see the module docstring); they compress to a few bytes.
     cfg = {"write_empty_chunks": True}
     fmt = store_cfg.format
-    layer_arrays(root.require_group("input"), stored_layers(fmt, MAP_LAYERS), n, grid, store_cfg, 0, True)
-    layer_arrays(root.require_group("label"), stored_layers(fmt, MAP_LAYERS), n, grid, store_cfg, 0, True)
+    layer_arrays(root.require_group("input"), stored_layers(fmt, MAP_LAYERS, sources or {}), n, grid, store_cfg, 0, True)
+    layer_arrays(root.require_group("label"), stored_layers(fmt, MAP_LAYERS, sources or {}), n, grid, store_cfg, 0, True)
     if with_truth:
         layer_arrays(root.require_group("truth"), stored_layers(fmt, TRUTH_LAYERS), n, grid, store_cfg, 0, True)
     meta = root.require_group("meta")

@@ -14,10 +14,10 @@ the layers, their units and their stored names are the schema of :mod:`dbff.laye
     m/s, meta/frame_index (N,) int64 (clock index), meta/run_index (N,) int32
     complete            (N,) bool     written LAST for each sample
 
-That is format 2, the default; format 1 (``store.format: 1``, and every store written before
-format 2) stores ``height`` as float32 metres and ``mask_stereo`` / ``mask_lidar`` as bool arrays
-beside the counts. :mod:`dbff.dataset.layout` says what each format stores and what the height's
-fixed point costs (at most 0.5 mm); both read back as the same fields.
+Formats 2 and 3 (the default: each chunk's observed colour and height packed first) store these
+arrays; format 1 (``store.format: 1``, every store written before format 2) stores ``height`` as
+float32 metres and the masks as bool arrays. :mod:`dbff.dataset.layout` says what each format
+stores and what the height's fixed point costs (at most 0.5 mm); all read back as the same fields.
 
 Root attributes hold the grid, the mapper, fusion and store configs, the run names (``runs``; a
 sample's run is ``runs[meta/run_index]``), a fingerprint of the sample plan, the dbff version and
@@ -79,13 +79,16 @@ from dbff.dataset.layout import (  # noqa: F401 (StoreConfig: re-exported)
     META,
     StoreConfig,
     StoredLayer,
+    block_rows,
     clear_for_create,
     create_arrays,
     is_unfinished,
     layer_arrays,
+    pack,
     plan_fingerprint,
     refuse_difference,
     stored_layers,
+    unpack,
 )
 from dbff.dataset.location import store_path, where_of
 from dbff.errors import InputError
@@ -121,8 +124,7 @@ class SampleMeta:
 
 @dataclass
 class SampleRecord:
-    """Everything written for one sample: layers as numpy arrays keyed by field name
-    (:data:`dbff.layers.MAP_LAYERS`, :data:`~dbff.layers.TRUTH_LAYERS`)."""
+    """Everything written for one sample: layers as numpy arrays keyed by field name (:mod:`dbff.layers`)."""
 
     slot: int
     input: dict[str, np.ndarray]
@@ -168,8 +170,12 @@ class DatasetStore(StoreChecks):
         self.with_truth = bool(attrs["with_truth"])
         self.format = int(attrs.get("format_version", 1))
         """Format version (:mod:`dbff.dataset.layout`): how the layers lie on disk."""
-        self._stored = {"input": stored_layers(self.format, MAP_LAYERS), "label": stored_layers(self.format, MAP_LAYERS),
+        sources = dict(attrs.get("mapper", {}))
+        self._stored = {"input": stored_layers(self.format, MAP_LAYERS, sources),
+                        "label": stored_layers(self.format, MAP_LAYERS, sources),
                         "truth": stored_layers(self.format, TRUTH_LAYERS)}
+        # Format 3 packs its layers in blocks of one chunk's rows.
+        self._block = min(StoreConfig(**attrs["store"]).rows_per_chunk if self.format >= 3 else 1, self.grid.shape[0])
         self._arrays: dict[str, zarr.Array] = {}
 
     @property
@@ -237,7 +243,7 @@ class DatasetStore(StoreChecks):
         # The format version goes in with the group's first write: a store killed from here on is
         # recognisably a dbff store still being created (``initialized`` comes last) and is recreated.
         root = zarr.open_group(str(path), mode="w", zarr_format=3, attributes={"format_version": store_cfg.format})
-        create_arrays(root, n, grid, store_cfg, with_truth)
+        create_arrays(root, n, grid, store_cfg, with_truth, _jsonable(mapper_cfg))
         attrs = {
             "format_version": store_cfg.format,
             "dbff_version": dbff.__version__,
@@ -378,7 +384,10 @@ class DatasetStore(StoreChecks):
             checked = check_layers(arrays, layers, H, W, where)
             for sl in self._stored[section]:
                 if sl.array is not None:
-                    values[f"{section}/{sl.array}"] = sl.encode(checked[sl.layer.name], f"{where}/{sl.layer.name}")
+                    value = sl.encode(checked[sl.layer.name], f"{where}/{sl.layer.name}")
+                    if sl.packed_by:
+                        value = pack(value, sl.cells(checked), self._block, f"{where}/{sl.layer.name}")
+                    values[f"{section}/{sl.array}"] = value
                 else:  # derived on reading: refuse a mask the count would not give back
                     count = DERIVED[sl.layer.name]
                     differ = int(np.count_nonzero(checked[sl.layer.name] != (checked[count] > 0)))
@@ -402,8 +411,7 @@ class DatasetStore(StoreChecks):
         self.array("complete")[rec.slot] = True
 
     def read_layers(self, section: str, slot: int, rows: slice = slice(None), cols: slice = slice(None)) -> dict[str, np.ndarray]:
-        """The layers of ``section`` (``input``, ``label``, ``truth``) of one sample, cropped, keyed by
-        field name (:mod:`dbff.layers`)."""
+        """The layers of ``section`` (input, label, truth) of one sample, cropped, keyed by field name."""
         return self.read_sections((section,), slot, rows, cols)[section]
 
     def read_sections(self, sections: Sequence[str], slot: int, rows: slice = slice(None),
@@ -415,7 +423,11 @@ class DatasetStore(StoreChecks):
         from zarr.core.sync import sync
 
         wanted = [(section, sl) for section in sections for sl in self._stored[section] if sl.array is not None]
-        selections = [(slot, slice(None), rows, cols) if sl.layer.channels else (slot, rows, cols) for _, sl in wanted]
+        # A packed section is read in whole chunks (full width), unpacked, then cropped.
+        packed = {section for section, sl in wanted if sl.packed_by}
+        blocks, inside = block_rows(rows, self.grid.shape[0], self._block)
+        where = {s: (blocks, slice(None)) if s in packed else (rows, cols) for s in sections}
+        selections = [(slot, slice(None), *where[s]) if sl.layer.channels else (slot, *where[s]) for s, sl in wanted]
         arrays = [self.array(f"{section}/{sl.array}").async_array for section, sl in wanted]
 
         async def read_all() -> list[Any]:
@@ -428,7 +440,14 @@ class DatasetStore(StoreChecks):
                 if not isinstance(value, Exception):
                     raise value
                 self._read_error(f"{section}/{sl.array}", slot, value)
-            out[section][sl.layer.name] = sl.decode(np.asarray(value))
+            out[section][sl.layer.name] = np.asarray(value)
+        cells = {(section, sl.array): sl.cells(out[section]) for section, sl in wanted if sl.packed_by}
+        for section, sl in wanted:  # packed: unpack the wanted rows of the whole blocks, then crop
+            a = out[section][sl.layer.name]
+            if section in packed:
+                a = unpack(a, cells[section, sl.array], self._block, inside) if sl.packed_by else a[..., inside, :]
+                a = a[..., cols]
+            out[section][sl.layer.name] = sl.decode(a)
         return {section: {sl.layer.name: out[section][sl.layer.name] if sl.array is not None
                           else out[section][DERIVED[sl.layer.name]] > 0 for sl in self._stored[section]}
                 for section in sections}
