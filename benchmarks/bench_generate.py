@@ -194,11 +194,22 @@ def _warm_up() -> int:
     return torch.get_num_threads()
 
 
-def _arrays(path: Path) -> dict[str, bytes]:
+def _arrays(path: Path) -> dict[str, str]:
+    """A sha256 of every array of a store, read one sample at a time: equal digests mean equal
+    bytes. (Holding the arrays themselves took about 40 MB per 2 cm pair: 12 GB of the 17 GB peak
+    on a 290-pair drive, for a comparison the serial-only run never made.)"""
+    import hashlib
+
     from dbff.dataset.store import DatasetStore
 
     store = DatasetStore.open(path)
-    return {name: bytes(store.group[name][:].tobytes()) for name in store.array_names()}
+    digests = {}
+    for name in store.array_names():
+        a, h = store.group[name], hashlib.sha256()
+        for i in range(a.shape[0]):
+            h.update(a[i].tobytes())
+        digests[name] = h.hexdigest()
+    return digests
 
 
 def _emit_rates(impl: str, region: str, walls: list[float], loads: list[float], summary) -> float:
@@ -263,7 +274,7 @@ def main() -> None:
         loads: dict[str, list[float]] = {f"t{t}": [] for t in threads}
         loads[f"t{args.threads}"].append(load_average())
         ray = None if args.no_ray or args.device != "cpu" else _start_ray(impl)
-        reference = _arrays(ref)
+        reference = _arrays(ref) if ray is not None else None
         ray_walls: dict[int, list[float]] = {1: [], 2: []} if ray is not None else {}
         ray_summary = {}
         try:
