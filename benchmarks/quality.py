@@ -124,9 +124,14 @@ log = logging.getLogger("quality")
 SEALED = {
     "science": (123981, 219187, 503344, 535472, 589516, 724759, 811397, 860332),
     "paper": (229163, 930934, 986389),
+    "science near-far": (177559, 316463, 356178, 413062, 468829, 963754, 985519, 999312),
+    "paper near-far": (204470, 716423, 984465),
 }
-"""Sealed test worlds per scale: seeds drawn once (2026-12-19, ``secrets.randbelow``, away from
-every seed used before), scored only for final numbers (see the module doc)."""
+"""Sealed test worlds per scale: seeds drawn once (``secrets.randbelow``, away from every seed used
+before: the first two sets 2026-12-19, the near/far sets 2026-12-22, after the first two had been
+scored), scored only for final numbers (see the module doc). ``--near-far --split test`` scores the
+near/far sets: the near/far designs (measurement dropout among them) were chosen on the development
+worlds after the plain sets were scored, so they need worlds of their own."""
 DEV_WORLDS = (901, 902, 903)
 """The held-out worlds of earlier rounds: designs were chosen on them, so they are development worlds."""
 
@@ -699,6 +704,17 @@ def record_sealed(scale_name: str, entry: dict, ledger: Path = SEALED_LEDGER) ->
     atomic_write_text(ledger, json.dumps(book, indent=1) + "\n")
 
 
+def results_text(path: Path, checks: list[dict], near_far: bool) -> str:
+    """What ``--results`` leaves in ``path``: a plain run's bars replace the file; a ``--near-far``
+    run's near/far bars (the lines with a ``dose``; its plain bars stay in the work folder) replace
+    only the near/far lines already there, so the two sets of sealed worlds share one file."""
+    if not near_far:
+        return "".join(json.dumps(c) + "\n" for c in checks)
+    kept = [line for line in (path.read_text().splitlines() if path.is_file() else [])
+            if line.strip() and "dose" not in json.loads(line)]
+    return "".join(line + "\n" for line in kept) + "".join(json.dumps(c) + "\n" for c in checks if "dose" in c)
+
+
 def work_of(args, name: str) -> Path:
     return args.work or Path("bench_out") / f"quality_{name}"
 
@@ -733,6 +749,9 @@ def main() -> None:
         scale = dataclasses.replace(scale, variants=tuple(v for v in VARIANTS if v.label in args.variants))
     elif args.near_far:
         scale = dataclasses.replace(scale, variants=(*scale.variants, *NEAR_FAR_VARIANTS))
+    sealed_set = f"{name} near-far" if args.near_far else name
+    if args.near_far and sealed_set in SEALED:
+        scale = dataclasses.replace(scale, test_worlds=SEALED[sealed_set])
     if args.results is not None:
         if args.split != "test" or args.smoke:
             raise SystemExit("--results takes the sealed test worlds' numbers: add --split test (not with --smoke)")
@@ -740,7 +759,7 @@ def main() -> None:
             raise SystemExit("--results: the tree differs from its commit; commit (or stash) first, so every line "
                              "names the code that computed it")
         try:  # scored before at another commit: refuse before any work (the check is made again at the end)
-            check_sealed(name, scale.test_worlds, git_commit())
+            check_sealed(sealed_set, scale.test_worlds, git_commit())
         except InputError as e:
             if not (work_of(args, name) / "eval").is_dir():
                 raise SystemExit(str(e)) from None
@@ -765,10 +784,11 @@ def main() -> None:
     sealed = None
     if args.results is not None:  # the commit that scored the sealed worlds is the evaluations'
         try:
-            sealed = check_sealed(name, scale.test_worlds, prov["commit"])
+            sealed = check_sealed(sealed_set, scale.test_worlds, prov["commit"])
         except InputError as e:
             raise SystemExit(str(e)) from None
     common = {"split": args.split, "sealed": args.split == "test" and not args.smoke,
+              **({"sealed_set": sealed_set} if args.split == "test" else {}),
               "scored_once": sealed is not None, "cpu": m["cpu"], "precision": m["precision"], "command": command,
               **prov}
     checks = verdicts(per_world, ablations, scale, common)
@@ -786,8 +806,8 @@ def main() -> None:
             raise SystemExit(f"--results: a stage behind these numbers ran from a dirty tree ({common['stage_commits']}); "
                              "rerun those stages from a clean checkout")
         args.results.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.results, "".join(json.dumps(c) + "\n" for c in checks))
-        record_sealed(name, {**sealed, "commit": common["commit"]})
+        atomic_write_text(args.results, results_text(args.results, checks, args.near_far))
+        record_sealed(sealed_set, {**sealed, "commit": common["commit"]})
     for c in checks:
         emit(BENCH, "bar", c["bar"], c["holds"], "", "cluster bootstrap over worlds x training seeds", c["n_samples"],
              estimate=c["value"], ci=c["ci"], want=c["want"], n_seeds=c["n_seeds"], n_worlds=c["n_worlds"])

@@ -190,6 +190,11 @@ def test_every_scale_keeps_its_test_worlds_apart():
         used = set(scale.train_worlds) | set(scale.val_worlds)
         assert not used & set(scale.test_worlds) and not used & set(scale.dev_worlds), name
         assert not set(scale.dev_worlds) & set(scale.test_worlds), name
+    sets = list(mod.SEALED.values())
+    for k, a in enumerate(sets):  # every sealed set is drawn apart from every world used anywhere else
+        assert not set(a) & {w for s in mod.SCALES.values() for w in (*s.train_worlds, *s.val_worlds, *s.dev_worlds)}
+        assert all(not set(a) & set(b) for b in sets[k + 1:])
+    assert len(mod.SEALED["science near-far"]) >= 8 and len(mod.SEALED["paper near-far"]) >= 3
     assert len(mod.SCALES["science"].test_worlds) >= 8 and len(mod.SCALES["paper"].test_worlds) >= 3
     assert len(mod.SCALES["science"].seeds) >= 3 and len(mod.SCALES["paper"].seeds) >= 2
 
@@ -278,3 +283,19 @@ def test_the_recorded_command_names_no_machine_folder(quality):
     assert quality.portable_command(argv) == \
         "python benchmarks/quality.py --scale paper --split test --work WORK --results r.jsonl"
     assert quality.portable_command(["--work=/tmp/a", "--smoke"]) == "python benchmarks/quality.py --work=WORK --smoke"
+
+
+def test_near_far_results_replace_only_the_near_far_lines(quality, tmp_path):
+    path = tmp_path / "quality.jsonl"
+    plain = [{"bar": "a", "commit": "c1"}, {"bar": "b", "commit": "c1"}]
+    path.write_text(quality.results_text(path, plain, near_far=False))
+    first = [{"bar": "a", "commit": "c2"}, {"bar": "x", "dose": "keep 0.1", "commit": "c2"}]
+    path.write_text(quality.results_text(path, first, near_far=True))  # its plain bar "a" is not written
+    assert [(r["bar"], r["commit"]) for r in map(json.loads, path.read_text().splitlines())] == \
+        [("a", "c1"), ("b", "c1"), ("x", "c2")]
+    again = [{"bar": "y", "dose": "cut 6 m", "commit": "c3"}]
+    path.write_text(quality.results_text(path, again, near_far=True))  # a rerun replaces the near/far lines
+    assert [(r["bar"], r["commit"]) for r in map(json.loads, path.read_text().splitlines())] == \
+        [("a", "c1"), ("b", "c1"), ("y", "c3")]
+    path.write_text(quality.results_text(path, plain, near_far=False))  # a plain run replaces the file
+    assert [r["bar"] for r in map(json.loads, path.read_text().splitlines())] == ["a", "b"]
