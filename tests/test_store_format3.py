@@ -159,3 +159,22 @@ def test_a_value_where_the_source_saw_nothing_is_refused_by_name(tmp_path):
                                          r"source observed nothing"):
         store.write_sample(SampleRecord(0, good, bad, None, meta))
     assert not store.complete_mask()[0]
+
+
+def test_a_store_resumes_in_its_own_format(both, tmp_path, caplog):
+    import logging
+    import shutil
+
+    f2, _ = both
+    copy = tmp_path / "resumed.zarr"
+    shutil.copytree(f2.path, copy)
+    zarr.open_group(str(copy), mode="r+")["complete"][f2.n - 1] = False  # as if killed before its last sample
+    with caplog.at_level(logging.INFO, logger="dbff"):
+        generate(make_run(duration_s=8.0), copy, SMALL_GRID, MapperConfig(), FUSION,
+                 StoreConfig(rows_per_chunk=ROWS, format=3), progress=False)
+    resumed = DatasetStore.open(copy)
+    assert resumed.format == 2 and resumed.complete_mask().all() and "resumes in its own format 2" in caplog.text
+    for i in range(f2.n):
+        a, b = f2.read_layers("label", i), resumed.read_layers("label", i)
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=f"{i} {name}")

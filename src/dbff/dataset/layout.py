@@ -94,7 +94,8 @@ class StoreConfig:
     """Format version of a new store (module docstring): 3 (format 2 with each chunk's observed
     colour and height packed ahead of its unobserved cells), 2 (height in int16 millimetres, masks
     derived from the counts, counts bit-shuffled) or 1 (every layer as the mapper returns it), the
-    older ones for readers of older dbff versions. An existing store resumes in its own format."""
+    older ones for readers of older dbff versions. A store of format 2 or 3 resumes in its own
+    (they hold the same values); format 1 (heights as float32) against 2 or 3 is refused by name."""
 
     def __post_init__(self) -> None:
         if self.format not in FORMAT_VERSIONS:

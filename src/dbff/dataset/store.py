@@ -296,20 +296,10 @@ class DatasetStore(StoreChecks):
         return store
 
     @classmethod
-    def open_or_create(
-        cls,
-        path: str | Path,
-        *,
-        plan: Sequence[PlannedSample],
-        run_names: Sequence[str],
-        grid: BevGrid,
-        mapper_cfg: MapperConfig,
-        fusion_cfg: FusionConfig,
-        store_cfg: StoreConfig = StoreConfig(),
-        with_truth: bool = False,
-        overwrite: bool = False,
-    ) -> DatasetStore:
-        """Resume an existing store with the same plan and configs, or create one.
+    def open_or_create(cls, path: str | Path, *, plan: Sequence[PlannedSample], run_names: Sequence[str], grid: BevGrid,
+                       mapper_cfg: MapperConfig, fusion_cfg: FusionConfig, store_cfg: StoreConfig = StoreConfig(),
+                       with_truth: bool = False, overwrite: bool = False) -> DatasetStore:
+        """Resume an existing store with the same plan and configs (in the format it was made in), or create one.
 
         A store with a different grid, config or plan is refused (naming what differs) unless
         ``overwrite``, which replaces it.
@@ -330,10 +320,13 @@ class DatasetStore(StoreChecks):
             "with_truth": bool(with_truth),
             "plan_sha256": plan_fingerprint(plan),
         }
-        for key in ("checksum", "format"):  # a store from before the option: its arrays decide, it resumes as it is
-            if key not in store.attrs.get("store", {}):
-                want["store"] = {k: v for k, v in want["store"].items() if k != key}
-        refuse_difference(path, dict(store.attrs), want)
+        # A store from before an option: its arrays decide. Formats 2 and 3 hold the same values: each resumes in its own.
+        same = {store.format, store_cfg.format} <= {2, 3}
+        stored = {**store.attrs, "store": {k: v for k, v in store.attrs.get("store", {}).items() if not (same and k == "format")}}
+        want["store"] = {k: v for k, v in want["store"].items() if k in stored["store"]}
+        if same and store.format != store_cfg.format:
+            log.info("%s: resumes in its own format %d (store.format %d is for new stores)", path, store.format, store_cfg.format)
+        refuse_difference(path, stored, want)
         store.remove_partials()
         store.repair()
         return store
