@@ -81,7 +81,8 @@ def _cut_at_proximal(v) -> bool:
 
 def distal_observed(stores: list[Path], max_samples: int | None) -> dict[str, float]:
     """The fraction of input cells beyond the proximal split that the input observed, per
-    modality, over the scored samples of ``stores`` (the samples Table I scores)."""
+    modality (``rgb``, ``height``) and per distal bin (``rgb 20-30m`` ...: the bins Table I
+    scores), over the scored samples of ``stores`` (the samples Table I scores)."""
     import torch
 
     from dbff.dataset.store import DatasetStore
@@ -89,18 +90,23 @@ def distal_observed(stores: list[Path], max_samples: int | None) -> dict[str, fl
     from dbff.dataset.torch_dataset import BevPairDataset
     from dbff.dataset.withhold import observed_fraction
     from dbff.evaluation.scoring import sample_indices
+    from dbff.sections import DISTANCE_BINS_M
 
-    seen = {"rgb": 0.0, "height": 0.0}
+    seen: dict[str, float] = {}
     n = 0
     for path in stores:
         grid = DatasetStore.open(path).grid
         ds = BevPairDataset(path)
         dist = torch.from_numpy(grid.col_distance_m())
+        bins = [(a, b) for a, b in DISTANCE_BINS_M if a >= grid.proximal_m and a < grid.length_m]
         for i in sample_indices(len(ds), max_samples):
             x = model_input(ds[i].input)
-            frac = observed_fraction(x if x.dim() == 4 else x[None], dist, grid.proximal_m)
-            for k in seen:
-                seen[k] += frac[k]
+            x = x if x.dim() == 4 else x[None]
+            parts = {"": observed_fraction(x, dist, grid.proximal_m)}
+            parts.update({f" {a:g}-{b:g}m": observed_fraction(x, dist, a, b + 1e-6) for a, b in bins})
+            for suffix, frac in parts.items():
+                for k, v in frac.items():
+                    seen[k + suffix] = seen.get(k + suffix, 0.0) + v
             n += 1
     return {k: round(v / max(n, 1), 6) for k, v in seen.items()}
 
@@ -219,3 +225,18 @@ def plot(by_dose: dict[str, tuple[dict, dict]], full: tuple[dict, dict], scale, 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+if __name__ == "__main__":  # where a store lies on the dose curve: python benchmarks/near_far.py STORE ... [--samples N]
+    import argparse
+    import json
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    p = argparse.ArgumentParser(description="The fraction of distal input cells each store's input observes, per modality "
+                                            "and distance bin, over evenly spread samples (the distal_observed of the near/far lines).")
+    p.add_argument("stores", nargs="+", type=Path)
+    p.add_argument("--samples", type=int, default=8, help="samples per store (evenly spread)")
+    a = p.parse_args()
+    print(json.dumps({"stores": [s.name for s in a.stores], "samples_per_store": a.samples,
+                      "distal_observed": distal_observed(a.stores, a.samples)}))

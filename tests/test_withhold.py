@@ -133,3 +133,14 @@ def test_ablate_draws_a_dose_on_the_command_line(tiny_ckpt, tiny_store, tmp_path
     assert json.loads((tmp_path / "a" / "ablation.json").read_text())["withheld"].startswith("each observed cell")
     bad = run_dbff("ablate", tiny_ckpt, "--data", tiny_store, "--out", tmp_path / "b", "--distal-keep", 1.5)
     assert bad.returncode == 2 and "evaluate.distal_keep" in bad.stderr
+
+
+def test_observed_fraction_of_a_band_by_hand():
+    # Columns at 1, 3, 5, 7 m; colour observed in the first three, height in the last two, both rows.
+    x = torch.zeros(1, 6, 2, 4)
+    x[:, 4, :, :3] = 1.0
+    x[:, 5, :, 2:] = 1.0
+    dist = torch.tensor([1.0, 3.0, 5.0, 7.0])
+    assert observed_fraction(x, dist, 2.0) == {"rgb": pytest.approx(2 / 3), "height": pytest.approx(2 / 3)}
+    assert observed_fraction(x, dist, 2.0, 6.0) == {"rgb": 1.0, "height": 0.5}  # the columns at 3 and 5 m
+    assert observed_fraction(x, dist, 6.0, 8.0) == {"rgb": 0.0, "height": 1.0}

@@ -45,10 +45,11 @@ def withhold(x: torch.Tensor, col_dist_m: torch.Tensor, from_m: float, keep: flo
     return out
 
 
-def observed_fraction(x: torch.Tensor, col_dist_m: torch.Tensor, from_m: float) -> dict[str, float]:
-    """The fraction of cells at or beyond ``from_m`` the input observed, per modality: where on the
-    dose curve a grid and its sensors lie (the paper's 2 cm far field against 8 cm)."""
-    far = (col_dist_m.to(x.device) >= from_m).view(1, -1)
+def observed_fraction(x: torch.Tensor, col_dist_m: torch.Tensor, from_m: float, to_m: float = float("inf")) -> dict[str, float]:
+    """The fraction of cells at or beyond ``from_m`` (and before ``to_m``) the input observed, per
+    modality: where on the dose curve a grid and its sensors lie (the paper's 2 cm far field against 8 cm)."""
+    d = col_dist_m.to(x.device)
+    far = ((d >= from_m) & (d < to_m)).view(1, -1)
     n = float(far.sum()) * x.shape[0] * x.shape[2]
     return {"rgb": float((x[:, 4] > 0.5)[..., far[0]].sum()) / max(n, 1.0),
             "height": float((x[:, 5] > 0.5)[..., far[0]].sum()) / max(n, 1.0)}
