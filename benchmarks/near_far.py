@@ -187,7 +187,7 @@ def plot(by_dose: dict[str, tuple[dict, dict]], full: tuple[dict, dict], scale, 
 
     names = [FULL, *by_dose]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for ax, (record, title) in zip(axes, (("rgb_mae", "RGB MAE"), ("height_mae", "height MAE (model units)"))):
+    for ax, (record, title) in zip(axes, (("rgb_mae", "RGB MAE"), ("height_mae", "height MAE (m)"))):
         lines: dict[str, list[tuple[float, float, float]]] = {}
         for dose in names:
             per_world = (full if dose == FULL else by_dose[dose])[0]
@@ -227,16 +227,55 @@ def plot(by_dose: dict[str, tuple[dict, dict]], full: tuple[dict, dict], scale, 
     return path
 
 
+def near_far_means(stores: list[Path], every: int = 2, n_boot: int = 2000) -> dict[str, dict]:
+    """How much a map's near field says about its far field, at the coarsest level: per label map,
+    the mean colour (green, on the cells stereo observed) and mean height (on the cells LiDAR
+    observed) over the proximal region and over the last distance bin; per quantity the Pearson
+    correlation of near and far across maps, with a 95 % bootstrap interval over whole stores
+    (worlds), and the spread of the far mean. Descriptive: the statistic a real log (e.g. TartanDrive
+    2.0 through :mod:`dbff.sources`) can be compared with."""
+    from dbff.dataset.store import DatasetStore
+    from dbff.sections import DISTANCE_BINS_M
+
+    rows: list[tuple[int, float, float, float, float]] = []  # store, near green, far green, near height, far height
+    for k, path in enumerate(stores):
+        st = DatasetStore.open(path)
+        dist = st.grid.col_distance_m()
+        lo, hi = DISTANCE_BINS_M[-1]
+        near, far = dist < st.grid.proximal_m, (dist >= lo) & (dist <= hi)
+        for i in range(0, st.n, every):
+            lab = st.read_layers("label", i)
+            g = np.where(lab["mask_stereo"], lab["rgb_u8"][1] / 255.0, np.nan)
+            h = np.where(lab["mask_lidar"], lab["height_m"], np.nan)
+            with np.errstate(invalid="ignore"):
+                rows.append((k, *(float(np.nanmean(a[:, c])) for a in (g, h) for c in (near, far))))
+    a = np.array(rows)
+    a = a[np.isfinite(a).all(1)]
+    rng = np.random.default_rng(0)
+    out = {"maps": int(len(a)), "worlds": len(stores), "far_bin": f"{DISTANCE_BINS_M[-1][0]:g}-{DISTANCE_BINS_M[-1][1]:g}m"}
+    for name, (n, f) in (("green", (1, 2)), ("height_m", (3, 4))):
+        boot = []
+        for _ in range(n_boot):
+            pick = np.concatenate([a[a[:, 0] == w] for w in rng.integers(0, len(stores), len(stores))])
+            if len(pick) > 2 and pick[:, n].std() > 0 and pick[:, f].std() > 0:
+                boot.append(np.corrcoef(pick[:, n], pick[:, f])[0, 1])
+        out[name] = {"corr": round(float(np.corrcoef(a[:, n], a[:, f])[0, 1]), 3),
+                     "ci": [round(float(q), 3) for q in np.percentile(boot, [2.5, 97.5])],
+                     "far_std": round(float(a[:, f].std()), 4), "far_minus_near_std": round(float((a[:, f] - a[:, n]).std()), 4)}
+    return out
+
+
 if __name__ == "__main__":  # where a store lies on the dose curve: python benchmarks/near_far.py STORE ... [--samples N]
     import argparse
     import json
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    p = argparse.ArgumentParser(description="The fraction of distal input cells each store's input observes, per modality "
-                                            "and distance bin, over evenly spread samples (the distal_observed of the near/far lines).")
+    p = argparse.ArgumentParser(description="The fraction of distal input cells the stores' inputs observe, per modality "
+                                            "and distance bin, over evenly spread samples (the distal_observed of the near/far lines), "
+                                            "and how a label map's near-field means correlate with its far-field means.")
     p.add_argument("stores", nargs="+", type=Path)
     p.add_argument("--samples", type=int, default=8, help="samples per store (evenly spread)")
     a = p.parse_args()
     print(json.dumps({"stores": [s.name for s in a.stores], "samples_per_store": a.samples,
-                      "distal_observed": distal_observed(a.stores, a.samples)}))
+                      "distal_observed": distal_observed(a.stores, a.samples), "near_far_means": near_far_means(a.stores)}))

@@ -299,3 +299,42 @@ def test_near_far_results_replace_only_the_near_far_lines(quality, tmp_path):
         [("a", "c1"), ("b", "c1"), ("y", "c3")]
     path.write_text(quality.results_text(path, plain, near_far=False))  # a plain run replaces the file
     assert [r["bar"] for r in map(json.loads, path.read_text().splitlines())] == ["a", "b"]
+
+
+def test_near_far_means_by_hand(near_far, monkeypatch):
+    """Maps whose far green is twice their near green minus a constant (correlation 1) and whose
+    far height is unrelated to the near height, in three stores; unobserved cells are ignored."""
+    import types
+
+    import numpy as np
+
+    import dbff.dataset.store as store_mod
+
+    grid = types.SimpleNamespace(col_distance_m=lambda: np.array([1.0, 3.0, 22.0, 25.0]), proximal_m=6.0)
+    rng = np.random.default_rng(0)
+
+    class Fake:
+        n = 4
+
+        def __init__(self):
+            self.grid = grid
+            self.maps = []
+            for _ in range(self.n):
+                g, h_near, h_far = rng.uniform(0.2, 0.4), rng.normal(), rng.normal()
+                rgb = np.zeros((3, 1, 4), np.uint8)
+                rgb[1, 0, :2], rgb[1, 0, 2:] = round(g * 255), round((2 * g - 0.1) * 255)
+                height = np.array([[h_near, h_near, h_far, 99.0]], np.float32)
+                self.maps.append({"rgb_u8": rgb, "mask_stereo": np.ones((1, 4), bool), "height_m": height,
+                                  "mask_lidar": np.array([[True, True, True, False]])})
+
+        def read_layers(self, section, i):
+            return self.maps[i]
+
+    fakes = {f"w{k}": Fake() for k in range(3)}
+    monkeypatch.setattr(store_mod.DatasetStore, "open", classmethod(lambda cls, p: fakes[str(p)]))
+    out = near_far.near_far_means([Path(w) for w in fakes], every=1, n_boot=200)
+    assert out["maps"] == 12 and out["worlds"] == 3 and out["far_bin"] == "20-30m"
+    assert out["green"]["corr"] == pytest.approx(1.0, abs=0.01) and out["green"]["ci"][0] > 0.98
+    a = np.array([[m["height_m"][0, 0], m["height_m"][0, 2]] for f in fakes.values() for m in f.maps])
+    assert out["height_m"]["corr"] == pytest.approx(np.corrcoef(a[:, 0], a[:, 1])[0, 1], abs=1e-3)
+    assert out["height_m"]["far_std"] == pytest.approx(a[:, 1].std(), abs=1e-4)
