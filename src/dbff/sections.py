@@ -266,7 +266,9 @@ class TrainConfig:
     measurement_dropout: float = 0.0
     """Probability that a training sample's distal measurement is withheld (:mod:`dbff.dataset.withhold`):
     its observed cells beyond the proximal split thinned to a kept fraction drawn uniformly from
-    ``measurement_keep``, so a filter must learn to predict from the near field."""
+    ``measurement_keep``, so a filter must learn to predict from the near field. Off by default: on
+    the built-in world's development worlds 0.5 made UNet/e2 better (height with the full input,
+    colour on thinned input) and Bayes-UNet/e2 worse, and did not make the filter use its prediction."""
     measurement_keep: tuple[float, float] = (0.0, 1.0)
     """Range of the kept fraction of a withheld sample."""
     input_cut_m: float | None = None
