@@ -166,6 +166,37 @@ def verdicts(scale, by_dose: dict[str, tuple[dict, dict]], full: tuple[dict, dic
     return out
 
 
+def summary(checks: list[dict], picture: str | None = None) -> list[str]:
+    """The report's plain answers, from the near/far bars of ``checks`` (each with its interval):
+    the predictability bound, the range of psi=0 / intact under every dose, and each filter against
+    its UNet/e2 under every dose, at the far bin against the truth (the label where there is none)."""
+    nf = [c for c in checks if "dose" in c or c["bar"].startswith("proximal only")]
+    if not nf:
+        return []
+    target = "truth" if any(c.get("target") == "truth" or c["bar"].endswith(", truth") for c in nf) else "label"
+    mine = [c for c in nf if c["bar"].endswith(f", {target}")]
+
+    def iv(c: dict) -> str:
+        return f"{c['value']:+.4f} [{c['ci'][0]:+.4f}, {c['ci'][1]:+.4f}]{' (holds)' if c['holds'] else ''}"
+
+    out = ["", f"## Near field and far field (against the {target})", "",
+           "1. How much does the near field tell about the far field? With the input cut at the proximal split, "
+           "each model minus the best classical extrapolation of the same input (< 0: the model predicts more):", ""]
+    out += [f"   - {c['bar'].removeprefix('proximal only: ')}: {iv(c)}" for c in mine if c["bar"].startswith("proximal only")]
+    out += ["", "2. Does psi matter when the measurement is thin? psi=0 / intact at the far bin, per dose (> 1: the "
+            "prediction carries information):", ""]
+    out += [f"   - {c['bar']}: {iv(c)}" for c in mine if "psi=0 /" in c["bar"]]
+    out += ["", "3. Each filter minus the UNet/e2 of the same training at the far bin, per dose (< 0: the filter is better):", ""]
+    out += [f"   - {c['bar']}: {iv(c)}" for c in mine if " - UNet/e2" in c["bar"] and not c["bar"].startswith("proximal only")]
+    observed = next((c["distal_observed"] for c in nf if "distal_observed" in c), None)
+    if observed:
+        out += ["", f"The scored input observes these fractions of the distal cells: {observed} (place another grid on "
+                "the curve with `python benchmarks/near_far.py STORE ...`)."]
+    if picture:
+        out += ["", f"![MAE at the far bin under each dose]({picture})"]
+    return out
+
+
 def _pairs(scale) -> list[tuple[str, str]]:
     """Each Bayes variant with the UNet/e2 of the same training (the same ``train`` settings)."""
     e2 = {v.train: v.label for v in scale.variants if v.model == "unet-e2"}

@@ -605,13 +605,14 @@ def results_provenance(per_world: dict[str, dict], ablations: dict[tuple[str, in
 
 
 def write_report(work: Path, scale: Scale, per_world: dict[str, dict], checks: list[dict], curves: dict, wall_s: float,
-                 ablations: dict[tuple[str, int], dict] | None = None, split: str = "dev") -> Path:
-    """``quality.md``: the setup, the verdicts with intervals, Table I per world, the validation curves."""
+                 ablations: dict[tuple[str, int], dict] | None = None, split: str = "dev", answers: list[str] = ()) -> Path:
+    """``quality.md``: the setup, the plain answers (``answers``: the near/far run's), the verdicts
+    with intervals, Table I per world, the validation curves."""
     from dbff.config import atomic_write_text
     from dbff.evaluation.evidence import world_sums
 
     lines = [f"# Quality benchmark, scale {scale.preset or 'smoke'}, {split} worlds ({wall_s / 60:.1f} min in this invocation)",
-             "", f"Setup: {json.dumps(dataclasses.asdict(scale))}", "",
+             "", f"Setup: {json.dumps(dataclasses.asdict(scale))}", *answers, "",
              "## Verdicts (95 % cluster bootstrap: whole worlds resampled, crossed with training seeds)", "",
              "| bar | holds | value | 95 % interval | want | unit | independent units | seeds |", "|---|---|---|---|---|---|---|---|"]
     for c in checks:
@@ -792,6 +793,7 @@ def main() -> None:
               "scored_once": sealed is not None, "cpu": m["cpu"], "precision": m["precision"], "command": command,
               **prov}
     checks = verdicts(per_world, ablations, scale, common)
+    answers: list[str] = []
     if args.near_far:
         import near_far
 
@@ -800,6 +802,7 @@ def main() -> None:
         observed = near_far.distal_observed(scored, scale.max_eval_samples)
         checks += near_far.verdicts(scale, by_dose, (per_world, ablations), common, observed, psi_verdicts)
         near_far.plot(by_dose, (per_world, ablations), scale, work / "dose_curve.png", ablation_world_sums)
+        answers = near_far.summary(checks, "dose_curve.png")
     atomic_write_text(work / f"verdicts_{args.split}.jsonl", "".join(json.dumps(c) + "\n" for c in checks))
     if args.results:
         if common["dirty"]:
@@ -812,7 +815,7 @@ def main() -> None:
         emit(BENCH, "bar", c["bar"], c["holds"], "", "cluster bootstrap over worlds x training seeds", c["n_samples"],
              estimate=c["value"], ci=c["ci"], want=c["want"], n_seeds=c["n_seeds"], n_worlds=c["n_worlds"])
     wall = time.perf_counter() - t0
-    report = write_report(work, scale, per_world, checks, val_curves(work), wall, ablations, args.split)
+    report = write_report(work, scale, per_world, checks, val_curves(work), wall, ablations, args.split, answers)
     emit(BENCH, "total", "wall", round(wall, 1), "s", "this invocation (stages already done are skipped)", 1,
          load_average=round(load_average(), 2), report=str(report))
 

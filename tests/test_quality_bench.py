@@ -338,3 +338,21 @@ def test_near_far_means_by_hand(near_far, monkeypatch):
     a = np.array([[m["height_m"][0, 0], m["height_m"][0, 2]] for f in fakes.values() for m in f.maps])
     assert out["height_m"]["corr"] == pytest.approx(np.corrcoef(a[:, 0], a[:, 1])[0, 1], abs=1e-3)
     assert out["height_m"]["far_std"] == pytest.approx(a[:, 1].std(), abs=1e-4)
+
+
+def test_the_near_far_report_answers_from_the_bars(near_far):
+    common = {"ci": [-0.2, -0.1], "holds": True, "value": -0.15}
+    checks = [{"bar": "UNet - best classical fill (mean fill), RGB MAE, overall, truth", **common},
+              {"bar": "proximal only: UNet/e2 - best classical extrapolation (mean fill), RGB MAE 20-30m, truth", **common},
+              {"bar": "proximal only: UNet/e2 - best classical extrapolation (mean fill), RGB MAE 20-30m, label", **common},
+              {"bar": "Bayes-UNet/e2 with psi=0 / intact, RGB MAE 20-30m, keep 0.1, truth", "dose": "keep 0.1",
+               "distal_observed": {"rgb": 0.5}, "value": 1.2, "ci": [1.1, 1.3], "holds": True},
+              {"bar": "Bayes-UNet/e2 - UNet/e2, RGB MAE 20-30m, keep 0.1, truth", "dose": "keep 0.1", "value": 0.01,
+               "ci": [-0.01, 0.03], "holds": False}]
+    text = "\n".join(near_far.summary(checks, "curve.png"))
+    assert "against the truth" in text and "label" not in text and "overall" not in text
+    assert "UNet/e2 - best classical extrapolation (mean fill), RGB MAE 20-30m, truth: -0.1500 [-0.2000, -0.1000] (holds)" in text
+    assert "keep 0.1, truth: +1.2000 [+1.1000, +1.3000] (holds)" in text
+    assert "Bayes-UNet/e2 - UNet/e2, RGB MAE 20-30m, keep 0.1, truth: +0.0100 [-0.0100, +0.0300]\n" in text + "\n"
+    assert "{'rgb': 0.5}" in text and "![MAE at the far bin under each dose](curve.png)" in text
+    assert near_far.summary(checks[:1]) == []
