@@ -30,7 +30,8 @@ path at 1 thread is also reported as ``pairs_per_s_per_core``.
 ``--profile`` first builds every pair once more, serially, timing its stages (``profile_s[...]``:
 the frames, the input map, the label map, the truth layers, the record and its writes; medians,
 with each stage's share). ``--no-truth`` opens the runs without their truth layers, as a real
-log is (the store then holds none).
+log is (the store then holds none). ``--keep-store DIR`` keeps a copy of the first serial store
+(compare two commits' stores with ``compare_stores.py``).
 
     python benchmarks/bench_generate.py                      # default 30 m x 30 m grid at 2 cm
     python benchmarks/bench_generate.py --run runs/sim0      # an existing run
@@ -237,6 +238,8 @@ def main() -> None:
     p.add_argument("--no-ray", action="store_true", help="serial path only")
     p.add_argument("--no-truth", action="store_true", help="open the runs without their truth layers (as real logs)")
     p.add_argument("--profile", action="store_true", help="also time each stage of a pair (serial)")
+    p.add_argument("--keep-store", type=Path, default=None,
+                   help="copy the first serial store here (to compare stores of two commits: compare_stores.py)")
     args = p.parse_args()
     global NO_TRUTH
     NO_TRUTH = args.no_truth
@@ -267,6 +270,8 @@ def main() -> None:
         ref = tmp / "serial.zarr"
         with RssPeak() as rss:
             wall, summary = _serial(paths, grid, fusion, ref, args.device)
+        if args.keep_store is not None:
+            shutil.copytree(ref, args.keep_store, dirs_exist_ok=False)
         # The serial path at --threads, and at 1 thread (what each Ray worker uses) for a like-for-like ratio.
         threads = list(dict.fromkeys([args.threads, 1]))
         serial_walls: dict[int, list[float]] = {t: [] for t in threads}
