@@ -15,7 +15,7 @@ from dbff.fusion.generate import generate
 from dbff.fusion.mapping import LocalMapper, MapperConfig
 from dbff.fusion.pairs import PairBuilder, footprint_bbox, frames_cloud, register_frame
 from dbff.fusion.plan import SamplePlan, plan_runs, plan_samples
-from dbff.geometry import Trajectory, make_T
+from dbff.geometry import EgoFrame, Trajectory, make_T
 from dbff.sections import FusionConfig
 from dbff.sources.base import PointFrame, Run, SensorStream
 
@@ -208,7 +208,86 @@ def test_label_map_continues_the_input_map():
         def points(c):
             return np.sort(np.concatenate([c.xyz.numpy(), c.range_m.numpy()[:, None]], 1).view("f4,f4,f4,f4"), axis=0)
 
-        np.testing.assert_array_equal(points(clouds.label), points(window))
+        np.testing.assert_array_equal(points(builder.clouds(sample, crop=False).label), points(window))
+
+
+def _on_map(xyz: np.ndarray, ego: EgoFrame, grid) -> np.ndarray:
+    """Slow reference: which points land on the map (ego coordinates in float64, the grid's bounds
+    with a rounding error's slack so that no point near an edge is missed)."""
+    d = xyz[:, :2].astype(np.float64) - ego.xyz[:2]
+    c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+    u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    eps = 1e-6
+    with np.errstate(invalid="ignore"):
+        return (u >= -eps) & (u < grid.length_m + eps) & (np.abs(v) <= grid.width_m / 2 + eps)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_frame_crop_keeps_every_point_that_lands_on_the_map(seed):
+    """RegisteredFrame.near keeps, in their order, a superset of the points that land on the map
+    (against a slow per-point test), drops most of the others, and so leaves the maps unchanged."""
+    from dbff.fusion.pairs import BLOCK_POINTS, RegisteredFrame
+
+    rng = np.random.default_rng(seed)
+    ego = EgoFrame(np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), 0.3]), float(rng.uniform(-math.pi, math.pi)))
+    P = 320 * BLOCK_POINTS + 17
+    # a sweep-like frame: rings of 1-25 m around the ego, each ring's points ordered by azimuth
+    ring = np.sort(rng.integers(0, 40, P))
+    az = np.concatenate([np.sort(rng.uniform(-math.pi, math.pi, np.count_nonzero(ring == k))) for k in range(40)])
+    r = 1.0 + 0.6 * ring + rng.normal(0, 0.05, P)
+    xyz = np.stack([ego.xyz[0] + r * np.cos(az), ego.xyz[1] + r * np.sin(az), rng.normal(0, 0.3, P)], 1).astype(np.float32)
+    bad = rng.choice(P, 12, replace=False)
+    xyz[bad[:4], 0], xyz[bad[4:8], 1], xyz[bad[8:], 2] = np.nan, np.inf, np.nan
+    rgb = rng.integers(0, 255, (P, 3), dtype=np.uint8)
+    finite = np.isfinite(xyz).all(1)
+    bbox = np.array([*xyz[finite, :2].min(0), *xyz[finite, :2].max(0)], np.float64)[[0, 1, 2, 3]]
+    frame = RegisteredFrame(xyz, np.linalg.norm(xyz, axis=1).astype(np.float32), rgb, 0, 0.0, 0.1, bbox, 12)
+    parts = frame.near(SMALL_GRID, ego)
+    assert all(np.shares_memory(f.xyz, xyz) for f in parts)  # views, not copies
+    kept = RegisteredFrame(*(np.concatenate([getattr(f, k) for f in parts]) for k in ("xyz", "range_m", "rgb_u8")),
+                           0, 0.0, 0.1, bbox, 0)
+    assert 0 < len(kept.range_m) < P
+    # the kept points are the frame's points in their order, with every point that lands on the map
+    on = _on_map(xyz, ego, SMALL_GRID)
+    on_kept = _on_map(kept.xyz, ego, SMALL_GRID)
+    np.testing.assert_array_equal(kept.xyz[on_kept], xyz[on])
+    np.testing.assert_array_equal(kept.rgb_u8[on_kept], rgb[on])
+    assert len(kept.range_m) < 0.75 * P  # most of the off-map points are gone (the map is 8 m x 8 m)
+    # and the mapper's maps of the two clouds are identical
+    mapper = LocalMapper(SMALL_GRID)
+    full, cropped = (mapper(frames_cloud([f]), ego) for f in (frame, kept))
+    for name in ("rgb_u8", "height_m", "count_stereo", "count_lidar"):
+        assert torch.equal(getattr(full, name), getattr(cropped, name)), name
+    assert full.stats["n_used"] == cropped.stats["n_used"] > 0
+
+
+def _compact(stream: SensorStream) -> SensorStream:
+    """The stream with each frame's points in sensor-frame 0.5 m bands of x, then by y (spatially
+    compact runs of points, as a sweep's sectors or an image's rows are)."""
+    def load(i: int) -> PointFrame:
+        f = stream.frame(i)
+        order = np.lexsort((f.xyz[:, 1], np.floor(f.xyz[:, 0] / 0.5)))
+        def pick(a):
+            return None if a is None else a[order]
+        return PointFrame(f.t, f.xyz[order], pick(f.rgb_u8), pick(f.dt_s))
+    return SensorStream(stream.name, stream.kind, stream.T_vehicle_sensor, stream.times, load)
+
+
+def test_builder_maps_are_those_of_the_uncropped_clouds():
+    run = make_run(duration_s=10.0, curve_radius=15.0, n_stereo=6000, n_lidar=6000, reach_m=14.0)
+    run = Run(run.name, run.poses, [_compact(s) for s in run.streams], run.true_poses, run.truth)
+    cfg = FusionConfig(future_m=6.0)
+    builder = PairBuilder(run, LocalMapper(SMALL_GRID), cfg)
+    cropped_any = False
+    for sample in plan_samples(run, cfg, SMALL_GRID)[1:6]:
+        maps = builder.build(sample)
+        full = builder.clouds(sample, crop=False)
+        cropped_any |= len(builder.clouds(sample).label) < len(full.label)
+        want_in, want_lab = LocalMapper(SMALL_GRID).map_pair(full.label, len(full.input), full.ego)
+        for got, want in ((maps.input, want_in), (maps.label, want_lab)):
+            for name in ("rgb_u8", "height_m", "count_stereo", "count_lidar"):
+                assert torch.equal(getattr(got, name), getattr(want, name)), name
+    assert cropped_any
 
 
 def test_label_matches_truth_on_synthetic_world(tmp_path):

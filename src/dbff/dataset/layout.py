@@ -165,19 +165,21 @@ def pack(a: np.ndarray, cells: np.ndarray, rows: int, where: str) -> np.ndarray:
     """``a`` (..., H, W) as format 3 stores it: in each block of ``rows`` rows, the values of the
     block's ``cells`` (H, W) in row-major order first, then zeros. Values outside ``cells`` must be
     zero (they could not be given back): a one-line error naming ``where`` otherwise."""
-    outside = np.count_nonzero(np.any(a != 0, axis=tuple(range(a.ndim - 2))) & ~cells)
-    if outside:
+    lead, (H, W) = a.shape[:-2], a.shape[-2:]
+    flat = a.reshape(*lead, H * W)
+    cf = np.ascontiguousarray(cells).reshape(H * W)
+    values = np.compress(cf, flat, axis=-1)  # the cells' values, row-major: each block's are one run
+    if np.count_nonzero(a) != np.count_nonzero(values):
+        outside = np.count_nonzero(np.any(a != 0, axis=tuple(range(a.ndim - 2))) & ~cells)
         raise ValueError(f"{where}: {outside} cell(s) are non-zero where the layer's source observed nothing; "
                          "format 3 stores only the observed cells (store.format: 2 stores every cell)")
-    out = np.zeros_like(a)
-    lead, W = a.shape[:-2], a.shape[-1]
-    for r0 in range(0, a.shape[-2], rows):
-        m = cells[r0:r0 + rows]
-        values = a[..., r0:r0 + rows, :][..., m]
-        block = np.zeros((*lead, m.size), a.dtype)
-        block[..., :values.shape[-1]] = values
-        out[..., r0:r0 + rows, :] = block.reshape(*lead, m.shape[0], W)
-    return out
+    out = np.zeros_like(flat)
+    off = 0
+    for r0 in range(0, H, rows):
+        n = int(np.count_nonzero(cf[r0 * W:(r0 + rows) * W]))
+        out[..., r0 * W:r0 * W + n] = values[..., off:off + n]
+        off += n
+    return out.reshape(a.shape)
 
 
 def unpack(p: np.ndarray, cells: np.ndarray, rows: int, want: slice = slice(None)) -> np.ndarray:
@@ -211,15 +213,21 @@ def block_rows(rows: slice, H: int, block: int) -> tuple[slice, slice]:
 def encode_height(h: np.ndarray, where: str = "height") -> np.ndarray:
     """Metres -> int16 steps of :data:`HEIGHT_STEP_M` (nearest; NaN -> :data:`HEIGHT_NAN`; beyond
     +/-32767 steps saturated, with a warning naming ``where`` and how many cells)."""
-    q = np.rint(np.asarray(h, np.float64) / HEIGHT_STEP_M)
+    q = np.asarray(h, np.float64) / HEIGHT_STEP_M
+    np.rint(q, out=q)
     nan = np.isnan(q)
+    any_nan = bool(nan.any())
+    if any_nan:
+        q[nan] = 0.0
     lim = float(np.iinfo(np.int16).max)
-    over = int(np.count_nonzero(np.abs(q) > lim))
-    if over:
+    if q.size and (q.min() < -lim or q.max() > lim):
+        over = int(np.count_nonzero(np.abs(q) > lim))
         log.warning("%s: %d cell(s) beyond +/-%.3f m saturated in the stored height (format 2)", where, over,
                     lim * HEIGHT_STEP_M)
-    out = np.clip(np.nan_to_num(q, nan=0.0), -lim, lim).astype(np.int16)
-    out[nan] = HEIGHT_NAN
+        np.clip(q, -lim, lim, out=q)
+    out = q.astype(np.int16)
+    if any_nan:
+        out[nan] = HEIGHT_NAN
     return out
 
 

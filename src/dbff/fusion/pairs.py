@@ -24,9 +24,11 @@ the mapper drops and counts them.
 
 Registered frames are kept in an LRU cache because consecutive samples share most of their frames,
 and whole frames whose bounding box misses a sample's map footprint are dropped before
-concatenation. Cached points are float32 in a *run-local* world frame (world minus a whole-metre
-run origin): this halves memory and keeps millimetre precision for kilometre-scale logs; the ego
-frame handed to the mapper is shifted by the same origin, so the maps are unchanged.
+concatenation; of the others, only the blocks of consecutive points whose bounding box meets the
+footprint are concatenated (:meth:`RegisteredFrame.near`: the maps are unchanged). Cached points
+are float32 in a *run-local* world frame (world minus a whole-metre run origin): this halves
+memory and keeps millimetre precision for kilometre-scale logs; the ego frame handed to the mapper
+is shifted by the same origin, so the maps are unchanged.
 
 Sample identity is ``(run name, clock index)`` and each sample's slot in the store comes from the
 plan, so samples can be generated in any order or by separate workers: :func:`~dbff.fusion.plan.plan_runs` fixes the
@@ -78,6 +80,12 @@ KNOT_S = 0.001
 # their points could not land in the map anyway (the margin absorbs nothing but float rounding).
 PRUNE_MARGIN_M = 0.5
 
+BLOCK_POINTS = 256
+"""Points per block of a registered frame (consecutive in capture order, so spatially compact: a
+LiDAR sweep's azimuth sector, a run of an image row): a sample keeps the blocks whose bounding box
+meets its map footprint (:meth:`RegisteredFrame.near`), so most points the mapper could only discard
+are never concatenated or transformed."""
+
 
 # ------------------------------------------------------------------------------------ registration
 
@@ -99,10 +107,53 @@ class RegisteredFrame:
     bbox: np.ndarray
     """``(4,)`` xmin, ymin, xmax, ymax (m) of the finite points, run-local; NaN if none."""
     n_nonfinite: int
+    blocks: np.ndarray | None = None
+    """``(B, 4)`` float64 xmin, ymin, xmax, ymax of the finite points of each block of
+    :data:`BLOCK_POINTS` consecutive points (NaN for a block without any), made on first use."""
 
     @property
     def nbytes(self) -> int:
-        return self.xyz.nbytes + self.range_m.nbytes + (0 if self.rgb_u8 is None else self.rgb_u8.nbytes)
+        return (self.xyz.nbytes + self.range_m.nbytes + (0 if self.rgb_u8 is None else self.rgb_u8.nbytes)
+                + (0 if self.blocks is None else self.blocks.nbytes))
+
+    def _blocks(self) -> np.ndarray:
+        if self.blocks is None:
+            xy = self.xyz[:, :2]
+            if self.n_nonfinite:  # bound each block's finite points only
+                xy = np.where(np.isfinite(xy), xy, np.float32(np.nan))
+            starts = np.arange(0, len(xy), BLOCK_POINTS)
+            with np.errstate(invalid="ignore"):
+                lo = np.fmin.reduceat(xy, starts, axis=0) if len(xy) else np.zeros((0, 2), np.float32)
+                hi = np.fmax.reduceat(xy, starts, axis=0) if len(xy) else np.zeros((0, 2), np.float32)
+            self.blocks = np.concatenate([lo, hi], axis=1).astype(np.float64)
+        return self.blocks
+
+    def near(self, grid: BevGrid, ego: EgoFrame, footprint: np.ndarray | None = None) -> list[RegisteredFrame]:
+        """The runs of this frame's blocks whose bounding box meets the map of ``ego`` (run-local)
+        grown by :data:`PRUNE_MARGIN_M`, as frames that view its arrays (no copy), in order:
+        ``[self]`` when every block does, ``[]`` when none does. The test is exact for two
+        rectangles (their overlap on the world's and the ego's axes), so no dropped point could have
+        landed on the map, and the maps are unchanged: the mapper sees the same on-map points in
+        the same order. ``footprint``: :func:`footprint_bbox` of ``grid`` and ``ego``, if the caller
+        has it."""
+        bb = self._blocks()
+        m = PRUNE_MARGIN_M
+        fp = footprint_bbox(grid, ego) if footprint is None else footprint  # world-axis bbox, grown by the margin
+        ok = (bb[:, 0] <= fp[2]) & (bb[:, 2] >= fp[0]) & (bb[:, 1] <= fp[3]) & (bb[:, 3] >= fp[1])
+        c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+        x0, x1 = bb[:, 0] - ego.xyz[0], bb[:, 2] - ego.xyz[0]
+        y0, y1 = bb[:, 1] - ego.xyz[1], bb[:, 3] - ego.xyz[1]
+        for a, b, lo, hi in ((c, s, -m, grid.length_m + m), (-s, c, -grid.width_m / 2 - m, grid.width_m / 2 + m)):
+            # the box's extent along the ego axis (a, b): its corners' projections' min and max
+            p_lo = np.minimum(a * x0, a * x1) + np.minimum(b * y0, b * y1)
+            p_hi = np.maximum(a * x0, a * x1) + np.maximum(b * y0, b * y1)
+            ok &= (p_lo <= hi) & (p_hi >= lo)
+        if ok.all():
+            return [self]
+        edges = np.flatnonzero(np.diff(np.concatenate([[False], ok, [False]]).astype(np.int8))) * BLOCK_POINTS
+        return [RegisteredFrame(self.xyz[i:j], self.range_m[i:j], None if self.rgb_u8 is None else self.rgb_u8[i:j],
+                                self.source, self.t_min, self.t_max, self.bbox, 0)
+                for i, j in zip(edges[::2].tolist(), edges[1::2].tolist())]
 
 
 def register_frame(
@@ -239,6 +290,7 @@ class FrameCache:
             self.skipped.add(key)
             log.debug("skipping %s frame %d: capture time not covered by the trajectory", self.run.streams[s].name, i)
             return None
+        reg._blocks()  # counted in its bytes; every sample's crop reads them
         if key in self.seen:
             self.reloads += 1
         else:
@@ -344,15 +396,19 @@ class PairBuilder:
         picked.sort(key=lambda x: x[:3])
         return [p[3] for p in picked]
 
-    def clouds(self, sample: SamplePlan) -> PairClouds:
+    def clouds(self, sample: SamplePlan, crop: bool = True) -> PairClouds:
         """The input and label clouds of one planned sample, with the ego frame to map them in
         (all in the run-local world frame): e.g. to map them again with other strategies. The label
-        cloud is the input's frames, then the future frames; the input cloud is its first points."""
+        cloud is the input's frames, then the future frames; the input cloud is its first points.
+        ``crop``: only the points of the blocks that meet the map (:meth:`RegisteredFrame.near`);
+        False: every point of every frame whose bbox meets it."""
         ego = self.run.poses.ego_frame(sample.t)
         ego_local = EgoFrame(ego.xyz - self.origin, ego.yaw)
         footprint = footprint_bbox(self.grid, ego_local)
         past = self._frames(sample.t_start, sample.t, footprint)
         future = [f for f in self._frames(sample.t_start, sample.t_end, footprint) if f.t_max > sample.t]
+        if crop:  # views of the frames' arrays: frames_cloud copies each point once
+            past, future = ([g for f in part for g in f.near(self.grid, ego_local, footprint)] for part in (past, future))
         lab = frames_cloud(past + future)
         return PairClouds(lab.head(sum(len(f.range_m) for f in past)), lab, ego_local)
 
