@@ -11,7 +11,8 @@ wrap), in each variant:
 ``format 3``
     the store's own codecs (colour zstd; height byte-shuffled, counts bit-shuffled, blosc-zstd),
     at the store's level: checked against the chunk files' bytes on disk for the same pairs
-    (``harness_ratio``), so every other variant is measured the same way.
+    (``harness_ratio``; the benchmark fails beyond 1 %), so every other variant is measured the
+    same way.
 ``zstd level L``
     the same filters at a higher compression level.
 ``colour interleaved``
@@ -218,8 +219,11 @@ def main() -> None:
                 sizes.append(b)
                 errs += e
             extra = {}
-            if v.name == "format 3":
+            if v.name == "format 3":  # the harness must measure what the store holds
                 extra["harness_ratio"] = round(float(np.mean(sizes)) / disk, 4)
+                if abs(extra["harness_ratio"] - 1) > 0.01:
+                    raise SystemExit(f"format 3 re-encoded is {extra['harness_ratio']}x its bytes on disk: "
+                                     "the harness does not reproduce the store's codecs")
             if errs:
                 e = np.abs(np.concatenate(errs).astype(np.float64))
                 extra.update(colour_error_max=float(e.max()), colour_error_rms=round(float(np.sqrt(np.mean(e**2))), 3))
