@@ -261,6 +261,40 @@ def test_frame_crop_keeps_every_point_that_lands_on_the_map(seed):
     assert full.stats["n_used"] == cropped.stats["n_used"] > 0
 
 
+@pytest.mark.parametrize("case", ["finite", "nan", "inf", "all nan", "empty", "huge", "short"])
+def test_frame_bounds_match_a_per_point_loop(case):
+    """A registered frame's bbox and non-finite count, and each block's bounds, against plain
+    Python loops over the points (finite points only, a point with any NaN/inf coordinate left out
+    of the frame's bbox; a block bounds its finite x and y values)."""
+    from dbff.fusion.pairs import BLOCK_POINTS, RegisteredFrame, _bbox
+
+    rng = np.random.default_rng(len(case))
+    P = {"empty": 0, "short": 5}.get(case, 3 * BLOCK_POINTS + 41)
+    xyz = rng.normal(0, 30, (P, 3)).astype(np.float32)
+    if case == "nan":
+        xyz[rng.choice(P, 7, replace=False), rng.integers(0, 3, 7)] = np.nan
+    if case == "inf":
+        xyz[rng.choice(P, 5, replace=False), rng.integers(0, 3, 5)] = np.inf
+        xyz[3, 2] = -np.inf
+    if case == "all nan":
+        xyz[:] = np.nan
+    if case == "huge":  # finite, but their float32 sum overflows
+        xyz[:, 0] = 3e38
+    rows = [tuple(float(v) for v in p) for p in xyz]
+    fin = [p for p in rows if all(math.isfinite(v) for v in p)]
+    want = [min(p[0] for p in fin), min(p[1] for p in fin), max(p[0] for p in fin), max(p[1] for p in fin)] if fin else [math.nan] * 4
+    bbox, bad = _bbox(xyz)
+    np.testing.assert_array_equal(bbox, np.array(want))
+    assert bad == len(rows) - len(fin)
+    blocks = RegisteredFrame(xyz, np.zeros(P, np.float32), None, 1, 0.0, 0.0, bbox, bad)._blocks()
+    assert blocks.shape == (-(-P // BLOCK_POINTS), 4)
+    for b, i in enumerate(range(0, P, BLOCK_POINTS)):
+        xs = [p[0] for p in rows[i:i + BLOCK_POINTS] if math.isfinite(p[0])]
+        ys = [p[1] for p in rows[i:i + BLOCK_POINTS] if math.isfinite(p[1])]
+        exp = [min(xs, default=math.nan), min(ys, default=math.nan), max(xs, default=math.nan), max(ys, default=math.nan)]
+        np.testing.assert_array_equal(blocks[b], np.array(exp), err_msg=f"block {b}")
+
+
 def _compact(stream: SensorStream) -> SensorStream:
     """The stream with each frame's points in sensor-frame 0.5 m bands of x, then by y (spatially
     compact runs of points, as a sweep's sectors or an image's rows are)."""

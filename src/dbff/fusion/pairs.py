@@ -122,10 +122,11 @@ class RegisteredFrame:
             if self.n_nonfinite:  # bound each block's finite points only
                 xy = np.where(np.isfinite(xy), xy, np.float32(np.nan))
             starts = np.arange(0, len(xy), BLOCK_POINTS)
+            rows = np.ascontiguousarray(xy.T)  # (2, P): reductions along contiguous rows are ~5x faster
             with np.errstate(invalid="ignore"):
-                lo = np.fmin.reduceat(xy, starts, axis=0) if len(xy) else np.zeros((0, 2), np.float32)
-                hi = np.fmax.reduceat(xy, starts, axis=0) if len(xy) else np.zeros((0, 2), np.float32)
-            self.blocks = np.concatenate([lo, hi], axis=1).astype(np.float64)
+                lo = np.fmin.reduceat(rows, starts, axis=1) if len(xy) else np.zeros((2, 0), np.float32)
+                hi = np.fmax.reduceat(rows, starts, axis=1) if len(xy) else np.zeros((2, 0), np.float32)
+            self.blocks = np.concatenate([lo, hi], axis=0).T.astype(np.float64)
         return self.blocks
 
     def near(self, grid: BevGrid, ego: EgoFrame, footprint: np.ndarray | None = None) -> list[RegisteredFrame]:
@@ -229,9 +230,12 @@ def _transform(p: np.ndarray, T: np.ndarray, knots: np.ndarray, times: np.ndarra
 def _bbox(world: np.ndarray) -> tuple[np.ndarray, int]:
     """The x/y bounding box of the finite points (NaN when there are none) and the count of the others."""
     with np.errstate(invalid="ignore", over="ignore"):
-        lo, hi = world.min(axis=0, initial=np.inf), world.max(axis=0, initial=-np.inf)
-    if np.isfinite(lo).all() and np.isfinite(hi).all():
-        return np.array([lo[0], lo[1], hi[0], hi[1]], dtype=np.float64), 0
+        # A NaN or inf anywhere makes the sum non-finite (an overflow only sends finite points to
+        # the exact path below); min and max along contiguous rows are ~20x faster than along axis 0.
+        if len(world) and math.isfinite(float(world.sum())):
+            xy = np.ascontiguousarray(world[:, :2].T)
+            lo, hi = xy.min(axis=1), xy.max(axis=1)
+            return np.array([lo[0], lo[1], hi[0], hi[1]], dtype=np.float64), 0
     finite = np.isfinite(world).all(axis=1)  # some NaN/inf points (or none at all): bound the finite ones
     f = world[finite]
     bbox = (np.array([f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()], dtype=np.float64)
