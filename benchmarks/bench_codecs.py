@@ -22,7 +22,8 @@ wrap), in each variant:
     the input's), stored as the difference from the input's value (modulo 2**8 / 2**16; the
     reader has the input's decoded values and both counts, so this is lossless); elsewhere as is.
 ``best lossless``
-    interleaved and residual colour, residual height, at level 9.
+    interleaved and residual colour, residual height, at level 3 (level 9 costs ~20x the
+    encode time of level 1 on 2 cm pairs, too much for a generator).
 ``lossy colour B bits``
     the best lossless variant on colour cut to its top ``B`` bits (the reader would restore the
     middle of each step): a reference for what a stated colour quantisation would buy, with its
@@ -73,9 +74,9 @@ class Variant:
 def variants() -> list[Variant]:
     return [Variant("format 3"), Variant("zstd level 3", level=3), Variant("zstd level 9", level=9),
             Variant("colour interleaved", interleave=True), Variant("label as residual", residual=True),
-            Variant("best lossless", level=9, interleave=True, residual=True),
-            Variant("lossy colour 7 bits", level=9, interleave=True, residual=True, colour_bits=7),
-            Variant("lossy colour 6 bits", level=9, interleave=True, residual=True, colour_bits=6)]
+            Variant("best lossless", level=3, interleave=True, residual=True),
+            Variant("lossy colour 7 bits", level=3, interleave=True, residual=True, colour_bits=7),
+            Variant("lossy colour 6 bits", level=3, interleave=True, residual=True, colour_bits=6)]
 
 
 def _codec(kind: str, level: int, typesize: int) -> Callable[[np.ndarray], int]:
