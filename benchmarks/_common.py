@@ -27,6 +27,13 @@ from typing import Any
 import psutil
 
 
+def chunk_bytes(path: os.PathLike[str] | str, prefix: str = "", pattern: str = "c.*") -> int:
+    """Bytes of a zarr store's chunk files (``pattern``) under ``path/prefix``, not its metadata documents."""
+    from pathlib import Path
+
+    return sum(p.stat().st_size for p in (Path(path) / prefix).rglob(pattern) if p.is_file())
+
+
 def parser(description: str) -> argparse.ArgumentParser:
     """An argument parser with the common ``--smoke`` flag."""
     p = argparse.ArgumentParser(description=description)

@@ -53,8 +53,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, load_average, parser  # noqa: E402
-from dbff.dataset.layout import unpack  # noqa: E402
+from _common import chunk_bytes, emit, load_average, parser  # noqa: E402
+from dbff.dataset.layout import pack, unpack  # noqa: E402
 from dbff.dataset.store import DatasetStore  # noqa: E402
 
 BENCH = "codecs"
@@ -108,15 +108,6 @@ def _rows(store: DatasetStore) -> int:
     return int(store.array("input/rgb").attrs["packed_rows"])
 
 
-def _repack(full: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """A row block's values at ``cells`` first (row-major), then zeros (as format 3 packs)."""
-    flat = full.reshape(*full.shape[:-2], -1)
-    v = flat[..., cells.reshape(-1)]
-    out = np.zeros_like(flat)
-    out[..., :v.shape[-1]] = v
-    return out
-
-
 def encode_pair(pair: dict[str, dict[str, np.ndarray]], v: Variant, level: int, rows: int) -> tuple[int, list[np.ndarray]]:
     """Bytes of one pair's input and label layers in variant ``v``, and the colour errors (levels)."""
     lv = level if v.level is None else v.level
@@ -149,22 +140,19 @@ def encode_pair(pair: dict[str, dict[str, np.ndarray]], v: Variant, level: int, 
                         and np.array_equal(np.where(ih, res_h + prev_h, res_h), hgt)):
                     raise SystemExit("the label's residual does not decode to the label")  # (it is modular arithmetic)
                 rgb, hgt = res, res_h
-            prgb = _repack(rgb, rc)
+            # (zero outside its cells: the input's cells lie inside the label's, quantised colour is cut to them)
+            prgb = pack(rgb, rc, rows, f"{s}/rgb").reshape(3, -1)
             if v.interleave:
                 n = int(np.count_nonzero(rc))
                 prgb = np.concatenate([prgb[:, :n].T.reshape(-1), prgb[:, n:].reshape(-1)])
-            total += zstd(prgb) + byte(_repack(hgt, hc))
+            total += zstd(prgb) + byte(pack(hgt, hc, rows, f"{s}/height_mm"))
             total += bit(d["count_stereo"][blk]) + bit(d["count_lidar"][blk])
     return total, errs
 
 
-def _chunk_bytes(path: Path, prefix: str) -> int:
-    return sum(p.stat().st_size for p in (path / prefix).rglob("c.*") if p.is_file())
-
-
 def _slot_bytes(path: Path, slot: int) -> int:
     """Bytes on disk of one pair's input and label chunks (chunk keys ``c.<slot>.*``)."""
-    return sum(p.stat().st_size for s in SECTIONS for p in (path / s).rglob(f"c.{slot}.*") if p.is_file())
+    return sum(chunk_bytes(path, s, f"c.{slot}.*") for s in SECTIONS)
 
 
 def _smoke_store(tmp: Path) -> Path:
@@ -205,7 +193,7 @@ def main() -> None:
         done = store.complete_indices()
         slots = done[np.unique(np.linspace(0, len(done) - 1, min(args.max_pairs, len(done))).round().astype(int))]
         rows = _rows(store)
-        meta = (_chunk_bytes(path, "meta") + sum(q.stat().st_size for q in (path / "complete").glob("c.*"))) / store.n
+        meta = (chunk_bytes(path, "meta") + chunk_bytes(path, "complete")) / store.n
         disk = sum(_slot_bytes(path, int(s)) for s in slots) / len(slots)
         common = dict(timed_region="numcodecs encode of one pair's input and label layers", n=len(slots), level=level,
                       rows_per_chunk=rows, source="synthetic" if args.smoke else str(path.name), load_average=load_average())

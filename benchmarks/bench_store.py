@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, load_average, parser  # noqa: E402
+from _common import chunk_bytes, emit, load_average, parser  # noqa: E402
 from dbff.dataset.store import DatasetStore, SampleMeta, SampleRecord, StoreConfig  # noqa: E402
 from dbff.fusion.generate import generate  # noqa: E402
 from dbff.fusion.mapping import MapperConfig  # noqa: E402
@@ -45,11 +45,6 @@ from dbff.grid import BevGrid  # noqa: E402
 from dbff.sections import FusionConfig  # noqa: E402
 
 BENCH = "store"
-
-
-def _chunk_bytes(path: Path, prefix: str = "") -> int:
-    """Bytes of the chunk files under ``path/prefix`` (not the metadata documents)."""
-    return sum(p.stat().st_size for p in (path / prefix).rglob("c.*") if p.is_file())
 
 
 def _record(src: DatasetStore, slot: int) -> SampleRecord:
@@ -147,13 +142,13 @@ def main() -> None:
             dst, writes, reads = _copy(ref, out, fmt, args.level, MapperConfig(), fusion)
             stores[fmt] = dst
             impl = f"format {fmt}"
-            truth = _chunk_bytes(out, "truth") if dst.with_truth else 0
-            total = _chunk_bytes(out)
+            truth = chunk_bytes(out, "truth") if dst.with_truth else 0
+            total = chunk_bytes(out)
             emit(BENCH, impl, "store_bytes_per_pair", round((total - truth) / n), "B", **common)
             emit(BENCH, impl, "store_bytes_per_pair_with_truth", round(total / n), "B", **common)
             for name in dst.array_names():
                 if not name.startswith("meta") and name != "complete":
-                    emit(BENCH, impl, "layer_bytes_per_pair", round(_chunk_bytes(out, name) / n), "B", array=name, **common)
+                    emit(BENCH, impl, "layer_bytes_per_pair", round(chunk_bytes(out, name) / n), "B", array=name, **common)
             emit(BENCH, impl, "write_s_per_pair", round(statistics.median(writes), 4), "s", walls_s=[round(w, 4) for w in writes],
                  **common)
             emit(BENCH, impl, "read_s_per_pair", round(statistics.median(reads), 4), "s", walls_s=[round(w, 4) for w in reads],
