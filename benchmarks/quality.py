@@ -24,7 +24,9 @@ output records the commit that computed it in a ``provenance.json`` next to it):
 1. ``data``: simulate every world and build one future-fusion store per world (two processes);
 2. ``train``: every model x seed on the training worlds, validated on a world of its own;
 3. ``evaluate``: Table I of every checkpoint and every classical fill on each scored world;
-4. ``ablate``: every checkpoint with each part removed, on the scored worlds;
+4. ``ablate``: every checkpoint with each part removed, on the scored worlds (3 and 4, and the
+   near/far doses, score a world or a checkpoint per process on ``--workers`` processes of one
+   torch thread each: the fills' sparse solves run on one core, so one process leaves the other idle);
 5. ``verdicts``: the bars, each a difference or ratio with a 95 % cluster-bootstrap interval whose
    unit is a whole world, crossed with the training seeds
    (:mod:`dbff.evaluation.evidence`); against the label and, on these simulated worlds, the
@@ -45,8 +47,10 @@ import json
 import logging
 import sys
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -372,90 +376,145 @@ def portable_command(argv: list[str]) -> str:
     return " ".join(["python benchmarks/quality.py", *out])
 
 
+@contextmanager
+def evaluation_pool(workers: int) -> Iterator:
+    """The process pool the evaluate and ablate stages score on (``None`` for one worker: in this
+    process, with torch's own threads)."""
+    if workers < 2:
+        yield None
+        return
+    from dbff.workers import WorkerPool
+
+    with WorkerPool(workers, "quality: evaluate") as pool:
+        yield pool
+
+
+def _in_pool(pool, fn: Callable, jobs: list) -> Iterator:
+    """``fn(job)`` for every job, in order: on ``pool`` (a :class:`dbff.workers.WorkerPool`, its
+    workers one torch thread each) when there is one and more than one job, else here."""
+    if pool is None or len(jobs) < 2:
+        return map(fn, jobs)
+    return pool.map_ordered(fn, [(*job, 1) for job in jobs])
+
+
+def _evaluate_job(job: tuple) -> float:
+    """Score the checkpoints ``paths`` (rows ``names``) and every fill on ``store`` into ``out``
+    (Table I, :func:`dbff.evaluation.table1.evaluate`); returns the seconds it took."""
+    store, out, cfg, paths, names, *threads = job
+    import torch
+
+    from dbff.evaluation.scoring import checkpoint_methods
+    from dbff.evaluation.table1 import evaluate
+
+    if threads:
+        torch.set_num_threads(threads[0])
+    t0 = time.perf_counter()
+    methods = [dataclasses.replace(m, name=n) for m, n in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), names)]
+    with computed(out, out / "table1.json"):
+        evaluate([], [store], out, cfg, progress=False, print_table=False, methods=methods)
+    return time.perf_counter() - t0
+
+
+def _world_parts(world: Path, keys: list, ckpts: dict, folders: dict, key: str) -> tuple[list, list, Path]:
+    """What of ``world``'s evaluations can be reused: ``(parts, missing, out)``, ``parts`` the
+    folders with the checkpoints taken from each, ``missing`` the checkpoints still to score and
+    ``out`` the folder they go to (see :func:`stage_evaluate`)."""
+    parts: list[tuple[Path, list[tuple[str, int]]]] = []
+    covered: set[tuple[str, int]] = set()
+    for folder in [world, *sorted(p for p in world.glob("*") if p.is_dir())]:
+        have = _usable_inputs(folder, "table1.json", key)
+        take = [k for k in keys if k not in covered and str(ckpts[k]) in have]
+        if take:
+            parts.append((folder, take))
+            covered.update(take)
+    missing = [k for k in keys if k not in covered]
+    out = world if not _usable_inputs(world, "table1.json", key) else \
+        world / "+".join(dict.fromkeys(folders[k[0]] for k in missing))
+    return parts, missing, out
+
+
+def _merge_parts(parts: list[tuple[Path, list[tuple[str, int]]]]) -> dict:
+    """One world's Table I data from the folders of ``parts``: the fills of the first, each
+    checkpoint's rows from the folder that scored it."""
+    from dbff.evaluation.scoring import BASELINE_ROWS
+
+    merged: dict | None = None
+    for folder, take in parts:
+        data = json.loads((folder / "table1.json").read_text())
+        names = set(BASELINE_ROWS) if merged is None else set()
+        names |= {f"{label} #{seed}" for label, seed in take}
+        if merged is None:
+            merged = data
+            for table in merged["tables"].values():
+                table["rows"] = {n: r for n, r in table["rows"].items() if n in names}
+        else:
+            for target, table in data["tables"].items():
+                merged["tables"][target]["rows"].update({n: r for n, r in table["rows"].items() if n in names})
+    merged["parts"] = [str(folder) for folder, _ in parts]
+    merged["provenance"] = {str(folder): read_provenance(folder) for folder, _ in parts}
+    return merged
+
+
 def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path],
-                   sub: str = "eval", changes: dict[str, Any] | None = None) -> dict[str, dict]:
+                   sub: str = "eval", changes: dict[str, Any] | None = None, pool=None) -> dict[str, dict]:
     """Table I of every checkpoint on each held-out world; returns world -> the ``table1.json``
     data, rows ``<variant> #<seed>`` (``gather`` pools the seeds). ``changes``: evaluation
-    settings on top of the preset's (e.g. the measurement withheld), under ``work/sub``.
+    settings on top of the preset's (e.g. the measurement withheld), under ``work/sub``. The
+    worlds are scored on ``pool`` (a :class:`dbff.workers.WorkerPool`) when one is given.
 
     Resumes world by world and checkpoint by checkpoint: an evaluation already made (the world's
     folder, or a subfolder from a later run that added variants) is reused for the checkpoints it
     scored, if it is newer than each of them, and only the others are scored, together, into
     ``<world>/`` (when nothing there is usable) or ``<world>/<variant folders joined by +>/``. So
     adding a candidate variant does not rescore the others (FID's Inception is most of the cost)."""
-    from dbff.evaluation.scoring import BASELINE_ROWS, checkpoint_methods
-    from dbff.evaluation.table1 import evaluate
-
     cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples, **(changes or {}))
     key = settings_key(cfg)
     order = [v.label for v in scale.variants]
     folders = {v.label: v.folder for v in scale.variants}
     keys = sorted(ckpts, key=lambda k: (order.index(k[0]), k[1]))
-    per_world = {}
-    for store in stores:
-        world = work / sub / store.stem
-        t0 = time.perf_counter()
-        parts: list[tuple[Path, list[tuple[str, int]]]] = []  # folder, the checkpoints taken from it
-        covered: set[tuple[str, int]] = set()
-        for folder in [world, *sorted(p for p in world.glob("*") if p.is_dir())]:
-            have = _usable_inputs(folder, "table1.json", key)
-            take = [k for k in keys if k not in covered and str(ckpts[k]) in have]
-            if take:
-                parts.append((folder, take))
-                covered.update(take)
-        missing = [k for k in keys if k not in covered]
-        if missing:
-            out = world if not _usable_inputs(world, "table1.json", key) else \
-                world / "+".join(dict.fromkeys(folders[k[0]] for k in missing))
-            paths = [ckpts[k] for k in missing]
-            methods = [dataclasses.replace(m, name=f"{label} #{seed}")
-                       for m, (label, seed) in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), missing)]
-            with computed(out, out / "table1.json"):
-                evaluate([], [store], out, cfg, progress=False, print_table=False, methods=methods)
-            _made_from(out, paths, "table1.json", key)
-            parts.append((out, missing))
-        merged: dict | None = None
-        for folder, take in parts:
-            data = json.loads((folder / "table1.json").read_text())
-            names = set(BASELINE_ROWS) if merged is None else set()
-            names |= {f"{label} #{seed}" for label, seed in take}
-            if merged is None:
-                merged = data
-                for table in merged["tables"].values():
-                    table["rows"] = {n: r for n, r in table["rows"].items() if n in names}
-            else:
-                for target, table in data["tables"].items():
-                    merged["tables"][target]["rows"].update({n: r for n, r in table["rows"].items() if n in names})
-        merged["parts"] = [str(folder) for folder, _ in parts]
-        merged["provenance"] = {str(folder): read_provenance(folder) for folder, _ in parts}
-        per_world[store.stem] = merged
-        emit(BENCH, "evaluate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluation.table1.evaluate", 1,
-             world=store.stem, checkpoints=len(keys), scored_now=len(missing), folder=sub)
-    return per_world
+    plans = {store: _world_parts(work / sub / store.stem, keys, ckpts, folders, key) for store in stores}
+    jobs = [(store, out, cfg, [ckpts[k] for k in missing], [f"{label} #{seed}" for label, seed in missing])
+            for store, (_, missing, out) in plans.items() if missing]
+    for (store, out, _, paths, _), seconds in zip(jobs, _in_pool(pool, _evaluate_job, jobs)):
+        _made_from(out, paths, "table1.json", key)
+        plans[store][0].append((out, plans[store][1]))
+        emit(BENCH, "evaluate", "wall", round(seconds, 1), "s", "dbff.evaluation.table1.evaluate", 1,
+             world=store.stem, checkpoints=len(keys), scored_now=len(plans[store][1]), folder=sub)
+    return {store.stem: _merge_parts(parts) for store, (parts, _, _) in plans.items()}
+
+
+def _ablate_job(job: tuple) -> float:
+    """Ablate the checkpoint ``ck`` on ``stores`` into ``folder``; returns the seconds it took."""
+    ck, stores, folder, cfg, only, *threads = job
+    import torch
+
+    from dbff.evaluation.ablation import ablate
+
+    if threads:
+        torch.set_num_threads(threads[0])
+    t0 = time.perf_counter()
+    with computed(folder, folder / "ablation.json"):
+        ablate(ck, stores, folder, cfg, progress=False, only=only)
+    return time.perf_counter() - t0
 
 
 def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: list[Path],
                  split: str = "dev", sub: str = "ablate", changes: dict[str, Any] | None = None,
-                 only: tuple[str, ...] | None = None) -> dict[tuple[str, int], dict]:
+                 only: tuple[str, ...] | None = None, pool=None) -> dict[tuple[str, int], dict]:
     """Every checkpoint with each part removed (those of ``only``, when given), on the scored
     worlds of ``split`` (without FID: the ablations are read by their MAE), with the evaluation
-    settings ``changes`` under ``work/sub``; (variant label, seed) -> the ``ablation.json`` data."""
-    from dbff.evaluation.ablation import ablate
-
+    settings ``changes`` under ``work/sub``; (variant label, seed) -> the ``ablation.json`` data.
+    The checkpoints are ablated on ``pool`` when one is given."""
     cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples, fid=False, **(changes or {}))
     key = settings_key(cfg, list(only) if only is not None else None)
-    out = {}
-    for (label, seed), ck in sorted(ckpts.items()):
-        folder = work / sub / split / ck.parent.name
-        t0 = time.perf_counter()
-        if not _fresh(folder, [ck, *stores], "ablation.json", key):
-            with computed(folder, folder / "ablation.json"):
-                ablate(ck, stores, folder, cfg, progress=False, only=only)
-            _made_from(folder, [ck, *stores], "ablation.json", key)
-        out[(label, seed)] = {**json.loads((folder / "ablation.json").read_text()), "provenance": read_provenance(folder)}
-        emit(BENCH, "ablate", "wall", round(time.perf_counter() - t0, 1), "s", "dbff.evaluation.ablation.ablate", 1,
-             variant=label, seed=seed)
-    return out
+    folder_of = {k: work / sub / split / ck.parent.name for k, ck in ckpts.items()}
+    todo = [k for k in sorted(ckpts) if not _fresh(folder_of[k], [ckpts[k], *stores], "ablation.json", key)]
+    jobs = [(ckpts[k], stores, folder_of[k], cfg, only) for k in todo]
+    for (label, seed), seconds in zip(todo, _in_pool(pool, _ablate_job, jobs)):
+        _made_from(folder_of[(label, seed)], [ckpts[(label, seed)], *stores], "ablation.json", key)
+        emit(BENCH, "ablate", "wall", round(seconds, 1), "s", "dbff.evaluation.ablation.ablate", 1, variant=label, seed=seed)
+    return {k: {**json.loads((folder_of[k] / "ablation.json").read_text()), "provenance": read_provenance(folder_of[k])}
+            for k in sorted(ckpts)}
 
 
 # ---------------------------------------------------------------------------------- verdicts
@@ -733,7 +792,8 @@ def main() -> None:
     p.add_argument("--split", choices=("dev", "test"), default="dev",
                    help="score the development worlds (default) or the sealed test worlds (final numbers, once)")
     p.add_argument("--work", type=Path, default=None, help="working folder (resumable; default bench_out/quality_<scale>)")
-    p.add_argument("--workers", type=int, default=2, help="processes for simulation and generation")
+    p.add_argument("--workers", type=int, default=2,
+                   help="processes for simulation, generation and evaluation (one torch thread each when more than 1)")
     p.add_argument("--stage", choices=("data", "train", "evaluate", "all"), default="all", help="stop after this stage")
     p.add_argument("--results", type=Path, default=None,
                    help="also write the verdicts (JSON lines) here: test split only, from a clean tree")
@@ -780,10 +840,17 @@ def main() -> None:
     ckpts = stage_train(scale, work, train_stores)
     if args.stage == "train":
         return
-    per_world = stage_evaluate(scale, work, ckpts, scored)
-    ablations = stage_ablate(scale, work, ckpts, scored, args.split)
-    if args.stage == "evaluate":
-        return
+    with evaluation_pool(args.workers) as pool:
+        per_world = stage_evaluate(scale, work, ckpts, scored, pool=pool)
+        ablations = stage_ablate(scale, work, ckpts, scored, args.split, pool=pool)
+        if args.stage == "evaluate":
+            return
+        if args.near_far:
+            import near_far
+
+            grid = settings(scale).grid
+            by_dose = near_far.stage_dose(scale, work, ckpts, scored, args.split, partial(stage_evaluate, pool=pool),
+                                          partial(stage_ablate, pool=pool), grid)
     m = machine_fields(precision=settings(scale).train.precision)
     prov = results_provenance(per_world, ablations, work, ckpts)
     sealed = None
@@ -799,10 +866,6 @@ def main() -> None:
     checks = verdicts(per_world, ablations, scale, common)
     answers: list[str] = []
     if args.near_far:
-        import near_far
-
-        grid = settings(scale).grid
-        by_dose = near_far.stage_dose(scale, work, ckpts, scored, args.split, stage_evaluate, stage_ablate, grid)
         observed = near_far.distal_observed(scored, scale.max_eval_samples)
         checks += near_far.verdicts(scale, by_dose, (per_world, ablations), common, observed, psi_verdicts)
         near_far.plot(by_dose, (per_world, ablations), scale, work / "dose_curve.png", ablation_world_sums)

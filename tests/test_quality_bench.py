@@ -356,3 +356,79 @@ def test_the_near_far_report_answers_from_the_bars(near_far):
     assert "Bayes-UNet/e2 - UNet/e2, RGB MAE 20-30m, keep 0.1, truth: +0.0100 [-0.0100, +0.0300]\n" in text + "\n"
     assert "{'rgb': 0.5}" in text and "![MAE at the far bin under each dose](curve.png)" in text
     assert near_far.summary(checks[:1]) == []
+
+
+POOL_SCRIPT = """
+import dataclasses, json, shutil, sys
+from pathlib import Path
+import torch
+import quality
+
+
+def main():  # the workers import this file again: nothing may run then
+    store, ckpt, work = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
+    stores = [store, work / "w2.zarr"]
+    shutil.copytree(store, stores[1])
+    ckpts = {}
+    for seed in (0, 1):  # seed 1: the same model with its weights scaled, so every row differs
+        (work / f"a-s{seed}").mkdir()
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        state["state_dict"] = {k: v * (1 + 0.05 * seed) if v.is_floating_point() else v for k, v in state["state_dict"].items()}
+        torch.save(state, work / f"a-s{seed}" / "last.ckpt")
+        ckpts[("A", seed)] = work / f"a-s{seed}" / "last.ckpt"
+    smoke = quality.SCALES["smoke"]
+    scale = dataclasses.replace(smoke, variants=(quality.Variant("A", "unet"),), max_eval_samples=2,
+                                overrides=(*smoke.overrides, "evaluate.fills=[nn, pull-push]"))
+    out = {}
+    for name in ("serial", "pool"):
+        with quality.evaluation_pool(2 if name == "pool" else 1) as pool:
+            assert (pool is None) == (name == "serial")
+            per_world = quality.stage_evaluate(scale, work / name, ckpts, stores, pool=pool)
+            ablations = quality.stage_ablate(scale, work / name, ckpts, stores, pool=pool)
+            assert pool is None or len(pool.pids()) == 2  # the pool's processes did the scoring
+        out[name] = {"eval": {w: {t: {r: [v["rgb_mae"], v["height_mae_m"]] for r, v in table["rows"].items()}
+                                  for t, table in d["tables"].items()} for w, d in per_world.items()},
+                     "ablate": {f"{k[0]} #{k[1]}": v["tables"]["label"]["mae"] for k, v in ablations.items()},
+                     "provenance": sorted({p["commit"] for d in per_world.values() for p in d["provenance"].values()})}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+def _close(a, b) -> bool:
+    """``a`` and ``b`` (numbers, None for NaN, or nested lists of them) equal to float rounding."""
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    return a is b is None or (a is not None and b is not None and b == pytest.approx(a, rel=1e-5, abs=1e-7))
+
+
+def test_scoring_on_a_process_pool_gives_the_numbers_of_scoring_here(tiny_store, tiny_ckpt, tmp_path):
+    """The evaluate and ablate stages on two worker processes (one torch thread each) score every
+    world and checkpoint as one process does: the fills exactly, the model rows to float rounding."""
+    import subprocess
+
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(BENCH.parent), os.environ.get("PYTHONPATH", "")])}
+    res = subprocess.run([sys.executable, str(script), str(tiny_store), str(tiny_ckpt), str(tmp_path)],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    serial, pool = got["serial"], got["pool"]
+    assert set(serial["eval"]) == set(pool["eval"]) == {"tiny", "w2"}
+    for world, tables in serial["eval"].items():
+        for target, rows in tables.items():
+            assert set(rows) == set(pool["eval"][world][target]) and {"A #0", "A #1"} <= set(rows)
+            for row, values in rows.items():  # (one torch thread or two: reductions round differently)
+                assert _close(values, pool["eval"][world][target][row]), (world, target, row)
+            assert rows["A #0"][0] != pytest.approx(rows["A #1"][0], rel=1e-3)  # two models, told apart
+    assert set(serial["ablate"]) == set(pool["ablate"]) == {"A #0", "A #1"}
+    for k, rows in serial["ablate"].items():
+        for row, mods in rows.items():
+            for mod, bins in mods.items():
+                assert set(bins) == set(pool["ablate"][k][row][mod])
+                assert all(_close(v, pool["ablate"][k][row][mod][b]) for b, v in bins.items()), (k, row, mod)
+    assert serial["provenance"] == pool["provenance"] and len(pool["provenance"]) == 1
