@@ -6,7 +6,8 @@ Doses, the same withheld cells for every method of a sample (:mod:`dbff.dataset.
 full input; every observed input cell beyond the proximal split kept with probability ``f``
 (0.5, 0.25, 0.1, 0.03, 0); every cell beyond ``d`` removed (20 m and 12 m where the grid reaches
 past them, and the proximal split itself: the near field only). Under each dose every checkpoint
-and every classical fill is scored (Table I without FID, under ``<work>/dose/<dose>/``), and
+and every classical fill is scored (Table I without FID and SSIM, which no near/far bar reads,
+under ``<work>/dose/<dose>/``), and
 every Bayes-UNet/e2 checkpoint with ``psi=0`` and ``psi=mean`` (``<work>/dose-ablate/<dose>/``).
 
 Bars, each over whole worlds crossed with training seeds (:mod:`dbff.evaluation.evidence`):
@@ -60,7 +61,7 @@ def stage_dose(scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: li
     for name, changes in doses(grid.length_m, grid.proximal_m):
         t0 = time.perf_counter()
         per_world = evaluate(scale, work, ckpts, stores, sub=f"dose/{split}/{folder_name(name)}",
-                             changes={**changes, "fid": False})
+                             changes={**changes, "fid": False, "ssim": False})
         psi = ablate(scale, work, bayes, stores, split, sub=f"dose-ablate/{folder_name(name)}", changes=changes,
                      only=PSI_ROWS) if bayes else {}
         out[name] = (per_world, psi)

@@ -502,10 +502,11 @@ def stage_ablate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path], s
                  split: str = "dev", sub: str = "ablate", changes: dict[str, Any] | None = None,
                  only: tuple[str, ...] | None = None, pool=None) -> dict[tuple[str, int], dict]:
     """Every checkpoint with each part removed (those of ``only``, when given), on the scored
-    worlds of ``split`` (without FID: the ablations are read by their MAE), with the evaluation
+    worlds of ``split`` (without FID and SSIM: the ablations are read by their MAE), with the evaluation
     settings ``changes`` under ``work/sub``; (variant label, seed) -> the ``ablation.json`` data.
     The checkpoints are ablated on ``pool`` when one is given."""
-    cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples, fid=False, **(changes or {}))
+    cfg = dataclasses.replace(settings(scale).evaluate, max_samples=scale.max_eval_samples, fid=False, ssim=False,
+                              **(changes or {}))
     key = settings_key(cfg, list(only) if only is not None else None)
     folder_of = {k: work / sub / split / ck.parent.name for k, ck in ckpts.items()}
     todo = [k for k in sorted(ckpts) if not _fresh(folder_of[k], [ckpts[k], *stores], "ablation.json", key)]

@@ -15,7 +15,7 @@ from conftest import run_dbff
 from dbff.dataset.tensors import model_input, model_target
 from dbff.dataset.torch_dataset import BevPairDataset, collate_pairs
 from dbff.evaluation.scoring import FILL_ROW, INPUT_ROW, Method, nearest_fill, nn_fill, sample_indices
-from dbff.evaluation.table1 import evaluate, paired_intervals
+from dbff.evaluation.table1 import evaluate, paired_intervals, tables_from_json
 from dbff.models.inception import FidExtractor, fid_extractor
 from dbff.sections import EvalConfig
 
@@ -143,3 +143,28 @@ def test_cli_evaluate_baselines_on_strips(tiny_store, tmp_path):
     assert INPUT_ROW in md and FILL_ROW in md and "strips of 64 rows" in md and "FID not computed" in md
     bad = run_dbff("evaluate", "--data", tiny_store, "--out", out, "--set", "evaluate.fid_tile=4")
     assert bad.returncode == 2 and "evaluate.fid_tile" in bad.stderr
+
+
+def test_evaluate_without_ssim_scores_the_same_mae_and_no_ssim(tiny_store, tmp_path):
+    """``evaluate.ssim: false`` (the quality benchmark's doses and ablations, read by their MAE):
+    every MAE and per-sample record as with SSIM, bit for bit; SSIM missing, not a number."""
+    methods = [Method("identity", lambda x: x[:, :4].clone())]
+    runs = {}
+    for ssim in (True, False):
+        cfg = EvalConfig(max_samples=2, fid=False, fills=["nn"], ssim=ssim)
+        evaluate([], [tiny_store], tmp_path / str(ssim), cfg, progress=False, methods=methods, print_table=False)
+        runs[ssim] = json.loads((tmp_path / str(ssim) / "table1.json").read_text())
+    for target, table in runs[True]["tables"].items():
+        for name, row in table["rows"].items():
+            off = runs[False]["tables"][target]["rows"][name]
+            for k in ("rgb_mae", "height_mae_m", "mae_splits", "cells"):
+                assert off[k] == row[k], (target, name, k)
+            assert off["per_sample"]["rgb_mae"] == row["per_sample"]["rgb_mae"]
+            assert off["per_sample"]["height_mae"] == row["per_sample"]["height_mae"]
+            assert math.isfinite(row["rgb_ssim"]) and off["rgb_ssim"] is None and off["height_ssim"] is None
+            assert off["per_sample"]["ssim"] == {} and row["per_sample"]["ssim"]["rgb"]
+    table = tables_from_json(runs[False])["label"]
+    paired = paired_intervals(table, FILL_ROW)
+    assert "RGB MAE" in paired["identity"] and "RGB SSIM" not in paired["identity"]
+    off, on = ((tmp_path / str(k) / "table1.md").read_text() for k in (False, True))
+    assert "nan" not in off.lower() and off.count("n/a") > on.count("n/a")  # the SSIM cells read n/a

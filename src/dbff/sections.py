@@ -353,6 +353,9 @@ class EvalConfig:
     """Score lateral strips of this many rows (all columns; random rows from ``seed``) instead of full maps."""
     fid: bool = True
     """Compute FID (on a CPU the Inception network is by far the slowest part)."""
+    ssim: bool = True
+    """Compute SSIM (off where only the MAE is read: at 2 cm its Gaussian window costs a model's
+    forward pass per row and map)."""
     fid_weights: str | None = None
     """Published Inception weights (file or folder), ``"random"`` for the seeded fallback, or None
     to look in the torch hub cache (falls back with a warning)."""

@@ -152,7 +152,8 @@ class _Target:
 
     def add(self, name: str, pred: torch.Tensor) -> None:
         update_mae(self.mae[name], pred, self.target, self.scored, self.cfg.bins)
-        update_ssim(self.ssim[name], pred, self.target, self.scored)
+        if self.cfg.ssim:
+            update_ssim(self.ssim[name], pred, self.target, self.scored)
         if self.fid is not None:
             for mod in MODALITIES:
                 self.fid[mod].update_fake(name, cut_tiles(image01(pred, mod), self.scored.target(mod), self.tiles[mod]))
