@@ -26,7 +26,8 @@ output records the commit that computed it in a ``provenance.json`` next to it):
 3. ``evaluate``: Table I of every checkpoint and every classical fill on each scored world;
 4. ``ablate``: every checkpoint with each part removed, on the scored worlds (3 and 4, and the
    near/far doses, score a world or a checkpoint per process on ``--workers`` processes of one
-   torch thread each: the fills' sparse solves run on one core, so one process leaves the other idle);
+   torch thread each: the biharmonic fill's sparse solve runs on one core, so one process would
+   leave the other core idle while it runs);
 5. ``verdicts``: the bars, each a difference or ratio with a 95 % cluster-bootstrap interval whose
    unit is a whole world, crossed with the training seeds
    (:mod:`dbff.evaluation.evidence`); against the label and, on these simulated worlds, the
