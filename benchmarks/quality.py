@@ -386,29 +386,29 @@ def evaluation_pool(workers: int) -> Iterator:
         return
     from dbff.workers import WorkerPool
 
-    with WorkerPool(workers, "quality: evaluate") as pool:
+    with WorkerPool(workers, "quality: evaluate", initializer=_one_torch_thread) as pool:
         yield pool
+
+
+def _one_torch_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _in_pool(pool, fn: Callable, jobs: list) -> Iterator:
     """``fn(job)`` for every job, in order: on ``pool`` (a :class:`dbff.workers.WorkerPool`, its
     workers one torch thread each) when there is one and more than one job, else here."""
-    if pool is None or len(jobs) < 2:
-        return map(fn, jobs)
-    return pool.map_ordered(fn, [(*job, 1) for job in jobs])
+    return map(fn, jobs) if pool is None or len(jobs) < 2 else pool.map_ordered(fn, jobs)
 
 
 def _evaluate_job(job: tuple) -> float:
     """Score the checkpoints ``paths`` (rows ``names``) and every fill on ``store`` into ``out``
     (Table I, :func:`dbff.evaluation.table1.evaluate`); returns the seconds it took."""
-    store, out, cfg, paths, names, *threads = job
-    import torch
-
+    store, out, cfg, paths, names = job
     from dbff.evaluation.scoring import checkpoint_methods
     from dbff.evaluation.table1 import evaluate
 
-    if threads:
-        torch.set_num_threads(threads[0])
     t0 = time.perf_counter()
     methods = [dataclasses.replace(m, name=n) for m, n in zip(checkpoint_methods(paths, cfg.device, precision=cfg.precision), names)]
     with computed(out, out / "table1.json"):
@@ -486,13 +486,9 @@ def stage_evaluate(scale: Scale, work: Path, ckpts: dict[tuple[str, int], Path],
 
 def _ablate_job(job: tuple) -> float:
     """Ablate the checkpoint ``ck`` on ``stores`` into ``folder``; returns the seconds it took."""
-    ck, stores, folder, cfg, only, *threads = job
-    import torch
-
+    ck, stores, folder, cfg, only = job
     from dbff.evaluation.ablation import ablate
 
-    if threads:
-        torch.set_num_threads(threads[0])
     t0 = time.perf_counter()
     with computed(folder, folder / "ablation.json"):
         ablate(ck, stores, folder, cfg, progress=False, only=only)
