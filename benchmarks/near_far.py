@@ -5,7 +5,8 @@ matter once the distal measurement is thin?
 Doses, the same withheld cells for every method of a sample (:mod:`dbff.dataset.withhold`): the
 full input; every observed input cell beyond the proximal split kept with probability ``f``
 (0.5, 0.25, 0.1, 0.03, 0); every cell beyond ``d`` removed (20 m and 12 m where the grid reaches
-past them, and the proximal split itself: the near field only). Under each dose every checkpoint
+past them, and the proximal split itself: the near field only; keeping none of the distal cells
+is the same input as that last cut, so it is scored once, :func:`same_input_doses`). Under each dose every checkpoint
 and every classical fill is scored (Table I without FID and SSIM, which no near/far bar reads,
 under ``<work>/dose/<dose>/``), and
 every Bayes-UNet/e2 checkpoint with ``psi=0`` and ``psi=mean`` (``<work>/dose-ablate/<dose>/``).
@@ -57,8 +58,12 @@ def stage_dose(scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: li
     """Every dose: ``name -> (world -> Table I data, (Bayes label, seed) -> psi ablation data)``;
     each part resumes as the quality benchmark's stages do."""
     bayes = {k: v for k, v in ckpts.items() if _model_of(scale, k[0]) == "bayes-unet-e2"}
-    out = {}
+    out: dict[str, Any] = {}
+    same = same_input_doses(grid)
     for name, changes in doses(grid.length_m, grid.proximal_m):
+        if name in same:  # scored once, under the dose it equals (filled in below, in this order)
+            out[name] = None
+            continue
         t0 = time.perf_counter()
         per_world = evaluate(scale, work, ckpts, stores, sub=f"dose/{split}/{folder_name(name)}",
                              changes={**changes, "fid": False, "ssim": False})
@@ -69,7 +74,18 @@ def stage_dose(scale, work: Path, ckpts: dict[tuple[str, int], Path], stores: li
 
         emit("quality", "dose", "wall", round(time.perf_counter() - t0, 1), "s", "evaluate + psi ablations under a dose",
              1, dose=name)
+    for name, twin in same.items():
+        out[name] = out[twin]
     return out
+
+
+def same_input_doses(grid) -> dict[str, str]:
+    """``{dose: dose with the very same input}``: keeping none of the distal cells (every observed
+    cell at or beyond the proximal split withheld) is the cut at the proximal split (every cell
+    beyond it withheld) unless a column lies exactly at the split, so it is scored once."""
+    if bool((grid.col_distance_m().astype(np.float32) == np.float32(grid.proximal_m)).any()):  # as withhold compares
+        return {}
+    return {"keep 0": f"cut {grid.proximal_m:g} m"}
 
 
 def _model_of(scale, label: str) -> str:

@@ -256,6 +256,47 @@ def test_doses_thin_then_cut_and_end_with_the_near_field_only(near_far):
     assert [n for n, _ in near_far.doses(12.0, 2.4)][-2:] == ["keep 0", "cut 2.4 m"]  # 20 m and 12 m: not inside
 
 
+def test_keeping_no_distal_cell_is_scored_once_as_the_cut_at_the_proximal_split(near_far):
+    """The two doses give the very same input (checked here with the withholding itself, on every
+    column of the grid), unless a column lies exactly at the split."""
+    import torch
+
+    from dbff.dataset.withhold import withhold
+    from dbff.grid import BevGrid
+
+    for grid in (BevGrid(), BevGrid(res_m=0.08), BevGrid(length_m=12.0, width_m=4.0, res_m=0.04, proximal_m=2.4)):
+        assert near_far.same_input_doses(grid) == {"keep 0": f"cut {grid.proximal_m:g} m"}
+        x = torch.rand(1, 6, 3, grid.n_cols)
+        dist = torch.from_numpy(grid.col_distance_m())
+        assert torch.equal(withhold(x, dist, grid.proximal_m, keep=0.0), withhold(x, dist, grid.proximal_m, cut_m=grid.proximal_m))
+    odd = BevGrid(length_m=30.0, width_m=30.0, res_m=0.08, proximal_m=6.04)  # a column centre at 6.04 m
+    assert near_far.same_input_doses(odd) == {}
+    x, dist = torch.rand(1, 6, 3, odd.n_cols), torch.from_numpy(odd.col_distance_m())
+    assert not torch.equal(withhold(x, dist, 6.04, keep=0.0), withhold(x, dist, 6.04, cut_m=6.04))
+
+
+def test_stage_dose_scores_each_distinct_input_once_and_keeps_the_order(quality, near_far, tmp_path):
+    from dbff.grid import BevGrid
+
+    scale = dataclasses.replace(quality.SCALES["smoke"], variants=(quality.Variant("Bayes-UNet/e2", "bayes-unet-e2"),))
+    calls = []
+
+    def evaluate(scale, work, ckpts, stores, sub, changes):
+        calls.append(("evaluate", sub, changes))
+        return {"sub": sub}
+
+    def ablate(scale, work, ckpts, stores, split, sub, changes, only):
+        calls.append(("ablate", sub, changes))
+        return {"sub": sub}
+
+    out = near_far.stage_dose(scale, tmp_path, {("Bayes-UNet/e2", 0): tmp_path / "a.ckpt"}, [], "test", evaluate, ablate,
+                              BevGrid(res_m=0.08))
+    assert list(out) == ["keep 0.5", "keep 0.25", "keep 0.1", "keep 0.03", "keep 0", "cut 20 m", "cut 12 m", "cut 6 m"]
+    assert out["keep 0"] is out["cut 6 m"] and out["cut 6 m"][0] == {"sub": "dose/test/cut-6-m"}
+    assert [c[1] for c in calls if c[0] == "evaluate"] == [f"dose/test/{near_far.folder_name(n)}" for n in out if n != "keep 0"]
+    assert not any("keep-0/" in c[1] or c[1].endswith("keep-0") for c in calls)
+
+
 def test_near_far_bars_by_hand(quality, near_far):
     """Bayes-UNet/e2 - UNet/e2 at 20-30 m under each dose, and the proximal-only bars against the
     best fill, on the tiny tables: height 20-30 m, Bayes (0.18, 0.20) -> 0.19; UNet/e2 seeds
