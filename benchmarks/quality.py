@@ -648,16 +648,22 @@ def ablation_rows(ablations: dict[tuple[str, int], dict], far: str, target: str 
 
 
 def results_provenance(per_world: dict[str, dict], ablations: dict[tuple[str, int], dict], work: Path,
-                       ckpts: dict[tuple[str, int], Path]) -> dict[str, Any]:
+                       ckpts: dict[tuple[str, int], Path], by_dose: dict[str, tuple[dict, dict]] | None = None) -> dict[str, Any]:
     """What every results line says about the code behind it: ``commit``, the commit whose code
-    computed the evaluations the bars are read from (the latest, if cached parts came from several;
-    all of them in ``stage_commits``), ``dirty`` (any stage, or this invocation, ran from a tree that
-    differs from its commit), and ``wall_s``, the compute time the stages recorded."""
+    computed the evaluations the bars are read from (the latest, if cached parts came from several,
+    the doses' among them; all of them in ``stage_commits``), ``dirty`` (any stage, or this
+    invocation, ran from a tree that differs from its commit), and ``wall_s``, the compute time the
+    stages recorded. ``by_dose``: the near/far doses' evaluations and psi ablations (a dose scored
+    once under two names counted once)."""
+    doses = list({id(v): v for v in (by_dose or {}).values()}.values())
     stages: dict[str, list[dict]] = {"train": [read_provenance(ck.parent) for ck in ckpts.values()],
                                      "evaluate": [p for d in per_world.values() for p in d.get("provenance", {}).values()],
                                      "ablate": [d["provenance"] for d in ablations.values() if "provenance" in d]}
+    if by_dose is not None:
+        stages["dose"] = [p for worlds, _ in doses for d in worlds.values() for p in d.get("provenance", {}).values()]
+        stages["dose-ablate"] = [d["provenance"] for _, psi in doses for d in psi.values() if "provenance" in d]
     now = provenance()
-    evals = sorted(stages["evaluate"], key=lambda p: p.get("at") or "")
+    evals = sorted(stages["evaluate"] + stages.get("dose", []), key=lambda p: p.get("at") or "")
     commits = {k: sorted({p["commit"] for p in v}) for k, v in stages.items()}
     dirty = now["dirty"] or any(p.get("dirty", True) for v in stages.values() for p in v)
     wall = sum(p.get("wall_s", 0.0) for v in stages.values() for p in v)
@@ -850,7 +856,7 @@ def main() -> None:
             by_dose = near_far.stage_dose(scale, work, ckpts, scored, args.split, partial(stage_evaluate, pool=pool),
                                           partial(stage_ablate, pool=pool), grid)
     m = machine_fields(precision=settings(scale).train.precision)
-    prov = results_provenance(per_world, ablations, work, ckpts)
+    prov = results_provenance(per_world, ablations, work, ckpts, by_dose if args.near_far else None)
     sealed = None
     if args.results is not None:  # the commit that scored the sealed worlds is the evaluations'
         try:

@@ -326,6 +326,29 @@ def test_the_recorded_command_names_no_machine_folder(quality):
     assert quality.portable_command(["--work=/tmp/a", "--smoke"]) == "python benchmarks/quality.py --work=WORK --smoke"
 
 
+def test_results_name_the_commit_of_the_latest_evaluation_doses_included(quality, tmp_path):
+    """A near/far line reads the doses' tables too: their commits are recorded, the latest
+    evaluation (a dose scored after the full input) names the line, and a dose scored once under
+    two names counts its compute time once."""
+    def prov(commit, at, wall):
+        return {"commit": commit, "dirty": False, "at": at, "wall_s": wall}
+
+    ck = tmp_path / "train" / "a-s0" / "last.ckpt"
+    ck.parent.mkdir(parents=True)
+    (ck.parent / quality.PROVENANCE).write_text(json.dumps(prov("t" * 40, "2026-01-01T00:00:00Z", 100.0)))
+    per_world = {"w1": {"provenance": {"eval/w1": prov("e" * 40, "2026-01-02T00:00:00Z", 10.0)}}}
+    ablations = {("A", 0): {"provenance": prov("e" * 40, "2026-01-02T01:00:00Z", 5.0)}}
+    cut = ({"w1": {"provenance": {"dose/cut/w1": prov("d" * 40, "2026-01-03T00:00:00Z", 7.0)}}},
+           {("A", 0): {"provenance": prov("d" * 40, "2026-01-03T01:00:00Z", 3.0)}})
+    by_dose = {"keep 0": cut, "cut 6 m": cut}
+    plain = quality.results_provenance(per_world, ablations, tmp_path, {("A", 0): ck})
+    assert plain["commit"] == "e" * 40 and plain["wall_s"] == 115.0 and "dose" not in plain["stage_commits"]
+    near_far = quality.results_provenance(per_world, ablations, tmp_path, {("A", 0): ck}, by_dose)
+    assert near_far["commit"] == "d" * 40 and near_far["wall_s"] == 125.0 and near_far["dirty"] == plain["dirty"]
+    assert near_far["stage_commits"]["dose"] == ["d" * 40] and near_far["stage_commits"]["dose-ablate"] == ["d" * 40]
+    assert near_far["stage_commits"]["evaluate"] == ["e" * 40] and near_far["stage_commits"]["train"] == ["t" * 40]
+
+
 def test_near_far_results_replace_only_the_near_far_lines(quality, tmp_path):
     path = tmp_path / "quality.jsonl"
     plain = [{"bar": "a", "commit": "c1"}, {"bar": "b", "commit": "c1"}]
