@@ -174,7 +174,7 @@ def verdicts(scale, by_dose: dict[str, tuple[dict, dict]], full: tuple[dict, dic
                                         **_interval_fields(iv), "want": "< 0", **unit_fields(ws, v.label, best),
                                         "reference": best, "trained_on_proximal_only": _cut_at_proximal(v),
                                         "fills": {f: round(ws.pooled(f, record, group), 6) for f in fills}, **extra})
-            for bayes in {b for b, _ in e2_pairs}:
+            for bayes in [v.label for v in scale.variants if v.model == "bayes-unet-e2"]:  # paired or not
                 per_seed = {seed: data for (label, seed), data in sorted(psi.items()) if label == bayes}
                 if per_seed:
                     for line in psi_verdicts(bayes, per_seed, far, target, common):

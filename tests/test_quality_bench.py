@@ -297,6 +297,31 @@ def test_stage_dose_scores_each_distinct_input_once_and_keeps_the_order(quality,
     assert not any("keep-0/" in c[1] or c[1].endswith("keep-0") for c in calls)
 
 
+def test_every_bayes_variant_gets_its_psi_bars_paired_or_not(quality, near_far):
+    """The 2 cm run trains the dropout filter without the dropout UNet/e2: it has no Bayes - UNet/e2
+    bar, but its psi=0 / intact bars are still there, under every dose."""
+    bayes_dropout = next(v for v in quality.NEAR_FAR_VARIANTS if v.label == "Bayes-UNet/e2 dropout")
+    scale = dataclasses.replace(quality.SCALES["smoke"], variants=(quality.Variant("UNet/e2", "unet-e2"),
+                                                                    quality.Variant("Bayes-UNet/e2", "bayes-unet-e2"),
+                                                                    bayes_dropout))
+    tables = _tiny_tables()
+    for w in tables.values():
+        rows = w["tables"]["label"]["rows"]
+        rows["Bayes-UNet/e2 dropout #0"] = rows["Bayes-UNet/e2 #0"]
+    psi = {("Bayes-UNet/e2", 0): {}, ("Bayes-UNet/e2 dropout", 0): {}}
+
+    def psi_verdicts(bayes, per_seed, far, target, common):
+        return [{"bar": f"{bayes} with psi=0 / intact, RGB MAE {far}, {target}", "value": 1.0}]
+
+    bars = [b["bar"] for b in near_far.verdicts(scale, {"keep 0.1": (tables, psi), "cut 6 m": (tables, psi)}, (tables, psi),
+                                                {}, {"rgb": 0.5}, psi_verdicts)]
+    for dose in ("full input", "keep 0.1", "cut 6 m"):
+        for bayes in ("Bayes-UNet/e2", "Bayes-UNet/e2 dropout"):
+            assert f"{bayes} with psi=0 / intact, RGB MAE 20-30m, {dose}, truth" in bars
+    assert not any(b.startswith("Bayes-UNet/e2 dropout - ") for b in bars)
+    assert "Bayes-UNet/e2 - UNet/e2, RGB MAE 20-30m, keep 0.1, truth" in bars
+
+
 def test_near_far_bars_by_hand(quality, near_far):
     """Bayes-UNet/e2 - UNet/e2 at 20-30 m under each dose, and the proximal-only bars against the
     best fill, on the tiny tables: height 20-30 m, Bayes (0.18, 0.20) -> 0.19; UNet/e2 seeds
