@@ -20,9 +20,10 @@ Bars, each over whole worlds crossed with training seeds (:mod:`dbff.evaluation.
 * at every dose, each Bayes variant minus the UNet/e2 of the same training at 20-30 m, and the
   Bayes variant with ``psi=0`` / intact at 20-30 m.
 
-Every line records the fraction of distal cells the scored input observes per modality
-(``distal_observed``), so a reader can place a grid (8 cm here, the paper's 2 cm) on the curve;
-``dose_curve.png`` draws the curve.
+Every line records the fraction of distal cells the scored stores' full input observes per
+modality, before any dose (``distal_observed``; under "keep f" the model sees about f times it),
+so a reader can place a grid (8 cm here, the paper's 2 cm) on the curve; ``dose_curve.png`` draws
+the curve.
 """
 
 from __future__ import annotations
