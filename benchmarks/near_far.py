@@ -208,8 +208,8 @@ def summary(checks: list[dict], picture: str | None = None) -> list[str]:
     out += [f"   - {c['bar']}: {iv(c)}" for c in mine if " - UNet/e2" in c["bar"] and not c["bar"].startswith("proximal only")]
     observed = next((c["distal_observed"] for c in nf if "distal_observed" in c), None)
     if observed:
-        out += ["", f"The scored input observes these fractions of the distal cells: {observed} (place another grid on "
-                "the curve with `python benchmarks/near_far.py STORE ...`)."]
+        out += ["", f"The scored worlds' full input (before any dose) observes these fractions of the distal cells: {observed} "
+                "(place another grid on the curve with `python benchmarks/near_far.py STORE ...`)."]
     if picture:
         out += ["", f"![MAE at the far bin under each dose]({picture})"]
     return out
